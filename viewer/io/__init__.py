@@ -1,0 +1,1 @@
+"""Importers (PLOT3D, meshio formats) and ugview's own file formats."""
