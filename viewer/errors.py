@@ -22,3 +22,35 @@ class FormatError(UgviewError):
 
 class ValidationError(UgviewError):
     """A mesh, camera or transfer function is invalid (NaN, out of range...)."""
+
+
+class UgviewWarning(UserWarning):
+    """Something the user should know but that does not stop the work.
+
+    Examples: zero-volume cells dropped, inverted cells re-oriented, cell data
+    averaged to points. The command line prints each as one
+    ``ugview: warning: <message>`` line (see :func:`install_warning_printer`).
+    """
+
+
+def install_warning_printer() -> None:
+    """Make every :class:`UgviewWarning` print as one ``ugview: warning: ...`` line on stderr.
+
+    Other warnings keep Python's default display. Safe to call more than once.
+    """
+    import sys
+    import warnings
+
+    previous = warnings.showwarning
+    if getattr(previous, "_ugview", False):
+        return
+
+    def show(message, category, filename, lineno, file=None, line=None):  # type: ignore[no-untyped-def]
+        if issubclass(category, UgviewWarning):
+            print(f"ugview: warning: {message}", file=file or sys.stderr)
+        else:
+            previous(message, category, filename, lineno, file, line)
+
+    show._ugview = True  # type: ignore[attr-defined]
+    warnings.showwarning = show
+    warnings.simplefilter("always", UgviewWarning)
