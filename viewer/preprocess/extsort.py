@@ -1,0 +1,314 @@
+"""One external merge sort for every out-of-core pass (DESIGN.md section 3).
+
+Normalization, metacell construction, subdivision and the MIR renderer's
+intersection sort all sort NumPy structured records that may not fit in
+memory. :func:`external_sort` cuts the input into sorted *runs* of budget
+size, writes them to temporary files, and merges them k ways **block by
+block**: from every run's current block it takes the records whose key is not
+past the smallest of the blocks' last keys, sorts that batch with a stable
+``argsort`` and emits it. No Python loop ever runs per record.
+
+The sort is stable (equal keys keep their input order), so callers can build
+keys from a few fields and rely on input order for the rest.
+
+Examples
+--------
+>>> import numpy as np, tempfile
+>>> rec = np.zeros(1000, dtype=[("k", "<u4"), ("v", "<f4")])
+>>> rec["k"] = np.random.default_rng(0).integers(0, 50, 1000)
+>>> out = np.concatenate(list(external_sort([rec], lambda r: r["k"], 8 << 10, tempfile.gettempdir())))
+>>> bool(np.all(np.diff(out["k"].astype(int)) >= 0))
+True
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from viewer.io.atomic import TMP_TAG, clean_stale_temporaries, disk_error
+from viewer.progress import bar
+
+KeyFunc = Callable[[np.ndarray], np.ndarray]
+
+MAX_FAN_IN = 256  # more runs than this are merged in several passes
+_INDEX_BYTES = 8  # argsort's int64 result, per record
+
+
+def sortable_f32(x: np.ndarray) -> np.ndarray:
+    """Map float32 values to uint32 so that unsigned order equals float order.
+
+    Positive floats get the sign bit set; negative floats are bit-inverted
+    (so -0.0 sorts just below +0.0). NaN sorts above +inf.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x = np.array([3.5, -1.0, 0.0, -7.25, 2.0], dtype=np.float32)
+    >>> bool(np.array_equal(np.argsort(sortable_f32(x)), np.argsort(x)))
+    True
+    """
+    u = np.ascontiguousarray(x, dtype=np.float32).view(np.uint32)
+    neg = (u >> np.uint32(31)).astype(bool)
+    return np.where(neg, ~u, u | np.uint32(0x80000000))
+
+
+def pack_key(hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
+    """One uint64 key ordered by ``hi`` first and ``lo`` second (both uint32 ranges).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> pack_key(np.array([1, 0], np.uint32), np.array([0, 5], np.uint32)).tolist()
+    [4294967296, 5]
+    """
+    return (np.asarray(hi).astype(np.uint64) << np.uint64(32)) | np.asarray(lo).astype(np.uint32).astype(np.uint64)
+
+
+def _record_cost(dtype: np.dtype, key_bytes: int) -> int:
+    # one copy in a buffer, one in the sorted output, its key and its argsort index
+    return 2 * dtype.itemsize + key_bytes + _INDEX_BYTES
+
+
+def _sort_run(buf: np.ndarray, key: KeyFunc) -> np.ndarray:
+    order = np.argsort(key(buf), kind="stable")
+    return buf[order]
+
+
+class _RunReader:
+    """Reads one sorted run file block by block (plain reads, no mmap)."""
+
+    def __init__(self, path: Path, dtype: np.dtype, n: int, block: int, key: KeyFunc) -> None:
+        self.f = open(path, "rb")
+        self.dtype, self.left, self.block, self.key = dtype, n, block, key
+        self.recs = np.empty(0, dtype)
+        self.keys = np.empty(0, np.uint64)
+        self.refill()
+
+    def refill(self) -> None:
+        """Load the next block when the current one is used up."""
+        if len(self.recs) or not self.left:
+            return
+        take = min(self.block, self.left)
+        self.recs = np.fromfile(self.f, dtype=self.dtype, count=take)
+        if len(self.recs) != take:
+            raise OSError(f"temporary sort run {self.f.name} is truncated")
+        self.left -= take
+        self.keys = self.key(self.recs)
+
+    @property
+    def done(self) -> bool:
+        return not len(self.recs) and not self.left
+
+    def take_upto(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        r, k = self.recs[:count], self.keys[:count]
+        self.recs, self.keys = self.recs[count:], self.keys[count:]
+        return r, k
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def _merge_runs(paths: list[tuple[Path, int]], dtype: np.dtype, key: KeyFunc, memory: int,
+                key_bytes: int) -> Iterator[np.ndarray]:
+    """k-way merge of sorted runs (in input order, for stability), one vectorized batch at a time."""
+    k = len(paths)
+    block = max(1, memory // ((k + 2) * _record_cost(dtype, key_bytes)))
+    readers = [_RunReader(p, dtype, n, block, key) for p, n in paths]
+    try:
+        while True:
+            live = [r for r in readers if not r.done]
+            if not live:
+                return
+            yield _merge_batch(live)
+            for r in live:
+                r.refill()
+    finally:
+        for r in readers:
+            r.close()
+
+
+def _merge_batch(live: list[_RunReader]) -> np.ndarray:
+    """All records that can be emitted now, sorted.
+
+    ``bound`` is the smallest last key among blocks whose run continues on disk.
+    Runs before the first run ending exactly at ``bound`` take keys <= bound;
+    that run takes its whole block; later runs take keys < bound only, because
+    the bounding run may still hold equal keys that must come first (stability).
+    """
+    limiting = [i for i, r in enumerate(live) if r.left]
+    if not limiting:
+        counts = [len(r.recs) for r in live]
+    else:
+        lasts = [live[i].keys[-1] for i in limiting]
+        bound = min(lasts)
+        first = limiting[int(np.argmin(np.array(lasts)))]  # argmin picks the first of equals
+        counts = [len(r.recs) if i == first else
+                  int(np.searchsorted(r.keys, bound, side="right" if i < first else "left"))
+                  for i, r in enumerate(live)]
+    parts = [r.take_upto(c) for r, c in zip(live, counts) if c]
+    recs = np.concatenate([p[0] for p in parts]) if len(parts) > 1 else parts[0][0]
+    if len(parts) == 1:
+        return recs.copy()
+    keys = np.concatenate([p[1] for p in parts])
+    return recs[np.argsort(keys, kind="stable")]
+
+
+class _RunStore:
+    """Temporary run files in a private folder that is removed however the sort ends."""
+
+    def __init__(self, tmpdir: str | Path | None) -> None:
+        base = Path(tmpdir) if tmpdir is not None else Path(tempfile.gettempdir())
+        clean_stale_temporaries(base)  # runs left by a killed sort
+        # The name carries our pid after TMP_TAG, so clean_stale_temporaries finds it if we are killed.
+        self.dir = Path(tempfile.mkdtemp(prefix=f".ugsort{TMP_TAG}{os.getpid()}.", dir=base))
+        self.count = 0
+
+    def write(self, recs: np.ndarray) -> tuple[Path, int]:
+        path = self.dir / f"run{self.count:06d}"
+        self.count += 1
+        try:
+            recs.tofile(path)
+        except OSError as e:
+            raise disk_error(path, e) from None
+        return path, len(recs)
+
+    def remove(self, path: Path) -> None:
+        with contextlib.suppress(OSError):
+            path.unlink()
+
+    def close(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def _drain(buf: list[np.ndarray]) -> np.ndarray:
+    """Concatenate and forget the pieces, so only one copy is alive while sorting."""
+    arr = np.concatenate(buf) if len(buf) > 1 else buf[0].copy()
+    buf.clear()
+    return arr
+
+
+def _form_runs(chunks: Iterable[np.ndarray], key: KeyFunc, run_len: int,
+               store_factory: Callable[[], _RunStore]) -> tuple[list[tuple[Path, int]], np.ndarray | None,
+                                                                  _RunStore | None, np.dtype | None]:
+    """Cut the input into sorted runs; a single run stays in memory (no temp files)."""
+    buf: list[np.ndarray] = []
+    filled = 0
+    runs: list[tuple[Path, int]] = []
+    store: _RunStore | None = None
+    dtype = None
+    for chunk in chunks:
+        chunk = np.asarray(chunk)
+        dtype = chunk.dtype
+        while len(chunk):
+            take = min(len(chunk), run_len - filled)
+            buf.append(chunk[:take])
+            filled += take
+            chunk = chunk[take:]
+            if filled == run_len:
+                run = _sort_run(_drain(buf), key)
+                filled = 0
+                store = store or store_factory()
+                runs.append(store.write(run))
+                del run
+    tail = _sort_run(_drain(buf), key) if buf else None
+    if tail is not None and runs:
+        assert store is not None
+        runs.append(store.write(tail))
+        tail = None
+    return runs, tail, store, dtype
+
+
+def external_sort(chunks: Iterable[np.ndarray], key: KeyFunc, memory: int, tmpdir: str | Path | None = None,
+                  progress: str | None = None, out_records: int | None = None) -> Iterator[np.ndarray]:
+    """Sort structured records that need not fit in memory; yield them in sorted chunks.
+
+    Parameters
+    ----------
+    chunks : iterable of structured (or plain) 1-D arrays, all of one dtype
+    key : maps a chunk of records to a 1-D sortable key array (same length)
+    memory : budget in bytes for the sort's buffers (runs, merge blocks, keys, indices)
+    tmpdir : folder for the temporary run files (a private sub-folder is made and always removed)
+    progress : description for a progress bar over the merged records, or None
+    out_records : largest chunk yielded when everything fits one run (default: the run length)
+
+    Yields
+    ------
+    numpy.ndarray
+        Consecutive sorted pieces; their concatenation is the stably sorted input.
+    """
+    it = iter(chunks)
+    first = next(it, None)
+    while first is not None and len(first) == 0:
+        first = next(it, None)
+    if first is None:
+        return
+    key_bytes = np.asarray(key(first[:1])).dtype.itemsize
+    run_len = max(1, memory // _record_cost(first.dtype, key_bytes))
+    store: _RunStore | None = None
+
+    def factory() -> _RunStore:
+        nonlocal store
+        store = _RunStore(tmpdir)
+        return store
+
+    try:
+        runs, tail, _, dtype = _form_runs(_chain(first, it), key, run_len, factory)
+        if tail is not None:
+            step = out_records or run_len
+            for i in range(0, len(tail), step):
+                yield tail[i:i + step]
+            return
+        assert store is not None and dtype is not None
+        yield from _merge_all(runs, store, dtype, key, memory, key_bytes, progress)
+    finally:
+        if store is not None:
+            store.close()
+
+
+def _chain(first: np.ndarray, rest: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
+    yield first
+    yield from rest
+
+
+def _merge_all(runs: list[tuple[Path, int]], store: _RunStore, dtype: np.dtype, key: KeyFunc,
+               memory: int, key_bytes: int, progress: str | None) -> Iterator[np.ndarray]:
+    """Merge passes of at most MAX_FAN_IN runs until one pass can stream the result."""
+    while len(runs) > MAX_FAN_IN:
+        merged: list[tuple[Path, int]] = []
+        for g in range(0, len(runs), MAX_FAN_IN):
+            group = runs[g:g + MAX_FAN_IN]
+            merged.append(_merge_to_file(group, store, dtype, key, memory, key_bytes))
+            for p, _ in group:
+                store.remove(p)
+        runs = merged
+    pb = bar(sum(n for _, n in runs), progress, unit="rec") if progress else None
+    try:
+        for out in _merge_runs(runs, dtype, key, memory, key_bytes):
+            if pb is not None:
+                pb.update(len(out))
+            yield out
+    finally:
+        if pb is not None:
+            pb.close()
+
+
+def _merge_to_file(group: list[tuple[Path, int]], store: _RunStore, dtype: np.dtype, key: KeyFunc,
+                   memory: int, key_bytes: int) -> tuple[Path, int]:
+    path = store.dir / f"run{store.count:06d}"
+    store.count += 1
+    n = 0
+    try:
+        with open(path, "wb") as f:
+            for out in _merge_runs(group, dtype, key, memory, key_bytes):
+                out.tofile(f)
+                n += len(out)
+    except OSError as e:
+        raise disk_error(path, e) from None
+    return path, n
