@@ -1,1 +1,102 @@
-"""Importers (PLOT3D, meshio formats) and ugview's own file formats."""
+"""Importers (PLOT3D, meshio formats) and ugview's own file formats.
+
+:func:`load` is the one entry point: it recognises ugview's own files by their
+magic, PLOT3D grids by their content, everything else by its extension
+(through meshio), and returns a validated :class:`~viewer.model.TetMesh`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from viewer.errors import UgviewError
+from viewer.model.mesh import TetMesh
+
+OWN_DERIVED = {"ugn": "normalized cell file", "ugc": "metacell file", "mir": "MIR intersection cache"}
+
+
+def _check_path(path: Path) -> None:
+    if not path.exists():
+        raise UgviewError(f"{path}: no such file")
+    if path.is_dir():
+        raise UgviewError(f"{path}: is a directory, not a mesh file")
+
+
+def _meshio_extensions() -> set[str]:
+    from meshio._helpers import extension_to_filetypes
+
+    return set(extension_to_filetypes)
+
+
+def _has_meshio_extension(path: Path) -> bool:
+    name = path.name.lower()
+    return any(name.endswith(ext) for ext in _meshio_extensions())
+
+
+def kind_of(path: str | Path) -> str:
+    """``'ugm' | 'ugn' | 'ugc' | 'mir' | 'plot3d' | 'meshio'`` for a file, or raise UgviewError."""
+    from viewer.io import plot3d
+    from viewer.io.container import detect_kind
+
+    p = Path(path)
+    _check_path(p)
+    own = detect_kind(p)
+    if own:
+        return own
+    if plot3d.read_dims(p) is not None:
+        return "plot3d"
+    if p.suffix.lower() in (".ugm", ".ugn", ".ugc", ".mir"):
+        from viewer.io.container import ContainerReader
+
+        ContainerReader(p, p.suffix.lower()[1:]).close()  # raises the precise reason it is not one
+    if _has_meshio_extension(p):
+        return "meshio"
+    if plot3d.looks_like_q(p):
+        raise UgviewError(f"{p}: looks like a PLOT3D Q (solution) file; give the XYZ grid file "
+                          "and pass this one with --q")
+    raise UgviewError(f"{p}: unknown file type {p.suffix or '(no extension)'} (not a PLOT3D grid, "
+                      "not a ugview file, no meshio reader for it)")
+
+
+def load(path: str | Path, scalar: str | None = None, q: str | Path | None = None) -> TetMesh:
+    """Read any supported mesh file into a validated :class:`TetMesh`.
+
+    Parameters
+    ----------
+    path : a ``.ugm`` file, a PLOT3D XYZ grid, or any meshio format with volume cells.
+    scalar : the field to use (PLOT3D: ``density``, ``pressure``, ``velocity_magnitude``,
+        ``momentum_x|y|z``, ``energy``; meshio: a point- or cell-data name).
+    q : the PLOT3D Q file (found by name when None).
+
+    Raises
+    ------
+    UgviewError
+        One line naming the file and the problem.
+    """
+    from viewer.io.validate import check_finite, validate
+
+    p = Path(path)
+    kind = kind_of(p)
+    if kind == "ugm":
+        from viewer.io.ugm import read_ugm
+
+        mesh = read_ugm(p)
+        if scalar is not None and scalar != mesh.scalar_name:
+            raise UgviewError(f"{p}: holds scalar {mesh.scalar_name!r} only; re-import the source "
+                              f"mesh with --scalar {scalar}")
+        check_finite(mesh, str(p))
+        return mesh
+    if kind in OWN_DERIVED:
+        raise UgviewError(f"{p}: is a {OWN_DERIVED[kind]} (.{kind}), not a mesh; use the .ugm "
+                          "or the mesh it was made from")
+    if kind == "plot3d":
+        from viewer.io.plot3d import read_plot3d
+
+        raw = read_plot3d(p, q=q, scalar=scalar)
+    else:
+        from viewer.io.meshio_import import read_meshio
+
+        raw = read_meshio(p, scalar=scalar)
+    mesh = validate(raw, str(p))
+    mesh.meta.setdefault("source", str(p))
+    return mesh

@@ -1,0 +1,245 @@
+"""Meshes read through meshio (.vtk, .vtu, .msh and the rest), split into tetrahedra.
+
+Cells that are not tetrahedra are split so that neighbours agree on every
+shared quadrilateral face (after Dompierre et al., "How to subdivide pyramids,
+prisms and hexahedra into tetrahedra", 1999): **each quadrilateral face is cut
+along the diagonal through its vertex of lowest global index.** Both cells that
+share a face see the same four global indices, so they cut it the same way.
+
+- pyramid: 2 tetrahedra, the base cut by that rule;
+- wedge: 3, rotated so its lowest vertex is local 0 (its two quads through it are
+  cut through it); the third quad's diagonal picks one of two splits;
+- hexahedron: rotated so its lowest vertex is local 0. If none of the three
+  faces at the opposite corner is cut through that corner, the 5-tetrahedron
+  split fits; otherwise the hexahedron is cut into two wedges through a pair
+  of parallel face diagonals and each wedge into 3: 6 tetrahedra.
+
+Templates are built once per face-diagonal configuration on the VTK reference
+cell and oriented there, so a right-handed cell gives right-handed tetrahedra;
+applying them is a gather per configuration (at most 512 for hexahedra).
+Quadratic cells keep their corner nodes (meshio lists them first).
+"""
+
+from __future__ import annotations
+
+import itertools
+import warnings
+from functools import cache, lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from viewer.errors import FormatError, UgviewError, UgviewWarning
+from viewer.model.mesh import TetMesh
+
+# corner count of every volume cell type meshio knows that we can split
+CORNERS = {"tetra": ("tetra", 4), "tetra10": ("tetra", 4),
+           "hexahedron": ("hexahedron", 8), "hexahedron20": ("hexahedron", 8),
+           "hexahedron24": ("hexahedron", 8), "hexahedron27": ("hexahedron", 8),
+           "wedge": ("wedge", 6), "wedge12": ("wedge", 6), "wedge15": ("wedge", 6),
+           "wedge18": ("wedge", 6), "pyramid": ("pyramid", 5), "pyramid13": ("pyramid", 5),
+           "pyramid14": ("pyramid", 5)}
+REFERENCE = {  # VTK parametric coordinates (pyramid apex centred, for a well-shaped reference)
+    "tetra": [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)],
+    "hexahedron": [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)],
+    "wedge": [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (0, 1, 1)],
+    "pyramid": [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0.5, 0.5, 1)],
+}
+QUADS = {"hexahedron": [(0, 1, 2, 3), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)],
+         "wedge": [(0, 1, 4, 3), (1, 2, 5, 4), (2, 0, 3, 5)],
+         "pyramid": [(0, 1, 2, 3)],
+         "tetra": []}
+
+
+def _orient(kind: str, tets: list[tuple[int, ...]]) -> np.ndarray:
+    """Local tetrahedra reordered to positive volume on the reference cell."""
+    ref = np.array(REFERENCE[kind], dtype=np.float64)
+    t = np.array(tets, dtype=np.int64)
+    a, b, c, d = (ref[t[:, k]] for k in range(4))
+    v = np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a)
+    assert (np.abs(v) > 1e-9).all(), (kind, tets)
+    t[v < 0] = t[v < 0][:, [0, 2, 1, 3]]
+    return t
+
+
+@lru_cache(maxsize=1)
+def _hex_rotations() -> list[tuple[int, ...]]:
+    """The 24 rotations of the reference cube as vertex permutations (new i = old p[i])."""
+    ref = np.array(REFERENCE["hexahedron"], dtype=np.float64) - 0.5
+    lookup = {tuple(r): i for i, r in enumerate(ref)}
+    perms = []
+    for axes in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            m = np.zeros((3, 3))
+            m[range(3), axes] = signs
+            if np.linalg.det(m) > 0:
+                perms.append(tuple(lookup[tuple(m @ r)] for r in ref))
+    return perms
+
+
+def _wedge_symmetries() -> list[tuple[int, ...]]:
+    """The 6 symmetries of the reference wedge that map a triangle vertex to local 0."""
+    out = []
+    for m in range(3):
+        bottom = [m, (m + 1) % 3, (m + 2) % 3]
+        out.append(tuple(bottom + [b + 3 for b in bottom]))
+        out.append(tuple([b + 3 for b in bottom] + bottom))
+    return out
+
+
+def _wedge_tets(w: tuple[int, ...], diagonals: set[frozenset[int]]) -> list[tuple[int, ...]]:
+    """3 tetrahedra of a wedge ``w`` (local ids) whose vertex w[0] has the lowest index."""
+    if frozenset((w[1], w[5])) in diagonals:
+        return [(w[0], w[1], w[2], w[5]), (w[0], w[1], w[5], w[4]), (w[0], w[4], w[5], w[3])]
+    return [(w[0], w[1], w[2], w[4]), (w[0], w[4], w[2], w[5]), (w[0], w[4], w[5], w[3])]
+
+
+def _diagonals(kind: str, bits: int) -> set[frozenset[int]]:
+    """The cut diagonal of every quad face, from the key's bits (bit f: diagonal q1-q3)."""
+    out = set()
+    for f, q in enumerate(QUADS[kind]):
+        out.add(frozenset((q[1], q[3]) if (bits >> f) & 1 else (q[0], q[2])))
+    return out
+
+
+@cache
+def _template(kind: str, key: int) -> np.ndarray:
+    """Local tetrahedra for one configuration ``key = lowest_vertex * 2**faces + bits``."""
+    nq = len(QUADS[kind])
+    low, bits = key >> nq, key & ((1 << nq) - 1)
+    diag = _diagonals(kind, bits)
+    if kind == "tetra":
+        return np.array([[0, 1, 2, 3]])
+    if kind == "pyramid":
+        tets = [(0, 1, 2, 4), (0, 2, 3, 4)] if bits == 0 else [(0, 1, 3, 4), (1, 2, 3, 4)]
+        return _orient(kind, tets)
+    if kind == "wedge":
+        p = next(s for s in _wedge_symmetries() if s[0] == low)
+        return _orient(kind, _wedge_tets(p, diag))
+    rotations = [p for p in _hex_rotations() if p[0] == low]
+    for p in rotations:  # a rotation whose top face is cut through the corner opposite `low`
+        if frozenset((p[4], p[6])) in diag:
+            return _orient(kind, _wedge_tets((p[0], p[1], p[2], p[4], p[5], p[6]), diag)
+                           + _wedge_tets((p[0], p[2], p[3], p[4], p[6], p[7]), diag))
+    p = rotations[0]  # no face at the far corner is cut through it: the 5-tetrahedron split
+    return _orient(kind, [(p[0], p[2], p[5], p[7]), (p[1], p[0], p[2], p[5]), (p[3], p[0], p[2], p[7]),
+                          (p[4], p[0], p[5], p[7]), (p[6], p[2], p[5], p[7])])
+
+
+def split_cells(kind: str, cells: np.ndarray) -> np.ndarray:
+    """Split linear ``kind`` cells (c, corners) of global indices into (t, 4) conforming tetrahedra.
+
+    Examples
+    --------
+    >>> split_cells("hexahedron", np.arange(8)[None]).shape
+    (5, 4)
+    """
+    cells = np.asarray(cells, dtype=np.int64)
+    if kind == "tetra" or len(cells) == 0:
+        return cells.reshape(-1, 4)
+    quads = np.array(QUADS[kind])
+    key = np.argmin(cells, axis=1).astype(np.int64) << len(quads)
+    for f, q in enumerate(quads):
+        key |= (np.argmin(cells[:, q], axis=1) & 1).astype(np.int64) << f
+    out = []
+    for k in np.unique(key):
+        out.append(cells[key == k][:, _template(kind, int(k))].reshape(-1, 4))
+    return np.concatenate(out)
+
+
+def _tetrahedra(mesh: object, source: str) -> tuple[np.ndarray, list[int]]:
+    """All volume cells as tetrahedra, and the block numbers of the volume blocks."""
+    parts, blocks, quadratic, skipped = [], [], set(), set()
+    for b, block in enumerate(mesh.cells):  # type: ignore[attr-defined]
+        if block.type not in CORNERS:
+            skipped.add(block.type)
+            continue
+        kind, n = CORNERS[block.type]
+        if block.data.shape[1] > n:
+            quadratic.add(block.type)
+        parts.append(split_cells(kind, block.data[:, :n]))
+        blocks.append(b)
+    if not parts:
+        found = ", ".join(sorted(skipped)) or "no cells at all"
+        raise UgviewError(f"{source}: no volume cells (tetra, hexahedron, wedge, pyramid) to render; "
+                          f"found {found}")
+    if quadratic:
+        warnings.warn(f"{source}: quadratic cells ({', '.join(sorted(quadratic))}) rendered as linear: "
+                      "only their corner nodes are used", UgviewWarning, stacklevel=3)
+    return np.concatenate(parts), blocks
+
+
+def _magnitude(values: np.ndarray, name: str, source: str) -> np.ndarray:
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim == 1:
+        return values
+    flat = values.reshape(values.shape[0], -1)
+    if flat.shape[1] == 1:
+        return flat[:, 0]
+    warnings.warn(f"{source}: {name!r} has {flat.shape[1]} components; using its magnitude",
+                  UgviewWarning, stacklevel=4)
+    return np.linalg.norm(flat, axis=1)
+
+
+def _cell_to_points(mesh: object, name: str, blocks: list[int], source: str) -> np.ndarray:
+    """Average a cell-data array over the volume cells around each vertex."""
+    n = len(mesh.points)  # type: ignore[attr-defined]
+    total, count = np.zeros(n), np.zeros(n)
+    for b in blocks:
+        block = mesh.cells[b]  # type: ignore[attr-defined]
+        corners = block.data[:, :CORNERS[block.type][1]]
+        vals = _magnitude(mesh.cell_data[name][b], name, source)  # type: ignore[attr-defined]
+        total += np.bincount(corners.ravel(), np.repeat(vals, corners.shape[1]), minlength=n)
+        count += np.bincount(corners.ravel(), minlength=n)
+    warnings.warn(f"{source}: {name!r} is cell data; averaged to the vertices", UgviewWarning, stacklevel=3)
+    with np.errstate(invalid="ignore"):
+        return np.where(count > 0, total / np.maximum(count, 1), 0.0)
+
+
+def _usable(names: object) -> list[str]:
+    return [k for k in names if not str(k).startswith("gmsh:")]  # type: ignore[attr-defined]
+
+
+def choose_scalar(mesh: object, scalar: str | None, blocks: list[int], source: str) -> tuple[str, np.ndarray]:
+    """The scalar by name (point data, else cell data averaged), or the first point-data array."""
+    point_names = _usable(mesh.point_data)  # type: ignore[attr-defined]
+    cell_names = _usable(mesh.cell_data)  # type: ignore[attr-defined]
+    if scalar is None:
+        if point_names:
+            scalar = point_names[0]
+        elif cell_names:
+            scalar = cell_names[0]
+        else:
+            raise UgviewError(f"{source}: has no point or cell data to use as the scalar")
+    if scalar in mesh.point_data:  # type: ignore[attr-defined]
+        return scalar, _magnitude(mesh.point_data[scalar], scalar, source)  # type: ignore[attr-defined]
+    if scalar in mesh.cell_data:  # type: ignore[attr-defined]
+        return scalar, _cell_to_points(mesh, scalar, blocks, source)
+    have = ", ".join([f"{n} (point)" for n in point_names] + [f"{n} (cell)" for n in cell_names]) or "none"
+    raise UgviewError(f"{source}: no data array named {scalar!r}; available: {have}")
+
+
+def _meshio_read(path: Path) -> object:
+    import meshio
+
+    try:
+        return meshio.read(str(path))
+    except Exception as e:  # noqa: BLE001 - meshio raises anything from a foreign file
+        text = str(e).strip().splitlines()
+        why = text[0][:160] if text else type(e).__name__
+        raise FormatError(path, f"cannot read as {path.suffix or 'mesh'} ({why})") from None
+
+
+def read_meshio(path: str | Path, scalar: str | None = None) -> TetMesh:
+    """Read any meshio format with volume cells into an (unvalidated) :class:`TetMesh`."""
+    path = Path(path)
+    source = str(path)
+    mesh = _meshio_read(path)
+    cells, blocks = _tetrahedra(mesh, source)
+    name, values = choose_scalar(mesh, scalar, blocks, source)
+    points = np.asarray(mesh.points, dtype=np.float64)  # type: ignore[attr-defined]
+    if points.ndim != 2 or points.shape[1] not in (2, 3):
+        raise FormatError(path, f"points of shape {points.shape}, expected (n, 3)")
+    if points.shape[1] == 2:
+        raise FormatError(path, "points are 2-D; volume cells need 3-D coordinates")
+    return TetMesh(points, cells, values, name, {"kind": path.suffix.lstrip(".") or "meshio"})
