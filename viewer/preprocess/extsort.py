@@ -29,6 +29,7 @@ import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -69,6 +70,15 @@ def pack_key(hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
     [4294967296, 5]
     """
     return (np.asarray(hi).astype(np.uint64) << np.uint64(32)) | np.asarray(lo).astype(np.uint32).astype(np.uint64)
+
+
+def maybe_bar(desc: str | None, total: float | None, unit: str = "it") -> Any:
+    """A progress bar when ``desc`` is given, else a silent one."""
+    if desc:
+        return bar(total, desc, unit=unit)
+    from tqdm import tqdm
+
+    return tqdm(total=total, disable=True)
 
 
 def _record_cost(dtype: np.dtype, key_bytes: int) -> int:
@@ -288,15 +298,10 @@ def _merge_all(runs: list[tuple[Path, int]], store: _RunStore, dtype: np.dtype, 
             for p, _ in group:
                 store.remove(p)
         runs = merged
-    pb = bar(sum(n for _, n in runs), progress, unit="rec") if progress else None
-    try:
+    with maybe_bar(progress, sum(n for _, n in runs), unit="rec") as pb:
         for out in _merge_runs(runs, dtype, key, memory, key_bytes):
-            if pb is not None:
-                pb.update(len(out))
+            pb.update(len(out))
             yield out
-    finally:
-        if pb is not None:
-            pb.close()
 
 
 def _merge_to_file(group: list[tuple[Path, int]], store: _RunStore, dtype: np.dtype, key: KeyFunc,

@@ -1,0 +1,80 @@
+"""Normalization: each cell exactly once, in cell order, with the right vertex values."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from viewer.errors import FormatError
+from viewer.io.ugn import UgnReader, describe
+from viewer.preprocess import generate as g
+from viewer.preprocess.normalize import normalize
+from viewer.preprocess.source import write_ugm
+
+
+def _expected(m) -> np.ndarray:
+    xyzs = np.concatenate([m.points, m.scalar[:, None]], axis=1)
+    return xyzs[m.cells]
+
+
+def _read_all(path) -> np.ndarray:
+    with UgnReader(path) as r:
+        return np.concatenate(list(r.iter_chunks(777)))
+
+
+@pytest.mark.parametrize("memory", [64 << 20, 64 << 10])
+def test_normalize_ugm_matches_gather(tmp_path, memory):
+    m = g.demo_mesh(20_000)
+    # shuffle the vertex numbering so the sort really matters
+    perm = np.random.default_rng(0).permutation(m.n_points)
+    inv = np.argsort(perm)
+    m = type(m)(m.points[perm], inv[m.cells], m.scalar[perm], "demo")
+    write_ugm(m, tmp_path / "m.ugm")
+    n = normalize(tmp_path / "m.ugm", tmp_path / "m.ugn", memory=memory, progress=False)
+    assert n == m.n_cells
+    out = _read_all(tmp_path / "m.ugn")
+    assert out.shape == (m.n_cells, 4, 4)
+    assert np.array_equal(out, _expected(m))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.ugm", "m.ugn"]  # no stray temporaries
+
+
+def test_normalize_meta_and_describe(tmp_path):
+    m = g.holed_mesh()
+    write_ugm(m, tmp_path / "h.ugm")
+    normalize(tmp_path / "h.ugm", tmp_path / "h.ugn", progress=False)
+    d = describe(tmp_path / "h.ugn")
+    assert d["kind"] == "ugn" and d["cells"] == m.n_cells and d["vertices"] is None
+    assert np.allclose(d["bounds"], m.bounds)
+    assert np.allclose(d["scalar_range"], m.scalar_range)
+    with UgnReader(tmp_path / "h.ugn") as r:
+        assert r.meta["source_content_hash"] and len(r.meta["source_content_hash"]) == 64
+
+
+def test_normalize_in_memory_mesh(tmp_path):
+    m = g.single_tet()
+    normalize(m, tmp_path / "t.ugn", progress=False)
+    assert np.array_equal(_read_all(tmp_path / "t.ugn"), _expected(m))
+
+
+def test_ugn_reader_rejects_corruption(tmp_path):
+    normalize(g.cube_5tets(), tmp_path / "c.ugn", progress=False)
+    raw = bytearray((tmp_path / "c.ugn").read_bytes())
+    raw[40] ^= 0xFF
+    (tmp_path / "bad.ugn").write_bytes(bytes(raw))
+    with pytest.raises(FormatError, match="checksum"):
+        _read_all(tmp_path / "bad.ugn")
+    (tmp_path / "short.ugn").write_bytes(bytes(raw[:100]))
+    with pytest.raises(FormatError):
+        UgnReader(tmp_path / "short.ugn")
+    write_ugm(g.cube_5tets(), tmp_path / "c.ugm")
+    with pytest.raises(FormatError, match="ugm"):
+        UgnReader(tmp_path / "c.ugm")
+
+
+def test_normalize_rejects_bad_indices(tmp_path):
+    m = g.cube_5tets()
+    m.cells[2, 1] = 99
+    write_ugm(m, tmp_path / "bad.ugm")
+    with pytest.raises(FormatError, match="out of range"):
+        normalize(tmp_path / "bad.ugm", tmp_path / "bad.ugn", progress=False)
+    assert not (tmp_path / "bad.ugn").exists()
