@@ -1,0 +1,117 @@
+"""``ugview import`` and ``ugview info``: bring a mesh in, and say what a file holds."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from viewer.errors import UgviewError, install_warning_printer
+
+INFO_KEYS = ("kind", "vertices", "cells", "bounds", "scalar", "scalar_range",
+             "boundary_faces", "boundary_surfaces")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``import`` and ``info`` sub-commands."""
+    p = sub.add_parser("import", help="import a mesh (PLOT3D, .vtk, .vtu, .msh, ...) into a .ugm file",
+                       description="Read, validate and write a mesh as ugview's indexed mesh file (.ugm).")
+    p.add_argument("input", metavar="INPUT", help="PLOT3D XYZ grid, or any meshio format with volume cells")
+    p.add_argument("--q", metavar="QFILE", help="PLOT3D Q (solution) file; found by name when omitted")
+    p.add_argument("--scalar", metavar="NAME", help="scalar field (default: density, or the first array)")
+    p.add_argument("-o", "--output", metavar="OUT.ugm", required=True, help="the .ugm file to write")
+    p.add_argument("--quiet", action="store_true", help="print nothing but warnings and errors")
+    p.set_defaults(func=cmd_import)
+
+    p = sub.add_parser("info", help="describe a mesh or a ugview file",
+                       description="Vertices, cells, bounds, scalar, boundary faces and surfaces.")
+    p.add_argument("file", metavar="FILE")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--q", metavar="QFILE", help="PLOT3D Q (solution) file")
+    p.add_argument("--scalar", metavar="NAME", help="scalar field to report")
+    p.set_defaults(func=cmd_info)
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    """Load, validate and write ``args.output`` atomically."""
+    from viewer.io import load
+    from viewer.io.ugm import write_ugm
+
+    install_warning_printer()
+    out = Path(args.output)
+    if out.suffix.lower() != ".ugm":
+        raise UgviewError(f"{out}: the output of import is an indexed mesh; name it *.ugm")
+    mesh = load(args.input, scalar=args.scalar, q=args.q)
+    write_ugm(out, mesh, source=str(args.input))
+    if not args.quiet:
+        lo, hi = mesh.scalar_range
+        print(f"wrote {out}: {mesh.n_points:,} vertices, {mesh.n_cells:,} cells, "
+              f"scalar {mesh.scalar_name} {lo:.6g} .. {hi:.6g}")
+    return 0
+
+
+def describe_mesh(path: str, scalar: str | None = None, q: str | None = None) -> dict[str, Any]:
+    """The ``info`` record of any importable mesh or ``.ugm`` file."""
+    from viewer.io import load
+    from viewer.model.topology import boundary_faces, boundary_surfaces
+
+    mesh = load(path, scalar=scalar, q=q)
+    faces = boundary_faces(mesh.cells)
+    return {"kind": mesh.meta.get("kind", "mesh"), "vertices": mesh.n_points, "cells": mesh.n_cells,
+            "bounds": [float(x) for x in mesh.bounds], "scalar": mesh.scalar_name,
+            "scalar_range": [float(x) for x in mesh.scalar_range],
+            "boundary_faces": int(faces.shape[0]), "boundary_surfaces": boundary_surfaces(faces)}
+
+
+def _describe_derived(kind: str, path: str) -> dict[str, Any] | None:
+    """``viewer.io.ugn.describe`` / ``viewer.io.ugc.describe``, or None while they do not exist."""
+    try:
+        module = importlib.import_module(f"viewer.io.{kind}")
+    except ModuleNotFoundError as e:
+        if e.name == f"viewer.io.{kind}":
+            return None
+        raise
+    describe = getattr(module, "describe", None)
+    return None if describe is None else dict(describe(path))
+
+
+def _format_value(key: str, value: Any) -> str:
+    if isinstance(value, bool) or not isinstance(value, (int, float, list, tuple)):
+        return str(value)
+    if isinstance(value, int):
+        return f"{value:,}"
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if key == "scalar_range" and len(value) == 2:
+        return f"{value[0]:.6g} .. {value[1]:.6g}"
+    return "[" + ", ".join(_format_value(key, v) for v in value) + "]"
+
+
+def print_record(record: dict[str, Any], as_json: bool) -> None:
+    """One JSON object, or one aligned ``key  value`` line per entry."""
+    if as_json:
+        print(json.dumps(record))
+        return
+    width = max(len(k) for k in record) + 2
+    for key, value in record.items():
+        print(f"{key:<{width}}{_format_value(key, value)}")
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    """Print what ``args.file`` holds."""
+    from viewer.io import kind_of
+
+    install_warning_printer()
+    kind = kind_of(args.file)
+    if kind in ("ugn", "ugc", "mir"):
+        record = _describe_derived(kind, args.file)
+        if record is None:
+            print(f"ugview: info on .{kind} files is not supported yet", file=sys.stderr)
+            return 2
+        print_record(record, args.json)
+        return 0
+    print_record(describe_mesh(args.file, scalar=args.scalar, q=args.q), args.json)
+    return 0
