@@ -9,9 +9,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from viewer.errors import UgviewError
+from viewer.errors import FormatError, UgviewError
 from viewer.model.mesh import TetMesh
 
+PLOT3D_SUFFIXES = (".bin", ".x", ".xyz", ".g", ".grd", ".p3d")
 OWN_DERIVED = {"ugn": "normalized cell file", "ugc": "metacell file", "mir": "MIR intersection cache"}
 
 
@@ -51,9 +52,14 @@ def kind_of(path: str | Path) -> str:
         ContainerReader(p, p.suffix.lower()[1:]).close()  # raises the precise reason it is not one
     if _has_meshio_extension(p):
         return "meshio"
-    if plot3d.looks_like_q(p):
+    if plot3d.looks_like_q(p) and "xyz" not in p.name.lower():
         raise UgviewError(f"{p}: looks like a PLOT3D Q (solution) file; give the XYZ grid file "
                           "and pass this one with --q")
+    claim = plot3d.xyz_claim(p)
+    if claim is not None and ("xyz" in p.name.lower() or p.suffix.lower() in PLOT3D_SUFFIXES):
+        (i, j, k), need, size = claim
+        raise FormatError(p, f"PLOT3D grid header claims {i}x{j}x{k} points ({need:,} bytes) but the "
+                          f"file has {size:,} bytes (truncated, or not a PLOT3D whole-binary grid)")
     raise UgviewError(f"{p}: unknown file type {p.suffix or '(no extension)'} (not a PLOT3D grid, "
                       "not a ugview file, no meshio reader for it)")
 

@@ -23,6 +23,7 @@ Quadratic cells keep their corner nodes (meshio lists them first).
 from __future__ import annotations
 
 import itertools
+import re
 import warnings
 from functools import cache, lru_cache
 from pathlib import Path
@@ -219,9 +220,50 @@ def choose_scalar(mesh: object, scalar: str | None, blocks: list[int], source: s
     raise UgviewError(f"{source}: no data array named {scalar!r}; available: {have}")
 
 
+HEAD_BYTES = 1 << 16
+ZLIB_MAX_RATIO = 1100  # deflate cannot expand data by more than about 1032:1
+
+
+def _claims(path: Path, head: str) -> list[tuple[str, int, float]]:
+    """``(what, count, fewest bytes each)`` that a file's header claims, read from its first 64 KiB."""
+    ext = path.suffix.lower()
+    out: list[tuple[str, int, float]] = []
+    if ext == ".vtk":  # legacy: ASCII numbers take >= 2 bytes, binary floats 4
+        for m in re.finditer(r"^POINTS\s+(\d+)", head, re.M):
+            out.append(("points", int(m.group(1)), 6.0))
+        for m in re.finditer(r"^CELLS\s+(\d+)\s+(\d+)", head, re.M):
+            out.append(("cell entries", int(m.group(2)), 2.0))
+    elif ext == ".vtu":
+        squeeze = ZLIB_MAX_RATIO if "compressor=" in head else 1
+        for m in re.finditer(r'NumberOfPoints="\s*(\d+)', head):
+            out.append(("points", int(m.group(1)), 6.0 / squeeze))
+        for m in re.finditer(r'NumberOfCells="\s*(\d+)', head):
+            out.append(("cells", int(m.group(1)), 12.0 / squeeze))
+    elif ext == ".msh":  # $Nodes: 2.2 gives the count, 4.x "blocks count min max"
+        m = re.search(r"\$Nodes\s*\n\s*(\d+)(?:\s+(\d+))?", head)
+        if m:
+            out.append(("nodes", int(m.group(2) or m.group(1)), 6.0))
+    return out
+
+
+def check_claims(path: Path) -> None:
+    """Reject a file whose header claims more data than the file can hold, before meshio allocates it."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(HEAD_BYTES).decode("latin-1")
+    except OSError as e:
+        raise FormatError(path, f"cannot read ({e.strerror})") from None
+    for what, count, each in _claims(path, head):
+        if count * each > size:
+            raise FormatError(path, f"header claims {count:,} {what}, more than its {size:,} bytes "
+                              "can hold (truncated or corrupt)")
+
+
 def _meshio_read(path: Path) -> object:
     import meshio
 
+    check_claims(path)
     try:
         return meshio.read(str(path))
     except Exception as e:  # noqa: BLE001 - meshio raises anything from a foreign file

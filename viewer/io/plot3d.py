@@ -76,6 +76,23 @@ def read_dims(path: str | Path) -> tuple[int, int, int] | None:
     return dims  # type: ignore[return-value]
 
 
+def xyz_claim(path: str | Path) -> tuple[tuple[int, int, int], int, int] | None:
+    """``(dims, bytes the header claims, file size)`` when the file starts with 3 positive
+    big-endian int32 (so a truncated grid can be told apart from a foreign file)."""
+    try:
+        size = os.path.getsize(path)
+        with open(path, "rb") as f:
+            head = f.read(12)
+    except OSError:
+        return None
+    if len(head) < 12:
+        return None
+    dims = tuple(int(x) for x in np.frombuffer(head, dtype=_DIMS))
+    if min(dims) <= 0:
+        return None
+    return dims, dims[0] * dims[1] * dims[2] * 12 + 12, size  # type: ignore[return-value]
+
+
 def looks_like_q(path: str | Path) -> bool:
     """True when ``path`` has a PLOT3D Q header that its size can hold (used to give a hint)."""
     try:
