@@ -169,6 +169,9 @@ def derive_scalar(q: np.ndarray, name: str) -> np.ndarray:
             if name == "velocity_magnitude":
                 s = np.sqrt(m2) / rho
             elif name == "pressure":
+                if not np.any(energy):  # combq.bin carries an all-zero energy field
+                    raise UgviewError("the Q file's stagnation energy is zero everywhere, so "
+                                      "pressure cannot be derived; choose another scalar")
                 s = (GAMMA - 1.0) * (energy - 0.5 * m2 / rho)
             else:
                 raise UgviewError(f"unknown PLOT3D scalar {name!r} (choose one of {', '.join(SCALARS)})")

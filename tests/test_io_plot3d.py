@@ -1,0 +1,209 @@
+"""PLOT3D import: the NASA grids, the conforming 5-tetrahedron split, and bad files."""
+
+from __future__ import annotations
+
+import shutil
+import tracemalloc
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from viewer.errors import FormatError, UgviewError, UgviewWarning
+from viewer.io import load
+from viewer.io.plot3d import find_q_file, hex_tetrahedra, read_plot3d, read_q
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+BLUNTFIN = DATA / "bluntfinxyz.bin"
+COMB = DATA / "combxyz.bin"
+needs_data = pytest.mark.skipif(not (BLUNTFIN.exists() and COMB.exists()), reason="NASA grids missing")
+
+
+def write_plot3d(folder: Path, dims: tuple[int, int, int], points: np.ndarray, q: np.ndarray,
+                 stem: str = "grid") -> tuple[Path, Path]:
+    """A whole-binary big-endian XYZ + Q pair."""
+    xyz, qf = folder / f"{stem}xyz.bin", folder / f"{stem}q.bin"
+    xyz.write_bytes(np.array(dims, ">i4").tobytes() + points.T.astype(">f4").tobytes())
+    qf.write_bytes(np.array(dims, ">i4").tobytes() + np.array([0.5, 0, 1e6, 0], ">f4").tobytes()
+                   + q.astype(">f4").tobytes())
+    return xyz, qf
+
+
+def box_grid(dims: tuple[int, int, int]) -> np.ndarray:
+    i, j, k = np.meshgrid(*(np.arange(d, dtype=np.float64) for d in dims), indexing="ij")
+    return np.stack([a.ravel(order="F") for a in (i, j, k)], axis=1)
+
+
+def face_counts(cells: np.ndarray) -> np.ndarray:
+    faces = np.sort(cells[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
+    return np.unique(faces, axis=0, return_counts=True)[1]
+
+
+@pytest.fixture(scope="module")
+def bluntfin_raw():
+    return read_plot3d(BLUNTFIN)
+
+
+@pytest.fixture(scope="module")
+def comb_raw():
+    return read_plot3d(COMB)
+
+
+@needs_data
+def test_bluntfin_counts_raw_and_after_validation(bluntfin_raw):
+    assert bluntfin_raw.n_points == 40_960
+    assert bluntfin_raw.n_cells == 187_395 == 39 * 31 * 31 * 5
+    with pytest.warns(UgviewWarning, match=r"dropped 77 zero-volume cells \(of 187,395\)"):
+        mesh = load(BLUNTFIN)
+    assert mesh.n_points == 40_960
+    assert mesh.n_cells == 187_395 - 77
+    assert mesh.meta["raw_cells"] == 187_395
+    assert (mesh.signed_volumes() > 0).all()
+
+
+@needs_data
+def test_combustion_counts_and_reorientation(comb_raw):
+    assert (comb_raw.n_points, comb_raw.n_cells) == (47_025, 215_040)
+    assert int((comb_raw.signed_volumes() < 0).sum()) == 2
+    with pytest.warns(UgviewWarning, match="re-oriented 2 inverted cells"):
+        mesh = load(COMB)
+    assert mesh.n_cells == 215_040
+    assert (mesh.signed_volumes() > 0).all()
+
+
+@needs_data
+def test_density_ranges_match_the_data_readme(bluntfin_raw, comb_raw):
+    assert bluntfin_raw.scalar_name == "density"
+    np.testing.assert_allclose(bluntfin_raw.scalar_range, (0.1926, 4.9775), rtol=1e-4)
+    np.testing.assert_allclose(comb_raw.scalar_range, (0.19781, 0.71042), rtol=1e-4)
+
+
+@needs_data
+@pytest.mark.parametrize("xyz", [BLUNTFIN, COMB], ids=["bluntfin", "comb"])
+def test_derived_scalars(xyz):
+    q = read_q(find_q_file(xyz), read_plot3d(xyz).meta["dims"])
+    rho, m = q[0].astype(np.float64), q[1:4].astype(np.float64)
+    speed = read_plot3d(xyz, scalar="velocity_magnitude").scalar
+    assert (speed >= 0).all() and speed.max() > 0
+    np.testing.assert_allclose(speed, np.linalg.norm(m, axis=0) / rho, rtol=1e-5)
+    if not q[4].any():  # the Combustion Chamber's Q file has an all-zero energy field
+        with pytest.raises(UgviewError, match="energy is zero"):
+            read_plot3d(xyz, scalar="pressure")
+    else:
+        pressure = read_plot3d(xyz, scalar="pressure").scalar
+        assert (pressure > 0).all()
+        expect_p = 0.4 * (q[4] - 0.5 * (m * m).sum(axis=0) / rho)
+        np.testing.assert_allclose(pressure, expect_p, rtol=1e-4)
+    for k, axis in enumerate("xyz"):
+        np.testing.assert_array_equal(read_plot3d(xyz, scalar=f"momentum_{axis}").scalar, q[1 + k])
+    np.testing.assert_array_equal(read_plot3d(xyz, scalar="energy").scalar, q[4])
+
+
+def test_five_tet_split_conforms_and_fills_the_box():
+    dims = (4, 5, 3)
+    cells = hex_tetrahedra(dims)
+    pts = box_grid(dims)
+    assert len(cells) == 5 * 3 * 4 * 2
+    counts = face_counts(cells)
+    assert counts.max() == 2  # no face is used by three cells
+    quads = 2 * (3 * 4 + 3 * 2 + 4 * 2)  # boundary quads of the 3 x 4 x 2 block
+    assert int((counts == 1).sum()) == 2 * quads  # each cut into 2 triangles, no cracks inside
+    a, b, c, d = (pts[cells[:, k]] for k in range(4))
+    vol = np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6
+    assert (vol > 0).all()
+    assert vol.sum() == pytest.approx(3 * 4 * 2)
+
+
+@needs_data
+def test_bluntfin_interior_faces_shared_by_two(bluntfin_raw):
+    counts = face_counts(bluntfin_raw.cells)
+    assert counts.max() == 2
+    assert int((counts == 1).sum()) == 2 * 2 * (39 * 31 + 39 * 31 + 31 * 31)
+
+
+def test_q_file_found_by_name(tmp_path):
+    for stem, qname in (("bluntfinxyz.bin", "bluntfinq.bin"), ("combxyz.bin", "combq.bin")):
+        (tmp_path / stem).write_bytes(b"")
+        assert find_q_file(tmp_path / stem) is None
+        (tmp_path / qname).write_bytes(b"")
+        assert find_q_file(tmp_path / stem) == tmp_path / qname
+
+
+def small_pair(tmp_path: Path, trailing: bytes = b"") -> tuple[Path, Path, np.ndarray]:
+    dims = (3, 3, 2)
+    pts = box_grid(dims) * [1.0, 2.0, 0.5]
+    n = len(pts)
+    q = np.stack([np.linspace(1, 2, n), np.ones(n), np.zeros(n), np.zeros(n), np.full(n, 10.0)])
+    xyz, qf = write_plot3d(tmp_path, dims, pts, q)
+    qf.write_bytes(qf.read_bytes() + trailing)
+    return xyz, qf, q
+
+
+def test_small_grid_through_load_and_trailing_bytes_ignored(tmp_path):
+    xyz, qf, q = small_pair(tmp_path, trailing=b"\x01" * 484)
+    mesh = load(xyz)
+    assert mesh.n_cells == 5 * 2 * 2 * 1
+    np.testing.assert_allclose(mesh.scalar, q[0], rtol=1e-6)
+    assert mesh.bounds == pytest.approx((0, 2, 0, 4, 0, 0.5))
+    other = tmp_path / "elsewhere.q"
+    shutil.copy(qf, other)
+    qf.unlink()
+    with pytest.raises(UgviewError, match="--q"):
+        load(xyz)
+    assert load(xyz, q=other).n_cells == 20
+
+
+def test_truncated_q_file_rejected(tmp_path):
+    xyz, qf, _ = small_pair(tmp_path)
+    qf.write_bytes(qf.read_bytes()[:-4])
+    with pytest.raises(FormatError, match="truncated"):
+        load(xyz)
+
+
+def test_q_dims_disagree_with_grid(tmp_path):
+    xyz, qf, _ = small_pair(tmp_path)
+    raw = bytearray(qf.read_bytes())
+    raw[0:4] = np.array([4], ">i4").tobytes()
+    qf.write_bytes(bytes(raw))
+    with pytest.raises(FormatError, match="disagree"):
+        load(xyz)
+
+
+def test_truncated_xyz_rejected(tmp_path):
+    xyz, _, _ = small_pair(tmp_path)
+    xyz.write_bytes(xyz.read_bytes()[:-12])
+    with pytest.raises(FormatError, match="truncated"):
+        load(xyz)
+
+
+def test_unknown_scalar_lists_choices(tmp_path):
+    xyz, _, _ = small_pair(tmp_path)
+    with pytest.raises(UgviewError, match="velocity_magnitude"):
+        load(xyz, scalar="vorticity")
+
+
+def test_huge_header_claims_fail_without_allocating(tmp_path):
+    xyz, qf, _ = small_pair(tmp_path)
+    big = tmp_path / "hugexyz.bin"  # 100 bytes claiming a 1000^3 grid (12 GB)
+    big.write_bytes(np.array([1000, 1000, 1000], ">i4").tobytes() + bytes(88))
+    qbig = tmp_path / "hugeq.bin"  # a Q file whose dims match a grid but whose fields are missing
+    qbig.write_bytes(qf.read_bytes()[:100])
+    tracemalloc.start()
+    try:
+        with pytest.raises(FormatError, match="claims"):
+            load(big)
+        with pytest.raises(FormatError, match="truncated"):
+            load(xyz, q=qbig)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 4 << 20
+
+
+def test_q_file_given_as_grid_gets_a_hint(tmp_path):
+    _, qf, _ = small_pair(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(UgviewError, match="Q"):
+            load(qf)
