@@ -1,0 +1,124 @@
+"""Metacells: partition and incidence invariants, external path, checksums, concurrent reads."""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+from viewer.errors import FormatError
+from viewer.io.ugc import MetacellFile, describe
+from viewer.model.mesh import TetMesh
+from viewer.preprocess import generate as g
+from viewer.preprocess.metacells import build_metacells
+from viewer.preprocess.source import write_ugm
+
+
+def _rows_sorted(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, np.int64)
+    return a[np.lexsort(a.T[::-1])]
+
+
+def check_invariants(mesh: TetMesh, f: MetacellFile, m: int) -> None:
+    mcs = [f.read(k) for k in range(len(f))]
+    owned = np.concatenate([mc.ids[:mc.n_owned] for mc in mcs])
+    assert np.array_equal(np.sort(owned), np.arange(mesh.n_points))  # owned vertices partition all vertices
+    owner = np.empty(mesh.n_points, np.int64)
+    for k, mc in enumerate(mcs):
+        owner[mc.ids[:mc.n_owned]] = k
+        assert mc.n_owned <= m
+        assert len(np.unique(mc.ids)) == len(mc.ids)
+        assert np.array_equal(mc.points, mesh.points[mc.ids]) and np.array_equal(mc.scalar, mesh.scalar[mc.ids])
+    seen = np.zeros(mesh.n_cells, bool)
+    for k, mc in enumerate(mcs):
+        # exactly the cells incident to an owned vertex, each referencing the right global vertices
+        mine = (owner[mesh.cells] == k).any(axis=1)
+        seen |= mine
+        assert np.array_equal(_rows_sorted(mc.ids[mc.cells]), _rows_sorted(mesh.cells[mine]))
+        row = f.index[k]
+        assert (row["bbox_min"] <= mc.points.min(axis=0)).all() and (row["bbox_max"] >= mc.points.max(axis=0)).all()
+        assert (row["n_vertices"], row["n_owned"], row["n_cells"]) == (len(mc.ids), mc.n_owned, len(mc.cells))
+    assert seen.all()  # every cell of the mesh is in at least one metacell
+    assert f.meta["n_cells"] == mesh.n_cells and f.meta["n_vertices"] == mesh.n_points
+
+
+def _shuffled_demo(n_cells: int) -> TetMesh:
+    m = g.demo_mesh(n_cells)
+    perm = np.random.default_rng(1).permutation(m.n_points)
+    return TetMesh(m.points[perm], np.argsort(perm)[m.cells], m.scalar[perm], "demo")
+
+
+@pytest.mark.parametrize("m", [1, 50, 300, 100_000])
+def test_invariants_small(tmp_path, m):
+    mesh = g.holed_mesh()
+    n = build_metacells(mesh, tmp_path / "h.ugc", vertices_per_metacell=m, progress=False)
+    with MetacellFile(tmp_path / "h.ugc") as f:
+        assert len(f) == n
+        check_invariants(mesh, f, m)
+
+
+def test_external_path_matches_in_memory(tmp_path):
+    mesh = _shuffled_demo(8_000)
+    write_ugm(mesh, tmp_path / "d.ugm")
+    build_metacells(tmp_path / "d.ugm", tmp_path / "big.ugc", 200, memory=1 << 30, progress=False)
+    build_metacells(tmp_path / "d.ugm", tmp_path / "small.ugc", 200, memory=96 << 10, progress=False)
+    with MetacellFile(tmp_path / "small.ugc") as f, MetacellFile(tmp_path / "big.ugc") as h:
+        check_invariants(mesh, f, 200)
+        assert np.array_equal(f.index, h.index)
+        assert all(np.array_equal(f.read(k).cells, h.read(k).cells) for k in range(len(f)))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["big.ugc", "d.ugm", "small.ugc"]
+
+
+def test_partition_is_spatial(tmp_path):
+    mesh = g.constant_cube(1.0, n=7)  # 512 vertices on a regular lattice
+    build_metacells(mesh, tmp_path / "c.ugc", 64, progress=False)
+    with MetacellFile(tmp_path / "c.ugc") as f:
+        assert f.meta["slabs"] == 2 and len(f) == 8
+        assert (f.index["n_owned"] == 64).all()
+        boxes = [(f.read(k).points[:f.read(k).n_owned].min(0), f.read(k).points[:f.read(k).n_owned].max(0))
+                 for k in range(8)]
+        # owned boxes of the 8 octants do not overlap: each is one octant of the lattice
+        assert all(((hi - lo) < 0.6).all() for lo, hi in boxes)
+
+
+def test_isolated_vertex_is_owned(tmp_path):
+    base = g.cube_5tets()
+    mesh = TetMesh(np.vstack([base.points, [[5, 5, 5]]]), base.cells, np.append(base.scalar, 9), "s")
+    build_metacells(mesh, tmp_path / "i.ugc", 2, progress=False)
+    with MetacellFile(tmp_path / "i.ugc") as f:
+        check_invariants(mesh, f, 2)
+
+
+def test_checksum_names_the_metacell(tmp_path):
+    build_metacells(g.holed_mesh(), tmp_path / "h.ugc", 20, progress=False)
+    with MetacellFile(tmp_path / "h.ugc") as f:
+        pos = f._data_offset + int(f.index[5]["offset"]) + 3
+    raw = bytearray((tmp_path / "h.ugc").read_bytes())
+    raw[pos] ^= 0x55
+    (tmp_path / "bad.ugc").write_bytes(bytes(raw))
+    with MetacellFile(tmp_path / "bad.ugc") as f:
+        f.read(4)
+        with pytest.raises(FormatError, match="metacell 5 checksum mismatch"):
+            f.read(5)
+    (tmp_path / "short.ugc").write_bytes(bytes(raw[:-40]))
+    with pytest.raises(FormatError):
+        MetacellFile(tmp_path / "short.ugc")
+
+
+def test_concurrent_reads(tmp_path):
+    build_metacells(g.demo_mesh(5_000), tmp_path / "d.ugc", 100, progress=False)
+    with MetacellFile(tmp_path / "d.ugc") as f:
+        ref = [f.read(k).ids for k in range(len(f))]
+        with ThreadPoolExecutor(8) as pool:
+            got = list(pool.map(lambda k: f.read(k % len(f)).ids, range(4 * len(f))))
+        assert all(np.array_equal(got[i], ref[i % len(f)]) for i in range(len(got)))
+
+
+def test_describe(tmp_path):
+    mesh = g.holed_mesh()
+    build_metacells(mesh, tmp_path / "h.ugc", 40, progress=False)
+    d = describe(tmp_path / "h.ugc")
+    assert d["kind"] == "ugc" and d["vertices"] == mesh.n_points and d["cells"] == mesh.n_cells
+    assert np.allclose(d["bounds"], mesh.bounds) and np.allclose(d["scalar_range"], mesh.scalar_range)
+    assert d["metacells"] > 1 and d["index_bytes"] == 56 * d["metacells"] and d["data_bytes"] > 0

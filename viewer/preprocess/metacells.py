@@ -1,0 +1,284 @@
+"""Metacells: indexed mesh -> ``.ugc`` by external sorts (paper, "Out-of-core ZSweep").
+
+Vertices are partitioned into about ``v / M`` metacells of at most ``M``
+vertices: sort by x and cut into ``S = ceil(cbrt(v / M))`` slabs of equal
+count, sort each slab by y and cut it into ``S`` parts, sort each part by z and
+cut it into ``S`` metacells. Every vertex is *owned* by exactly one metacell.
+A metacell stores its owned vertices, every cell incident to one of them,
+and the other vertices those cells use, so it renders on its own.
+
+Everything goes through :func:`~viewer.preprocess.extsort.external_sort`:
+
+1. three sorts (x; slab, y; part, z) give each vertex its metacell, a fourth
+   puts them back in vertex order into a temporary *vertex file*
+   ``(x, y, z, s, owner)``;
+2. the cell corners are sorted by vertex and scanned in step with the vertex
+   file, then sorted back into cell order (as in normalization), so every
+   cell knows its corners' values and owners;
+3. each cell is emitted once per distinct owner of its corners, together
+   with one record per owned vertex, and everything is sorted by
+   ``(metacell, cell, slot)``; each metacell's records are then contiguous
+   and are encoded one metacell at a time.
+
+The default ``M`` is 4096 vertices: on tetrahedra split from hex grids (about
+5 cells a vertex) a metacell is then roughly 0.5 MB, small enough to cull
+finely, big enough that one ``pread`` amortizes its seek.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from viewer.io.atomic import TMP_TAG
+from viewer.io.ugc import Metacell, UgcWriter
+from viewer.model.mesh import TetMesh
+from viewer.preprocess.extsort import external_sort, maybe_bar, pack_key, sortable_f32
+from viewer.preprocess.normalize import CORNER, _corner_records
+from viewer.preprocess.source import MeshSource, SortedGather, open_source
+
+DEFAULT_VERTICES_PER_METACELL = 4096
+VREC = np.dtype([("vertex", "<i8"), ("xyzs", "<f4", (4,)), ("group", "<u4")])
+VFILE = np.dtype([("xyzs", "<f4", (4,)), ("owner", "<u4")])
+CREC = np.dtype([("position", "<u8"), ("vertex", "<i8"), ("xyzs", "<f4", (4,)), ("owner", "<u4")])
+MREC = np.dtype([("key", "<u8"), ("vertex", "<i8"), ("xyzs", "<f4", (4,)), ("owner", "<u4")])
+
+
+class _Plan:
+    """Budget split and temporary folder shared by the passes."""
+
+    def __init__(self, memory: int, tmpdir: Path, progress: bool) -> None:
+        self.sort_mem = max(1 << 16, memory * 2 // 5)  # two sorts are alive at once
+        self.chunk = max(1024, memory // 64 // 32)
+        self.window = max(1024, memory // 20 // VFILE.itemsize)
+        self.tmpdir, self.progress = tmpdir, progress
+
+    def sort(self, chunks: Iterator[np.ndarray], key, desc: str) -> Iterator[np.ndarray]:  # noqa: ANN001
+        return external_sort(chunks, key, self.sort_mem, self.tmpdir,
+                             progress=f"metacells: {desc}" if self.progress else None,
+                             out_records=self.chunk * 4)
+
+
+# ---------------------------------------------------------------- 1. vertex partition
+def _vertex_records(src: MeshSource, chunk: int) -> Iterator[np.ndarray]:
+    for start in range(0, src.n_points, chunk):
+        points, scalar = src.read_vertices(start, start + chunk)
+        rec = np.zeros(len(points), VREC)
+        rec["vertex"] = np.arange(start, start + len(points))
+        rec["xyzs"][:, :3], rec["xyzs"][:, 3] = points, scalar
+        yield rec
+
+
+def _cut(start: np.ndarray, size: np.ndarray, rank: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray,
+                                                                                   np.ndarray]:
+    """Piece of ``rank`` when the range ``[start, start+size)`` is cut into ``s`` equal-count pieces.
+
+    Returns (piece, piece start, piece size); ranks are absolute positions in the sorted stream.
+    """
+    q = rank - start
+    piece = q * s // np.maximum(size, 1)
+    lo = start + (piece * size + s - 1) // s
+    hi = start + ((piece + 1) * size + s - 1) // s
+    return piece, lo, hi - lo
+
+
+def _assign(sorted_chunks: Iterator[np.ndarray], n: int, s: int, level: int) -> Iterator[np.ndarray]:
+    """Give each record (in sorted order) its group at ``level`` (1: slab, 2: slab*S+part, 3: metacell)."""
+    pos = 0
+    for chunk in sorted_chunks:
+        rank = np.arange(pos, pos + len(chunk), dtype=np.int64)
+        pos += len(chunk)
+        start, size = np.zeros_like(rank), np.full_like(rank, n)
+        group = np.zeros_like(rank)
+        for _ in range(level):
+            piece, start, size = _cut(start, size, rank, s)
+            group = group * s + piece
+        out = chunk.copy()
+        out["group"] = group
+        yield out
+
+
+def _partition(src: MeshSource, plan: _Plan, m: int, vfile: Path) -> int:
+    """Write the vertex file (vertex order: x, y, z, s, owner); return S (pieces per axis)."""
+    n = src.n_points
+    s = max(1, math.ceil((n / m) ** (1 / 3) - 1e-9))
+    by_x = plan.sort(_vertex_records(src, plan.chunk), lambda r: sortable_f32(r["xyzs"][:, 0]), "sort by x")
+    by_y = plan.sort(_assign(by_x, n, s, 1), lambda r: pack_key(r["group"], sortable_f32(r["xyzs"][:, 1])),
+                     "sort by y")
+    by_z = plan.sort(_assign(by_y, n, s, 2), lambda r: pack_key(r["group"], sortable_f32(r["xyzs"][:, 2])),
+                     "sort by z")
+    back = plan.sort(_assign(by_z, n, s, 3), lambda r: r["vertex"], "vertex order")
+    with open(vfile, "wb") as f:
+        for chunk in back:
+            out = np.empty(len(chunk), VFILE)
+            out["xyzs"], out["owner"] = chunk["xyzs"], chunk["group"]
+            out.tofile(f)
+    return s
+
+
+def _vertex_file_reader(vfile: Path, n: int):  # noqa: ANN202
+    f = open(vfile, "rb")
+
+    def fetch(start: int, stop: int) -> tuple[np.ndarray, ...]:
+        f.seek(start * VFILE.itemsize)
+        rec = np.fromfile(f, VFILE, count=max(0, min(stop, n) - start))
+        return rec["xyzs"], rec["owner"]
+    return fetch, f
+
+
+# ---------------------------------------------------------------- 2. cells with corner values
+def _corner_values(corners: Iterator[np.ndarray], gather: SortedGather) -> Iterator[np.ndarray]:
+    for chunk in corners:
+        xyzs, owner = gather(chunk["vertex"])
+        rec = np.empty(len(chunk), CREC)
+        rec["position"], rec["vertex"], rec["xyzs"], rec["owner"] = chunk["position"], chunk["vertex"], xyzs, owner
+        yield rec
+
+
+def _whole_cells(values: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
+    """Regroup a position-sorted corner stream into (k, 4) records, one row per cell."""
+    carry = np.empty(0, CREC)
+    for chunk in values:
+        rec = np.concatenate([carry, chunk]) if len(carry) else chunk
+        whole = len(rec) // 4 * 4
+        carry = rec[whole:].copy()
+        if whole:
+            yield rec[:whole].reshape(-1, 4)
+    assert not len(carry), "corner stream lost records"
+
+
+# ---------------------------------------------------------------- 3. (metacell, cell, slot) records
+def _membership(cells: Iterator[np.ndarray], n_cells: int) -> Iterator[np.ndarray]:
+    """Each cell once per distinct owner among its corners, as 4 records keyed (metacell, cell, slot)."""
+    stride = np.uint64(4 * (n_cells + 1))
+    for c in cells:
+        owner = c["owner"]
+        cell = (c["position"][:, 0] // 4).astype(np.uint64)
+        first = np.ones(owner.shape, bool)
+        for j in range(1, 4):
+            first[:, j] = (owner[:, :j] != owner[:, j:j + 1]).all(axis=1)
+        ci, cj = np.nonzero(first)
+        mc = owner[ci, cj].astype(np.uint64)
+        rec = np.empty((len(ci), 4), MREC)
+        rec["key"] = (mc * stride + 4 * cell[ci])[:, None] + np.arange(4, dtype=np.uint64)
+        rec["vertex"], rec["xyzs"], rec["owner"] = c["vertex"][ci], c["xyzs"][ci], c["owner"][ci]
+        yield rec.reshape(-1)
+
+
+def _owned_records(fetch, n: int, n_cells: int, chunk: int) -> Iterator[np.ndarray]:  # noqa: ANN001
+    """One record per vertex, keyed after all cells of its owner (cell id = n_cells)."""
+    stride = np.uint64(4 * (n_cells + 1))
+    for start in range(0, n, chunk):
+        xyzs, owner = fetch(start, start + chunk)
+        rec = np.empty(len(owner), MREC)
+        rec["key"] = owner.astype(np.uint64) * stride + np.uint64(4 * n_cells)
+        rec["vertex"] = np.arange(start, start + len(owner))
+        rec["xyzs"], rec["owner"] = xyzs, owner
+        yield rec
+
+
+def _encode_metacell(rec: np.ndarray, n_cells: int) -> Metacell:
+    """Build one metacell from its records (cells' corners, then its owned vertices)."""
+    stride = 4 * (n_cells + 1)
+    is_owned_rec = (rec["key"] % np.uint64(stride)) >= np.uint64(4 * n_cells)
+    corners, owned = rec[~is_owned_rec], rec[is_owned_rec]
+    mc_id = int(rec["key"][0] // np.uint64(stride))
+    others = corners[corners["owner"] != mc_id]
+    o_ids, o_first = np.unique(others["vertex"], return_index=True)
+    ids = np.concatenate([owned["vertex"], o_ids])
+    xyzs = np.concatenate([owned["xyzs"], others["xyzs"][o_first]])
+    order = np.argsort(ids, kind="stable")
+    local = order[np.searchsorted(ids[order], corners["vertex"])]
+    return Metacell(ids.astype(np.int64), np.ascontiguousarray(xyzs[:, :3]), np.ascontiguousarray(xyzs[:, 3]),
+                    local.reshape(-1, 4).astype(np.int32), len(owned))
+
+
+def _metacell_groups(records: Iterator[np.ndarray], n_cells: int) -> Iterator[np.ndarray]:
+    """Split a key-sorted record stream into one array per metacell (a loop per metacell, not per record)."""
+    stride = np.uint64(4 * (n_cells + 1))
+    carry = np.empty(0, MREC)
+    for chunk in records:
+        rec = np.concatenate([carry, chunk]) if len(carry) else chunk
+        mc = rec["key"] // stride
+        cuts = np.flatnonzero(mc[1:] != mc[:-1]) + 1
+        bounds = [0, *cuts.tolist()]
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            yield rec[a:b]
+        carry = rec[bounds[-1]:].copy()
+    if len(carry):
+        yield carry
+
+
+def _private_dir(folder: Path) -> tempfile.TemporaryDirectory:
+    # pid after TMP_TAG: a killed run's folder is removed by the next run (clean_stale_temporaries)
+    return tempfile.TemporaryDirectory(prefix=f".ugmc{TMP_TAG}{os.getpid()}.", dir=folder)
+
+
+def build_metacells(mesh: str | Path | TetMesh, out_path: str | Path,
+                    vertices_per_metacell: int | None = None, memory: int = 64 << 20,
+                    tmpdir: str | Path | None = None, progress: bool = True) -> int:
+    """Write the metacell file of a mesh in about ``memory`` bytes; return the number of metacells.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from viewer.preprocess.generate import holed_mesh
+    >>> from viewer.io.ugc import MetacellFile
+    >>> p = os.path.join(tempfile.mkdtemp(), "h.ugc")
+    >>> build_metacells(holed_mesh(), p, vertices_per_metacell=20, progress=False)
+    8
+    >>> int(MetacellFile(p).index["n_owned"].sum()) == holed_mesh().n_points
+    True
+    """
+    out_path = Path(out_path)
+    m = int(vertices_per_metacell or DEFAULT_VERTICES_PER_METACELL)
+    if m < 1:
+        raise ValueError("vertices_per_metacell must be positive")
+    folder = Path(tmpdir) if tmpdir is not None else (out_path.parent if str(out_path.parent) else Path("."))
+    plan = _Plan(memory, folder, progress)
+    with open_source(mesh) as src, _private_dir(folder) as tmp:
+        vfile = Path(tmp) / "vertices"
+        s = _partition(src, plan, m, vfile)
+        fetch, fh = _vertex_file_reader(vfile, src.n_points)
+        try:
+            return _write(src, plan, fetch, out_path, m, s)
+        finally:
+            fh.close()
+
+
+def _write(src: MeshSource, plan: _Plan, fetch, out_path: Path, m: int, s: int) -> int:  # noqa: ANN001
+    t = src.n_cells
+    gather = SortedGather(fetch, src.n_points, plan.window)
+    corners = plan.sort(_corner_records(src, plan.chunk), lambda r: r["vertex"], "sort corners by vertex")
+    cells = plan.sort(_corner_values(corners, gather), lambda r: r["position"], "cell order")
+
+    def records() -> Iterator[np.ndarray]:
+        yield from _membership(_whole_cells(cells), t)
+        yield from _owned_records(fetch, src.n_points, t, plan.chunk)
+
+    grouped = plan.sort(records(), lambda r: r["key"], "group by metacell")
+    meta = {"n_vertices": src.n_points, "n_cells": t, "scalar_name": src.scalar_name,
+            "vertices_per_metacell": m, "slabs": s, "source_content_hash": src.content_hash}
+    lo, hi = np.full(4, np.inf), np.full(4, -np.inf)
+    count = 0
+    with UgcWriter(out_path, meta) as w, maybe_bar("metacells: write" if plan.progress else None,
+                                                   s ** 3, unit="metacell") as pb:
+        for rec in _metacell_groups(grouped, t):
+            mc = _encode_metacell(rec, t)
+            w.add(mc)
+            own = rec["xyzs"][rec["owner"] == rec["key"][0] // np.uint64(4 * (t + 1))]
+            lo, hi = np.minimum(lo, own.min(axis=0)), np.maximum(hi, own.max(axis=0))
+            count += 1
+            pb.update(1)
+        empty = count == 0
+        meta["bounds"] = [0.0] * 6 if empty else [float(v) for k in range(3) for v in (lo[k], hi[k])]
+        meta["scalar_range"] = [0.0, 0.0] if empty else [float(lo[3]), float(hi[3])]
+    return count
+
+
+__all__ = ["build_metacells", "DEFAULT_VERTICES_PER_METACELL", "CORNER"]
