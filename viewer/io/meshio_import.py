@@ -261,15 +261,22 @@ def check_claims(path: Path) -> None:
 
 
 def _meshio_read(path: Path) -> object:
-    import meshio
+    """Call meshio's reader for the extension directly: ``meshio.read`` prints and exits on failure."""
+    import contextlib
+    import io
+
+    from meshio._helpers import _filetypes_from_path, reader_map
 
     check_claims(path)
-    try:
-        return meshio.read(str(path))
-    except Exception as e:  # noqa: BLE001 - meshio raises anything from a foreign file
-        text = str(e).strip().splitlines()
-        why = text[0][:160] if text else type(e).__name__
-        raise FormatError(path, f"cannot read as {path.suffix or 'mesh'} ({why})") from None
+    problems = []
+    for filetype in _filetypes_from_path(path):
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):
+                return reader_map[filetype](str(path))
+        except Exception as e:  # noqa: BLE001 - meshio raises anything from a foreign file
+            text = str(e).strip().splitlines()
+            problems.append(text[0][:160] if text else type(e).__name__)
+    raise FormatError(path, f"cannot read as {path.suffix or 'mesh'} ({'; '.join(problems)})")
 
 
 def read_meshio(path: str | Path, scalar: str | None = None) -> TetMesh:

@@ -231,4 +231,8 @@ def read_plot3d(xyz: str | Path, q: str | Path | None = None, scalar: str | None
     fields = read_q(qpath, dims)
     cells = orient_to_majority(points, hex_tetrahedra(dims))
     meta = {"kind": "plot3d", "dims": list(dims), "q_file": str(qpath)}
-    return TetMesh(points, cells, derive_scalar(fields, name), name, meta)
+    try:
+        values = derive_scalar(fields, name)
+    except UgviewError as e:
+        raise UgviewError(f"{qpath}: {e}") from None
+    return TetMesh(points, cells, values, name, meta)
