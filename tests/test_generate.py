@@ -78,3 +78,56 @@ def test_demo_mesh():
 @pytest.mark.parametrize("cells", [5_000, 60_000])
 def test_demo_mesh_count(cells):
     assert abs(g.demo_mesh(cells).n_cells - cells) <= 0.1 * cells
+
+
+# ---------------------------------------------------------------- subdivision
+def _euler(m) -> int:
+    cells = m.cells
+    edges = np.unique(np.sort(cells[:, [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]].reshape(-1, 2), 1), axis=0)
+    faces = np.unique(np.sort(cells[:, [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]].reshape(-1, 3), 1), axis=0)
+    return m.n_points - len(edges) + len(faces) - m.n_cells
+
+
+def _read_ugm(path):
+    from viewer.io.container import ContainerReader
+    from viewer.model.mesh import TetMesh
+
+    with ContainerReader(path, "ugm") as r:
+        return TetMesh(r.read("points"), r.read("cells"), r.read("scalar"), r.meta["scalar_name"], meta=r.meta)
+
+
+@pytest.mark.parametrize("memory", [64 << 20, 48 << 10])
+def test_subdivide_conforming_and_linear(tmp_path, memory):
+    from viewer.preprocess.source import write_ugm
+
+    base = g.holed_mesh()
+    base = type(base)(base.points, base.cells, base.points @ np.array([1.0, -2.0, 0.5], np.float32) + 3, "lin")
+    write_ugm(base, tmp_path / "h.ugm")
+    nv, nc = g.subdivide(tmp_path / "h.ugm", 2, tmp_path / "h4.ugm", memory=memory, progress=False)
+    m = _read_ugm(tmp_path / "h4.ugm")
+    assert (nv, nc) == (m.n_points, m.n_cells) and nc == 64 * base.n_cells
+    assert (m.signed_volumes() > 0).all()
+    assert np.isclose(m.signed_volumes().sum(), base.signed_volumes().sum(), rtol=1e-5)
+    counts = _face_counts(m)
+    assert counts.max() == 2 and (counts == 1).sum() == 16 * (_face_counts(base) == 1).sum()
+    assert _euler(m) == _euler(base)  # same topology: midpoints are shared, nothing torn
+    lin = m.points.astype(np.float64) @ [1.0, -2.0, 0.5] + 3
+    assert np.allclose(m.scalar, lin, atol=1e-5)  # linear scalar interpolated exactly
+    assert np.array_equal(m.points[:base.n_points], base.points)  # original vertices kept, first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["h.ugm", "h4.ugm"]
+
+
+def test_subdivide_content_hash_and_ugn(tmp_path):
+    import hashlib
+
+    from viewer.io.ugn import UgnReader
+
+    nv, nc = g.subdivide(g.cube_5tets(), 1, tmp_path / "c.ugm", progress=False)
+    m = _read_ugm(tmp_path / "c.ugm")
+    h = hashlib.sha256(m.points.tobytes() + m.scalar.tobytes() + m.cells.astype(np.int64).tobytes())
+    assert m.meta["content_hash"] == h.hexdigest() and (nv, nc) == (26, 40)
+    g.subdivide(g.cube_5tets(), 1, tmp_path / "c.ugn", progress=False)
+    with UgnReader(tmp_path / "c.ugn") as r:
+        cells = r.read(0, r.n_cells)
+    xyzs = np.concatenate([m.points, m.scalar[:, None]], axis=1)
+    assert np.array_equal(cells, xyzs[m.cells])
