@@ -53,7 +53,7 @@ def test_chunked_reads(tmp_path):
         assert len(chunks) == -(-m.n_cells // 37) and all(len(c) <= 37 for c in chunks)
         np.testing.assert_array_equal(np.concatenate(chunks), m.cells)
         np.testing.assert_array_equal(r.read_points(10, 20), m.points[10:20])
-        pts, sc = zip(*r.iter_points(chunk_rows=16))
+        pts, sc = zip(*r.iter_points(chunk_rows=16), strict=True)
         np.testing.assert_array_equal(np.concatenate(sc), m.scalar)
         np.testing.assert_array_equal(np.concatenate(pts), m.points)
 

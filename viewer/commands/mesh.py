@@ -79,6 +79,8 @@ def _describe_derived(kind: str, path: str) -> dict[str, Any] | None:
 
 
 def _format_value(key: str, value: Any) -> str:
+    if value is None:
+        return "n/a"
     if isinstance(value, bool) or not isinstance(value, (int, float, list, tuple)):
         return str(value)
     if isinstance(value, int):
