@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from viewer.errors import UgviewError
 from viewer.io.atomic import TMP_TAG, clean_stale_temporaries, disk_error
 from viewer.progress import bar
 
@@ -79,6 +80,19 @@ def maybe_bar(desc: str | None, total: float | None, unit: str = "it") -> Any:
     from tqdm import tqdm
 
     return tqdm(total=total, disable=True)
+
+
+def work_folder(out_path: str | Path, tmpdir: str | Path | None = None) -> Path:
+    """The folder for a pass's temporaries: ``tmpdir``, else the output's folder (which must exist).
+
+    Stale temporaries of killed runs there are removed first.
+    """
+    out = Path(out_path)
+    folder = Path(tmpdir) if tmpdir is not None else (out.parent if str(out.parent) else Path("."))
+    if not folder.is_dir():
+        raise UgviewError(f"{out}: folder {folder} does not exist")
+    clean_stale_temporaries(folder)
+    return folder
 
 
 def _record_cost(dtype: np.dtype, key_bytes: int) -> int:
@@ -162,7 +176,7 @@ def _merge_batch(live: list[_RunReader]) -> np.ndarray:
         counts = [len(r.recs) if i == first else
                   int(np.searchsorted(r.keys, bound, side="right" if i < first else "left"))
                   for i, r in enumerate(live)]
-    parts = [r.take_upto(c) for r, c in zip(live, counts) if c]
+    parts = [r.take_upto(c) for r, c in zip(live, counts, strict=True) if c]
     recs = np.concatenate([p[0] for p in parts]) if len(parts) > 1 else parts[0][0]
     if len(parts) == 1:
         return recs.copy()
@@ -177,7 +191,10 @@ class _RunStore:
         base = Path(tmpdir) if tmpdir is not None else Path(tempfile.gettempdir())
         clean_stale_temporaries(base)  # runs left by a killed sort
         # The name carries our pid after TMP_TAG, so clean_stale_temporaries finds it if we are killed.
-        self.dir = Path(tempfile.mkdtemp(prefix=f".ugsort{TMP_TAG}{os.getpid()}.", dir=base))
+        try:
+            self.dir = Path(tempfile.mkdtemp(prefix=f".ugsort{TMP_TAG}{os.getpid()}.", dir=base))
+        except OSError as e:
+            raise disk_error(base, e) from None
         self.count = 0
 
     def write(self, recs: np.ndarray) -> tuple[Path, int]:

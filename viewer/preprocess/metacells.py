@@ -38,7 +38,7 @@ import numpy as np
 from viewer.io.atomic import TMP_TAG
 from viewer.io.ugc import Metacell, UgcWriter
 from viewer.model.mesh import TetMesh
-from viewer.preprocess.extsort import external_sort, maybe_bar, pack_key, sortable_f32
+from viewer.preprocess.extsort import external_sort, maybe_bar, pack_key, sortable_f32, work_folder
 from viewer.preprocess.normalize import CORNER, _corner_records
 from viewer.preprocess.source import MeshSource, SortedGather, open_source
 
@@ -207,7 +207,7 @@ def _metacell_groups(records: Iterator[np.ndarray], n_cells: int) -> Iterator[np
         mc = rec["key"] // stride
         cuts = np.flatnonzero(mc[1:] != mc[:-1]) + 1
         bounds = [0, *cuts.tolist()]
-        for a, b in zip(bounds[:-1], bounds[1:]):
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             yield rec[a:b]
         carry = rec[bounds[-1]:].copy()
     if len(carry):
@@ -239,7 +239,7 @@ def build_metacells(mesh: str | Path | TetMesh, out_path: str | Path,
     m = int(vertices_per_metacell or DEFAULT_VERTICES_PER_METACELL)
     if m < 1:
         raise ValueError("vertices_per_metacell must be positive")
-    folder = Path(tmpdir) if tmpdir is not None else (out_path.parent if str(out_path.parent) else Path("."))
+    folder = work_folder(out_path, tmpdir)
     plan = _Plan(memory, folder, progress)
     with open_source(mesh) as src, _private_dir(folder) as tmp:
         vfile = Path(tmp) / "vertices"

@@ -28,7 +28,7 @@ import numpy as np
 from viewer.errors import FormatError
 from viewer.io.ugn import UgnWriter
 from viewer.model.mesh import TetMesh
-from viewer.preprocess.extsort import external_sort, maybe_bar
+from viewer.preprocess.extsort import external_sort, maybe_bar, work_folder
 from viewer.preprocess.source import MeshSource, SortedGather, open_source
 
 CORNER = np.dtype([("vertex", "<i8"), ("position", "<u8")])
@@ -84,7 +84,7 @@ def normalize(mesh: str | Path | TetMesh, out_path: str | Path, memory: int = DE
     (1, 4, 4)
     """
     out_path = Path(out_path)
-    tmpdir = Path(tmpdir) if tmpdir is not None else (out_path.parent if str(out_path.parent) else Path("."))
+    tmpdir = work_folder(out_path, tmpdir)
     with open_source(mesh) as src:
         sort_mem = max(1 << 16, memory * 2 // 5)  # two sorts run at once (merge of 1 feeds runs of 2)
         chunk = max(1024, memory // 64 // 16)

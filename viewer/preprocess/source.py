@@ -139,7 +139,7 @@ class SortedGather:
             j = int(np.searchsorted(ids, self.w1, side="left"))
             if out is None:
                 out = [np.empty((len(ids), *d.shape[1:]), d.dtype) for d in self.data]
-            for o, d in zip(out, self.data):
+            for o, d in zip(out, self.data, strict=True):
                 o[i:j] = d[ids[i:j] - self.w0]
             i = j
         assert out is not None
@@ -189,11 +189,8 @@ class UgmStreamWriter:
         return self._w.__exit__(et, ev, tb)
 
 
-def write_ugm(mesh: TetMesh, path: str | Path, source: str = "generated") -> None:
-    """Write a whole in-memory mesh as ``.ugm`` (the layout of :mod:`viewer.io.ugm`)."""
-    with UgmStreamWriter(path, mesh.scalar_name, source) as w:
-        for name, arr in (("points", mesh.points), ("scalar", mesh.scalar), ("cells", mesh.cells)):
-            w.begin(name)
-            step = 1 << 20
-            for i in range(0, max(len(arr), 1), step):
-                w.append(arr[i:i + step])
+def write_ugm(mesh: TetMesh, path: str | Path, source: str = "generated") -> str:
+    """Write a whole in-memory mesh as ``.ugm`` (:func:`viewer.io.ugm.write_ugm`); returns its content hash."""
+    from viewer.io.ugm import write_ugm as _write
+
+    return _write(path, mesh, source=source)

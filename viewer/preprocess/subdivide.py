@@ -28,7 +28,7 @@ import numpy as np
 
 from viewer.io.atomic import TMP_TAG
 from viewer.model.mesh import TetMesh
-from viewer.preprocess.extsort import external_sort, maybe_bar
+from viewer.preprocess.extsort import external_sort, maybe_bar, work_folder
 from viewer.preprocess.source import MeshSource, SortedGather, UgmStreamWriter, open_source
 
 EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
@@ -216,7 +216,7 @@ def subdivide(mesh: str | Path | TetMesh, levels: int, out_path: str | Path, mem
     out_path = Path(out_path)
     if levels < 0:
         raise ValueError("levels must be >= 0")
-    folder = Path(tmpdir) if tmpdir is not None else (out_path.parent if str(out_path.parent) else Path("."))
+    folder = work_folder(out_path, tmpdir)
     work = Path(tempfile.mkdtemp(prefix=f".ugsub{TMP_TAG}{os.getpid()}.", dir=folder))
     try:
         current: str | Path | TetMesh = mesh
