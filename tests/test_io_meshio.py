@@ -259,3 +259,18 @@ def test_unknown_extension_and_missing_file(tmp_path):
         load(tmp_path / "absent.vtu")
     with pytest.raises(UgviewError, match="directory"):
         load(tmp_path)
+
+
+def test_gmsh_ascii_written_by_hand(tmp_path):
+    """Gmsh 2.2 ASCII with node data (meshio 5.3's own ASCII writer breaks under NumPy 2)."""
+    ref = tet_mesh()
+    pts, tets, t = ref.points, ref.cells_dict["tetra"], ref.point_data["T"]
+    lines = ["$MeshFormat", "2.2 0 8", "$EndMeshFormat", "$Nodes", str(len(pts))]
+    lines += [f"{i + 1} {x!r} {y!r} {z!r}" for i, (x, y, z) in enumerate(pts.tolist())]
+    lines += ["$EndNodes", "$Elements", str(len(tets))]
+    lines += [f"{e + 1} 4 2 0 1 " + " ".join(str(v + 1) for v in c) for e, c in enumerate(tets.tolist())]
+    lines += ["$EndElements", "$NodeData", "1", '"T"', "1", "0.0", "3", "0", "1", str(len(pts))]
+    lines += [f"{i + 1} {v!r}" for i, v in enumerate(t.tolist())]
+    lines += ["$EndNodeData"]
+    (tmp_path / "h.msh").write_text("\n".join(lines) + "\n")
+    assert_same(load(tmp_path / "h.msh"), ref)

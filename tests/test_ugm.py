@@ -158,3 +158,23 @@ def test_wrong_version(tmp_path):
     (tmp_path / "v.ugm").write_bytes(bytes(raw))
     with pytest.raises(FormatError, match="version 7"):
         load(tmp_path / "v.ugm")
+
+
+def test_failure_while_writing_keeps_the_old_file(tmp_path, monkeypatch):
+    good = tmp_path / "m.ugm"
+    write_ugm(good, block_mesh((3, 3, 3)))
+    before = good.read_bytes()
+    calls = []
+
+    def failing_append(self, rows):
+        calls.append(len(rows))
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device")
+        return original(self, rows)
+
+    original = ContainerWriter.append
+    monkeypatch.setattr(ContainerWriter, "append", failing_append)
+    with pytest.raises(UgviewError, match="disk full"):
+        write_ugm(good, block_mesh())
+    assert good.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["m.ugm"]
