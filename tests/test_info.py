@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -117,7 +116,7 @@ def test_info_human_output_is_aligned(tmp_path, capsys):
 
 def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "viewer.cli", *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=60, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+                          text=True, timeout=60)
 
 
 def test_user_errors_exit_2_with_one_line(tmp_path):
@@ -145,6 +144,19 @@ def test_failed_import_leaves_the_good_output_untouched(tmp_path, capsys):
     assert "NaN or Inf" in capsys.readouterr().err
     assert good.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.vtk", "out.ugm"]
+
+
+def test_info_on_a_big_ugm_skips_the_boundary(tmp_path, capsys, monkeypatch):
+    from viewer.commands import mesh as mesh_cmd
+
+    pts, cells = grid((3, 3, 3))
+    write_ugm(tmp_path / "g.ugm", TetMesh(pts, cells, pts[:, 0], "x"))
+    monkeypatch.setattr(mesh_cmd, "TOPOLOGY_CELL_LIMIT", 10)
+    assert main(["info", str(tmp_path / "g.ugm"), "--json"]) == 0
+    out, err = capsys.readouterr()
+    rec = json.loads(out)
+    assert rec["cells"] == 40 and rec["boundary_faces"] is None and rec["bounds"][1] == 2.0
+    assert "not computed" in err
 
 
 def test_import_output_must_be_ugm(tmp_path, capsys):

@@ -53,17 +53,47 @@ def cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
-def describe_mesh(path: str, scalar: str | None = None, q: str | None = None) -> dict[str, Any]:
-    """The ``info`` record of any importable mesh or ``.ugm`` file."""
-    from viewer.io import load
+# The boundary is found in core (a sort of 4 faces a cell): above this many cells
+# ``info`` on a .ugm reports the header's numbers and skips it rather than use gigabytes.
+TOPOLOGY_CELL_LIMIT = 16_000_000
+
+
+def _topology(cells: Any) -> tuple[int, int]:
     from viewer.model.topology import boundary_faces, boundary_surfaces
 
+    faces = boundary_faces(cells)
+    return int(faces.shape[0]), boundary_surfaces(faces)
+
+
+def _describe_big_ugm(path: str) -> dict[str, Any] | None:
+    """The record of a .ugm too big for the in-core boundary pass, from its header; else None."""
+    from viewer.io.ugm import UgmReader
+
+    with UgmReader(path) as r:
+        if r.n_cells <= TOPOLOGY_CELL_LIMIT:
+            return None
+        meta = r.meta
+        print(f"ugview: warning: {path}: {r.n_cells:,} cells; boundary faces and surfaces are not "
+              f"computed above {TOPOLOGY_CELL_LIMIT:,}", file=sys.stderr)
+        return {"kind": "ugm", "vertices": r.n_points, "cells": r.n_cells, "bounds": meta.get("bounds"),
+                "scalar": r.scalar_name, "scalar_range": meta.get("scalar_range"),
+                "boundary_faces": None, "boundary_surfaces": None}
+
+
+def describe_mesh(path: str, scalar: str | None = None, q: str | None = None) -> dict[str, Any]:
+    """The ``info`` record of any importable mesh or ``.ugm`` file."""
+    from viewer.io import kind_of, load
+
+    if kind_of(path) == "ugm" and scalar is None:
+        record = _describe_big_ugm(path)
+        if record is not None:
+            return record
     mesh = load(path, scalar=scalar, q=q)
-    faces = boundary_faces(mesh.cells)
+    n_faces, n_surfaces = _topology(mesh.cells)
     return {"kind": mesh.meta.get("kind", "mesh"), "vertices": mesh.n_points, "cells": mesh.n_cells,
             "bounds": [float(x) for x in mesh.bounds], "scalar": mesh.scalar_name,
             "scalar_range": [float(x) for x in mesh.scalar_range],
-            "boundary_faces": int(faces.shape[0]), "boundary_surfaces": boundary_surfaces(faces)}
+            "boundary_faces": n_faces, "boundary_surfaces": n_surfaces}
 
 
 def _describe_derived(kind: str, path: str) -> dict[str, Any] | None:
