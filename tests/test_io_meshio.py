@@ -274,3 +274,10 @@ def test_gmsh_ascii_written_by_hand(tmp_path):
     lines += ["$EndNodeData"]
     (tmp_path / "h.msh").write_text("\n".join(lines) + "\n")
     assert_same(load(tmp_path / "h.msh"), ref)
+
+
+@pytest.mark.parametrize("kind,n", [("hexahedron", 8), ("wedge", 6), ("pyramid", 5)])
+def test_split_keeps_cell_order(kind, n):
+    cells = np.array([np.random.default_rng(s).permutation(50)[:n] for s in range(40)])
+    one_by_one = np.concatenate([split_cells(kind, c[None]) for c in cells])
+    np.testing.assert_array_equal(split_cells(kind, cells), one_by_one)

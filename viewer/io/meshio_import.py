@@ -142,10 +142,18 @@ def split_cells(kind: str, cells: np.ndarray) -> np.ndarray:
     key = np.argmin(cells, axis=1).astype(np.int64) << len(quads)
     for f, q in enumerate(quads):
         key |= (np.argmin(cells[:, q], axis=1) & 1).astype(np.int64) << f
-    out = []
-    for k in np.unique(key):
-        out.append(cells[key == k][:, _template(kind, int(k))].reshape(-1, 4))
-    return np.concatenate(out)
+    keys, group = np.unique(key, return_inverse=True)
+    templates = [_template(kind, int(k)) for k in keys]
+    per_cell = np.array([len(t) for t in templates])[group]
+    start = np.concatenate([[0], np.cumsum(per_cell)[:-1]])  # keeps the cells' order
+    out = np.empty((int(per_cell.sum()), 4), dtype=np.int64)
+    order = np.argsort(group, kind="stable")
+    bounds = np.searchsorted(group[order], np.arange(len(keys) + 1))
+    for g, t in enumerate(templates):
+        members = order[bounds[g]:bounds[g + 1]]
+        rows = start[members][:, None] + np.arange(len(t))[None, :]
+        out[rows.ravel()] = cells[members][:, t].reshape(-1, 4)
+    return out
 
 
 def _tetrahedra(mesh: object, source: str) -> tuple[np.ndarray, list[int]]:
