@@ -278,12 +278,19 @@ def _meshio_read(path: Path) -> object:
     check_claims(path)
     problems = []
     for filetype in _filetypes_from_path(path):
+        said = io.StringIO()  # meshio prints its warnings (rich, to stderr): re-issue them as ours
         try:
-            with contextlib.redirect_stdout(io.StringIO()):
-                return reader_map[filetype](str(path))
+            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(said):
+                mesh = reader_map[filetype](str(path))
         except Exception as e:  # noqa: BLE001 - meshio raises anything from a foreign file
             text = str(e).strip().splitlines()
             problems.append(text[0][:160] if text else type(e).__name__)
+            continue
+        text = " ".join(said.getvalue().split())
+        if text:
+            warnings.warn(f"{path}: meshio says: {text.removeprefix('Warning: ')}", UgviewWarning,
+                          stacklevel=3)
+        return mesh
     raise FormatError(path, f"cannot read as {path.suffix or 'mesh'} ({'; '.join(problems)})")
 
 
