@@ -132,8 +132,10 @@ def split_cells(kind: str, cells: np.ndarray) -> np.ndarray:
 
     Examples
     --------
-    >>> split_cells("hexahedron", np.arange(8)[None]).shape
-    (5, 4)
+    >>> split_cells("hexahedron", np.arange(8)[None]).shape  # 5 or 6, by the face diagonals
+    (6, 4)
+    >>> split_cells("wedge", np.arange(6)[None]).shape
+    (3, 4)
     """
     cells = np.asarray(cells, dtype=np.int64)
     if kind == "tetra" or len(cells) == 0:
