@@ -14,8 +14,11 @@ if TYPE_CHECKING:
     from viewer.model import TetMesh
 
 
-def load(path: str, scalar: str | None = None) -> TetMesh:
-    """Read any supported mesh file (PLOT3D, meshio formats, ``.ugm``) into a validated :class:`TetMesh`."""
+def load(path: str, scalar: str | None = None, q: str | None = None) -> TetMesh:
+    """Read any supported mesh file (PLOT3D, meshio formats, ``.ugm``) into a validated :class:`TetMesh`.
+
+    ``q`` names a PLOT3D solution file when it is not found by name beside the grid.
+    """
     from viewer.io import load as _load
 
-    return _load(path, scalar=scalar)
+    return _load(path, scalar=scalar, q=q)
