@@ -1,0 +1,133 @@
+"""In-core ZSweep, batched for data-parallel kernels (DESIGN.md section 4; Farias & Silva 2001).
+
+The whole indexed mesh is in memory. Per view:
+
+1. every vertex to eye space once (:func:`viewer.render.sweep.eye_points`),
+   every cell's vertices sorted by global id (the kernels' canonical order),
+   cells ordered by the eye depth of their front-most vertex (one argsort);
+2. cells binned to screen tiles by their projected bounding box, vectorized:
+   per row band the cells whose box meets the band, per tile of the band a
+   boolean mask over those (the order by front depth is kept);
+3. per tile, in row-band order, a :class:`~viewer.render.sweep.TileSweeper`
+   sweeps the tile's cells front to back in adaptive batches (kernel 1
+   intersects, kernel 2 sorts and composites the final segments) and the
+   finished tile goes to the sink at once.
+
+The only Python loops are over tiles and batches, never over cells.
+Profile and measurements: ``benchmarks/results.md`` (ZSweep section).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from threading import Event
+
+import numpy as np
+
+from viewer.model import Camera, TetMesh, TransferFunction
+from viewer.render.sweep import (
+    TileSweeper,
+    cell_tiles,
+    default_tile,
+    eye_vertices,
+    pack_cells,
+    tiles_of,
+    vertex_pixels,
+)
+
+CHUNK = 1 << 20  # cells per vectorized pass (bounds the temporaries)
+
+
+def sweep_order(eyev: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cells with vertices sorted by id, ordered by front-most vertex depth; and those depths."""
+    by_id = np.sort(cells, axis=1).astype(np.int32 if len(eyev) < 2**31 else np.int64)
+    front = np.empty(len(by_id), np.float32)
+    for i in range(0, len(by_id), CHUNK):
+        front[i:i + CHUNK] = eyev[by_id[i:i + CHUNK], 2].min(axis=1)
+    order = np.argsort(front, kind="stable")
+    return by_id[order], front[order]
+
+
+def bin_cells(camera: Camera, eyev: np.ndarray, cells: np.ndarray, tile: int, width: int,
+              height: int) -> tuple[np.ndarray, ...]:
+    """Tile ranges (tx0, tx1, ty0, ty1) of every cell, computed chunk by chunk."""
+    vpix = vertex_pixels(camera, eyev, width, height)
+    parts = [cell_tiles(vpix, cells[i:i + CHUNK], tile, width, height) for i in range(0, len(cells), CHUNK)]
+    if not parts:
+        return tuple(np.zeros(0, np.int32) for _ in range(4))
+    return tuple(np.concatenate([p[k] for p in parts]) for k in range(4))
+
+
+def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: int, height: int, *,
+                  tile: int | None = None, memory: int = 64 << 20, sink: object = None,
+                  stats: dict | None = None, cancel: Event | None = None,
+                  on_progress: Callable[[int, int], None] | None = None,
+                  runtime: object = None) -> np.ndarray | None:
+    """Render ``mesh`` with in-core ZSweep.
+
+    Returns the premultiplied RGBA image (height, width, 4) float32 when ``sink``
+    is None; otherwise streams tiles into ``sink`` (row-band order), closes it and
+    returns None. ``stats`` receives counts and a time profile.
+
+    Examples
+    --------
+    >>> from viewer.preprocess.generate import cube_5tets
+    >>> m = cube_5tets()
+    >>> cam = Camera.reset_to(m.bounds)
+    >>> img = render_zsweep(m, cam, TransferFunction.default(m.scalar_range, m.bounds), 32, 32)
+    >>> img.shape, bool(img[16, 16, 3] > 0.1), float(img[0, 0, 3])
+    ((32, 32, 4), True, 0.0)
+    """
+    from viewer.render.cl import get_runtime
+    from viewer.render.image import ArraySink
+
+    t_start = time.perf_counter()
+    rt = runtime or get_runtime()
+    tile = int(tile or default_tile(rt))
+    st = stats if stats is not None else {}
+    st.update(method="zsweep", device=rt.name, cells=mesh.n_cells, tile=tile, width=width, height=height)
+    out = sink if sink is not None else ArraySink(width, height)
+    try:
+        eyev = eye_vertices(camera, mesh.points, mesh.scalar)
+        cells, front = sweep_order(eyev, mesh.cells)
+        tx0, tx1, ty0, ty1 = bin_cells(camera, eyev, cells, tile, width, height)
+        st["setup_seconds"] = time.perf_counter() - t_start
+        sweeper = TileSweeper(rt, camera, tf, width, height, tile, memory, stats=st)
+        _sweep_tiles(sweeper, out, eyev, cells, front, (tx0, tx1, ty0, ty1), tile, width, height, st,
+                     cancel, on_progress)
+        out.close()
+    except BaseException:
+        out.abort()
+        raise
+    st["seconds"] = time.perf_counter() - t_start
+    st["us_per_cell"] = 1e6 * st["seconds"] / max(1, mesh.n_cells)
+    return out.array if sink is None else None
+
+
+def _sweep_tiles(sweeper: TileSweeper, out: object, eyev: np.ndarray, cells: np.ndarray,
+                 front: np.ndarray, ranges: tuple[np.ndarray, ...], tile: int, width: int, height: int,
+                 st: dict, cancel: Event | None, on_progress: Callable[[int, int], None] | None) -> None:
+    tx0, tx1, ty0, ty1 = ranges
+    total = -(-width // tile) * -(-height // tile)
+    done, band_cells, projected = 0, None, 0
+    st["pack_seconds"] = 0.0
+    for x0, y0, tw, th in tiles_of(width, height, tile):
+        if x0 == 0:  # a new row band: the cells whose box meets it, in sweep order
+            b = y0 // tile
+            band_cells = np.nonzero((ty0 <= b) & (ty1 >= b))[0]
+        t = x0 // tile
+        sel = band_cells[(tx0[band_cells] <= t) & (tx1[band_cells] >= t)]
+        t0 = time.perf_counter()
+        packed = pack_cells(eyev, cells[sel])
+        st["pack_seconds"] += time.perf_counter() - t0
+        projected += len(sel)
+        sweeper.begin(x0, y0, tw, th)
+        sweeper.sweep(packed, front[sel], math.inf, cancel)
+        out.put(x0, y0, sweeper.finish())
+        done += 1
+        if on_progress is not None:
+            on_progress(done, total)
+    st["tiles"] = total
+    st["cells_projected"] = projected  # cells x tiles they meet
