@@ -40,6 +40,9 @@ from viewer.progress import bar
 KeyFunc = Callable[[np.ndarray], np.ndarray]
 
 MAX_FAN_IN = 256  # more runs than this are merged in several passes
+# Smallest merge block worth a batch: each batch costs a few NumPy calls per run, so a small budget
+# merges fewer runs at a time (more passes) rather than many runs through tiny blocks.
+MIN_BLOCK = 2048
 _INDEX_BYTES = 8  # argsort's int64 result, per record
 
 
@@ -306,11 +309,12 @@ def _chain(first: np.ndarray, rest: Iterator[np.ndarray]) -> Iterator[np.ndarray
 
 def _merge_all(runs: list[tuple[Path, int]], store: _RunStore, dtype: np.dtype, key: KeyFunc,
                memory: int, key_bytes: int, progress: str | None) -> Iterator[np.ndarray]:
-    """Merge passes of at most MAX_FAN_IN runs until one pass can stream the result."""
-    while len(runs) > MAX_FAN_IN:
+    """Merge passes of at most ``fan_in`` runs until one pass can stream the result."""
+    fan_in = max(2, min(MAX_FAN_IN, memory // (_record_cost(dtype, key_bytes) * MIN_BLOCK) - 2))
+    while len(runs) > fan_in:
         merged: list[tuple[Path, int]] = []
-        for g in range(0, len(runs), MAX_FAN_IN):
-            group = runs[g:g + MAX_FAN_IN]
+        for g in range(0, len(runs), fan_in):
+            group = runs[g:g + fan_in]
             merged.append(_merge_to_file(group, store, dtype, key, memory, key_bytes))
             for p, _ in group:
                 store.remove(p)
