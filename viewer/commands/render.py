@@ -1,0 +1,226 @@
+"""``ugview render``, ``ugview composite`` and ``ugview devices``.
+
+``render INPUT`` renders any importable mesh, ``.ugm``, ``.ugn`` (MIR only) or
+``.ugc`` (out-of-core ZSweep) to a PNG (8-bit RGB over the transfer
+function's background; ``--alpha``: RGBA with straight alpha) or ``--format
+npy`` (float32 premultiplied RGBA), streamed tile by tile. Camera: ``--camera
+cam.json`` (VTK semantics), else the default framing of the mesh bounds,
+then ``--azimuth``/``--elevation``. Transfer function: ``--tf tf.json``, else
+the default. ``--session FILE`` reads a JSON object with optional
+``camera``, ``transfer_function`` (or ``tf``) and ``size`` ([w, h]) keys;
+explicit options win. ``--stats FILE`` writes the renderer's JSON profile.
+
+``composite ENTRY --tf TF.json`` re-composites a MIR cache entry (the sorted
+intersection file) with a new transfer function, without projecting or
+sorting. ``devices`` lists the OpenCL devices and marks the one chosen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+from pathlib import Path
+from typing import Any
+
+from viewer.cli import parse_bytes
+from viewer.errors import UgviewError, ValidationError, install_warning_printer
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``render``, ``composite`` and ``devices``."""
+    p = sub.add_parser("render", help="render a mesh to an image (MIR, ZSweep or out-of-core ZSweep)",
+                       description="Direct volume rendering of a tetrahedral mesh into a PNG or NPY image.")
+    p.add_argument("input", metavar="INPUT", help="importable mesh, .ugm, .ugn (MIR) or .ugc (ooc)")
+    p.add_argument("--method", default="auto", choices=("auto", "mir", "zsweep", "ooc"))
+    p.add_argument("--camera", metavar="CAM.json", help="camera JSON (VTK semantics)")
+    p.add_argument("--azimuth", type=float, default=0.0, metavar="A", help="degrees, as vtkCamera.Azimuth")
+    p.add_argument("--elevation", type=float, default=0.0, metavar="E", help="degrees, as vtkCamera.Elevation")
+    p.add_argument("--tf", metavar="TF.json", help="transfer function JSON")
+    p.add_argument("--size", default=None, metavar="WxH", help="image size (default 512x512)")
+    p.add_argument("--tile", type=int, default=None, metavar="N", help="tile size (ZSweep renderers)")
+    p.add_argument("--alpha", action="store_true", help="PNG with straight alpha instead of the background")
+    p.add_argument("--format", choices=("png", "npy"), default=None, help="default: from the output name")
+    p.add_argument("--session", metavar="FILE", help="viewer session JSON (camera, transfer function, size)")
+    _common(p)
+    p.add_argument("-o", "--output", required=True, metavar="OUT.png")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("composite", help="re-composite a MIR cache entry with a new transfer function",
+                       description="Composite the sorted intersections of a cached MIR view again, "
+                                   "without projecting or sorting.")
+    p.add_argument("entry", metavar="ENTRY", help="a .mir cache entry (see 'cache_entry' in --stats)")
+    p.add_argument("--tf", required=True, metavar="TF.json")
+    p.add_argument("--alpha", action="store_true")
+    p.add_argument("--format", choices=("png", "npy"), default=None)
+    _common(p, cache=False)
+    p.add_argument("-o", "--output", metavar="OUT.png", help="default: ENTRY's name with .png, here")
+    p.set_defaults(func=cmd_composite)
+
+    p = sub.add_parser("devices", help="list the OpenCL devices; '*' marks the one ugview uses",
+                       description="OpenCL devices as platform:device; UGVIEW_CL_DEVICE picks another.")
+    p.set_defaults(func=cmd_devices)
+
+
+def _common(p: argparse.ArgumentParser, cache: bool = True) -> None:
+    p.add_argument("--memory", type=parse_bytes, default=64 << 20, metavar="SIZE", help="budget (64M)")
+    if cache:
+        p.add_argument("--cache", metavar="DIR", help="cache folder (default $XDG_CACHE_HOME/ugview)")
+    p.add_argument("--stats", metavar="FILE", help="write a JSON profile")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"640x480"`` or ``"512"`` -> (w, h); positive integers only."""
+    m = re.fullmatch(r"\s*(-?\d+)\s*(?:[xX]\s*(-?\d+)\s*)?", str(text))
+    if not m:
+        raise UgviewError(f"--size {text!r}: expected WxH, e.g. 512x512")
+    w = int(m.group(1))
+    h = int(m.group(2)) if m.group(2) is not None else w
+    if w <= 0 or h <= 0:
+        raise UgviewError(f"--size {text!r}: width and height must be positive")
+    return w, h
+
+
+def _load_session(path: str | None) -> dict[str, Any]:
+    if not path:
+        return {}
+    try:
+        d = json.loads(Path(path).read_text())
+    except OSError as e:
+        raise ValidationError(f"{path}: cannot read session file ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise ValidationError(f"{path}: session file is not valid JSON ({e.msg}, line {e.lineno})") from None
+    if not isinstance(d, dict):
+        raise ValidationError(f"{path}: session file must hold a JSON object")
+    return d
+
+
+def _camera(args: argparse.Namespace, session: dict[str, Any], bounds: Any) -> Any:
+    from viewer.model import Camera
+
+    if args.camera:
+        cam = Camera.load(args.camera)
+    elif "camera" in session:
+        try:
+            cam = Camera.from_dict(session["camera"])
+        except ValidationError as e:
+            raise ValidationError(f"{args.session}: {e}") from None
+    else:
+        cam = Camera.reset_to(bounds)
+    if args.azimuth:
+        cam.azimuth(args.azimuth)
+    if args.elevation:
+        cam.elevation(args.elevation)
+        cam.orthogonalize_view_up()
+    return cam
+
+
+def _tf(args: argparse.Namespace, session: dict[str, Any], info: dict[str, Any]) -> Any:
+    from viewer.model import TransferFunction
+
+    if args.tf:
+        return TransferFunction.load(args.tf)
+    d = session.get("transfer_function", session.get("tf"))
+    if d is not None:
+        try:
+            return TransferFunction.from_dict(d)
+        except ValidationError as e:
+            raise ValidationError(f"{args.session}: {e}") from None
+    return TransferFunction.default(info["scalar_range"], info["bounds"])
+
+
+def _resolve_input(args: argparse.Namespace, memory: int) -> tuple[str, dict[str, Any]]:
+    """The path to render and its bounds / scalar range (importables are normalized into the cache)."""
+    from viewer.render.dispatch import input_summary
+
+    info = input_summary(args.input)
+    if info["bounds"] is not None:
+        return args.input, info
+    from viewer.render.mir_cache import cache_folder, prepare_ugn
+
+    ugn = prepare_ugn(args.input, cache_folder(args.cache), memory, progress=not args.quiet)
+    u = input_summary(ugn)
+    # points: an estimate (about 5 tetrahedra a vertex in hexahedral grids), for the auto choice
+    info.update(bounds=u["bounds"], scalar_range=u["scalar_range"], cells=u["cells"],
+                points=u["cells"] // 5 + 4)
+    return (str(ugn) if args.method == "mir" else args.input), info
+
+
+def _write_stats(path: str | None, stats: dict[str, Any]) -> None:
+    if not path:
+        return
+    from viewer.io.atomic import atomic_output
+
+    with atomic_output(path) as tmp:
+        tmp.write_text(json.dumps(stats, indent=1, default=str) + "\n")
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from viewer.render.dispatch import render
+    from viewer.render.image import open_sink
+
+    t0 = time.perf_counter()
+    install_warning_printer()
+    session = _load_session(args.session)
+    size = args.size or ("x".join(map(str, session["size"])) if "size" in session else "512x512")
+    w, h = parse_size(size)
+    path, info = _resolve_input(args, args.memory)
+    cam = _camera(args, session, info["bounds"])
+    tf = _tf(args, session, info)
+    stats: dict[str, Any] = {}
+    sink = open_sink(args.output, w, h, tf.background, fmt=args.format, alpha=args.alpha)
+    try:
+        render(path, cam, tf, w, h, method=args.method, memory=args.memory, cache_dir=args.cache,
+               tile=args.tile, sink=sink, stats=stats, progress=not args.quiet, hint=info)
+    except BaseException:
+        sink.abort()
+        raise
+    stats["seconds_with_setup"] = time.perf_counter() - t0
+    stats["output"] = str(args.output)
+    _write_stats(args.stats, stats)
+    return 0
+
+
+def cmd_composite(args: argparse.Namespace) -> int:
+    from viewer.model import TransferFunction
+    from viewer.render.image import open_sink
+    from viewer.render.mir import MirView, peak_rss_mb
+    from viewer.render.mir_cache import MirEntry
+
+    t0 = time.perf_counter()
+    tf = TransferFunction.load(args.tf)
+    entry = MirEntry(args.entry)
+    try:
+        entry.check_source()
+        out = args.output or Path(args.entry).with_suffix(".npy" if args.format == "npy" else ".png").name
+        sink = open_sink(out, entry.width, entry.height, tf.background, fmt=args.format, alpha=args.alpha)
+        view = MirView(entry, memory=args.memory, resident_bytes=0)
+        cstats: dict[str, Any] = {}
+        view.composite(tf, sink, progress=not args.quiet, stats=cstats)
+        stats = {"method": "mir", "seconds": time.perf_counter() - t0,
+                 "phases": {"project": 0.0, "sort": 0.0, "composite": cstats["composite"]},
+                 "segments": entry.n_records, "peak_rss_mb": peak_rss_mb(),
+                 "disk_bytes": Path(args.entry).stat().st_size, "device": view.rt.name,
+                 "cache_entry": str(Path(args.entry).resolve()), "cache_hit": True,
+                 "width": entry.width, "height": entry.height, "output": str(out)}
+    finally:
+        entry.close()
+    _write_stats(args.stats, stats)
+    return 0
+
+
+def cmd_devices(args: argparse.Namespace) -> int:
+    from viewer.render.cl import INSTALL_HINT, choose_device, describe_device, list_devices
+
+    devices = list_devices()
+    if not devices:
+        raise UgviewError(INSTALL_HINT)
+    chosen = choose_device()
+    for key, dev in devices:
+        mark = "*" if dev == chosen else " "
+        mem = getattr(dev, "global_mem_size", 0) / (1 << 30)
+        print(f"{mark} {key}  {describe_device(dev)}  {getattr(dev, 'max_compute_units', '?')} units, "
+              f"{mem:.1f} GiB")
+    return 0
