@@ -1,0 +1,168 @@
+"""The renderers as the scheduler calls them: one request in, tiles (or an array) out.
+
+Runs on the render worker only. Picks the method like ``ugview render
+--method auto``; keeps the last :class:`MirView` so that a transfer-function
+edit with a still camera re-composites the cached sorted intersections
+instead of re-projecting the mesh (DESIGN.md section 4, MIR step 3).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from viewer.app.scene import Scene, cache_dir, mesh_bytes
+from viewer.app.scheduler import FULL, QueueSink, RenderRequest, ViewState
+from viewer.model.camera import Camera
+from viewer.model.transfer import TransferFunction
+
+METHODS = ("auto", "zsweep", "ooc", "mir")
+
+
+class RenderBackend:
+    """Calls zsweep / ooc / mir (or the float64 reference on tiny meshes) for the scheduler."""
+
+    def __init__(self, scene: Scene, memory: int = 64 << 20, tf_edits_use_mir: bool = True,
+                 force_method: str | None = None) -> None:
+        self.scene = scene
+        self.force_method = force_method  # 'reference' in tests of the window alone
+        self.memory = memory
+        self.tf_edits_use_mir = tf_edits_use_mir
+        self.mir_view: Any = None
+        self.mir_key: tuple | None = None
+        self.last_full: ViewState | None = None
+        self.last_method = ""
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------ policy
+    def resolve(self, method: str) -> str:
+        """``auto`` -> zsweep when the mesh fits the budget, else ooc (as the dispatcher does)."""
+        if self.force_method:
+            return self.force_method
+        if method != "auto":
+            return method
+        try:
+            from viewer.render import dispatch
+
+            choose = getattr(dispatch, "choose_method", None)
+            if choose is not None:
+                return str(choose(self.scene.path, memory=self.memory))
+        except ImportError:
+            pass
+        fits = mesh_bytes(self.scene.n_points, self.scene.n_cells) <= self.memory
+        return "zsweep" if fits else "ooc"
+
+    def can_recomposite(self, state: ViewState) -> bool:
+        """A cached MIR view exists for this camera and size: a TF change costs one composite."""
+        with self._lock:
+            return self.mir_view is not None and self.mir_key == _geometry(state)
+
+    # ------------------------------------------------------------ render
+    def __call__(self, req: RenderRequest, sink: QueueSink | None, cancel: threading.Event,
+                 stats: dict, on_progress: Callable[[int, int], None]) -> np.ndarray | None:
+        cam, tf = req.state.camera_obj(), req.state.tf_obj()
+        method = self.resolve(req.state.method)
+        kw = dict(sink=sink, stats=stats, cancel=cancel, on_progress=on_progress)
+        if req.level == FULL:
+            if self.can_recomposite(req.state):
+                return self._composite(tf, sink, stats)
+            tf_only = req.state.same_geometry(self.last_full) and req.state.tf != self.last_full.tf
+            self.last_full = req.state
+            if method == "mir" or (tf_only and self.tf_edits_use_mir and method != "reference"):
+                return self._mir(req, cam, tf, kw)
+        return self._render(method, cam, tf, req.width, req.height, kw)
+
+    def _render(self, method: str, cam: Camera, tf: TransferFunction, w: int, h: int,
+                kw: dict) -> np.ndarray | None:
+        self.last_method = method
+        t0 = time.perf_counter()
+        kw["stats"]["method"] = method
+        if method == "reference":
+            return self._reference(cam, tf, w, h, kw)
+        if method == "zsweep":
+            from viewer.render.zsweep import render_zsweep
+
+            mesh = self._mesh()
+            out = render_zsweep(mesh, cam, tf, w, h, memory=self.memory, **kw)
+        elif method == "ooc":
+            from viewer.render.ooc import render_ooc
+
+            out = render_ooc(self._metacells(), cam, tf, w, h, memory=self.memory, **kw)
+        elif method == "mir":
+            out = self._mir_render(cam, tf, w, h, kw)
+        else:
+            raise ValueError(f"unknown method {method!r}")
+        kw["stats"].setdefault("seconds", time.perf_counter() - t0)
+        return out
+
+    def _mir(self, req: RenderRequest, cam: Camera, tf: TransferFunction, kw: dict) -> np.ndarray | None:
+        out = self._mir_render(cam, tf, req.width, req.height, kw, keep=_geometry(req.state))
+        return out
+
+    def _mir_render(self, cam: Camera, tf: TransferFunction, w: int, h: int, kw: dict,
+                    keep: tuple | None = None) -> np.ndarray | None:
+        from viewer.render.mir import render_mir
+
+        self.last_method = "mir"
+        kw["stats"]["method"] = "mir"
+        view = render_mir(self.scene.path, cam, tf, w, h, memory=self.memory,
+                          cache_dir=cache_dir() / "mir", **kw)
+        if keep is not None:
+            with self._lock:
+                old, self.mir_view, self.mir_key = self.mir_view, view, keep
+            _close(old)
+        return None if kw["sink"] is not None else getattr(view, "image", None)
+
+    def _composite(self, tf: TransferFunction, sink: QueueSink | None, stats: dict) -> np.ndarray | None:
+        t0 = time.perf_counter()
+        stats["method"] = "mir re-composite"
+        out = self.mir_view.composite(tf, sink=sink)
+        stats["seconds"] = time.perf_counter() - t0
+        return out
+
+    def _reference(self, cam: Camera, tf: TransferFunction, w: int, h: int, kw: dict) -> np.ndarray | None:
+        from viewer.reference import render_reference
+
+        img = render_reference(self._mesh(), cam, tf, w, h).astype(np.float32)
+        if kw["sink"] is None:
+            return img
+        band = max(1, h // 4)
+        for y0 in range(0, h, band):  # row bands, as the real renderers deliver them
+            if kw["cancel"].is_set():
+                from viewer.render import Cancelled
+
+                raise Cancelled()
+            kw["sink"].put(0, y0, img[y0:y0 + band])
+        return None
+
+    # ------------------------------------------------------------ inputs
+    def _mesh(self):  # noqa: ANN202 - TetMesh
+        if self.scene.mesh is None:
+            from viewer.io import load
+
+            self.scene.mesh = load(self.scene.path)
+        return self.scene.mesh
+
+    def _metacells(self):  # noqa: ANN202 - Path
+        from viewer.render import dispatch
+
+        return dispatch.metacells_for(self.scene.path, memory=self.memory)
+
+    def close(self) -> None:
+        with self._lock:
+            view, self.mir_view = self.mir_view, None
+        _close(view)
+
+
+def _geometry(state: ViewState) -> tuple:
+    return (state.camera, state.width, state.height)
+
+
+def _close(view: Any) -> None:
+    fn = getattr(view, "close", None)
+    if fn is not None:
+        fn()

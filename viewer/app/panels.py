@@ -1,0 +1,192 @@
+"""The side panel: view controls, transfer-function editor, render stats, export, session.
+
+It sits left of the volume (the image gets the rest of the window), so no
+panel covers the rendered view.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from imgui_bundle import imgui
+
+from viewer.app.interaction import AXIS_VIEWS
+from viewer.app.tf_editor import TFEditor
+from viewer.errors import UgviewError
+from viewer.model.session import METHODS, Session
+
+if TYPE_CHECKING:
+    from viewer.app.window import ViewerApp
+
+STAT_LABELS = (  # renderer stats keys worth showing, with their labels
+    ("metacells_resident", "metacells resident"), ("metacells_read", "metacells read"),
+    ("bytes_read", "bytes read"), ("segments", "segments"), ("tiles", "tiles"),
+    ("intersections", "intersections"), ("peak_bytes", "peak bytes"),
+)
+
+
+def resident_bytes() -> int:
+    """This process's resident memory (Linux /proc; 0 elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def _mb(n: float) -> str:
+    return f"{n / (1 << 20):.1f} MB"
+
+
+class Panels:
+    """Draws the side panel every frame."""
+
+    def __init__(self, app: ViewerApp) -> None:
+        from viewer.app.window import PANEL_WIDTH
+
+        self.app = app
+        self.width = PANEL_WIDTH
+        self.tf_editor = TFEditor(app)
+        self.session_path = "session.json"
+        w, h = app.session.export_size
+        self.export_size = [w, h]
+        self.export_path = "ugview.png"
+        self.session_message = ""
+        self.device = ""
+
+    def draw(self) -> None:
+        _, wh = imgui.get_io().display_size
+        imgui.set_next_window_pos(imgui.ImVec2(0, 0))
+        imgui.set_next_window_size(imgui.ImVec2(self.width, wh))
+        flags = (imgui.WindowFlags_.no_move | imgui.WindowFlags_.no_resize | imgui.WindowFlags_.no_collapse
+                 | imgui.WindowFlags_.no_title_bar | imgui.WindowFlags_.no_saved_settings)
+        imgui.begin("ugview", None, flags)
+        self._title()
+        if imgui.collapsing_header("View", imgui.TreeNodeFlags_.default_open):
+            self._view()
+        if imgui.collapsing_header("Transfer function", imgui.TreeNodeFlags_.default_open):
+            self.tf_editor.draw()
+        if imgui.collapsing_header("Render stats", imgui.TreeNodeFlags_.default_open):
+            self._stats()
+        if imgui.collapsing_header("Export screenshot"):
+            self._export()
+        if imgui.collapsing_header("Session"):
+            self._session()
+        imgui.end()
+
+    def _title(self) -> None:
+        s = self.app.scene
+        imgui.text(f"{Path(s.path).name}")
+        imgui.text_disabled(f"{s.n_cells:,} cells, {s.n_points:,} vertices, scalar {s.scalar_name}")
+        if self.app.status:
+            imgui.text_colored(imgui.ImVec4(1, 0.5, 0.4, 1), self.app.status)
+
+    # ------------------------------------------------------------ view
+    def _view(self) -> None:
+        app = self.app
+        for k, name in enumerate(AXIS_VIEWS):
+            if k:
+                imgui.same_line()
+            if imgui.button(name):
+                app.look_along(name)
+        imgui.same_line()
+        if imgui.button("Reset (R)"):
+            app.reset_camera()
+        imgui.set_next_item_width(140)
+        idx = METHODS.index(app.method) if app.method in METHODS else 0
+        changed, idx = imgui.combo("method", idx, list(METHODS))
+        if changed:
+            app.method = METHODS[idx]
+        imgui.same_line()
+        changed, par = imgui.checkbox("parallel", app.camera.parallel_projection)
+        if changed:
+            app.camera.parallel_projection = par
+        ov = app.overlays
+        _, ov.show_box = imgui.checkbox("bounding box", ov.show_box)
+        imgui.same_line()
+        _, ov.show_wireframe = imgui.checkbox("boundary wireframe", ov.show_wireframe)
+        if not ov.has_depth and (ov.show_box or ov.show_wireframe):
+            imgui.text_disabled("(overlays without depth: boundary not loaded yet)")
+
+    # ------------------------------------------------------------ stats
+    def _stats(self) -> None:
+        app = self.app
+        st = app.last_stats
+        sched = app.scheduler
+        if not self.device:
+            self.device = _device_name()
+        imgui.text(f"method: {st.get('method', app.backend.resolve(app.method) if hasattr(app.backend, 'resolve') else app.method)}")
+        imgui.text(f"device: {self.device}")
+        secs = float(st.get("seconds", 0.0))
+        level = st.get("level", "")
+        imgui.text(f"last frame: {secs:.3f} s ({level})")
+        if secs > 0:
+            imgui.text(f"cells/s: {app.scene.n_cells / secs:,.0f}")
+        imgui.text(f"resident memory: {_mb(resident_bytes())}")
+        for key, label in STAT_LABELS:
+            if key in st:
+                v = st[key]
+                imgui.text(f"{label}: {_mb(v) if 'bytes' in key else f'{v:,}'}")
+        if "bytes_read" in st and secs > 0:
+            imgui.text(f"disk: {st['bytes_read'] / secs / (1 << 20):.1f} MB/s")
+        ft = list(app.frame_times)[-120:]
+        if ft:
+            imgui.text(f"UI frame: {1000 * sum(ft) / len(ft):.1f} ms avg, {1000 * max(ft):.1f} ms max")
+        if sched.busy:
+            done, total = sched.progress
+            frac = done / total if total else 0.0
+            imgui.progress_bar(frac, imgui.ImVec2(-1, 0), f"rendering {sched.job[1].level}")
+        if sched.last_error:
+            imgui.text_wrapped(sched.last_error)
+
+    # ------------------------------------------------------------ export
+    def _export(self) -> None:
+        app, ex = self.app, self.app.exporter
+        imgui.set_next_item_width(160)
+        _, self.export_size = imgui.input_int2("size", self.export_size)
+        imgui.set_next_item_width(200)
+        _, self.export_path = imgui.input_text("file", self.export_path)
+        if ex.running:
+            imgui.progress_bar(ex.fraction, imgui.ImVec2(-1, 0))
+            if imgui.button("cancel export"):
+                ex.cancel()
+        elif imgui.button("export"):
+            self.start_export()
+        if ex.message:
+            imgui.text_wrapped(ex.message)
+
+    def start_export(self) -> None:
+        w, h = (max(1, int(v)) for v in self.export_size)
+        self.app.session.export_size = (w, h)
+        self.app.exporter.start(self.app.to_session(), self.export_path, (w, h))
+
+    # ------------------------------------------------------------ session
+    def _session(self) -> None:
+        imgui.set_next_item_width(200)
+        _, self.session_path = imgui.input_text("session file", self.session_path)
+        if imgui.button("save session"):
+            try:
+                self.app.to_session().save(self.session_path)
+                self.session_message = f"saved {self.session_path}"
+            except UgviewError as e:
+                self.session_message = str(e)
+        imgui.same_line()
+        if imgui.button("load session"):
+            try:
+                self.app.apply_session(Session.load(self.session_path))
+                self.session_message = f"loaded {self.session_path}"
+            except UgviewError as e:
+                self.session_message = str(e)
+        if self.session_message:
+            imgui.text_wrapped(self.session_message)
+
+
+def _device_name() -> str:
+    try:
+        from viewer.render.cl import get_runtime
+
+        return get_runtime().name
+    except Exception as e:  # no OpenCL: the panel says so instead of failing
+        return f"unavailable ({type(e).__name__})"

@@ -1,0 +1,116 @@
+"""What the window shows: the input file, the mesh when it fits in memory, and its summary.
+
+A mesh whose arrays exceed the memory budget is never loaded whole: its
+bounds, scalar range and histogram come from the file's header and a chunked
+pass, and the renderers read it out of core. The generated demo mesh is
+written once to the cache folder, so the offline renderer (screenshots,
+``ugview render --session``) reads the same file.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from viewer.model.mesh import TetMesh
+
+HIST_BINS = 128
+
+
+def cache_dir() -> Path:
+    """``$UGVIEW_CACHE``, else ``$XDG_CACHE_HOME/ugview``, else ``~/.cache/ugview``."""
+    env = os.environ.get("UGVIEW_CACHE")
+    base = Path(env) if env else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "ugview"
+    base.mkdir(parents=True, exist_ok=True)
+    return base
+
+
+def mesh_bytes(n_points: int, n_cells: int) -> int:
+    """Bytes a mesh takes in memory (float32 points + scalar, int64 cells)."""
+    return n_points * 16 + n_cells * 32
+
+
+@dataclass
+class Scene:
+    """The input and its summary; ``mesh`` is None when it is rendered out of core."""
+
+    path: Path
+    bounds: tuple[float, ...]
+    scalar_range: tuple[float, float]
+    n_points: int
+    n_cells: int
+    scalar_name: str = "scalar"
+    mesh: TetMesh | None = None
+    histogram: tuple[np.ndarray, np.ndarray] | None = None   # (counts, edges)
+    boundary: np.ndarray | None = None                       # (f, 3) faces, when the mesh is in memory
+    info: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_mesh(cls, mesh: TetMesh, path: Path) -> Scene:
+        return cls(path=Path(path), bounds=tuple(mesh.bounds), scalar_range=mesh.scalar_range,
+                   n_points=mesh.n_points, n_cells=mesh.n_cells, scalar_name=mesh.scalar_name, mesh=mesh)
+
+    @property
+    def in_core(self) -> bool:
+        return self.mesh is not None
+
+    def compute_context(self) -> None:
+        """Histogram and boundary faces (slow on big meshes: call off the UI thread)."""
+        self.histogram = scalar_histogram(self)
+        if self.mesh is not None:
+            from viewer.model.topology import boundary_faces
+
+            self.boundary = boundary_faces(self.mesh.cells)
+
+
+def scalar_histogram(scene: Scene, bins: int = HIST_BINS) -> tuple[np.ndarray, np.ndarray]:
+    """Counts of the vertex scalar over the scalar range, streamed from the file when out of core."""
+    lo, hi = scene.scalar_range
+    edges = np.linspace(lo, hi if hi > lo else lo + 1, bins + 1)
+    if scene.mesh is not None:
+        return np.histogram(scene.mesh.scalar, edges)[0].astype(np.float64), edges
+    from viewer.io.ugm import UgmReader
+
+    counts = np.zeros(bins)
+    with UgmReader(scene.path) as r:
+        for _, s in r.iter_points():
+            counts += np.histogram(s, edges)[0]
+    return counts, edges
+
+
+def open_scene(input_path: str | None, memory: int = 64 << 20, demo_cells: int = 200_000) -> Scene:
+    """Open ``input_path`` (any mesh the importers read), or the demo mesh when None."""
+    if input_path is None:
+        return _demo_scene(demo_cells)
+    p = Path(input_path)
+    from viewer.io import kind_of, load
+
+    if kind_of(p) == "ugm":
+        from viewer.io.ugm import UgmReader
+
+        with UgmReader(p) as r:
+            meta, n_points, n_cells, name = r.meta, r.n_points, r.n_cells, r.scalar_name
+        if mesh_bytes(n_points, n_cells) > memory:
+            return Scene(path=p, bounds=tuple(meta["bounds"]), scalar_range=tuple(meta["scalar_range"]),
+                         n_points=n_points, n_cells=n_cells, scalar_name=name)
+    mesh = load(p)
+    return Scene.from_mesh(mesh, p)
+
+
+def _demo_scene(cells: int) -> Scene:
+    from viewer.io.ugm import UgmReader, write_ugm
+    from viewer.preprocess.generate import demo_mesh
+
+    path = cache_dir() / f"demo-{cells}.ugm"
+    if path.exists():
+        try:
+            with UgmReader(path) as r:
+                return Scene.from_mesh(r.read_mesh(), path)
+        except Exception:  # a stale or damaged cache file: make it again
+            path.unlink(missing_ok=True)
+    mesh = demo_mesh(cells)
+    write_ugm(path, mesh, source=f"ugview generate demo --cells {cells}")
+    return Scene.from_mesh(mesh, path)

@@ -1,0 +1,244 @@
+"""Progressive, cancellable render jobs off the UI thread (napari's async slicing, for volumes).
+
+The GL thread builds a small frozen :class:`RenderRequest`, the scheduler runs
+it on a :class:`~concurrent.futures.ThreadPoolExecutor`, and the results come
+back as messages on a queue that the GL thread drains once a frame (uploads
+happen there). Policy, all decided on the GL thread in :meth:`Scheduler.tick`:
+
+- while the camera moves, a coarse image (a fraction of the resolution)
+  follows it; at most one coarse job runs, the newest camera waits in a
+  one-slot mailbox so a fast mouse never starves the display;
+- when the view has been still for ``settle`` seconds, a full-resolution job
+  starts and its tiles replace the coarse image as they finish;
+- a newer view cancels a stale full job (its ``cancel`` event; renderers check
+  it between tiles) and every message of an old generation is dropped.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from viewer.model.camera import Camera
+from viewer.model.transfer import TransferFunction
+from viewer.render import Cancelled
+
+COARSE = "coarse"
+FULL = "full"
+
+
+@dataclass(frozen=True)
+class ViewState:
+    """What an image depends on: camera, transfer function, method and size (values, not objects)."""
+
+    camera: str
+    tf: str
+    method: str
+    width: int
+    height: int
+
+    @classmethod
+    def of(cls, camera: Camera, tf: TransferFunction, method: str, width: int, height: int) -> ViewState:
+        import json
+
+        return cls(json.dumps(camera.to_dict(), sort_keys=True), json.dumps(tf.to_dict(), sort_keys=True),
+                   method, int(width), int(height))
+
+    def camera_obj(self) -> Camera:
+        import json
+
+        return Camera.from_dict(json.loads(self.camera))
+
+    def tf_obj(self) -> TransferFunction:
+        import json
+
+        return TransferFunction.from_dict(json.loads(self.tf))
+
+    def same_geometry(self, other: ViewState | None) -> bool:
+        """True when only the transfer function differs (a re-composite can serve it)."""
+        return other is not None and (self.camera, self.method, self.width, self.height) == \
+            (other.camera, other.method, other.width, other.height)
+
+
+@dataclass(frozen=True)
+class RenderRequest:
+    """One job: a view at a level (coarse or full) with its generation number."""
+
+    generation: int
+    state: ViewState
+    level: str
+    width: int
+    height: int
+
+
+@dataclass
+class Message:
+    """From a worker to the GL thread: ``kind`` is 'tile', 'image', 'done' or 'failed'."""
+
+    kind: str
+    generation: int
+    level: str
+    x0: int = 0
+    y0: int = 0
+    data: np.ndarray | None = None
+    seconds: float = 0.0
+    stats: dict[str, Any] = field(default_factory=dict)
+    text: str = ""
+
+
+class QueueSink:
+    """A tile sink that posts each tile to the GL thread's queue (copying it: renderers reuse buffers)."""
+
+    def __init__(self, out: queue.Queue, request: RenderRequest, progress: Callable[[int], None]) -> None:
+        self.out, self.request, self.progress = out, request, progress
+        self.tiles = 0
+
+    def put(self, x0: int, y0: int, tile: np.ndarray) -> None:
+        self.out.put(Message("tile", self.request.generation, self.request.level, x0, y0,
+                             np.array(tile, dtype=np.float32, copy=True)))
+        self.tiles += 1
+        self.progress(self.tiles)
+
+    def close(self) -> None:
+        pass
+
+
+# backend(request, sink_or_None, cancel, stats, on_progress) -> array or None
+Backend = Callable[[RenderRequest, "QueueSink | None", threading.Event, dict, Callable], Any]
+
+
+class Scheduler:
+    """Owns the worker pool and the progressive policy; every public method runs on the GL thread."""
+
+    def __init__(self, backend: Backend, coarse_factor: int = 4, settle: float = 0.12,
+                 workers: int = 1) -> None:
+        # one worker: the renderers' cached OpenCL kernels hold their arguments (render/cl.py)
+        self.backend = backend
+        self.coarse_factor = coarse_factor
+        self.settle = settle
+        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ugview-render")
+        self.messages: queue.Queue[Message] = queue.Queue()
+        self.generation = 0
+        self.target: ViewState | None = None      # the latest view asked for
+        self.changed_at = 0.0
+        self.shown_full: ViewState | None = None  # the view whose full image is complete
+        self.shown_coarse: ViewState | None = None
+        self.job: tuple[Future, RenderRequest, threading.Event] | None = None
+        self.progress = (0, 0)                   # tiles done / expected for the running full job
+        self.last_done: Message | None = None
+        self.last_error = ""
+        self.closed = False
+
+    # ----------------------------------------------------------- requests
+    def set_view(self, state: ViewState) -> None:
+        """The view to show now; cheap to call every frame (only a change does anything)."""
+        if state == self.target:
+            return
+        self.target = state
+        self.changed_at = time.perf_counter()
+        if self.job and self.job[1].level == FULL and not self.job[0].done():
+            self.job[2].set()  # stale full work: stop it now
+
+    @property
+    def busy(self) -> bool:
+        return self.job is not None and not self.job[0].done()
+
+    def tick(self) -> None:
+        """Start the next job if the worker is free (call once a frame)."""
+        if self.closed or self.target is None or self.busy:
+            return
+        t = self.target
+        still = time.perf_counter() - self.changed_at >= self.settle
+        if self.shown_full == t:
+            return
+        if still or self.backend_prefers_full(t):
+            self._submit(t, FULL)
+        elif self.shown_coarse != t:
+            self._submit(t, COARSE)
+
+    def backend_prefers_full(self, state: ViewState) -> bool:
+        """A re-composite of cached MIR intersections is as cheap as a coarse image: go straight to it."""
+        fn = getattr(self.backend, "can_recomposite", None)
+        return bool(fn and fn(state))
+
+    def _submit(self, state: ViewState, level: str) -> None:
+        self.generation += 1
+        f = 1 if level == FULL else self.coarse_factor
+        w, h = max(1, state.width // f), max(1, state.height // f)
+        req = RenderRequest(self.generation, state, level, w, h)
+        cancel = threading.Event()
+        if level == FULL:
+            self.progress = (0, 0)
+        fut = self.pool.submit(self._run, req, cancel)
+        self.job = (fut, req, cancel)
+
+    # ------------------------------------------------------------ worker
+    def _run(self, req: RenderRequest, cancel: threading.Event) -> None:
+        t0 = time.perf_counter()
+        stats: dict[str, Any] = {}
+        try:
+            if cancel.is_set():
+                raise Cancelled()
+            sink = QueueSink(self.messages, req, lambda n: None) if req.level == FULL else None
+
+            def on_progress(done: int, total: int) -> None:
+                self.messages.put(Message("progress", req.generation, req.level, done, total))
+
+            image = self.backend(req, sink, cancel, stats, on_progress)
+            if cancel.is_set():
+                raise Cancelled()
+            if image is not None:
+                self.messages.put(Message("image", req.generation, req.level, data=np.asarray(image, np.float32)))
+            self.messages.put(Message("done", req.generation, req.level,
+                                      seconds=time.perf_counter() - t0, stats=stats))
+        except Cancelled:
+            self.messages.put(Message("cancelled", req.generation, req.level))
+        except Exception as e:  # shown in the window; the UI must survive a failed render
+            text = f"{type(e).__name__}: {e}"
+            self.messages.put(Message("failed", req.generation, req.level, text=text,
+                                      stats={"traceback": traceback.format_exc()}))
+
+    # ------------------------------------------------------------ GL side
+    def drain(self, budget_s: float = 0.008) -> list[Message]:
+        """Messages of live jobs, up to a time budget (tile uploads must not stall the frame).
+
+        'done' updates what is shown; stale generations are dropped here.
+        """
+        out: list[Message] = []
+        t_end = time.perf_counter() + budget_s
+        while time.perf_counter() < t_end or not out:
+            try:
+                m = self.messages.get_nowait()
+            except queue.Empty:
+                break
+            if not self.job or m.generation != self.job[1].generation:
+                continue
+            req = self.job[1]
+            if m.kind == "done":
+                self.last_done = m
+                self.last_error = ""
+                if m.level == FULL:
+                    self.shown_full = req.state
+                self.shown_coarse = req.state
+            elif m.kind == "failed":
+                self.last_error = m.text
+                self.shown_full = self.shown_coarse = req.state  # do not retry the same view forever
+            elif m.kind == "progress":
+                self.progress = (m.x0, m.y0)
+            out.append(m)
+        return out
+
+    def close(self) -> None:
+        """Cancel everything and join the worker (no thread is left behind)."""
+        self.closed = True
+        if self.job:
+            self.job[2].set()
+        self.pool.shutdown(wait=True, cancel_futures=True)

@@ -1,0 +1,206 @@
+"""The transfer-function editor panel (ImGui + ImPlot).
+
+The scalar's histogram (linear or log counts) lies under the opacity curve;
+opacity points are dragged, added by double-click and removed by right-click;
+a colour bar shows the colour map, whose points are edited below it; presets
+come from ``assets/colormaps.json``. Every edit replaces ``app.tf``; the
+scheduler sees a new view state and, with the camera still, re-composites the
+cached MIR intersections (see :mod:`viewer.app.backend`).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from imgui_bundle import imgui, implot
+
+from viewer.app import tf_edit
+from viewer.errors import UgviewError
+from viewer.model.transfer import TransferFunction, load_colormaps
+
+if TYPE_CHECKING:
+    from viewer.app.window import ViewerApp
+
+PLOT_HEIGHT = 190
+BAR_HEIGHT = 14
+POINT_RADIUS = 6.0
+
+
+class TFEditor:
+    """State of the editor widgets; :meth:`draw` is called inside the side panel."""
+
+    def __init__(self, app: ViewerApp) -> None:
+        self.app = app
+        self.log_histogram = True
+        self.selected_color = 0
+        self.presets = list(load_colormaps())
+        self.preset = "Cool to Warm" if "Cool to Warm" in self.presets else self.presets[0]
+        self.path = "transfer_function.json"
+        self.message = ""
+        self.point_pixels: list[tuple[float, float]] = []  # opacity points on screen (tests drive drags)
+        self.plot_rect = (0.0, 0.0, 0.0, 0.0)
+        self.edits = 0
+
+    def set_tf(self, tf: TransferFunction) -> None:
+        if tf.to_dict() != self.app.tf.to_dict():
+            self.app.tf = tf
+            self.edits += 1
+
+    # -------------------------------------------------------------- panel
+    def draw(self) -> None:
+        self._plot()
+        self._colour_bar()
+        imgui.text_disabled("drag points; double-click adds, right-click removes")
+        _, self.log_histogram = imgui.checkbox("log histogram", self.log_histogram)
+        self._presets()
+        self._colour_points()
+        self._range_and_distance()
+        self._files()
+
+    def _histogram(self) -> tuple[np.ndarray, np.ndarray] | None:
+        h = self.app.scene.histogram
+        if h is None:
+            return None
+        counts, edges = h
+        ys = np.log1p(counts) if self.log_histogram else counts.astype(np.float64)
+        peak = float(ys.max()) or 1.0
+        return 0.5 * (edges[1:] + edges[:-1]), ys / peak
+
+    def _plot(self) -> None:
+        tf = self.app.tf
+        lo, hi = tf_edit.scalar_span(tf)
+        flags = implot.Flags_.no_legend | implot.Flags_.no_menus | implot.Flags_.no_box_select
+        if not implot.begin_plot("##transfer", imgui.ImVec2(-1, PLOT_HEIGHT), flags):
+            return
+        implot.setup_axes("scalar", "opacity", implot.AxisFlags_.no_menus, implot.AxisFlags_.no_menus)
+        pad = (hi - lo) * 0.02
+        implot.setup_axes_limits(lo - pad, hi + pad, -0.02, 1.05, imgui.Cond_.always)
+        hist = self._histogram()
+        if hist is not None:
+            spec = implot.Spec()
+            spec.fill_alpha = 0.35
+            implot.plot_shaded("histogram", hist[0], hist[1], 0.0, spec)
+        pts = np.asarray(tf.opacity, dtype=np.float64)
+        implot.plot_line("opacity", np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]))
+        self._drag_points(tf, pts)
+        pos, size = implot.get_plot_pos(), implot.get_plot_size()
+        self.plot_rect = (pos.x, pos.y, size.x, size.y)
+        implot.end_plot()
+
+    def _drag_points(self, tf: TransferFunction, pts: np.ndarray) -> None:
+        new, any_hovered, remove = tf, False, None
+        self.point_pixels = []
+        for i, (s, a) in enumerate(pts):
+            col = imgui.ImVec4(*map(float, tf.rgb(s)), 1.0)
+            changed, s2, a2, _, hovered, _ = implot.drag_point(i, float(s), float(a), col, POINT_RADIUS)
+            px = implot.plot_to_pixels(float(s), float(a))
+            self.point_pixels.append((px.x, px.y))
+            any_hovered |= bool(hovered)
+            if changed:
+                new = tf_edit.move_opacity_point(new, i, s2, a2)
+            if hovered and imgui.is_mouse_clicked(imgui.MouseButton_.right):
+                remove = i
+        if remove is not None:
+            new = tf_edit.remove_opacity_point(new, remove)
+        elif implot.is_plot_hovered() and not any_hovered and imgui.is_mouse_double_clicked(0):
+            m = implot.get_plot_mouse_pos()
+            new = tf_edit.add_opacity_point(new, m.x, m.y)
+        self.set_tf(new)
+
+    def _colour_bar(self) -> None:
+        """The colour map under the plot, aligned with its scalar axis."""
+        x, _, w, _ = self.plot_rect
+        imgui.dummy(imgui.ImVec2(imgui.get_content_region_avail().x, BAR_HEIGHT))
+        y = imgui.get_item_rect_min().y
+        if w <= 0:
+            return
+        tf = self.app.tf
+        lo, hi = tf_edit.scalar_span(tf)
+        pad = (hi - lo) * 0.02
+        xs = np.linspace(lo, hi, 65)
+        cols = [imgui.color_convert_float4_to_u32(imgui.ImVec4(*map(float, c), 1.0)) for c in tf.rgb(xs)]
+        dl = imgui.get_window_draw_list()
+        to_px = lambda s: x + (s - (lo - pad)) / ((hi + pad) - (lo - pad)) * w  # noqa: E731
+        for k in range(len(xs) - 1):
+            dl.add_rect_filled_multi_color(imgui.ImVec2(to_px(xs[k]), y), imgui.ImVec2(to_px(xs[k + 1]), y + BAR_HEIGHT),
+                                           cols[k], cols[k + 1], cols[k + 1], cols[k])
+        for i, (s, *_) in enumerate(tf.color):
+            c = 0xFFFFFFFF if i == self.selected_color else 0xFF808080
+            dl.add_triangle_filled(imgui.ImVec2(to_px(s), y + BAR_HEIGHT - 6),
+                                   imgui.ImVec2(to_px(s) - 5, y + BAR_HEIGHT + 3),
+                                   imgui.ImVec2(to_px(s) + 5, y + BAR_HEIGHT + 3), c)
+
+    def _presets(self) -> None:
+        imgui.set_next_item_width(200)
+        if imgui.begin_combo("colour map", self.preset):
+            for name in self.presets:
+                if imgui.selectable(name, name == self.preset)[0]:
+                    self.preset = name
+                    lo, hi = tf_edit.scalar_span(self.app.tf)
+                    self.set_tf(self.app.tf.with_colormap(name, (lo, hi)))
+                    self.selected_color = 0
+            imgui.end_combo()
+
+    def _colour_points(self) -> None:
+        tf = self.app.tf
+        n = len(tf.color)
+        self.selected_color = min(self.selected_color, n - 1)
+        imgui.set_next_item_width(200)
+        _, self.selected_color = imgui.slider_int("colour point", self.selected_color, 0, n - 1)
+        i = self.selected_color
+        s, r, g, b = tf.color[i]
+        changed, rgb = imgui.color_edit3("colour##point", [r, g, b])
+        if changed:
+            tf = tf_edit.set_color(tf, i, tuple(rgb))
+        imgui.set_next_item_width(200)
+        lo, hi = tf_edit.scalar_span(tf)
+        changed, s2 = imgui.drag_float("at scalar", float(s), (hi - lo) / 500 or 1e-3, format="%.4g")
+        if changed:
+            tf = tf_edit.move_color_point(tf, i, s2)
+        if imgui.button("add colour point"):
+            nxt = tf.color[i + 1][0] if i + 1 < n else s
+            tf = tf_edit.add_color_point(tf, 0.5 * (s + nxt) if nxt != s else s - (hi - lo) * 0.05)
+        imgui.same_line()
+        if imgui.button("remove") and n > 2:
+            tf = tf_edit.remove_color_point(tf, i)
+        self.set_tf(tf)
+
+    def _range_and_distance(self) -> None:
+        tf = self.app.tf
+        lo, hi = tf_edit.scalar_span(tf)
+        imgui.set_next_item_width(200)
+        changed, v = imgui.input_float2("scalar range", [lo, hi], "%.4g",
+                                        imgui.InputTextFlags_.enter_returns_true)
+        if changed and v[1] > v[0]:
+            tf = tf_edit.rescale(tf, v[0], v[1])
+        imgui.same_line()
+        if imgui.button("data"):
+            dlo, dhi = self.app.scene.scalar_range
+            if dhi > dlo:
+                tf = tf_edit.rescale(tf, dlo, dhi)
+        imgui.set_next_item_width(200)
+        changed, d = imgui.drag_float("unit distance", tf.unit_distance, tf.unit_distance * 0.01, 1e-6, 1e6,
+                                      "%.4g", imgui.SliderFlags_.logarithmic)
+        if changed and d > 0:
+            tf = tf_edit.set_unit_distance(tf, d)
+        self.set_tf(tf)
+
+    def _files(self) -> None:
+        imgui.set_next_item_width(200)
+        _, self.path = imgui.input_text("TF file", self.path)
+        if imgui.button("save TF"):
+            try:
+                self.app.tf.save(self.path)
+                self.message = f"saved {self.path}"
+            except OSError as e:
+                self.message = f"cannot save: {e.strerror}"
+        imgui.same_line()
+        if imgui.button("load TF"):
+            try:
+                self.set_tf(TransferFunction.load(self.path))
+                self.message = f"loaded {self.path}"
+            except UgviewError as e:
+                self.message = str(e)
+        if self.message:
+            imgui.text_wrapped(self.message)

@@ -1,0 +1,383 @@
+"""The interactive window: GLFW + moderngl, Dear ImGui panels, progressive volume image.
+
+Everything here runs on the GL (main) thread and never waits for a kernel or
+a disk read: renders run in :mod:`viewer.app.scheduler`'s worker, the
+histogram and boundary faces in a preparation thread, screenshots in a
+separate ``ugview render`` process (:mod:`viewer.app.export`). One call of
+:meth:`ViewerApp.step` is one frame: events, results of the workers, UI,
+drawing; tests drive it frame by frame with synthetic events.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+
+import glfw
+import moderngl
+import numpy as np
+from imgui_bundle import imgui, implot
+
+from viewer.app.backend import RenderBackend
+from viewer.app.export import Exporter
+from viewer.app.gl_image import GLImage
+from viewer.app.imgui_renderer import ImGuiRenderer
+from viewer.app.interaction import CameraController, axis_view, default_camera, zoom
+from viewer.app.overlays import Overlays
+from viewer.app.scene import Scene
+from viewer.app.scheduler import COARSE, FULL, Message, Scheduler, ViewState
+from viewer.errors import UgviewError
+from viewer.model.session import Session
+
+PANEL_WIDTH = 380        # the side panel, in window pixels; the volume gets the rest
+UI_BACKGROUND = (0.11, 0.11, 0.12)
+FONT_SIZE = 15.0
+
+
+class ViewerApp:
+    """One window on one scene.
+
+    Parameters
+    ----------
+    scene : what to show (see :func:`viewer.app.scene.open_scene`)
+    session : camera, transfer function, method, sizes to start from
+    visible : False opens a hidden window (tests, snapshots)
+    backend : the render callable (default :class:`RenderBackend` on ``scene``)
+    """
+
+    def __init__(self, scene: Scene, session: Session, *, visible: bool = True,
+                 backend: RenderBackend | None = None, coarse_factor: int = 4, settle: float = 0.12) -> None:
+        self.scene = scene
+        self.session = session
+        self.camera = session.camera
+        self.tf = session.tf
+        self.method = session.method
+        self.window = _open_window(session.size, visible)
+        self.ctx = moderngl.create_context()
+        _ = self.ctx.error  # context creation may leave a benign error flag; start clean
+        self._init_imgui()
+        self.image = GLImage(self.ctx)
+        self.overlays = Overlays(self.ctx, scene.bounds)
+        self.overlays.show_box = session.overlays.get("bounding_box", True)
+        self.overlays.show_wireframe = session.overlays.get("wireframe", False)
+        self.backend = backend or RenderBackend(scene, memory=session.memory)
+        self.scheduler = Scheduler(self.backend, coarse_factor=coarse_factor, settle=settle)
+        self.exporter = Exporter()
+        self.controller = CameraController()
+        self.frame_times: deque[float] = deque(maxlen=1000)
+        self.full_geometry: tuple | None = None   # (camera, w, h) the full texture shows
+        self.status = ""
+        self.last_stats: dict = {}
+        self.gl_errors: list[str] = []
+        self._prep_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ugview-prep")
+        self._prep: Future | None = self._prep_pool.submit(scene.compute_context)
+        from viewer.app.panels import Panels
+
+        self.panels = Panels(self)
+        self._install_callbacks()
+        self.closed = False
+
+    # ------------------------------------------------------------ set-up
+    def _init_imgui(self) -> None:
+        imgui.create_context()
+        implot.create_context()
+        io = imgui.get_io()
+        io.set_ini_filename(None)  # no imgui.ini dropped into the user's folder
+        font = _ui_font()
+        if font:
+            io.fonts.add_font_from_file_ttf(font, FONT_SIZE)
+        imgui.style_colors_dark()
+        style = imgui.get_style()
+        style.window_rounding = 0.0
+        style.frame_rounding = 3.0
+        self.ui = ImGuiRenderer(self.ctx)
+
+    def _install_callbacks(self) -> None:
+        w = self.window
+        glfw.set_mouse_button_callback(w, self.on_mouse_button)
+        glfw.set_cursor_pos_callback(w, self.on_cursor_pos)
+        glfw.set_scroll_callback(w, self.on_scroll)
+        glfw.set_key_callback(w, self.on_key)
+        glfw.set_char_callback(w, self.on_char)
+
+    # ------------------------------------------------------------ geometry
+    @property
+    def fb_scale(self) -> float:
+        ww, _ = glfw.get_window_size(self.window)
+        fw, _ = glfw.get_framebuffer_size(self.window)
+        return fw / ww if ww else 1.0
+
+    @property
+    def view_rect(self) -> tuple[int, int, int, int]:
+        """The volume's region in window pixels: (x, y from the top, width, height)."""
+        ww, wh = glfw.get_window_size(self.window)
+        return PANEL_WIDTH, 0, max(1, ww - PANEL_WIDTH), max(1, wh)
+
+    @property
+    def render_size(self) -> tuple[int, int]:
+        """The full-resolution image size, in framebuffer pixels (one texel a pixel)."""
+        fw, fh = glfw.get_framebuffer_size(self.window)
+        x0 = int(round(PANEL_WIDTH * self.fb_scale))
+        return max(1, fw - x0), max(1, fh)
+
+    def gl_viewport(self) -> tuple[int, int, int, int]:
+        fw, fh = glfw.get_framebuffer_size(self.window)
+        w, h = self.render_size
+        return fw - w, 0, w, h
+
+    def in_view(self, x: float, y: float) -> bool:
+        vx, vy, vw, vh = self.view_rect
+        return vx <= x < vx + vw and vy <= y < vy + vh
+
+    def view_state(self) -> ViewState:
+        w, h = self.render_size
+        return ViewState.of(self.camera, self.tf, self.method, w, h)
+
+    # ------------------------------------------------------------ events
+    def on_mouse_button(self, window: object, button: int, action: int, mods: int) -> None:
+        io = imgui.get_io()
+        io.add_mouse_button_event(button, action == glfw.PRESS)
+        if action == glfw.RELEASE:
+            self.controller.release()
+            return
+        x, y = glfw.get_cursor_pos(self.window)
+        if io.want_capture_mouse or not self.in_view(x, y):
+            return
+        if button == glfw.MOUSE_BUTTON_LEFT:
+            self.controller.press("pan" if mods & glfw.MOD_SHIFT else "orbit", x, y)
+        elif button == glfw.MOUSE_BUTTON_RIGHT:
+            self.controller.press("zoom", x, y)
+        elif button == glfw.MOUSE_BUTTON_MIDDLE:
+            self.controller.press("pan", x, y)
+
+    def on_cursor_pos(self, window: object, x: float, y: float) -> None:
+        imgui.get_io().add_mouse_pos_event(x, y)
+        self.controller.move(self.camera, x, y, self.view_rect[3])
+
+    def on_scroll(self, window: object, dx: float, dy: float) -> None:
+        io = imgui.get_io()
+        io.add_mouse_wheel_event(dx, dy)
+        x, y = glfw.get_cursor_pos(self.window)
+        if dy and not io.want_capture_mouse and self.in_view(x, y):
+            zoom(self.camera, 1.1 ** dy)
+
+    def on_key(self, window: object, key: int, scancode: int, action: int, mods: int) -> None:
+        io = imgui.get_io()
+        ik = _KEYS.get(key)
+        if ik is not None:
+            io.add_key_event(ik, action != glfw.RELEASE)
+        if action == glfw.PRESS and not io.want_capture_keyboard:
+            if key == glfw.KEY_R:
+                self.reset_camera()
+            elif key in (glfw.KEY_ESCAPE, glfw.KEY_Q):
+                glfw.set_window_should_close(self.window, True)
+
+    def on_char(self, window: object, codepoint: int) -> None:
+        imgui.get_io().add_input_character(codepoint)
+
+    # ------------------------------------------------------------ actions
+    def reset_camera(self) -> None:
+        self.camera = default_camera(self.scene.bounds)
+
+    def look_along(self, axis: str) -> None:
+        self.camera = axis_view(self.camera, axis, self.scene.bounds)
+
+    def to_session(self) -> Session:
+        """The current view as a session (what ``ugview render --session`` reproduces)."""
+        s = self.session
+        return Session(input=str(self.scene.path), camera=self.camera.copy(), tf=self.tf.copy(),
+                       method=self.method, size=self.render_size, export_size=s.export_size,
+                       memory=s.memory, overlays={"bounding_box": self.overlays.show_box,
+                                                  "wireframe": self.overlays.show_wireframe})
+
+    def apply_session(self, s: Session) -> None:
+        if s.input is not None and Path(s.input).resolve() != Path(self.scene.path).resolve():
+            raise UgviewError(f"session shows {s.input}, this window shows {self.scene.path}; "
+                              "open it with 'ugview view --session'")
+        self.camera, self.tf, self.method = s.camera.copy(), s.tf.copy(), s.method
+        self.session.export_size = s.export_size
+        self.overlays.show_box = s.overlays.get("bounding_box", True)
+        self.overlays.show_wireframe = s.overlays.get("wireframe", False)
+
+    # ------------------------------------------------------------ frames
+    def step(self, capture: bool = False) -> np.ndarray | None:
+        """One frame. With ``capture`` returns the framebuffer (h, w, 3) uint8, row 0 at the top."""
+        t0 = time.perf_counter()
+        glfw.poll_events()
+        self._poll_prep()
+        self._apply(self.scheduler.drain())
+        self.exporter.poll()
+        self.image.resize(*self.render_size)
+        self.scheduler.set_view(self.view_state())
+        self.scheduler.tick()
+        self._draw_ui_frame()
+        shot = self.read_screen() if capture else None
+        self.frame_times.append(time.perf_counter() - t0)
+        err = self.ctx.error
+        if err != "GL_NO_ERROR":
+            self.gl_errors.append(err)
+        glfw.swap_buffers(self.window)
+        return shot
+
+    def _draw_ui_frame(self) -> None:
+        io = imgui.get_io()
+        ww, wh = glfw.get_window_size(self.window)
+        io.display_size = imgui.ImVec2(ww, wh)
+        s = self.fb_scale
+        io.display_framebuffer_scale = imgui.ImVec2(s, s)
+        now = time.perf_counter()
+        io.delta_time = max(now - getattr(self, "_t_last", now - 1 / 60), 1e-4)
+        self._t_last = now
+        imgui.new_frame()
+        self.panels.draw()
+        imgui.render()
+        self.ctx.screen.use()
+        fw, fh = glfw.get_framebuffer_size(self.window)
+        self.ctx.viewport = (0, 0, fw, fh)
+        self.ctx.clear(*UI_BACKGROUND, depth=1.0)  # depth for the overlays' pre-pass
+        vp = self.gl_viewport()
+        self.image.draw(vp, tuple(self.tf.background))
+        self.overlays.draw(self.camera, vp)
+        self.ui.render(imgui.get_draw_data())
+
+    def read_screen(self) -> np.ndarray:
+        from OpenGL import GL
+
+        # not ctx.screen.read(): moderngl selects GL_COLOR_ATTACHMENT0, invalid on the default framebuffer
+        fw, fh = glfw.get_framebuffer_size(self.window)
+        GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
+        GL.glReadBuffer(GL.GL_BACK)
+        raw = GL.glReadPixels(0, 0, fw, fh, GL.GL_RGB, GL.GL_UNSIGNED_BYTE)
+        return np.frombuffer(raw, np.uint8).reshape(fh, fw, 3)[::-1].copy()
+
+    def view_pixels(self, screen: np.ndarray) -> np.ndarray:
+        """The volume's region of a :meth:`read_screen` capture."""
+        x0, _, w, h = self.gl_viewport()
+        return screen[screen.shape[0] - h:, x0:x0 + w]
+
+    def _apply(self, messages: list[Message]) -> None:
+        for m in messages:
+            if m.kind == "tile":
+                self._start_full_if_new()
+                self.image.put_tile(m.x0, m.y0, m.data)
+            elif m.kind == "image" and m.level == COARSE:
+                self._show_coarse(m.data)
+            elif m.kind == "image" and m.level == FULL:
+                self._start_full_if_new()
+                self.image.put_tile(0, 0, m.data)
+            elif m.kind == "done":
+                self.last_stats = dict(m.stats, seconds=m.stats.get("seconds", m.seconds), level=m.level)
+            elif m.kind == "failed":
+                self.status = f"render failed: {m.text}"
+
+    def _geometry(self) -> tuple:
+        st = self.scheduler.job[1].state if self.scheduler.job else self.view_state()
+        return (st.camera, st.width, st.height)
+
+    def _start_full_if_new(self) -> None:
+        g = self._geometry()
+        if g != self.full_geometry:   # another camera: old full tiles would be wrong here
+            self.image.clear_full()
+            self.full_geometry = g
+
+    def _show_coarse(self, img: np.ndarray) -> None:
+        self.image.set_coarse(img)
+        if self._geometry() != self.full_geometry:
+            self.image.clear_full()
+            self.full_geometry = None
+
+    def _poll_prep(self) -> None:
+        if self._prep is None or not self._prep.done():
+            return
+        fut, self._prep = self._prep, None
+        if fut.exception() is not None:
+            self.status = f"histogram / boundary failed: {fut.exception()}"
+            return
+        if self.scene.boundary is not None and self.scene.mesh is not None:
+            show = (self.overlays.show_box, self.overlays.show_wireframe)
+            self.overlays.release()
+            self.overlays = Overlays(self.ctx, self.scene.bounds, self.scene.mesh.points, self.scene.boundary)
+            self.overlays.show_box, self.overlays.show_wireframe = show
+
+    @property
+    def full_done(self) -> bool:
+        """The full-resolution image of the current view is on screen."""
+        return self.scheduler.shown_full == self.view_state() and not self.scheduler.messages.qsize()
+
+    def run_until(self, condition, timeout: float = 60.0, capture: bool = False):  # noqa: ANN001, ANN201
+        """Step frames until ``condition()`` holds (tests, snapshots); returns the last capture."""
+        t_end = time.perf_counter() + timeout
+        shot = None
+        while time.perf_counter() < t_end and not glfw.window_should_close(self.window):
+            shot = self.step(capture=capture)
+            if condition():
+                return self.step(capture=capture) if capture else shot
+            time.sleep(0.002)
+        raise TimeoutError("viewer: condition not reached in time")
+
+    def run(self) -> None:
+        """The event loop, until the window is closed."""
+        while not glfw.window_should_close(self.window):
+            self.step()
+            if not self.scheduler.busy and self.scheduler.messages.empty() and not self.exporter.running:
+                glfw.wait_events_timeout(1 / 30)  # idle: do not spin a core
+
+    def close(self) -> None:
+        """Stop the workers (joined), free GL objects, close the window."""
+        if self.closed:
+            return
+        self.closed = True
+        self.exporter.cancel()
+        self.scheduler.close()
+        self._prep_pool.shutdown(wait=True, cancel_futures=True)
+        self.backend.close() if hasattr(self.backend, "close") else None
+        self.image.release()
+        self.overlays.release()
+        self.ui.release()
+        implot.destroy_context()
+        imgui.destroy_context()
+        glfw.destroy_window(self.window)
+        glfw.terminate()
+
+
+def _open_window(size: tuple[int, int], visible: bool) -> object:
+    if not glfw.init():
+        raise UgviewError("cannot open a window: no display (set DISPLAY, or run under xvfb-run)")
+    glfw.window_hint(glfw.CONTEXT_VERSION_MAJOR, 3)
+    glfw.window_hint(glfw.CONTEXT_VERSION_MINOR, 3)
+    glfw.window_hint(glfw.OPENGL_PROFILE, glfw.OPENGL_CORE_PROFILE)
+    glfw.window_hint(glfw.OPENGL_FORWARD_COMPAT, True)
+    glfw.window_hint(glfw.VISIBLE, bool(visible))
+    glfw.window_hint(glfw.DEPTH_BITS, 24)
+    w, h = size
+    window = glfw.create_window(int(w) + PANEL_WIDTH, int(h), "ugview", None, None)
+    if not window:
+        glfw.terminate()
+        raise UgviewError("cannot open an OpenGL 3.3 window (no GL driver? try Mesa llvmpipe)")
+    glfw.make_context_current(window)
+    glfw.swap_interval(1 if visible else 0)
+    return window
+
+
+def _ui_font() -> str | None:
+    from importlib import resources
+
+    try:
+        p = resources.files("imgui_bundle").joinpath("assets/fonts/DroidSans.ttf")
+        return str(p) if p.is_file() else None
+    except (ModuleNotFoundError, FileNotFoundError):
+        return None
+
+
+_KEYS = {
+    glfw.KEY_TAB: imgui.Key.tab, glfw.KEY_LEFT: imgui.Key.left_arrow, glfw.KEY_RIGHT: imgui.Key.right_arrow,
+    glfw.KEY_UP: imgui.Key.up_arrow, glfw.KEY_DOWN: imgui.Key.down_arrow, glfw.KEY_HOME: imgui.Key.home,
+    glfw.KEY_END: imgui.Key.end, glfw.KEY_DELETE: imgui.Key.delete, glfw.KEY_BACKSPACE: imgui.Key.backspace,
+    glfw.KEY_ENTER: imgui.Key.enter, glfw.KEY_KP_ENTER: imgui.Key.keypad_enter,
+    glfw.KEY_ESCAPE: imgui.Key.escape, glfw.KEY_A: imgui.Key.a, glfw.KEY_C: imgui.Key.c,
+    glfw.KEY_V: imgui.Key.v, glfw.KEY_X: imgui.Key.x, glfw.KEY_Z: imgui.Key.z,
+    glfw.KEY_LEFT_CONTROL: imgui.Key.mod_ctrl, glfw.KEY_RIGHT_CONTROL: imgui.Key.mod_ctrl,
+    glfw.KEY_LEFT_SHIFT: imgui.Key.mod_shift, glfw.KEY_RIGHT_SHIFT: imgui.Key.mod_shift,
+}

@@ -1,0 +1,118 @@
+"""A viewer session: what is shown and how (input, camera, transfer function, method, sizes).
+
+Plain data and JSON, NumPy only, like the rest of the model. The same file
+reopens the window (``ugview view --session FILE``) and reproduces the view
+offline (``ugview render --session FILE -o out.png``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from viewer.errors import ValidationError
+from viewer.model.camera import Camera
+from viewer.model.transfer import TransferFunction
+
+METHODS = ("auto", "mir", "zsweep", "ooc")
+VERSION = 1
+KEYS = {"ugview_session", "input", "camera", "transfer_function", "method", "size",
+        "export_size", "memory", "overlays"}
+
+
+def _size(name: str, v: object) -> tuple[int, int]:
+    if (not isinstance(v, (list, tuple)) or len(v) != 2
+            or not all(isinstance(x, int) and not isinstance(x, bool) and 0 < x <= 1 << 17 for x in v)):
+        raise ValidationError(f"session '{name}' must be [width, height], positive integers")
+    return int(v[0]), int(v[1])
+
+
+@dataclass
+class Session:
+    """Everything needed to show the same view again.
+
+    Examples
+    --------
+    >>> s = Session(input="demo.ugm", camera=Camera.reset_to((0, 1, 0, 1, 0, 1)),
+    ...             tf=TransferFunction(), method="zsweep", size=(640, 480))
+    >>> Session.from_dict(s.to_dict()).size
+    (640, 480)
+    """
+
+    input: str | None = None
+    camera: Camera = field(default_factory=Camera)
+    tf: TransferFunction = field(default_factory=TransferFunction)
+    method: str = "auto"
+    size: tuple[int, int] = (800, 600)
+    export_size: tuple[int, int] = (1920, 1080)
+    memory: int = 64 << 20
+    overlays: dict[str, bool] = field(default_factory=lambda: {"bounding_box": True, "wireframe": False})
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValidationError(f"session 'method' must be one of {', '.join(METHODS)}")
+        self.size = _size("size", list(self.size))
+        self.export_size = _size("export_size", list(self.export_size))
+        if not isinstance(self.memory, int) or self.memory <= 0:
+            raise ValidationError("session 'memory' must be a positive number of bytes")
+
+    # ----------------------------------------------------------------- JSON
+    def to_dict(self) -> dict:
+        return {"ugview_session": VERSION, "input": self.input, "camera": self.camera.to_dict(),
+                "transfer_function": self.tf.to_dict(), "method": self.method,
+                "size": list(self.size), "export_size": list(self.export_size),
+                "memory": self.memory, "overlays": dict(self.overlays)}
+
+    @classmethod
+    def from_dict(cls, d: object) -> Session:
+        if not isinstance(d, dict):
+            raise ValidationError("session JSON must be an object")
+        unknown = set(d) - KEYS
+        if unknown:
+            raise ValidationError(f"session JSON has unknown keys: {sorted(unknown)}")
+        if d.get("ugview_session") != VERSION:
+            raise ValidationError(f"not a ugview session (needs \"ugview_session\": {VERSION})")
+        for key in ("camera", "transfer_function"):
+            if key not in d:
+                raise ValidationError(f"session JSON needs '{key}'")
+        inp = d.get("input")
+        if inp is not None and not isinstance(inp, str):
+            raise ValidationError("session 'input' must be a path string or null")
+        overlays = d.get("overlays", {"bounding_box": True, "wireframe": False})
+        if not isinstance(overlays, dict) or not all(isinstance(v, bool) for v in overlays.values()):
+            raise ValidationError("session 'overlays' must map names to true/false")
+        return cls(input=inp, camera=Camera.from_dict(d["camera"]),
+                   tf=TransferFunction.from_dict(d["transfer_function"]),
+                   method=d.get("method", "auto"), size=tuple(d.get("size", (800, 600))),
+                   export_size=tuple(d.get("export_size", (1920, 1080))),
+                   memory=d.get("memory", 64 << 20), overlays=dict(overlays))
+
+    @classmethod
+    def load(cls, path: str | Path) -> Session:
+        """Read a session file; a relative ``input`` is taken relative to the session's folder."""
+        try:
+            d = json.loads(Path(path).read_text())
+        except OSError as e:
+            raise ValidationError(f"{path}: cannot read session ({e.strerror})") from None
+        except json.JSONDecodeError as e:
+            raise ValidationError(f"{path}: session is not valid JSON ({e.msg}, line {e.lineno})") from None
+        try:
+            s = cls.from_dict(d)
+        except ValidationError as e:
+            raise ValidationError(f"{path}: {e}") from None
+        if s.input is not None and not os.path.isabs(s.input):
+            s.input = str((Path(path).resolve().parent / s.input))
+        return s
+
+    def save(self, path: str | Path) -> None:
+        """Write atomically (temporary beside the target, renamed), so a failure keeps the old file."""
+        target = Path(path)
+        tmp = target.with_name(f".{target.name}.ugtmp-{os.getpid()}")  # the tag viewer.io.atomic cleans
+        try:
+            tmp.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+            os.replace(tmp, target)
+        except OSError as e:
+            tmp.unlink(missing_ok=True)
+            raise ValidationError(f"{path}: cannot write session ({e.strerror})") from None
