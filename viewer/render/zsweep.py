@@ -38,6 +38,7 @@ from viewer.render.sweep import (
 )
 
 CHUNK = 1 << 20  # cells per vectorized pass (bounds the temporaries)
+CAPACITY = 64  # pending segments per pixel before a batch is split (grows if one cell overflows)
 
 
 def sweep_order(eyev: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -94,7 +95,7 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
         cells, front = sweep_order(eyev, mesh.cells)
         tx0, tx1, ty0, ty1 = bin_cells(camera, eyev, cells, tile, width, height)
         st["setup_seconds"] = time.perf_counter() - t_start
-        sweeper = TileSweeper(rt, camera, tf, width, height, tile, memory, stats=st)
+        sweeper = TileSweeper(rt, camera, tf, width, height, tile, memory, capacity=CAPACITY, stats=st)
         _sweep_tiles(sweeper, out, eyev, cells, front, (tx0, tx1, ty0, ty1), tile, width, height, st,
                      cancel, on_progress)
         out.close()

@@ -1,0 +1,117 @@
+"""Out-of-core ZSweep: oracle, agreement with in-core ZSweep, ownership, prefetch stats, errors."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from viewer.errors import FormatError, UgviewError
+from viewer.model import Camera, TransferFunction
+from viewer.preprocess import generate
+from viewer.preprocess.metacells import build_metacells
+from viewer.reference import render_reference
+
+pytest.importorskip("pyopencl")
+
+from test_zsweep import CASES, TOL  # noqa: E402
+
+from viewer.io.ugc import MetacellFile  # noqa: E402
+from viewer.render.ooc import render_ooc  # noqa: E402
+from viewer.render.zsweep import render_zsweep  # noqa: E402
+
+STAT_KEYS = ("metacells_total", "metacells_read", "max_resident_metacells", "bytes_read", "prefetch_hits",
+             "prefetch_waits_seconds")
+
+
+@pytest.fixture(scope="module")
+def ugc_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("ugc")
+
+
+def metacells_of(mesh, folder, name, per=12):
+    path = folder / f"{name}.ugc"
+    if not path.exists():
+        build_metacells(mesh, path, vertices_per_metacell=per, progress=False)
+    return path
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_matches_oracle(case, ugc_dir):
+    name, mesh, cam, tf, size = case
+    path = metacells_of(mesh, ugc_dir, name.split("-")[0])
+    ref = render_reference(mesh, cam, tf, size, size + 3)
+    st: dict = {}
+    got = render_ooc(path, cam, tf, size, size + 3, tile=8, stats=st)
+    assert np.abs(got - ref).max() < TOL
+    assert all(k in st for k in STAT_KEYS)
+    assert st["metacells_total"] == len(MetacellFile(path).index)
+
+
+@pytest.mark.parametrize("prefetch", [0, 1, 3])
+def test_same_image_as_in_core_and_cells_counted_once(prefetch, ugc_dir):
+    mesh = generate.demo_mesh(3000)
+    path = metacells_of(mesh, ugc_dir, "demo", per=60)
+    assert len(MetacellFile(path).index) > 8
+    cam = Camera.reset_to(mesh.bounds).azimuth(35).elevation(25)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    st_in: dict = {}
+    st_out: dict = {}
+    a = render_zsweep(mesh, cam, tf, 40, 30, tile=10, stats=st_in)
+    b = render_ooc(path, cam, tf, 40, 30, tile=10, prefetch=prefetch, stats=st_out)
+    # the same packed cells in the same sweep order: bitwise the same segments
+    assert np.abs(a - b).max() < 1e-6
+    # each (cell, tile) projected once although cells repeat across metacells
+    assert st_out["projected_cells"] == st_in["cells_projected"]
+    index_cells = int(MetacellFile(path).index["n_cells"].sum())
+    assert index_cells > mesh.n_cells  # cells do repeat
+    assert st_out["metacells_read"] >= st_out["metacells_total"]
+    assert st_out["bytes_read"] >= MetacellFile(path).data_bytes
+    if prefetch:
+        assert st_out["prefetch_hits"] > 0
+
+
+def test_small_budget_rereads_and_stays_correct(ugc_dir):
+    mesh = generate.demo_mesh(3000)
+    path = metacells_of(mesh, ugc_dir, "demo", per=60)
+    cam = Camera.reset_to(mesh.bounds).azimuth(-20).elevation(10)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    big: dict = {}
+    small: dict = {}
+    a = render_ooc(path, cam, tf, 32, 32, tile=8, memory=8 << 20, stats=big)
+    largest = int(MetacellFile(path).index["nbytes"].max())
+    b = render_ooc(path, cam, tf, 32, 32, tile=8, memory=8 * 8 * 64 * 16 + 12 * largest, stats=small)
+    assert np.abs(a - b).max() < 1e-6
+    assert small["metacells_read"] > big["metacells_read"] == big["metacells_total"]
+    assert small["max_resident_metacells"] < big["max_resident_metacells"]
+
+
+def test_budget_below_largest_metacell_is_a_clear_error(ugc_dir):
+    mesh = generate.holed_mesh(6)
+    path = metacells_of(mesh, ugc_dir, "holed-big", per=10_000)
+    cam = Camera.reset_to(mesh.bounds)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    with pytest.raises(UgviewError, match="vertices-per-metacell"):
+        render_ooc(path, cam, tf, 16, 16, tile=8, memory=8 * 8 * 64 * 16 + 1000)
+
+
+def test_corrupt_metacell_is_named(tmp_path):
+    mesh = generate.holed_mesh(6)
+    path = tmp_path / "h.ugc"
+    build_metacells(mesh, path, vertices_per_metacell=12, progress=False)
+    f = MetacellFile(path)
+    k = len(f.index) // 2
+    at = f._data_offset + int(f.index["offset"][k]) + 5
+    f.close()
+    with open(path, "r+b") as fh:
+        fh.seek(at)
+        byte = fh.read(1)
+        fh.seek(at)
+        fh.write(bytes([byte[0] ^ 0xFF]))
+        fh.flush()
+        os.fsync(fh.fileno())
+    cam = Camera.reset_to(mesh.bounds)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    with pytest.raises(FormatError, match=f"metacell {k} "):
+        render_ooc(path, cam, tf, 16, 16, tile=8)

@@ -1,0 +1,151 @@
+"""In-core ZSweep vs the float64 oracle: every pixel within 1/255, perspective and parallel."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from viewer.model import Camera, TetMesh, TransferFunction
+from viewer.preprocess import generate
+from viewer.reference import render_reference
+
+pytest.importorskip("pyopencl")
+
+from viewer.render import Cancelled  # noqa: E402
+from viewer.render.image import ArraySink  # noqa: E402
+from viewer.render.zsweep import render_zsweep  # noqa: E402
+
+TOL = 1 / 255
+
+
+def grid_edges_case() -> tuple[TetMesh, Camera, int]:
+    """tests/test_raytet.py's exact-through-edges view: half the rays run along shared faces and edges."""
+    from test_raytet import cube_grid
+
+    mesh = cube_grid(3)
+    cam = Camera(position=[0.25, 0.25, 20.0], focal_point=[0.25, 0.25, 1.5], view_up=[0, 1, 0],
+                 parallel_projection=True, parallel_scale=4.0)
+    return mesh, cam, 16
+
+
+def narrow_peak_tf(mesh: TetMesh) -> TransferFunction:
+    lo, hi = mesh.scalar_range
+    mid, w = (lo + hi) / 2, (hi - lo) / 40
+    return TransferFunction(color=[[lo, 0, 0, 1], [hi, 1, 0.5, 0]],
+                            opacity=[[lo, 0], [mid - w, 0], [mid, 1], [mid + w, 0], [hi, 0]],
+                            unit_distance=0.05)
+
+
+def oracle_cases() -> list[tuple[str, TetMesh, Camera, TransferFunction, int]]:
+    """(name, mesh, camera, tf, size) for every oracle mesh, perspective and parallel."""
+    meshes = {"single_tet": generate.single_tet(), "cube_5tets": generate.cube_5tets(),
+              "holed": generate.holed_mesh(6), "slivers": generate.slivers(),
+              "constant": generate.constant_cube(1.0, 2)}
+    out = []
+    for name, m in meshes.items():
+        for parallel in (False, True):
+            cam = Camera.reset_to(m.bounds).azimuth(25).elevation(20)
+            cam.parallel_projection = parallel
+            tf = TransferFunction.default(m.scalar_range, m.bounds)
+            if name == "slivers":  # thin cells: a dense medium so that they show
+                tf.unit_distance = 0.01
+            if name == "constant":
+                tf = TransferFunction(color=[[0, 0.2, 0.8, 1], [2, 1, 1, 1]], opacity=[[0, 0.5], [2, 0.5]],
+                                      unit_distance=0.7)
+            out.append((f"{name}-{'par' if parallel else 'persp'}", m, cam, tf, 28))
+    m = generate.holed_mesh(6)
+    out.append(("holed-peak", m, Camera.reset_to(m.bounds).azimuth(-30).elevation(35), narrow_peak_tf(m), 28))
+    m, cam, size = grid_edges_case()
+    out.append(("grid-edges", m, cam, TransferFunction.default(m.scalar_range, m.bounds), size))
+    # looking straight down the hole: rays leave and re-enter / miss the mesh
+    m = generate.holed_mesh(6)
+    out.append(("holed-axis", m, Camera.reset_to(m.bounds), TransferFunction.default(m.scalar_range, m.bounds), 24))
+    return out
+
+
+CASES = oracle_cases()
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_matches_oracle(case):
+    name, mesh, cam, tf, size = case
+    ref = render_reference(mesh, cam, tf, size, size + 3)
+    st: dict = {}
+    got = render_zsweep(mesh, cam, tf, size, size + 3, tile=8, stats=st)
+    assert ref[..., 3].max() > 0.05, "the view must show the mesh"
+    assert np.abs(got - ref).max() < TOL
+    assert st["batches"] > 0 and st["tiles"] == -(-size // 8) * -(-(size + 3) // 8)
+
+
+def test_constant_closed_form():
+    mesh = generate.constant_cube(1.0, 2)
+    cam = Camera.reset_to(mesh.bounds)
+    cam.parallel_projection = True
+    tf = TransferFunction(color=[[0, 1, 1, 1], [2, 1, 1, 1]], opacity=[[0, 0.7], [2, 0.7]], unit_distance=1.3)
+    got = render_zsweep(mesh, cam, tf, 16, 16, tile=8)
+    inside = got[..., 3] > 0
+    assert inside.sum() > 50
+    assert np.allclose(got[inside, 3], 1 - np.exp(-0.7 / 1.3), atol=1e-5)  # unit cube seen face on
+    assert np.allclose(got[inside, 0], got[inside, 3], atol=1e-5)
+
+
+def test_deep_layers_overflow_never_drops(monkeypatch):
+    """Hundreds of thin layers seen along the stack: batches overflow, are split and retried."""
+    import viewer.render.zsweep as zs
+
+    monkeypatch.setattr(zs, "CAPACITY", 8)
+    mesh = generate.layers(300)
+    cam = Camera.reset_to(mesh.bounds).elevation(12).azimuth(8)
+    tf = TransferFunction(color=[[0, 1, 0, 0], [1, 0, 0, 1]], opacity=[[0, 0.01], [1, 0.04]], unit_distance=1.0)
+    st: dict = {}
+    got = render_zsweep(mesh, cam, tf, 12, 12, tile=12, stats=st)
+    ref = render_reference(mesh, cam, tf, 12, 12)
+    assert st["overflow_retries"] > 0
+    assert np.abs(got - ref).max() < TOL
+    assert ref[..., 3].max() > 0.02
+
+
+def test_early_termination_stops_opaque_tiles():
+    mesh = generate.constant_cube(1.0, 3)
+    cam = Camera.reset_to(mesh.bounds)
+    cam.parallel_projection = True
+    cam.parallel_scale = 0.3  # every pixel sees the cube
+    tf = TransferFunction(color=[[0, 1, 1, 1], [2, 1, 1, 1]], opacity=[[0, 1], [2, 1]], unit_distance=0.05)
+    st: dict = {}
+    got = render_zsweep(mesh, cam, tf, 16, 16, tile=8, stats=st)
+    assert st["tiles_early_out"] == 4
+    assert got[..., 3].min() > 0.999
+
+
+def test_streams_tiles_in_band_order_and_cancels():
+    mesh = generate.holed_mesh(6)
+    cam = Camera.reset_to(mesh.bounds).azimuth(20)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    seen = []
+
+    class Recorder(ArraySink):
+        def put(self, x0, y0, tile):
+            seen.append((y0, x0))
+            super().put(x0, y0, tile)
+
+    sink = Recorder(20, 13)
+    assert render_zsweep(mesh, cam, tf, 20, 13, tile=8, sink=sink) is None
+    assert seen == sorted(seen) and len(seen) == 6 and sink.closed
+    assert np.array_equal(sink.array, render_zsweep(mesh, cam, tf, 20, 13, tile=8))
+    stop = threading.Event()
+    stop.set()
+    with pytest.raises(Cancelled):
+        render_zsweep(mesh, cam, tf, 20, 13, tile=8, cancel=stop)
+
+
+def test_progress_and_tile_independence():
+    mesh = generate.holed_mesh(6)
+    cam = Camera.reset_to(mesh.bounds).azimuth(40).elevation(-20)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    calls = []
+    a = render_zsweep(mesh, cam, tf, 30, 22, tile=7, on_progress=lambda d, t: calls.append((d, t)))
+    b = render_zsweep(mesh, cam, tf, 30, 22, tile=64)
+    assert calls[-1] == (20, 20)
+    assert np.abs(a - b).max() < 1e-6
