@@ -307,7 +307,7 @@ class MirView:
         step = max(1, (8 << 20) // RECORD.itemsize)
         for s in range(0, self.entry.n_records, step):
             recs = self.entry.read(s, s + step)
-            cl.enqueue_copy(self.rt.queue, buf, recs, device_offset=s * RECORD.itemsize)
+            cl.enqueue_copy(self.rt.queue, buf, recs, dst_offset=s * RECORD.itemsize)
         self.rt.queue.finish()
         self._resident = buf
 

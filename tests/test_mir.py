@@ -1,0 +1,226 @@
+"""MIR against the float64 oracle (max abs difference < 1/255 at every pixel), and its cache."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from viewer.errors import FormatError
+from viewer.model import Camera, TransferFunction
+from viewer.preprocess import generate as gen
+from viewer.reference import render_reference
+
+pytest.importorskip("pyopencl")
+from viewer.render import Cancelled  # noqa: E402
+from viewer.render.mir import MirView, render_mir  # noqa: E402
+from viewer.render.mir_cache import MirEntry, find_entry, pixel_of, z_front_of  # noqa: E402
+
+TOL = 1 / 255
+
+
+def _cam(mesh, parallel: bool, az: float = 30, el: float = 20) -> Camera:
+    cam = Camera.reset_to(mesh.bounds).azimuth(az).elevation(el).orthogonalize_view_up()
+    cam.parallel_projection = parallel
+    return cam
+
+
+def _check(mesh, cam, tf, w, h, tmp_path, min_alpha=0.05, **kw):
+    view = render_mir(mesh, cam, tf, w, h, cache_dir=tmp_path, **kw)
+    ref = render_reference(mesh, cam, tf, w, h)
+    assert ref[..., 3].max() > min_alpha  # the view really sees the mesh
+    err = np.abs(view.image - ref).max()
+    assert err < TOL, f"max abs difference {err:.5f} >= 1/255"
+    return view, ref
+
+
+MESHES = {
+    "single_tet": (gen.single_tet, 30, 20),
+    "cube_5tets": (gen.cube_5tets, 35, 25),
+    "holed": (gen.holed_mesh, 20, 50),   # oblique across the hole: rays leave and re-enter
+    "slivers": (gen.slivers, 10, 60),
+}
+
+
+@pytest.mark.parametrize("parallel", [False, True], ids=["perspective", "parallel"])
+@pytest.mark.parametrize("name", list(MESHES))
+def test_matches_oracle(name, parallel, tmp_path):
+    make, az, el = MESHES[name]
+    mesh = make()
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    if name == "slivers":  # thin cells: make them visible
+        tf.unit_distance = 0.002
+    _check(mesh, _cam(mesh, parallel, az, el), tf, 48, 40, tmp_path, min_alpha=0.05)
+
+
+def test_holed_mesh_rays_reenter(tmp_path):
+    mesh = gen.holed_mesh()
+    cam = _cam(mesh, False, 20, 50)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    view, _ = _check(mesh, cam, tf, 48, 40, tmp_path)
+    # some pixel has two segments with a gap between them (the ray leaves and re-enters)
+    with MirEntry(view.path) as e:
+        r = e.read(0, e.n_records)
+    p, zf = pixel_of(r["key"]), z_front_of(r["key"])
+    same = p[1:] == p[:-1]
+    gap = zf[1:][same] - r["zb"][:-1][same]
+    assert gap.max() > 0.05
+
+
+def grid(n: int):
+    u = np.arange(n + 1, dtype=np.float64)
+    points, cells = gen.hex_grid_tets(np.stack(np.meshgrid(u, u, u, indexing="ij"), -1))
+    from viewer.model import TetMesh
+
+    s = np.sin(points[:, 0]) + 0.3 * points[:, 1] * points[:, 2] / n
+    return TetMesh(points, cells, s.astype(np.float32), "s")
+
+
+@pytest.mark.parametrize("parallel", [False, True], ids=["perspective", "parallel"])
+def test_rays_through_shared_edges_and_vertices(parallel, tmp_path):
+    mesh = grid(3)
+    if parallel:
+        # 0.5 world units a pixel, offset a quarter: every other ray runs bitwise along grid lines
+        cam = Camera(position=[0.25, 0.25, 20.0], focal_point=[0.25, 0.25, 1.5], view_up=[0, 1, 0],
+                     parallel_projection=True, parallel_scale=4.0)
+        w = h = 16
+    else:
+        # the eye on a grid diagonal's extension: the centre ray runs through vertices (0,0,0)..(3,3,3)
+        cam = Camera(position=[-3.0, -3.0, -3.0], focal_point=[1.5, 1.5, 1.5], view_up=[0, 0, 1])
+        w = h = 25
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    view, ref = _check(mesh, cam, tf, w, h, tmp_path, min_alpha=0.3)
+    # no crack and no double counting: a constant field gives opacity 1 - exp(-tau L) exactly
+    mesh.scalar[:] = 1.0
+    const = TransferFunction(color=[[0, 1, 1, 1], [2, 1, 1, 1]], opacity=[[0, 0.4], [2, 0.4]], unit_distance=1.0)
+    v2 = render_mir(mesh, cam, const, w, h, cache_dir=tmp_path)
+    L = _box_lengths(cam, w, h, (0, 3, 0, 3, 0, 3))
+    assert np.abs(v2.image[..., 3] - (1 - np.exp(-0.4 * L))).max() < TOL
+
+
+def _box_lengths(cam: Camera, w: int, h: int, b) -> np.ndarray:
+    """World path length of every pixel ray inside an axis-aligned box (slab method, float64)."""
+    o, d = cam.rays(w, h)
+    right, up, fwd = cam.basis()
+    R = np.stack([right, up, fwd])  # eye -> world
+    # the simulation-of-simplicity rule of raytet.h: a ray in a face plane counts as moved by
+    # eps * x_eye + eps^2 * y_eye, so the box is half-open on its right and top faces
+    ow = o @ R + np.asarray(cam.position) + 1e-9 * right + 1e-12 * up
+    dw = d @ R
+    lo, hi = np.array(b[0::2], float), np.array(b[1::2], float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (lo - ow) / dw, (hi - ow) / dw
+    tmin = np.nanmax(np.minimum(t1, t2), axis=-1).clip(0)
+    tmax = np.nanmin(np.maximum(t1, t2), axis=-1)
+    return np.clip(tmax - tmin, 0, None) * np.linalg.norm(dw, axis=-1)
+
+
+@pytest.mark.parametrize("parallel", [False, True], ids=["perspective", "parallel"])
+def test_constant_scalar_closed_form(parallel, tmp_path):
+    mesh = gen.constant_cube(1.0, n=3)
+    cam = _cam(mesh, parallel, 25, 30)
+    tau = 0.9 / 0.7
+    tf = TransferFunction(color=[[0, 1, 0.5, 0.2], [2, 1, 0.5, 0.2]], opacity=[[0, 0.9], [2, 0.9]],
+                          unit_distance=0.7)
+    view = render_mir(mesh, cam, tf, 40, 40, cache_dir=tmp_path)
+    L = _box_lengths(cam, 40, 40, mesh.bounds)
+    alpha = 1 - np.exp(-tau * L)
+    assert alpha.max() > 0.5
+    img = view.image.astype(np.float64)
+    assert np.abs(img[..., 3] - alpha).max() < TOL
+    assert np.abs(img[..., :3] - alpha[..., None] * [1, 0.5, 0.2]).max() < TOL
+
+
+@pytest.mark.parametrize("parallel", [False, True], ids=["perspective", "parallel"])
+def test_narrow_opacity_peak_between_colour_points(parallel, tmp_path):
+    mesh = grid(3)
+    lo, hi = mesh.scalar_range
+    m = lo + 0.55 * (hi - lo)
+    e = 0.01 * (hi - lo)
+    tf = TransferFunction(color=[[lo, 0.1, 0.2, 1.0], [hi, 1.0, 0.3, 0.0]],
+                          opacity=[[lo, 0.0], [m - e, 0.0], [m, 1.0], [m + e, 0.0], [hi, 0.0]],
+                          unit_distance=0.05)
+    cam = _cam(mesh, parallel, 30, 25)
+    view, ref = _check(mesh, cam, tf, 32, 32, tmp_path, min_alpha=0.2)
+    # the peak is narrower than most cells: segments cross it between their end scalars
+    ends = np.abs(mesh.scalar - m) < e
+    assert ends.mean() < 0.1
+
+
+def test_recomposite_equals_fresh_render_and_cache_hit(tmp_path):
+    mesh = gen.demo_mesh(3000)
+    cam = _cam(mesh, False)
+    tf1 = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    tf2 = tf1.with_colormap("Viridis")
+    tf2.opacity = [[mesh.scalar_range[0], 0.0], [0.5, 0.8], [mesh.scalar_range[1], 0.1]]
+    tf2.validate()
+    st: dict = {}
+    view = render_mir(mesh, cam, tf1, 64, 48, cache_dir=tmp_path / "a", stats=st)
+    assert not st["cache_hit"] and st["segments"] == view.n_records > 0
+    again = view.composite(tf2)
+    again2 = view.composite(tf2)  # second call: records resident on the device
+    fresh = render_mir(mesh, cam, tf2, 64, 48, cache_dir=tmp_path / "b").image
+    assert np.array_equal(again, fresh) and np.array_equal(again2, fresh)
+    assert np.abs(again - view.composite(tf1)).max() > 0.05
+    st2: dict = {}
+    render_mir(mesh, cam, tf1, 64, 48, cache_dir=tmp_path / "a", stats=st2)
+    assert st2["cache_hit"] and st2["phases"]["project"] == 0.0
+    assert st2["cache_entry"] == st["cache_entry"]
+
+
+def test_small_memory_gives_the_same_image(tmp_path):
+    """Tiny budget: many sort runs, windowed projection of big cells, pieces that split pixels."""
+    mesh = gen.cube_5tets()
+    cam = _cam(mesh, False)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    big = render_mir(mesh, cam, tf, 120, 100, cache_dir=tmp_path / "big")
+    small = render_mir(mesh, cam, tf, 120, 100, cache_dir=tmp_path / "small", memory=64 << 10)
+    assert small.n_records == big.n_records
+    assert np.array_equal(small.image, big.image)
+    ref = render_reference(mesh, cam, tf, 120, 100)
+    assert np.abs(small.image - ref).max() < TOL
+
+
+def test_stale_and_foreign_entries(tmp_path):
+    mesh = gen.cube_5tets()
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    cam_a, cam_b = _cam(mesh, False, 10), _cam(mesh, False, 70)
+    va = render_mir(mesh, cam_a, tf, 32, 32, cache_dir=tmp_path)
+    vb = render_mir(mesh, cam_b, tf, 32, 32, cache_dir=tmp_path)
+    key_a = va.entry.key
+    va.close()
+    vb.close()
+    # a foreign entry (another camera) put where A's entry belongs is refused and rebuilt
+    va.path.write_bytes(vb.path.read_bytes())
+    assert find_entry(va.path, key_a) is None
+    with pytest.raises(FormatError, match="another mesh, camera"):
+        MirEntry(va.path, expect=key_a)
+    st: dict = {}
+    again = render_mir(mesh, cam_a, tf, 32, 32, cache_dir=tmp_path, stats=st)
+    assert not st["cache_hit"]
+    assert np.abs(again.image - render_reference(mesh, cam_a, tf, 32, 32)).max() < TOL
+    # a truncated entry is refused
+    data = again.path.read_bytes()
+    again.close()
+    again.path.write_bytes(data[: len(data) // 2])
+    assert find_entry(again.path, key_a) is None
+
+
+def test_cancel(tmp_path):
+    mesh = gen.cube_5tets()
+    ev = threading.Event()
+    ev.set()
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    with pytest.raises(Cancelled):
+        render_mir(mesh, _cam(mesh, False), tf, 32, 32, cache_dir=tmp_path, cancel=ev)
+    assert not list(tmp_path.glob("*.mir"))
+
+
+def test_mirview_reopens_entry(tmp_path):
+    mesh = gen.single_tet()
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    v = render_mir(mesh, _cam(mesh, True), tf, 24, 24, cache_dir=tmp_path)
+    with MirView(v.path) as w:
+        assert np.array_equal(w.composite(tf), v.image)
+        assert w.camera.to_dict() == v.camera.to_dict()
