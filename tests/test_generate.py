@@ -131,3 +131,20 @@ def test_subdivide_content_hash_and_ugn(tmp_path):
         cells = r.read(0, r.n_cells)
     xyzs = np.concatenate([m.points, m.scalar[:, None]], axis=1)
     assert np.array_equal(cells, xyzs[m.cells])
+
+
+def test_cli_generate(tmp_path, capsys):
+    from viewer.cli import main
+
+    assert main(["generate", "demo", "-o", str(tmp_path / "d.ugm"), "--cells", "3000"]) == 0
+    m = _read_ugm(tmp_path / "d.ugm")
+    assert np.array_equal(m.cells, g.demo_mesh(3000).cells)
+    assert main(["generate", "subdivide", str(tmp_path / "d.ugm"), "--levels", "1", "-o",
+                 str(tmp_path / "d8.ugn"), "--quiet"]) == 0
+    from viewer.io.ugn import UgnReader
+
+    with UgnReader(tmp_path / "d8.ugn") as r:
+        assert r.n_cells == 8 * m.n_cells
+    assert main(["generate", "subdivide", str(tmp_path / "d.ugm"), "--levels", "1", "-o",
+                 str(tmp_path / "d8.vtk")]) == 2
+    assert "name the output" in capsys.readouterr().err

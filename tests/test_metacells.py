@@ -122,3 +122,18 @@ def test_describe(tmp_path):
     assert d["kind"] == "ugc" and d["vertices"] == mesh.n_points and d["cells"] == mesh.n_cells
     assert np.allclose(d["bounds"], mesh.bounds) and np.allclose(d["scalar_range"], mesh.scalar_range)
     assert d["metacells"] > 1 and d["index_bytes"] == 56 * d["metacells"] and d["data_bytes"] > 0
+
+
+def test_cli_metacells(tmp_path, capsys):
+    from viewer.cli import main
+
+    write_ugm(g.holed_mesh(), tmp_path / "h.ugm")
+    out = tmp_path / "h.ugc"
+    assert main(["metacells", str(tmp_path / "h.ugm"), "-o", str(out), "--vertices-per-metacell", "30",
+                 "--quiet"]) == 0
+    assert capsys.readouterr().out == ""
+    with MetacellFile(out) as f:
+        assert f.meta["vertices_per_metacell"] == 30
+        check_invariants(g.holed_mesh(), f, 30)
+    assert main(["metacells", str(tmp_path / "h.ugm"), "-o", str(tmp_path / "no" / "x.ugc")]) == 2
+    assert "does not exist" in capsys.readouterr().err

@@ -78,3 +78,18 @@ def test_normalize_rejects_bad_indices(tmp_path):
     with pytest.raises(FormatError, match="out of range"):
         normalize(tmp_path / "bad.ugm", tmp_path / "bad.ugn", progress=False)
     assert not (tmp_path / "bad.ugn").exists()
+
+
+def test_cli_normalize(tmp_path, capsys):
+    from viewer.cli import main
+
+    write_ugm(g.holed_mesh(), tmp_path / "h.ugm")
+    assert main(["normalize", str(tmp_path / "h.ugm"), "-o", str(tmp_path / "h.ugn"), "--memory", "1M"]) == 0
+    assert "320 cells" in capsys.readouterr().out
+    assert np.array_equal(_read_all(tmp_path / "h.ugn"), _expected(g.holed_mesh()))
+    assert main(["normalize", str(tmp_path / "h.ugm"), "-o", str(tmp_path / "h.ugc")]) == 2
+    assert main(["normalize", str(tmp_path / "missing.ugm"), "-o", str(tmp_path / "m.ugn"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "h.ugc: name the output *.ugn" in err and "missing.ugm" in err and "Traceback" not in err
+    with pytest.raises(SystemExit):
+        main(["normalize", str(tmp_path / "h.ugm"), "-o", str(tmp_path / "x.ugn"), "--memory", "lots"])

@@ -53,7 +53,7 @@ class _Plan:
     """Budget split and temporary folder shared by the passes."""
 
     def __init__(self, memory: int, tmpdir: Path, progress: bool) -> None:
-        self.sort_mem = max(1 << 16, memory * 2 // 5)  # two sorts are alive at once
+        self.sort_mem = max(1 << 16, memory // 3)  # two sorts are alive at once; a merge peaks near 1.5x its share
         self.chunk = max(1024, memory // 64 // 32)
         self.window = max(1024, memory // 20 // VFILE.itemsize)
         self.tmpdir, self.progress = tmpdir, progress

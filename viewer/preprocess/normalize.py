@@ -86,7 +86,7 @@ def normalize(mesh: str | Path | TetMesh, out_path: str | Path, memory: int = DE
     out_path = Path(out_path)
     tmpdir = work_folder(out_path, tmpdir)
     with open_source(mesh) as src:
-        sort_mem = max(1 << 16, memory * 2 // 5)  # two sorts run at once (merge of 1 feeds runs of 2)
+        sort_mem = max(1 << 16, memory // 3)  # two sorts run at once; a merge peaks near 1.5x its share
         chunk = max(1024, memory // 64 // 16)
         gather = SortedGather(src.read_vertices, src.n_points, max(1024, memory // 20 // 16))
         corners = external_sort(_corner_records(src, chunk), lambda r: r["vertex"], sort_mem, tmpdir,

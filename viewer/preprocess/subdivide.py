@@ -56,7 +56,7 @@ CHILDREN = _oriented_children()
 
 class _Budget:
     def __init__(self, memory: int, tmp: Path, progress: bool) -> None:
-        self.sort_mem = max(1 << 16, memory * 2 // 5)
+        self.sort_mem = max(1 << 16, memory // 3)  # two sorts alive at once
         self.chunk = max(1024, memory // 64 // 48)
         self.window = max(1024, memory // 20 // 16)
         self.tmp, self.progress = tmp, progress
