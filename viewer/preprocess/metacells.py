@@ -30,18 +30,27 @@ from __future__ import annotations
 import math
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
 from viewer.io.atomic import TMP_TAG
 from viewer.io.ugc import Metacell, UgcWriter
 from viewer.model.mesh import TetMesh
-from viewer.preprocess.extsort import external_sort, maybe_bar, pack_key, sortable_f32, work_folder
+from viewer.preprocess.extsort import (
+    KeyFunc,
+    external_sort,
+    maybe_bar,
+    pack_key,
+    sortable_f32,
+    work_folder,
+)
 from viewer.preprocess.normalize import CORNER, _corner_records
 from viewer.preprocess.source import MeshSource, SortedGather, open_source
 
+Fetch = Callable[[int, int], tuple[np.ndarray, ...]]
 DEFAULT_VERTICES_PER_METACELL = 4096
 VREC = np.dtype([("vertex", "<i8"), ("xyzs", "<f4", (4,)), ("group", "<u4")])
 VFILE = np.dtype([("xyzs", "<f4", (4,)), ("owner", "<u4")])
@@ -58,7 +67,7 @@ class _Plan:
         self.window = max(1024, memory // 20 // VFILE.itemsize)
         self.tmpdir, self.progress = tmpdir, progress
 
-    def sort(self, chunks: Iterator[np.ndarray], key, desc: str) -> Iterator[np.ndarray]:  # noqa: ANN001
+    def sort(self, chunks: Iterator[np.ndarray], key: KeyFunc, desc: str) -> Iterator[np.ndarray]:
         return external_sort(chunks, key, self.sort_mem, self.tmpdir,
                              progress=f"metacells: {desc}" if self.progress else None,
                              out_records=self.chunk * 4)
@@ -121,7 +130,7 @@ def _partition(src: MeshSource, plan: _Plan, m: int, vfile: Path) -> int:
     return s
 
 
-def _vertex_file_reader(vfile: Path, n: int):  # noqa: ANN202
+def _vertex_file_reader(vfile: Path, n: int) -> tuple[Fetch, BinaryIO]:
     f = open(vfile, "rb")
 
     def fetch(start: int, stop: int) -> tuple[np.ndarray, ...]:
@@ -170,7 +179,7 @@ def _membership(cells: Iterator[np.ndarray], n_cells: int) -> Iterator[np.ndarra
         yield rec.reshape(-1)
 
 
-def _owned_records(fetch, n: int, n_cells: int, chunk: int) -> Iterator[np.ndarray]:  # noqa: ANN001
+def _owned_records(fetch: Fetch, n: int, n_cells: int, chunk: int) -> Iterator[np.ndarray]:
     """One record per vertex, keyed after all cells of its owner (cell id = n_cells)."""
     stride = np.uint64(4 * (n_cells + 1))
     for start in range(0, n, chunk):
@@ -251,7 +260,7 @@ def build_metacells(mesh: str | Path | TetMesh, out_path: str | Path,
             fh.close()
 
 
-def _write(src: MeshSource, plan: _Plan, fetch, out_path: Path, m: int, s: int) -> int:  # noqa: ANN001
+def _write(src: MeshSource, plan: _Plan, fetch: Fetch, out_path: Path, m: int, s: int) -> int:
     t = src.n_cells
     gather = SortedGather(fetch, src.n_points, plan.window)
     corners = plan.sort(_corner_records(src, plan.chunk), lambda r: r["vertex"], "sort corners by vertex")

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from viewer.errors import FormatError
-from viewer.io.container import ContainerReader, ContainerWriter, detect_kind
+from viewer.io.container import ContainerWriter, detect_kind
 from viewer.model.mesh import TetMesh
 
 
@@ -55,25 +55,23 @@ class MeshSource:
 
 
 class UgmSource(MeshSource):
-    """Chunked reads of a ``.ugm`` indexed mesh."""
+    """Chunked reads of a ``.ugm`` indexed mesh (through :class:`viewer.io.ugm.UgmReader`)."""
 
     def __init__(self, path: str | Path) -> None:
+        from viewer.io.ugm import UgmReader
+
         self.path = Path(path)
-        self._r = ContainerReader(self.path, "ugm")
-        r = self._r
-        self.n_points, self.n_cells = r.rows("points"), r.rows("cells")
-        if r.rows("scalar") != self.n_points or r.dtype("cells") not in (np.int32, np.int64):
-            r.close()
-            raise FormatError(self.path, "arrays disagree (points, scalar, cells)")
-        self.scalar_name = str(r.meta.get("scalar_name", "scalar"))
-        self.content_hash = r.meta.get("content_hash")
+        self._r = UgmReader(self.path)
+        self.n_points, self.n_cells = self._r.n_points, self._r.n_cells
+        self.scalar_name = self._r.scalar_name
+        self.content_hash = self._r.meta.get("content_hash")
 
     def iter_cells(self, chunk_cells: int) -> Iterator[tuple[int, np.ndarray]]:
         for start in range(0, self.n_cells, max(1, chunk_cells)):
-            yield start, self._check_cells(self._r.read_rows("cells", start, start + chunk_cells))
+            yield start, self._check_cells(self._r.read_cells(start, start + chunk_cells))
 
     def read_vertices(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
-        return self._r.read_rows("points", start, stop), self._r.read_rows("scalar", start, stop)
+        return self._r.read_points(start, stop), self._r.read_scalar(start, stop)
 
     def close(self) -> None:
         self._r.close()

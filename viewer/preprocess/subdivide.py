@@ -28,7 +28,7 @@ import numpy as np
 
 from viewer.io.atomic import TMP_TAG
 from viewer.model.mesh import TetMesh
-from viewer.preprocess.extsort import external_sort, maybe_bar, work_folder
+from viewer.preprocess.extsort import KeyFunc, external_sort, maybe_bar, work_folder
 from viewer.preprocess.source import MeshSource, SortedGather, UgmStreamWriter, open_source
 
 EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
@@ -61,7 +61,7 @@ class _Budget:
         self.window = max(1024, memory // 20 // 16)
         self.tmp, self.progress = tmp, progress
 
-    def sort(self, chunks: Iterator[np.ndarray], key, desc: str) -> Iterator[np.ndarray]:  # noqa: ANN001
+    def sort(self, chunks: Iterator[np.ndarray], key: KeyFunc, desc: str) -> Iterator[np.ndarray]:
         return external_sort(chunks, key, self.sort_mem, self.tmp,
                              progress=f"subdivide: {desc}" if self.progress else None, out_records=self.chunk * 6)
 
