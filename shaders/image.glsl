@@ -1,6 +1,6 @@
-// The rendered volume: full-resolution tiles where they have arrived, the coarse
-// image elsewhere, composited over the transfer function's background.
-#include "common.glsl"
+// The rendered volume: full-resolution tiles where they have arrived (alpha 1),
+// the coarse image elsewhere, else the background. Both are already composited
+// over the background by the worker, with the PNG writer's arithmetic.
 
 #if defined VERTEX_SHADER
 in vec2 in_corner;          // (0,0) .. (1,1), the image's corners
@@ -12,17 +12,15 @@ void main() {
 #endif
 
 #if defined FRAGMENT_SHADER
-uniform sampler2D full;      // premultiplied RGBA float, row 0 = top
-uniform sampler2D coarse;    // the same at a fraction of the resolution
-uniform sampler2D coverage;  // 1 where a full-resolution tile has arrived
+uniform sampler2D full;      // RGBA8, row 0 = top; alpha = 1 where a tile has arrived
+uniform sampler2D coarse;    // RGB8 at a fraction of the resolution
 uniform vec3 background;
-uniform float use_coarse;    // 0 when no coarse image exists
+uniform float use_coarse;    // 0 while no coarse image exists
 in vec2 uv;
 out vec4 frag;
 void main() {
     vec4 f = texture(full, uv);
-    vec4 c = texture(coarse, uv) * use_coarse;
-    float k = texture(coverage, uv).r;
-    frag = vec4(over_background(mix(c, f, k), background), 1.0);
+    vec3 c = mix(background, texture(coarse, uv).rgb, use_coarse);
+    frag = vec4(mix(c, f.rgb, f.a), 1.0);
 }
 #endif

@@ -2,13 +2,11 @@
 // boundary surface, with the camera of the rendered image (eye x right, y up, z depth).
 
 #if defined VERTEX_SHADER
-uniform mat4 mvp;            // world -> clip, the same projection as Camera.project
-uniform float depth_bias;    // pulls lines towards the eye so edges on the surface pass the test
+#include "camera.glsl"
+uniform float depth_bias;
 in vec3 in_position;
 void main() {
-    vec4 p = mvp * vec4(in_position, 1.0);
-    p.z -= depth_bias * p.w;
-    gl_Position = p;
+    gl_Position = project_biased(in_position, depth_bias);
 }
 #endif
 

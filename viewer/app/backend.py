@@ -11,11 +11,12 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from viewer.app.scene import Scene, cache_dir, mesh_bytes
+from viewer.app.scene import Scene
 from viewer.app.scheduler import FULL, QueueSink, RenderRequest, ViewState
 from viewer.model.camera import Camera
 from viewer.model.transfer import TransferFunction
@@ -36,25 +37,21 @@ class RenderBackend:
         self.mir_key: tuple | None = None
         self.last_full: ViewState | None = None
         self.last_method = ""
+        self._kind: str | None = None
+        self._metacells: Path | None = None
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------ policy
     def resolve(self, method: str) -> str:
-        """``auto`` -> zsweep when the mesh fits the budget, else ooc (as the dispatcher does)."""
+        """``auto`` -> what ``ugview render --method auto`` picks for this input (the dispatcher's rule)."""
         if self.force_method:
             return self.force_method
-        if method != "auto":
-            return method
-        try:
-            from viewer.render import dispatch
+        from viewer.io.container import detect_kind
+        from viewer.render.dispatch import choose_method
 
-            choose = getattr(dispatch, "choose_method", None)
-            if choose is not None:
-                return str(choose(self.scene.path, memory=self.memory))
-        except ImportError:
-            pass
-        fits = mesh_bytes(self.scene.n_points, self.scene.n_cells) <= self.memory
-        return "zsweep" if fits else "ooc"
+        if self._kind is None:
+            self._kind = detect_kind(self.scene.path) if Path(self.scene.path).exists() else ""
+        return choose_method(method, self._kind or None, self.scene.n_cells, self.scene.n_points, self.memory)
 
     def can_recomposite(self, state: ViewState) -> bool:
         """A cached MIR view exists for this camera and size: a TF change costs one composite."""
@@ -69,7 +66,7 @@ class RenderBackend:
         kw = dict(sink=sink, stats=stats, cancel=cancel, on_progress=on_progress)
         if req.level == FULL:
             if self.can_recomposite(req.state):
-                return self._composite(tf, sink, stats)
+                return self._composite(tf, sink, stats, cancel)
             tf_only = req.state.same_geometry(self.last_full) and req.state.tf != self.last_full.tf
             self.last_full = req.state
             if method == "mir" or (tf_only and self.tf_edits_use_mir and method != "reference"):
@@ -109,19 +106,24 @@ class RenderBackend:
 
         self.last_method = "mir"
         kw["stats"]["method"] = "mir"
-        view = render_mir(self.scene.path, cam, tf, w, h, memory=self.memory,
-                          cache_dir=cache_dir() / "mir", **kw)
-        if keep is not None:
-            with self._lock:
-                old, self.mir_view, self.mir_key = self.mir_view, view, keep
-            _close(old)
-        return None if kw["sink"] is not None else getattr(view, "image", None)
+        # the dispatcher's default cache: exports and `ugview render` reuse the same entries
+        view = render_mir(self.scene.path, cam, tf, w, h, memory=self.memory, **kw)
+        image = None if kw["sink"] is not None else getattr(view, "image", None)
+        if keep is None:
+            view.close()
+            return image
+        with self._lock:
+            old, self.mir_view, self.mir_key = self.mir_view, view, keep
+        _close(old)
+        return image
 
-    def _composite(self, tf: TransferFunction, sink: QueueSink | None, stats: dict) -> np.ndarray | None:
+    def _composite(self, tf: TransferFunction, sink: QueueSink | None, stats: dict,
+                   cancel: threading.Event) -> np.ndarray | None:
         t0 = time.perf_counter()
         stats["method"] = "mir re-composite"
-        out = self.mir_view.composite(tf, sink=sink)
+        out = self.mir_view.composite(tf, sink=sink, cancel=cancel, stats=stats)
         stats["seconds"] = time.perf_counter() - t0
+        stats["segments"] = self.mir_view.n_records
         return out
 
     def _reference(self, cam: Camera, tf: TransferFunction, w: int, h: int, kw: dict) -> np.ndarray | None:
@@ -150,7 +152,9 @@ class RenderBackend:
     def _metacells(self):  # noqa: ANN202 - Path
         from viewer.render import dispatch
 
-        return dispatch.metacells_for(self.scene.path, memory=self.memory)
+        if self._metacells is None:  # built once into the dispatcher's cache, as `ugview render` does
+            self._metacells = dispatch._metacells_for(Path(self.scene.path), None, self.memory, False)
+        return self._metacells
 
     def close(self) -> None:
         with self._lock:

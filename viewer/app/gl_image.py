@@ -1,10 +1,11 @@
 """The rendered image on the GL thread: full-resolution tiles over a coarse preview.
 
-Three textures: ``full`` (premultiplied RGBA float32, one texel a pixel, so
-the window shows exactly the renderer's values), ``coarse`` (the same at a
-fraction of the size, sampled bilinearly while the full image is missing) and
-``coverage`` (1 where a full tile has arrived). Uploads happen here only, on
-the GL thread; tiles come from the scheduler's queue.
+Two RGBA8 textures, already composited over the background by the worker
+(the PNG writer's arithmetic): ``full``, one texel a pixel, sampled nearest so
+the window shows exactly what ``ugview render`` writes, its alpha 255 where a
+full-resolution tile has arrived and 0 elsewhere; and ``coarse``, a fraction
+of the size, sampled bilinearly where the full image is missing. Uploads
+happen here only, on the GL thread; tiles come from the scheduler's queue.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ class GLImage:
         self.vbo = ctx.buffer(QUAD.tobytes())
         self.vao = ctx.vertex_array(self.program, [(self.vbo, "2f", "in_corner")])
         self.size = (0, 0)
-        self.full = self.coverage = self.coarse = None
+        self.full = self.coarse = self.fbo = None
+        self.covered = 0   # pixels of the full image uploaded since the last clear
         self.has_coarse = False
         self.tiles = 0
 
@@ -34,13 +36,13 @@ class GLImage:
         """New full-resolution textures (cleared); the coarse image is kept, it is stretched."""
         if (width, height) == self.size:
             return
-        for t in (self.full, self.coverage):
-            if t is not None:
-                t.release()
-        self.full = self.ctx.texture((width, height), 4, dtype="f4")
+        if self.full is not None:
+            self.full.release()
+        if self.fbo is not None:
+            self.fbo.release()
+        self.full = self.ctx.texture((width, height), 4)
         self.full.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        self.coverage = self.ctx.texture((width, height), 1, dtype="f1")
-        self.coverage.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self.fbo = self.ctx.framebuffer(color_attachments=[self.full])
         self.size = (width, height)
         self.clear_full()
 
@@ -48,20 +50,26 @@ class GLImage:
         """Forget the full-resolution tiles (a new camera): the coarse image shows again."""
         w, h = self.size
         if w and h:
-            self.coverage.write(bytes(w * h))
+            self.full.write(bytes(w * h * 4))
         self.tiles = 0
+        self.covered = 0
+
+    @property
+    def complete(self) -> bool:
+        """Every pixel of the full-resolution image has arrived (tiles do not overlap)."""
+        return self.full is not None and self.covered >= self.size[0] * self.size[1]
 
     def put_tile(self, x0: int, y0: int, tile: np.ndarray) -> None:
-        """Upload one full-resolution tile (row 0 = top) and mark it covered."""
+        """Upload one full-resolution RGBA8 tile (row 0 = top; alpha 255 marks it covered)."""
         th, tw = tile.shape[:2]
         w, h = self.size
         tw, th = min(tw, w - x0), min(th, h - y0)
         if tw <= 0 or th <= 0:
             return
-        block = np.ascontiguousarray(tile[:th, :tw], dtype=np.float32)
+        block = np.ascontiguousarray(tile[:th, :tw], dtype=np.uint8)
         self.full.write(block.tobytes(), viewport=(x0, y0, tw, th))
-        self.coverage.write(b"\xff" * (tw * th), viewport=(x0, y0, tw, th))
         self.tiles += 1
+        self.covered += tw * th
 
     def set_coarse(self, image: np.ndarray) -> None:
         """Replace the coarse preview (any size; drawn stretched over the view)."""
@@ -69,29 +77,45 @@ class GLImage:
         if self.coarse is None or self.coarse.size != (w, h):
             if self.coarse is not None:
                 self.coarse.release()
-            self.coarse = self.ctx.texture((w, h), 4, dtype="f4")
+            self.coarse = self.ctx.texture((w, h), 4)
             self.coarse.filter = (moderngl.LINEAR, moderngl.LINEAR)
             self.coarse.repeat_x = self.coarse.repeat_y = False
-        self.coarse.write(np.ascontiguousarray(image, dtype=np.float32).tobytes())
+        self.coarse.write(np.ascontiguousarray(image, dtype=np.uint8).tobytes())
         self.has_coarse = True
 
     def draw(self, viewport: tuple[int, int, int, int], background: tuple[float, float, float]) -> None:
         """Draw into ``viewport`` (x, y from the bottom, w, h in framebuffer pixels)."""
         if self.full is None:
             return
+        if self.complete:
+            self._blit(viewport)
+            return
         self.ctx.viewport = viewport
         self.ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST)
         self.full.use(0)
         (self.coarse or self.full).use(1)
-        self.coverage.use(2)
         self.program["full"].value = 0
         self.program["coarse"].value = 1
-        self.program["coverage"].value = 2
         self.program["background"].value = tuple(float(c) for c in background)
         self.program["use_coarse"].value = 1.0 if self.has_coarse else 0.0
         self.vao.render(moderngl.TRIANGLE_STRIP)
 
+    def _blit(self, viewport: tuple[int, int, int, int]) -> None:
+        """The complete image straight into the bound framebuffer: a copy, no shading (cheap on llvmpipe).
+
+        Texture row 0 is the image's top row, GL's row 0 the bottom: the blit flips.
+        """
+        from OpenGL import GL
+
+        x, y, w, h = viewport
+        screen = self.ctx.fbo
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self.fbo.glo)
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, screen.glo)
+        GL.glBlitFramebuffer(0, 0, w, h, x, y + h, x + w, y, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, screen.glo)
+        screen.use()  # keep moderngl's idea of the bound framebuffer right
+
     def release(self) -> None:
-        for obj in (self.full, self.coverage, self.coarse, self.vao, self.vbo, self.program):
+        for obj in (self.fbo, self.full, self.coarse, self.vao, self.vbo, self.program):
             if obj is not None:
                 obj.release()

@@ -109,11 +109,11 @@ class Overlays:
             ctx.enable(moderngl.BLEND)
             ctx.blend_func = moderngl.SRC_ALPHA, moderngl.ONE_MINUS_SRC_ALPHA
             if self.show_wireframe and self._wire is not None:
-                self._draw_lines(self._wire, (0.85, 0.85, 0.85, 0.35), bias=2e-4)
+                self._draw_lines(self._wire, (0.85, 0.85, 0.85, 0.35), bias=1e-3)
             if self.show_box:
-                self._draw_lines(self._box, (1.0, 0.85, 0.3, 0.9), bias=2e-4)
+                self._draw_lines(self._box, (1.0, 0.85, 0.3, 0.9), bias=1e-3)
         finally:
-            ctx.disable(moderngl.DEPTH_TEST | moderngl.BLEND)
+            ctx.disable(moderngl.DEPTH_TEST | moderngl.BLEND | moderngl.CULL_FACE)
             ctx.scissor = None
 
     def _depth_prepass(self, viewport: tuple[int, int, int, int]) -> None:
@@ -123,12 +123,15 @@ class Overlays:
         does not survive its own state caching reliably, a blend function does.
         """
         ctx = self.ctx
-        ctx.enable(moderngl.DEPTH_TEST | moderngl.BLEND)
+        ctx.enable(moderngl.DEPTH_TEST | moderngl.BLEND | moderngl.CULL_FACE)
+        ctx.front_face = "ccw"   # boundary faces are outward oriented: the front faces are where rays enter
+        ctx.cull_face = "back"
         ctx.depth_func = "<"
         ctx.blend_func = moderngl.ZERO, moderngl.ONE
         self.program["depth_bias"].value = 0.0
         self.program["color"].value = (0.0, 0.0, 0.0, 0.0)
         self._surface[2].render(moderngl.TRIANGLES)
+        ctx.disable(moderngl.CULL_FACE)
 
     def _draw_lines(self, buffers: tuple, color: tuple[float, ...], bias: float) -> None:
         self.ctx.depth_func = "<="

@@ -94,18 +94,31 @@ class Message:
     text: str = ""
 
 
-class QueueSink:
-    """A tile sink that posts each tile to the GL thread's queue (copying it: renderers reuse buffers)."""
+def display_rgba8(image: np.ndarray, background: tuple[float, ...]) -> np.ndarray:
+    """Premultiplied float RGBA -> what the window shows: 8-bit RGB over the background, alpha 255.
 
-    def __init__(self, out: queue.Queue, request: RenderRequest, progress: Callable[[int], None]) -> None:
-        self.out, self.request, self.progress = out, request, progress
+    The same arithmetic as the PNG writer (:func:`viewer.render.image.to_rgb8`), done on the
+    worker, so the window's pixels equal ``ugview render``'s and GL only copies bytes.
+    """
+    from viewer.render.image import to_rgb8
+
+    rgb = to_rgb8(np.asarray(image, np.float32), background)
+    out = np.full(rgb.shape[:2] + (4,), 255, np.uint8)
+    out[..., :3] = rgb
+    return out
+
+
+class QueueSink:
+    """A tile sink that posts each tile, ready to upload, to the GL thread's queue."""
+
+    def __init__(self, out: queue.Queue, request: RenderRequest, background: tuple[float, ...]) -> None:
+        self.out, self.request, self.background = out, request, background
         self.tiles = 0
 
     def put(self, x0: int, y0: int, tile: np.ndarray) -> None:
         self.out.put(Message("tile", self.request.generation, self.request.level, x0, y0,
-                             np.array(tile, dtype=np.float32, copy=True)))
+                             display_rgba8(tile, self.background)))
         self.tiles += 1
-        self.progress(self.tiles)
 
     def close(self) -> None:
         pass
@@ -187,7 +200,8 @@ class Scheduler:
         try:
             if cancel.is_set():
                 raise Cancelled()
-            sink = QueueSink(self.messages, req, lambda n: None) if req.level == FULL else None
+            background = tuple(req.state.tf_obj().background)
+            sink = QueueSink(self.messages, req, background) if req.level == FULL else None
 
             def on_progress(done: int, total: int) -> None:
                 self.messages.put(Message("progress", req.generation, req.level, done, total))
@@ -196,7 +210,8 @@ class Scheduler:
             if cancel.is_set():
                 raise Cancelled()
             if image is not None:
-                self.messages.put(Message("image", req.generation, req.level, data=np.asarray(image, np.float32)))
+                self.messages.put(Message("image", req.generation, req.level,
+                                          data=display_rgba8(image, background)))
             self.messages.put(Message("done", req.generation, req.level,
                                       seconds=time.perf_counter() - t0, stats=stats))
         except Cancelled:

@@ -214,11 +214,11 @@ class ViewerApp:
         self.scheduler.tick()
         self._draw_ui_frame()
         shot = self.read_screen() if capture else None
-        self.frame_times.append(time.perf_counter() - t0)
         err = self.ctx.error
-        if err != "GL_NO_ERROR":
+        if err != "GL_NO_ERROR" and len(self.gl_errors) < 100:
             self.gl_errors.append(err)
-        glfw.swap_buffers(self.window)
+        glfw.swap_buffers(self.window)  # llvmpipe rasterizes here: part of the frame's cost
+        self.frame_times.append(time.perf_counter() - t0)
         return shot
 
     def _draw_ui_frame(self) -> None:
