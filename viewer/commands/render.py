@@ -32,8 +32,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add ``render``, ``composite`` and ``devices``."""
     p = sub.add_parser("render", help="render a mesh to an image (MIR, ZSweep or out-of-core ZSweep)",
                        description="Direct volume rendering of a tetrahedral mesh into a PNG or NPY image.")
-    p.add_argument("input", metavar="INPUT", help="importable mesh, .ugm, .ugn (MIR) or .ugc (ooc)")
-    p.add_argument("--method", default="auto", choices=("auto", "mir", "zsweep", "ooc"))
+    p.add_argument("input", metavar="INPUT", nargs="?",
+                   help="importable mesh, .ugm, .ugn (MIR) or .ugc (ooc); default: the --session's input")
+    p.add_argument("--method", default=None, choices=("auto", "mir", "zsweep", "ooc"),
+                   help="default: the --session's method, else auto")
     p.add_argument("--camera", metavar="CAM.json", help="camera JSON (VTK semantics)")
     p.add_argument("--azimuth", type=float, default=0.0, metavar="A", help="degrees, as vtkCamera.Azimuth")
     p.add_argument("--elevation", type=float, default=0.0, metavar="E", help="degrees, as vtkCamera.Elevation")
@@ -164,6 +166,10 @@ def cmd_render(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     install_warning_printer()
     session = _load_session(args.session)
+    args.input = args.input or session.get("input")  # a viewer session names its input and method
+    if not args.input:
+        raise UgviewError("render: give INPUT, or a --session that names its input")
+    args.method = args.method or session.get("method", "auto")
     size = args.size or ("x".join(map(str, session["size"])) if "size" in session else "512x512")
     w, h = parse_size(size)
     path, info = _resolve_input(args, args.memory)
