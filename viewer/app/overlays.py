@@ -109,9 +109,9 @@ class Overlays:
             ctx.enable(moderngl.BLEND)
             ctx.blend_func = moderngl.SRC_ALPHA, moderngl.ONE_MINUS_SRC_ALPHA
             if self.show_wireframe and self._wire is not None:
-                self._draw_lines(self._wire, (0.85, 0.85, 0.85, 0.35), bias=1e-3)
+                self._draw_lines(self._wire, (0.85, 0.85, 0.85, 0.35), bias=2e-4)
             if self.show_box:
-                self._draw_lines(self._box, (1.0, 0.85, 0.3, 0.9), bias=1e-3)
+                self._draw_lines(self._box, (1.0, 0.85, 0.3, 0.9), bias=2e-4)
         finally:
             ctx.disable(moderngl.DEPTH_TEST | moderngl.BLEND | moderngl.CULL_FACE)
             ctx.scissor = None
@@ -130,7 +130,11 @@ class Overlays:
         ctx.blend_func = moderngl.ZERO, moderngl.ONE
         self.program["depth_bias"].value = 0.0
         self.program["color"].value = (0.0, 0.0, 0.0, 0.0)
+        # push the surface back by its depth slope: lines lying on it (silhouettes seen at a grazing
+        # angle) then pass the test along their whole length instead of dashing
+        ctx.polygon_offset = (2.0, 4.0)
         self._surface[2].render(moderngl.TRIANGLES)
+        ctx.polygon_offset = (0.0, 0.0)
         ctx.disable(moderngl.CULL_FACE)
 
     def _draw_lines(self, buffers: tuple, color: tuple[float, ...], bias: float) -> None:

@@ -54,9 +54,13 @@ class TFEditor:
         imgui.text_disabled("drag points; double-click adds, right-click removes")
         _, self.log_histogram = imgui.checkbox("log histogram", self.log_histogram)
         self._presets()
-        self._colour_points()
         self._range_and_distance()
-        self._files()
+        if imgui.tree_node("colour points"):
+            self._colour_points()
+            imgui.tree_pop()
+        if imgui.tree_node("save / load"):
+            self._files()
+            imgui.tree_pop()
 
     def _histogram(self) -> tuple[np.ndarray, np.ndarray] | None:
         h = self.app.scene.histogram
@@ -125,11 +129,10 @@ class TFEditor:
         for k in range(len(xs) - 1):
             dl.add_rect_filled_multi_color(imgui.ImVec2(to_px(xs[k]), y), imgui.ImVec2(to_px(xs[k + 1]), y + BAR_HEIGHT),
                                            cols[k], cols[k + 1], cols[k + 1], cols[k])
-        for i, (s, *_) in enumerate(tf.color):
-            c = 0xFFFFFFFF if i == self.selected_color else 0xFF808080
-            dl.add_triangle_filled(imgui.ImVec2(to_px(s), y + BAR_HEIGHT - 6),
-                                   imgui.ImVec2(to_px(s) - 5, y + BAR_HEIGHT + 3),
-                                   imgui.ImVec2(to_px(s) + 5, y + BAR_HEIGHT + 3), c)
+        i = min(self.selected_color, len(tf.color) - 1)
+        s = tf.color[i][0]  # the colour point being edited below
+        dl.add_triangle_filled(imgui.ImVec2(to_px(s), y + BAR_HEIGHT - 5), imgui.ImVec2(to_px(s) - 5, y + BAR_HEIGHT + 4),
+                               imgui.ImVec2(to_px(s) + 5, y + BAR_HEIGHT + 4), 0xFFFFFFFF)
 
     def _presets(self) -> None:
         imgui.set_next_item_width(200)

@@ -66,6 +66,7 @@ class ViewerApp:
         self.scheduler = Scheduler(self.backend, coarse_factor=coarse_factor, settle=settle)
         self.exporter = Exporter()
         self.controller = CameraController()
+        self.cursor = (-1.0, -1.0)  # last cursor position seen (window pixels); events carry none
         self.frame_times: deque[float] = deque(maxlen=1000)
         self.full_geometry: tuple | None = None   # (camera, w, h) the full texture shows
         self.status = ""
@@ -142,7 +143,7 @@ class ViewerApp:
         if action == glfw.RELEASE:
             self.controller.release()
             return
-        x, y = glfw.get_cursor_pos(self.window)
+        x, y = self.cursor
         if io.want_capture_mouse or not self.in_view(x, y):
             return
         if button == glfw.MOUSE_BUTTON_LEFT:
@@ -154,12 +155,13 @@ class ViewerApp:
 
     def on_cursor_pos(self, window: object, x: float, y: float) -> None:
         imgui.get_io().add_mouse_pos_event(x, y)
+        self.cursor = (x, y)
         self.controller.move(self.camera, x, y, self.view_rect[3])
 
     def on_scroll(self, window: object, dx: float, dy: float) -> None:
         io = imgui.get_io()
         io.add_mouse_wheel_event(dx, dy)
-        x, y = glfw.get_cursor_pos(self.window)
+        x, y = self.cursor
         if dy and not io.want_capture_mouse and self.in_view(x, y):
             zoom(self.camera, 1.1 ** dy)
 
@@ -187,7 +189,7 @@ class ViewerApp:
     def to_session(self) -> Session:
         """The current view as a session (what ``ugview render --session`` reproduces)."""
         s = self.session
-        return Session(input=str(self.scene.path), camera=self.camera.copy(), tf=self.tf.copy(),
+        return Session(input=str(Path(self.scene.path).resolve()), camera=self.camera.copy(), tf=self.tf.copy(),
                        method=self.method, size=self.render_size, export_size=s.export_size,
                        memory=s.memory, overlays={"bounding_box": self.overlays.show_box,
                                                   "wireframe": self.overlays.show_wireframe})

@@ -103,7 +103,7 @@ class Session:
         except ValidationError as e:
             raise ValidationError(f"{path}: {e}") from None
         if s.input is not None and not os.path.isabs(s.input):
-            s.input = str((Path(path).resolve().parent / s.input))
+            s.input = os.path.normpath(Path(path).resolve().parent / s.input)
         return s
 
     def save(self, path: str | Path) -> None:
