@@ -166,7 +166,8 @@ def cmd_render(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     install_warning_printer()
     session = _load_session(args.session)
-    args.input = args.input or session.get("input")  # a viewer session names its input and method
+    if not args.input and session.get("input"):  # a viewer session names its input (relative: to itself)
+        args.input = str(Path(args.session).resolve().parent / session["input"])
     if not args.input:
         raise UgviewError("render: give INPUT, or a --session that names its input")
     args.method = args.method or session.get("method", "auto")
