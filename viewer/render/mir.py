@@ -116,7 +116,21 @@ class Projector:
         self.count_k = runtime.kernel("mir_project", "mir_count")
         self.write_k = runtime.kernel("mir_project", "mir_write")
         self.out = cl.Buffer(runtime.context, cl.mem_flags.WRITE_ONLY, self.cap * RECORD.itemsize)
+        self._bufs: dict[str, Any] = {}
         self.seconds = 0.0
+
+    def buffer(self, name: str, nbytes: int) -> Any:
+        """A device buffer kept for reuse: PoCL does not hand freed buffers back to the OS promptly."""
+        cl = _cl()
+        b = self._bufs.get(name)
+        if b is None or b.size < nbytes:
+            b = self._bufs[name] = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, max(nbytes, 64))
+        return b
+
+    def upload(self, name: str, host: np.ndarray) -> Any:
+        b = self.buffer(name, host.nbytes)
+        _cl().enqueue_copy(self.rt.queue, b, np.ascontiguousarray(host))
+        return b
 
     def _args(self, first: int, n: int, rows: tuple[int, int]) -> list[Any]:
         return [np.int32(first), np.int32(n), self.cam, np.int32(self.W), np.int32(self.H),
@@ -144,15 +158,13 @@ class Projector:
     def project(self, cells: np.ndarray) -> Iterator[np.ndarray]:
         """All records of a chunk of ``(k, 4, 4)`` float32 cells, in batches of at most ``cap``."""
         t0 = time.perf_counter()
-        cl = _cl()
-        ctx, mf = self.rt.context, cl.mem_flags
         k = len(cells)
-        cells_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(cells))
-        counts_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * k)
+        cells_buf = self.upload("cells", cells)
+        counts_buf = self.buffer("counts", 4 * k)
         counts = self.count(cells_buf, 0, k, counts_buf, (0, self.H))
         ends = np.cumsum(counts, dtype=np.uint64)
         offsets = ends - counts
-        offsets_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=offsets)
+        offsets_buf = self.upload("offsets", offsets)
         self.seconds += time.perf_counter() - t0
         start = 0
         while start < k:
@@ -184,16 +196,13 @@ class Projector:
 
 def estimate_records(reader: UgnReader, projector: Projector, samples: int = 64, per: int = 256) -> int:
     """Expected record count from the count pass on ``samples`` evenly spread slices of cells."""
-    cl = _cl()
     n = reader.n_cells
     if n == 0:
         return 0
     starts = np.unique(np.linspace(0, max(0, n - per), min(samples, max(1, n // per))).astype(np.int64))
     cells = np.concatenate([reader.read(int(s), int(s) + per) for s in starts])
-    ctx, mf = projector.rt.context, cl.mem_flags
-    cb = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(cells))
-    counts = projector.count(cb, 0, len(cells), cl.Buffer(ctx, mf.READ_WRITE, 4 * len(cells)),
-                             (0, projector.H))
+    counts = projector.count(projector.upload("cells", cells), 0, len(cells),
+                             projector.buffer("counts", 4 * len(cells)), (0, projector.H))
     return int(round(float(counts.mean()) * n))
 
 
@@ -279,6 +288,7 @@ class MirView:
         self.camera = self.entry.camera
         self.image: np.ndarray | None = None
         self._resident: Any = None
+        self._bufs: dict[str, Any] = {}
         self._calls = 0
         sx, sy = self.camera.screen_scale(self.width, self.height)
         self._cam4 = np.array([sx, sy, float(self.camera.parallel_projection), 0], np.float32)
@@ -318,6 +328,13 @@ class MirView:
               np.int32(self.width), np.int32(self.height), self._cam4.view(_cl().cltypes.float4)[0],
               tf_buf, np.int32(ntf), state)
 
+    def _buffer(self, name: str, nbytes: int) -> Any:
+        """A device buffer kept for reuse (PoCL does not hand freed buffers back promptly)."""
+        b = self._bufs.get(name)
+        if b is None or b.size < nbytes:
+            b = self._bufs[name] = _cl().Buffer(self.rt.context, _cl().mem_flags.READ_WRITE, max(64, nbytes))
+        return b
+
     def _band(self, r0: int, r1: int, tf_buf: Any, ntf: int) -> np.ndarray:
         cl = _cl()
         W = self.width
@@ -326,15 +343,16 @@ class MirView:
         st[:, 3] = 1.0
         a, b = int(self.entry.row_offsets[r0]), int(self.entry.row_offsets[r1])
         if b > a:
-            state = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=st)
+            state = self._buffer("state", st.nbytes)
+            cl.enqueue_copy(self.rt.queue, state, st)
             if self._resident is not None:
                 self._launch(self._resident, self.entry.n_records, r0 * W, npix, tf_buf, ntf, state)
             else:
-                piece = max(1024, self.memory // 4 // RECORD.itemsize)
+                piece = max(1024, self.memory // 8 // RECORD.itemsize)
+                rb = self._buffer("records", min(b - a, piece) * RECORD.itemsize)
                 for s in range(a, b, piece):
                     recs = self.entry.read(s, min(b, s + piece))
-                    rb = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                                   hostbuf=recs)
+                    cl.enqueue_copy(self.rt.queue, rb, recs)
                     self._launch(rb, len(recs), r0 * W, npix, tf_buf, ntf, state)
             cl.enqueue_copy(self.rt.queue, st, state)
         st[:, 3] = 1.0 - st[:, 3]
@@ -376,6 +394,7 @@ class MirView:
 
     def close(self) -> None:
         self._resident = None
+        self._bufs.clear()
         self.entry.close()
 
     def __enter__(self) -> MirView:
