@@ -1,0 +1,56 @@
+// MIR step 3 (DESIGN.md section 4): composite each pixel's sorted segments.
+//
+// One work item per pixel of a run of consecutive pixels [pix0, pix0 + npix).
+// The records (sorted by pixel, then z_front) may be any contiguous piece of
+// the sorted intersection file: the work item finds its pixel's first record
+// by binary search and continues the ray state it is given (premultiplied rgb,
+// transmittance T), so a pixel whose segments straddle two pieces is simply
+// composited in two launches. Each segment is integrated exactly by
+// ug_segment (split at every colour and opacity control point); the gaps
+// between segments (a non-convex mesh) contribute nothing; a ray stops once
+// its opacity reaches UG_OPAQUE.
+#include "integrate.h"
+
+typedef struct {
+    uint zkey, pixel;
+    float zb, sf, sb;
+} mir_record;
+
+inline float mir_unsortable(uint k) {  // inverse of mir_sortable / sortable_f32
+    return as_float((k >> 31) ? (k & 0x7fffffffu) : ~k);
+}
+
+// first index in [0, n) whose pixel is >= p
+inline ulong mir_lower_bound(__global const mir_record *rec, ulong n, uint p) {
+    ulong lo = 0, hi = n;
+    while (lo < hi) {
+        ulong mid = (lo + hi) >> 1;
+        if (rec[mid].pixel < p) lo = mid + 1; else hi = mid;
+    }
+    return lo;
+}
+
+// cam: s0 sx, s1 sy, s2 parallel (0/1)
+__kernel void mir_composite(__global const mir_record *rec, ulong n, uint pix0, int npix, int W, int H,
+                            float4 cam, __global const float8 *tf, int ntf, __global float4 *state) {
+    int k = get_global_id(0);
+    if (k >= npix) return;
+    uint p = pix0 + (uint)k;
+    ug_ray ray;
+    float4 st = state[k];
+    ray.rgb = st.xyz;
+    ray.T = st.w;
+    if (ray.T < 1.0f - UG_OPAQUE) return;
+    ulong r = mir_lower_bound(rec, n, p);
+    if (r >= n || rec[r].pixel != p) return;
+    int i = (int)(p % (uint)W), j = (int)(p / (uint)W);
+    float X = (2.0f * (i + 0.5f) / W - 1.0f) * cam.s0;
+    float Y = (1.0f - 2.0f * (j + 0.5f) / H) * cam.s1;
+    float dl = cam.s2 != 0.0f ? 1.0f : sqrt(X * X + Y * Y + 1.0f);  // |d| with d.z == 1
+    for (; r < n && rec[r].pixel == p; r++) {
+        mir_record s = rec[r];
+        ug_segment(&ray, tf, ntf, s.sf, s.sb, (s.zb - mir_unsortable(s.zkey)) * dl);
+        if (ray.T < 1.0f - UG_OPAQUE) break;
+    }
+    state[k] = (float4)(ray.rgb, ray.T);
+}

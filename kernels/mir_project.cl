@@ -1,0 +1,135 @@
+// MIR step 1 (DESIGN.md section 4): project cells of the normalized file to pixel segments.
+//
+// One work item per cell. The cell's 4 vertices (x, y, z, s) go to eye space
+// with the camera basis passed as floats, by the same instruction sequence for
+// every vertex (FP_CONTRACT OFF: no fused multiply-add that could differ between
+// code paths), so a vertex shared by several cells gets bitwise the same eye
+// coordinates everywhere and ug_tet_setup's canonical face planes agree. Each
+// pixel of the cell's screen bounding box whose ray hits the cell gives one
+// record (pixel, z_front, z_back, s_front, s_back).
+//
+// Output counts are unknown up front, so each batch runs twice:
+//   mir_count  -> counts[c] = records of cell c inside rows [row_lo, row_hi)
+//   (host: exclusive prefix sum -> offsets)
+//   mir_write  -> records of cell c at out[offsets[c] ...], in pixel order
+// Both passes make the same decisions (same code), so no record is dropped and
+// the output order is deterministic (cell order, then pixel order).
+#pragma OPENCL FP_CONTRACT OFF
+#include "raytet.h"
+
+// 20 bytes, the cache file's record: a little-endian u64 sort key (pixel << 32 |
+// order-preserving bits of z_front) followed by z_back, s_front, s_back.
+typedef struct {
+    uint zkey, pixel;
+    float zb, sf, sb;
+} mir_record;
+
+inline uint mir_sortable(float z) {  // as viewer.preprocess.extsort.sortable_f32
+    uint u = as_uint(z);
+    return (u >> 31) ? ~u : (u | 0x80000000u);
+}
+
+// cam (the kernel's `camera` buffer, copied to a private array):
+// 0-2 eye position, 3-5 right, 6-8 up, 9-11 forward, 12 sx, 13 sy, 14 parallel (0/1)
+inline float3 mir_to_eye(const float *cam, float4 p) {
+    float dx = p.x - cam[0], dy = p.y - cam[1], dz = p.z - cam[2];
+    return (float3)(dx * cam[3] + dy * cam[4] + dz * cam[5],
+                    dx * cam[6] + dy * cam[7] + dz * cam[8],
+                    dx * cam[9] + dy * cam[10] + dz * cam[11]);
+}
+
+// Pixel box [i0, i1] x [j0, j1] of the cell, conservative by one pixel; empty when i0 > i1.
+// A cell reaching to or behind the eye plane (perspective) gets the whole screen: the
+// per-pixel ray test, clipped at depth 0, decides exactly.
+inline int4 mir_pixel_box(const float3 v[4], const float *cam, int W, int H) {
+    float zmax = fmax(fmax(v[0].z, v[1].z), fmax(v[2].z, v[3].z));
+    if (zmax <= 0.0f) return (int4)(1, 0, 1, 0);
+    float lx = INFINITY, hx = -INFINITY, ly = INFINITY, hy = -INFINITY;
+    int par = cam[14] != 0.0f;
+    for (int k = 0; k < 4; k++) {
+        float X = v[k].x, Y = v[k].y;
+        if (!par) {
+            if (!(v[k].z > 1e-6f * fabs(X) + 1e-6f * fabs(Y) + 1e-30f)) return (int4)(0, W - 1, 0, H - 1);
+            X /= v[k].z;
+            Y /= v[k].z;
+        }
+        // continuous pixel coordinates: pixel i's centre is at i + 0.5
+        float px = (X / cam[12] + 1.0f) * 0.5f * W, py = (1.0f - Y / cam[13]) * 0.5f * H;
+        lx = fmin(lx, px); hx = fmax(hx, px); ly = fmin(ly, py); hy = fmax(hy, py);
+    }
+    lx = clamp(floor(lx - 0.5f) - 1.0f, 0.0f, (float)W);
+    hx = clamp(ceil(hx - 0.5f) + 1.0f, -1.0f, (float)(W - 1));
+    ly = clamp(floor(ly - 0.5f) - 1.0f, 0.0f, (float)H);
+    hy = clamp(ceil(hy - 0.5f) + 1.0f, -1.0f, (float)(H - 1));
+    return (int4)((int)lx, (int)hx, (int)ly, (int)hy);
+}
+
+inline int mir_setup(__global const float4 *cells, int c, const float *cam, int W, int H, ug_tet *t, int4 *box) {
+    float3 v[4], key[4];
+    float s[4];
+    for (int k = 0; k < 4; k++) {
+        float4 p = cells[4 * c + k];
+        key[k] = p.xyz;
+        v[k] = mir_to_eye(cam, p);
+        s[k] = p.w;
+    }
+    *box = mir_pixel_box(v, cam, W, H);
+    if ((*box).x > (*box).y || (*box).z > (*box).w) return 0;
+    return ug_tet_setup(v, key, s, t);
+}
+
+// The ray through the centre of pixel (i, j), as in Camera.rays.
+inline void mir_ray(const float *cam, int i, int j, int W, int H, float3 *o, float3 *d) {
+    float X = (2.0f * (i + 0.5f) / W - 1.0f) * cam[12];
+    float Y = (1.0f - 2.0f * (j + 0.5f) / H) * cam[13];
+    if (cam[14] != 0.0f) { *o = (float3)(X, Y, 0.0f); *d = (float3)(0.0f, 0.0f, 1.0f); }
+    else { *o = (float3)(0.0f); *d = (float3)(X, Y, 1.0f); }
+}
+
+__kernel void mir_count(__global const float4 *cells, int first, int n, __constant float *camera, int W, int H,
+                        int row_lo, int row_hi, __global uint *counts) {
+    int c = first + get_global_id(0);
+    if (c >= first + n) return;
+    float cam[16];
+    for (int k = 0; k < 16; k++) cam[k] = camera[k];
+    ug_tet t;
+    int4 b;
+    uint m = 0;
+    if (mir_setup(cells, c, cam, W, H, &t, &b)) {
+        int j0 = max(b.z, row_lo), j1 = min(b.w, row_hi - 1);
+        for (int j = j0; j <= j1; j++)
+            for (int i = b.x; i <= b.y; i++) {
+                float3 o, d;
+                float zf, zb, sf, sb;
+                mir_ray(cam, i, j, W, H, &o, &d);
+                m += ug_tet_ray(&t, o, d, 0.0f, &zf, &zb, &sf, &sb);
+            }
+    }
+    counts[c] = m;
+}
+
+__kernel void mir_write(__global const float4 *cells, int first, int n, __constant float *camera, int W, int H,
+                        int row_lo, int row_hi, __global const ulong *offsets, ulong base,
+                        __global mir_record *out) {
+    int c = first + get_global_id(0);
+    if (c >= first + n) return;
+    float cam[16];
+    for (int k = 0; k < 16; k++) cam[k] = camera[k];
+    ug_tet t;
+    int4 b;
+    if (!mir_setup(cells, c, cam, W, H, &t, &b)) return;
+    ulong at = offsets[c] - base;
+    int j0 = max(b.z, row_lo), j1 = min(b.w, row_hi - 1);
+    for (int j = j0; j <= j1; j++)
+        for (int i = b.x; i <= b.y; i++) {
+            float3 o, d;
+            mir_record r;
+            float zf;
+            mir_ray(cam, i, j, W, H, &o, &d);
+            if (ug_tet_ray(&t, o, d, 0.0f, &zf, &r.zb, &r.sf, &r.sb)) {
+                r.zkey = mir_sortable(zf);
+                r.pixel = (uint)(j * W + i);
+                out[at++] = r;
+            }
+        }
+}

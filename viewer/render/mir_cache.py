@@ -1,0 +1,267 @@
+"""The MIR cache: normalized meshes and sorted intersection files, keyed by content.
+
+A **cache entry** is the sorted intersection file of one view (DESIGN.md
+section 4): a container of kind ``'mir'`` (magic ``UGVMIRX``), version
+:data:`VERSION`, with
+
+- ``records``: :data:`RECORD` rows sorted by (pixel, z_front): ``key`` is the
+  little-endian u64 ``pixel << 32 | sortable_f32(z_front)``, then ``zb``,
+  ``sf``, ``sb`` float32 (20 bytes a segment);
+- ``row_offsets``: u64 (height + 1,), the first record of every image row;
+- meta ``key``: what the entry was made from (mesh fingerprint, camera,
+  width, height, projection version), ``digest`` (SHA-256 of the key's
+  canonical JSON, also the file name), ``source`` (the ``.ugn`` path),
+  ``n_records``, ``bounds``, ``scalar_range``.
+
+Opening an entry checks the container (magic, version, sizes, CRCs), that the
+stored key hashes to the stored digest, and, when the caller knows what it
+wants, that the key is the wanted one: a stale or foreign entry is never used
+(:func:`find_entry` returns None and the renderer rebuilds it;
+:class:`MirEntry` with ``expect`` raises).
+
+The **mesh fingerprint** is a SHA-256 over the ``.ugn`` cells array's shape
+and its per-MiB-block CRC-32 list, which the container already stores: a
+content hash that costs nothing to compute, even for a 6 GB file.
+
+Importable meshes and ``.ugm`` files are normalized once into the cache as
+``<hash>.ugn`` (:func:`prepare_ugn`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from viewer.errors import FormatError, UgviewError
+from viewer.io.container import ContainerReader, ContainerWriter, detect_kind
+from viewer.model import Camera, TetMesh
+
+KIND = "mir"
+VERSION = 1
+PROJECTION_VERSION = 1  # bump when kernels/mir_project.cl changes what it emits
+RECORD = np.dtype([("key", "<u8"), ("zb", "<f4"), ("sf", "<f4"), ("sb", "<f4")])
+
+
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/ugview``, else ``~/.cache/ugview``."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "ugview"
+
+
+def cache_folder(cache_dir: str | Path | None) -> Path:
+    d = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UgviewError(f"{d}: cannot create the cache folder ({e.strerror})") from None
+    return d
+
+
+def pixel_of(key: np.ndarray) -> np.ndarray:
+    """Pixel ids (u32) of record keys."""
+    return (np.asarray(key, np.uint64) >> np.uint64(32)).astype(np.uint32)
+
+
+def z_front_of(key: np.ndarray) -> np.ndarray:
+    """z_front (float32) of record keys: the inverse of ``sortable_f32``."""
+    u = (np.asarray(key, np.uint64) & np.uint64(0xFFFFFFFF)).astype(np.uint32)
+    top = (u >> np.uint32(31)).astype(bool)
+    return np.where(top, u & np.uint32(0x7FFFFFFF), ~u).view(np.float32)
+
+
+# ------------------------------------------------------------------ meshes
+def ugn_fingerprint(path: str | Path) -> str:
+    """Content fingerprint of a ``.ugn`` file (its cells' block CRCs; see the module docstring)."""
+    with ContainerReader(path, "ugn") as r:
+        a = r.arrays["cells"]
+        text = json.dumps({"shape": a["shape"], "block": a["block_bytes"], "crc": a["crc32"]})
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _mesh_hash(mesh: TetMesh) -> str:
+    h = hashlib.sha256()
+    for a in (mesh.points, mesh.scalar, mesh.cells.astype(np.int64)):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _file_hash(path: Path) -> str:
+    """A cheap identity of an importable file: resolved path, size, modification time."""
+    st = path.stat()
+    return hashlib.sha256(f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}".encode()).hexdigest()
+
+
+def prepare_ugn(source: str | Path | TetMesh, cache_dir: Path, memory: int, progress: bool = True) -> Path:
+    """The ``.ugn`` to render: ``source`` itself, or its normalized copy in the cache (made once)."""
+    from viewer.preprocess.normalize import normalize
+
+    if isinstance(source, TetMesh):
+        name, src = _mesh_hash(source), source
+    else:
+        path = Path(source)
+        if not path.exists():
+            raise UgviewError(f"{path}: no such file")
+        kind = detect_kind(path)
+        if kind == "ugn":
+            return path
+        if kind == "ugm":
+            with ContainerReader(path, "ugm") as r:
+                name = r.meta.get("content_hash") or _file_hash(path)
+        elif kind in ("ugc", "mir"):
+            raise UgviewError(f"{path}: is a .{kind} file; MIR renders a mesh (.ugm, .ugn or importable)")
+        else:
+            name = _file_hash(path)
+        src = path
+    out = cache_dir / f"{name[:40]}.ugn"
+    if out.exists():
+        try:
+            ContainerReader(out, "ugn").close()
+            return out
+        except FormatError:
+            pass  # a damaged cached copy: make it again
+    normalize(src, out, memory=memory, tmpdir=cache_dir, progress=progress)
+    return out
+
+
+# ----------------------------------------------------------------- entries
+def entry_key(fingerprint: str, camera: Camera, width: int, height: int) -> dict[str, Any]:
+    return {"format": VERSION, "projection": PROJECTION_VERSION, "mesh": fingerprint,
+            "camera": camera.to_dict(), "width": int(width), "height": int(height)}
+
+
+def key_digest(key: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(key, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def entry_path(cache_dir: Path, key: dict[str, Any]) -> Path:
+    return cache_dir / f"{key_digest(key)[:40]}.mir"
+
+
+class EntryWriter:
+    """Streams sorted records into a new cache entry and counts records per row."""
+
+    def __init__(self, path: Path, key: dict[str, Any], meta: dict[str, Any]) -> None:
+        self.path, self.key = path, key
+        self.width, self.height = key["width"], key["height"]
+        self._w = ContainerWriter(path, KIND, VERSION)
+        self._w.meta.update(meta)
+        self._w.meta.update({"key": key, "digest": key_digest(key)})
+        self._rows = np.zeros(self.height, np.int64)
+        self._last = -1
+        self.n = 0
+
+    def __enter__(self) -> EntryWriter:
+        self._w.__enter__()
+        self._w.begin_array("records", RECORD)
+        return self
+
+    def append(self, recs: np.ndarray) -> None:
+        if not len(recs):
+            return
+        first = int(recs["key"][0])
+        if first < self._last:
+            raise RuntimeError("internal error: intersection records out of order")
+        self._last = int(recs["key"][-1])
+        self._rows += np.bincount(pixel_of(recs["key"]) // np.uint32(self.width), minlength=self.height)
+        self._w.append(recs)
+        self.n += len(recs)
+
+    def __exit__(self, et: Any, ev: Any, tb: Any) -> bool:
+        if et is None:
+            self._w.end_array()
+            offsets = np.zeros(self.height + 1, np.uint64)
+            np.cumsum(self._rows, out=offsets[1:].view(np.int64))
+            self._w.add_array("row_offsets", offsets)
+            self._w.meta["n_records"] = self.n
+        return self._w.__exit__(et, ev, tb)
+
+
+class MirEntry:
+    """A checked, open cache entry: meta, row offsets, and chunked record reads.
+
+    Parameters
+    ----------
+    path : the ``.mir`` file
+    expect : the key it must have (None: any, e.g. ``ugview composite ENTRY``)
+    """
+
+    def __init__(self, path: str | Path, expect: dict[str, Any] | None = None) -> None:
+        self.path = Path(path)
+        self._r = ContainerReader(self.path, KIND, versions=(VERSION,))
+        try:
+            self._check(expect)
+        except BaseException:
+            self._r.close()
+            raise
+
+    def _fail(self, problem: str) -> FormatError:
+        return FormatError(self.path, problem)
+
+    def _check(self, expect: dict[str, Any] | None) -> None:
+        m = self._r.meta
+        key = m.get("key")
+        if not isinstance(key, dict) or key_digest(key) != m.get("digest"):
+            raise self._fail("cache entry key does not match its digest (corrupt or foreign entry)")
+        if key.get("format") != VERSION or key.get("projection") != PROJECTION_VERSION:
+            raise self._fail("cache entry was made by another ugview version (stale); render again")
+        if expect is not None and key != expect:
+            raise self._fail("cache entry is for another mesh, camera or image size (stale or foreign)")
+        if "records" not in self._r.arrays or "row_offsets" not in self._r.arrays:
+            raise self._fail("cache entry lacks its arrays (corrupt)")
+        if self._r.dtype("records") != RECORD:
+            raise self._fail("cache entry records have the wrong layout")
+        self.key = key
+        self.width, self.height = int(key["width"]), int(key["height"])
+        self.row_offsets = self._r.read("row_offsets").astype(np.int64)
+        n = self._r.rows("records")
+        if (len(self.row_offsets) != self.height + 1 or self.row_offsets[0] != 0
+                or self.row_offsets[-1] != n or np.any(np.diff(self.row_offsets) < 0)):
+            raise self._fail("cache entry row offsets disagree with its records (corrupt)")
+        self.camera = Camera.from_dict(key["camera"])
+        self.meta = m
+
+    @property
+    def n_records(self) -> int:
+        return int(self.row_offsets[-1])
+
+    @property
+    def nbytes(self) -> int:
+        return self.n_records * RECORD.itemsize
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        return self._r.read_rows("records", start, stop)
+
+    def check_source(self) -> None:
+        """Refuse an entry whose source ``.ugn`` still exists but has changed since (stale)."""
+        src = self.meta.get("source")
+        if src and Path(src).exists():
+            try:
+                now = ugn_fingerprint(src)
+            except FormatError:
+                return
+            if now != self.key["mesh"]:
+                raise self._fail(f"stale cache entry: its mesh {src} has changed since; render it again")
+
+    def close(self) -> None:
+        self._r.close()
+
+    def __enter__(self) -> MirEntry:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def find_entry(path: Path, key: dict[str, Any]) -> MirEntry | None:
+    """The entry at ``path`` if it exists, is sound and has exactly ``key``; else None (rebuild)."""
+    if not path.exists():
+        return None
+    try:
+        return MirEntry(path, expect=key)
+    except FormatError:
+        return None
