@@ -103,9 +103,23 @@ def _record_cost(dtype: np.dtype, key_bytes: int) -> int:
     return 2 * dtype.itemsize + key_bytes + _INDEX_BYTES
 
 
+def _take(recs: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """``recs[order]``; structured records are moved as rows of a 2-D integer view.
+
+    NumPy gathers a structured array element by element through its generic copy;
+    ``take`` along axis 0 of an (n, itemsize / 4) uint32 view moves each row as one
+    block, about 3x faster for 16 to 24 byte records (measured for MIR's 20-byte ones).
+    """
+    size = recs.dtype.itemsize
+    if recs.dtype.names is None or not recs.flags.c_contiguous or recs.ndim != 1 or size % 4:
+        return recs[order]
+    rows = recs.view(np.uint32).reshape(len(recs), size // 4)
+    return np.take(rows, order, axis=0).view(recs.dtype).reshape(len(order))
+
+
 def _sort_run(buf: np.ndarray, key: KeyFunc) -> np.ndarray:
     order = np.argsort(key(buf), kind="stable")
-    return buf[order]
+    return _take(buf, order)
 
 
 class _RunReader:
@@ -184,7 +198,7 @@ def _merge_batch(live: list[_RunReader]) -> np.ndarray:
     if len(parts) == 1:
         return recs.copy()
     keys = np.concatenate([p[1] for p in parts])
-    return recs[np.argsort(keys, kind="stable")]
+    return _take(recs, np.argsort(keys, kind="stable"))
 
 
 class _RunStore:
