@@ -11,7 +11,6 @@ drawn without depth test.
 
 from __future__ import annotations
 
-
 import moderngl
 import numpy as np
 

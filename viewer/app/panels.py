@@ -143,7 +143,7 @@ class Panels:
 
     # ------------------------------------------------------------ export
     def _export(self) -> None:
-        app, ex = self.app, self.app.exporter
+        ex = self.app.exporter
         imgui.set_next_item_width(160)
         _, self.export_size = imgui.input_int2("size", self.export_size)
         imgui.set_next_item_width(200)

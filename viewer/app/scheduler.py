@@ -236,6 +236,8 @@ class Scheduler:
                 break
             if not self.job or m.generation != self.job[1].generation:
                 continue
+            if self.job[2].is_set() and m.kind in ("tile", "image"):
+                continue  # cancelled: tiles still in flight belong to a camera no longer shown
             req = self.job[1]
             if m.kind == "done":
                 self.last_done = m

@@ -49,6 +49,7 @@ class ViewerApp:
 
     def __init__(self, scene: Scene, session: Session, *, visible: bool = True,
                  backend: RenderBackend | None = None, coarse_factor: int = 4, settle: float = 0.12) -> None:
+        _no_tqdm_monitor()
         self.scene = scene
         self.session = session
         self.camera = session.camera
@@ -342,6 +343,16 @@ class ViewerApp:
         imgui.destroy_context()
         glfw.destroy_window(self.window)
         glfw.terminate()
+
+
+def _no_tqdm_monitor() -> None:
+    """Renderers' (disabled) progress bars would start tqdm's monitor thread, which outlives the window."""
+    try:
+        import tqdm
+
+        tqdm.tqdm.monitor_interval = 0
+    except ImportError:
+        pass
 
 
 def _open_window(size: tuple[int, int], visible: bool) -> object:

@@ -1,0 +1,190 @@
+"""The viewer's logic without a window: TF edits, camera interaction, the progressive scheduler."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from viewer.app import tf_edit
+from viewer.app.interaction import CameraController, axis_view, default_camera, orbit, pan, zoom
+from viewer.model.camera import Camera
+from viewer.model.transfer import TransferFunction
+
+
+def _tf() -> TransferFunction:
+    return TransferFunction(color=[[0, 0, 0, 1], [0.5, 0, 1, 0], [1, 1, 0, 0]],
+                            opacity=[[0, 0], [0.5, 0.8], [1, 0.1]], unit_distance=0.5)
+
+
+# ------------------------------------------------------------------ TF edits
+def test_opacity_point_moves_between_its_neighbours_and_ends_keep_their_scalar():
+    tf = tf_edit.move_opacity_point(_tf(), 1, 0.7, 1.4)
+    assert tf.opacity[1] == [0.7, 1.0]               # opacity clamped to 1
+    tf = tf_edit.move_opacity_point(tf, 1, 5.0, 0.3)  # past the right neighbour: stops before it
+    assert 0.999 < tf.opacity[1][0] < 1.0 and tf.opacity[1][1] == 0.3
+    tf = tf_edit.move_opacity_point(tf, 0, 0.4, 0.6)
+    assert tf.opacity[0] == [0.0, 0.6]
+
+
+def test_add_and_remove_opacity_points():
+    tf = tf_edit.add_opacity_point(_tf(), 0.25, 0.5)
+    assert [p[0] for p in tf.opacity] == [0, 0.25, 0.5, 1]
+    assert float(tf.alpha(0.25)) == 0.5
+    tf = tf_edit.add_opacity_point(tf, 0.25, 0.9)     # same scalar: moves the point, no duplicate
+    assert len(tf.opacity) == 4 and tf.opacity[1][1] == 0.9
+    tf = tf_edit.remove_opacity_point(tf, 1)
+    assert [p[0] for p in tf.opacity] == [0, 0.5, 1]
+    assert tf_edit.remove_opacity_point(tf, 0).opacity == tf.opacity  # the ends stay
+
+
+def test_colour_points_and_rescale():
+    tf = tf_edit.add_color_point(_tf(), 0.25)
+    assert tf.color[1][0] == 0.25 and tf.color[1][1:] == pytest.approx([0, 0.5, 0.5])  # the colour there
+    tf = tf_edit.set_color(tf, 1, (1.0, 2.0, -1.0))
+    assert tf.color[1][1:] == [1.0, 1.0, 0.0]
+    tf = tf_edit.remove_color_point(tf, 1)
+    assert len(tf.color) == 3
+    r = tf_edit.rescale(tf, 10, 30)
+    assert [p[0] for p in r.opacity] == [10, 20, 30] and [p[0] for p in r.color] == [10, 20, 30]
+    assert float(r.alpha(20)) == pytest.approx(0.8)
+    assert tf_edit.set_unit_distance(tf, 2.0).tau(0.5) == pytest.approx(0.4)
+
+
+# ------------------------------------------------------------- interaction
+def test_orbit_keeps_distance_and_focal_point_and_turns_the_view():
+    cam = Camera.reset_to((0, 1, 0, 1, 0, 1))
+    d0, fp = cam.distance, list(cam.focal_point)
+    before = np.asarray(cam.position) - fp
+    orbit(cam, 100, 0)
+    after = np.asarray(cam.position) - fp
+    assert cam.distance == pytest.approx(d0) and cam.focal_point == fp
+    angle = np.degrees(np.arccos(before @ after / (np.linalg.norm(before) * np.linalg.norm(after))))
+    assert angle == pytest.approx(40.0)              # 0.4 degrees a pixel
+    _, up, fwd = cam.basis()
+    assert abs(np.dot(cam.view_up, fwd)) < 1e-9       # view-up kept orthogonal
+
+
+def test_zoom_pan_and_axis_views():
+    b = (-1, 1, -2, 2, 0, 1)
+    cam = default_camera(b)
+    d0 = cam.distance
+    assert zoom(cam, 2.0).distance == pytest.approx(d0 / 2)
+    fp = np.asarray(cam.focal_point)
+    right, up, _ = cam.basis()
+    pan(cam, 10, 0, 100)  # drag right: the scene follows the mouse, so the camera goes left
+    assert np.dot(np.asarray(cam.focal_point) - fp, right) < 0
+    v = axis_view(cam, "+X", b)
+    _, _, fwd = v.basis()
+    assert fwd == pytest.approx([1, 0, 0]) and v.focal_point == pytest.approx([0, 0, 0.5])
+    assert axis_view(cam, "-Z", b).basis()[2] == pytest.approx([0, 0, -1])
+
+
+def test_controller_maps_drags_to_modes():
+    cam = Camera.reset_to((0, 1, 0, 1, 0, 1))
+    c = CameraController()
+    assert not c.move(cam, 5, 5, 100)                 # no button held
+    c.press("zoom", 0, 50)
+    d0 = cam.distance
+    assert c.move(cam, 0, 40, 100) and cam.distance < d0   # drag up zooms in
+    c.release()
+    assert not c.move(cam, 0, 0, 100)
+
+
+# --------------------------------------------------------------- scheduler
+@pytest.fixture
+def tiny_scene():
+    from viewer.app.scene import Scene
+    from viewer.preprocess.generate import cube_5tets
+
+    m = cube_5tets()
+    return Scene.from_mesh(m, Path("cube.ugm"))
+
+
+def _wait(sched, cond, timeout=30.0):
+    t_end = time.perf_counter() + timeout
+    msgs = []
+    while time.perf_counter() < t_end:
+        msgs += sched.drain()
+        sched.tick()
+        if cond():
+            return msgs
+        time.sleep(0.005)
+    raise AssertionError("scheduler: timed out")
+
+
+def test_coarse_then_full_with_tiles_equal_to_the_reference(tiny_scene):
+    from viewer.app.backend import RenderBackend
+    from viewer.app.scheduler import COARSE, FULL, Scheduler, ViewState, display_rgba8
+    from viewer.reference import render_reference
+
+    threads = set(threading.enumerate())
+    cam = default_camera(tiny_scene.bounds)
+    tf = TransferFunction.default(tiny_scene.scalar_range, tiny_scene.bounds)
+    sched = Scheduler(RenderBackend(tiny_scene, force_method="reference"), coarse_factor=4, settle=0.05)
+    try:
+        state = ViewState.of(cam, tf, "auto", 24, 16)
+        sched.set_view(state)
+        msgs = _wait(sched, lambda: sched.shown_full == state)
+        levels = [m.level for m in msgs if m.kind == "done"]
+        assert levels == [COARSE, FULL]                 # the view was still: coarse first, then full
+        coarse = [m for m in msgs if m.kind == "image"][0].data
+        assert coarse.shape == (4, 6, 4)
+        full = np.zeros((16, 24, 4), np.uint8)
+        for m in msgs:
+            if m.kind == "tile":
+                full[m.y0:m.y0 + m.data.shape[0], m.x0:m.x0 + m.data.shape[1]] = m.data
+        want = display_rgba8(render_reference(tiny_scene.mesh, cam, tf, 24, 16).astype(np.float32), tf.background)
+        assert np.abs(full.astype(int) - want).max() <= 1
+        assert (full[..., :3].sum(axis=2) > 0).mean() > 0.3
+    finally:
+        sched.close()
+    assert set(threading.enumerate()) == threads        # the worker is joined
+
+
+def test_a_new_view_cancels_stale_full_work_and_drops_its_tiles(tiny_scene):
+    from viewer.app.scheduler import FULL, Scheduler, ViewState
+
+    started, release = threading.Event(), threading.Event()
+    seen = []
+
+    def slow_backend(req, sink, cancel, stats, on_progress):
+        """Renders bands of a real reference image, waiting between bands like a slow kernel."""
+        from viewer.reference import render_reference
+
+        img = render_reference(tiny_scene.mesh, req.state.camera_obj(), req.state.tf_obj(),
+                               req.width, req.height).astype(np.float32)
+        if sink is None:
+            return img
+        seen.append(req.state)
+        for y0 in range(0, req.height, 4):
+            started.set()
+            release.wait(5)
+            sink.put(0, y0, img[y0:y0 + 4])  # a tile in flight when the cancel comes
+            if cancel.is_set():
+                from viewer.render import Cancelled
+                raise Cancelled()
+        return None
+
+    cam = default_camera(tiny_scene.bounds)
+    tf = TransferFunction.default(tiny_scene.scalar_range, tiny_scene.bounds)
+    sched = Scheduler(slow_backend, coarse_factor=2, settle=0.0)
+    try:
+        a = ViewState.of(cam, tf, "auto", 16, 16)
+        sched.set_view(a)
+        _wait(sched, lambda: sched.job is not None and sched.job[1].level == FULL and started.is_set())
+        stale_cancel = sched.job[2]
+        b = ViewState.of(cam.copy().azimuth(30), tf, "auto", 16, 16)
+        sched.set_view(b)                                 # the camera moved during the full render
+        assert stale_cancel.is_set()
+        release.set()
+        msgs = _wait(sched, lambda: sched.shown_full == b)
+        tiles = [m for m in msgs if m.kind == "tile"]
+        assert len(tiles) == 4 and all(m.generation == sched.job[1].generation for m in tiles)
+        assert seen == [a, b]
+    finally:
+        release.set()
+        sched.close()

@@ -1,0 +1,196 @@
+"""The window under Xvfb: a real GL context, synthetic input events, framebuffer read-back.
+
+One window on a small demo mesh serves the whole module (opening GL, ImGui
+and OpenCL costs seconds); the last test closes it and checks that no thread
+is left. Each check compares pixels read back from the framebuffer.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+pytestmark = [pytest.mark.gl, pytest.mark.usefixtures("x_display")]
+
+SIZE = (192, 440)  # tall enough for the side panel to show the TF editor
+CELLS = 3000
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory, x_display):
+    import os
+
+    glfw = pytest.importorskip("glfw")
+    cache = tmp_path_factory.mktemp("cache")
+    old = {k: os.environ.get(k) for k in ("XDG_CACHE_HOME", "UGVIEW_CACHE")}
+    os.environ["XDG_CACHE_HOME"] = os.environ["UGVIEW_CACHE"] = str(cache)
+    if not glfw.init():
+        pytest.skip(f"gl: GLFW cannot use the display {x_display}")
+    from viewer.app.interaction import default_camera
+    from viewer.app.scene import open_scene
+    from viewer.app.window import ViewerApp
+    from viewer.model.session import Session
+    from viewer.model.transfer import TransferFunction
+
+    threads = set(threading.enumerate())
+    scene = open_scene(None, demo_cells=CELLS)
+    s = Session(input=str(scene.path), camera=default_camera(scene.bounds), method="zsweep", size=SIZE,
+                tf=TransferFunction.default(scene.scalar_range, scene.bounds),
+                overlays={"bounding_box": False, "wireframe": False})
+    a = ViewerApp(scene, s, visible=True, settle=0.05)
+    a.threads_before = threads
+    a.run_until(lambda: a.full_done and a._prep is None, timeout=60)
+    yield a
+    a.close()
+    for k, v in old.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
+def settle(app, timeout=60.0):
+    """Frames until the full image of the current view is on screen; the framebuffer's view region."""
+    shot = app.run_until(lambda: app.full_done, timeout=timeout, capture=True)
+    assert app.gl_errors == []
+    return app.view_pixels(shot).astype(int)
+
+
+def offline(app, tf=None, method="zsweep"):
+    """What `ugview render` computes for the window's camera and TF (same dispatcher, same PNG arithmetic)."""
+    from viewer.render.dispatch import render
+    from viewer.render.image import to_rgb8
+
+    tf = tf or app.tf
+    w, h = app.render_size
+    img = render(app.scene.path, app.camera, tf, w, h, method=method)
+    return to_rgb8(img, tf.background).astype(int)
+
+
+def frames(app, n=2):
+    for _ in range(n):
+        app.step()
+
+
+def test_window_shows_the_volume_equal_to_the_offline_render(app):
+    view = settle(app)
+    assert view.shape == (SIZE[1], SIZE[0], 3)
+    covered = (view.sum(axis=2) > 6).mean()
+    assert 0.2 < covered < 0.95                      # the mesh, with background around it
+    want = offline(app)
+    assert np.abs(view - want).max() <= 1
+
+
+def test_left_drag_orbits_and_the_image_follows(app):
+    import glfw
+
+    before, cam0 = settle(app), app.camera.copy()
+    x0, y0, w, h = app.view_rect
+    cx, cy = x0 + w / 2, y0 + h / 2
+    app.on_cursor_pos(None, cx, cy)
+    app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.PRESS, 0)
+    for k in range(1, 6):                            # a drag over several frames: coarse images follow
+        app.on_cursor_pos(None, cx + 12 * k, cy)
+        app.step()
+    app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.RELEASE, 0)
+    assert app.camera.distance == pytest.approx(cam0.distance)
+    assert np.linalg.norm(np.subtract(app.camera.position, cam0.position)) > 0.1 * cam0.distance
+    after = settle(app)
+    assert np.abs(after - before).mean() > 2
+    assert np.abs(after - offline(app)).max() <= 1
+
+
+def test_wheel_zooms_and_r_resets(app):
+    import glfw
+
+    from viewer.app.interaction import default_camera
+
+    x0, y0, w, h = app.view_rect
+    app.on_cursor_pos(None, x0 + w / 2, y0 + h / 2)
+    d0 = app.camera.distance
+    app.on_scroll(None, 0, 2)
+    assert app.camera.distance == pytest.approx(d0 / 1.1 ** 2)
+    zoomed = settle(app)
+    app.on_key(None, glfw.KEY_R, 0, glfw.PRESS, 0)
+    assert app.camera.to_dict() == default_camera(app.scene.bounds).to_dict()
+    reset = settle(app)
+    assert (zoomed.sum(axis=2) > 6).mean() > (reset.sum(axis=2) > 6).mean()  # closer: bigger on screen
+
+
+def test_dragging_an_opacity_point_recomposites_the_cached_mir_view(app):
+    import glfw
+
+    before = settle(app)
+    editor = app.panels.tf_editor
+    tf0 = app.tf.copy()
+    x, y = editor.point_pixels[-1]                  # the last opacity point (max scalar, opacity 1)
+    app.on_cursor_pos(None, x, y)
+    frames(app)
+    app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.PRESS, 0)
+    frames(app)
+    for k in range(1, 5):
+        app.on_cursor_pos(None, x, y + 15 * k)
+        frames(app, 1)
+    app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.RELEASE, 0)
+    frames(app)
+    assert app.tf.opacity[-1][0] == tf0.opacity[-1][0]
+    assert app.tf.opacity[-1][1] < 0.8               # dragged down
+    first = settle(app, timeout=90)                  # the first edit builds the MIR view of this camera
+    assert np.abs(first - before).mean() > 1
+    assert np.abs(first - offline(app)).max() <= 1
+    # a second edit with the camera still: only a re-composite of the cached intersections
+    from viewer.app import tf_edit
+
+    editor.set_tf(tf_edit.move_opacity_point(app.tf, len(app.tf.opacity) - 1, 0, 1.0))
+    second = settle(app)
+    assert app.last_stats["method"] == "mir re-composite"
+    assert np.abs(second - offline(app)).max() <= 1
+
+
+def test_resizing_the_window_renders_at_the_new_size(app):
+    import glfw
+
+    ww, wh = glfw.get_window_size(app.window)
+    glfw.set_window_size(app.window, ww + 40, wh + 20)
+    app.run_until(lambda: app.render_size == (SIZE[0] + 40, SIZE[1] + 20), timeout=10)
+    view = settle(app)
+    assert view.shape == (SIZE[1] + 20, SIZE[0] + 40, 3)
+    assert np.abs(view - offline(app)).max() <= 1
+    glfw.set_window_size(app.window, ww, wh)
+    app.run_until(lambda: app.render_size == SIZE, timeout=10)
+
+
+def test_screenshot_export_in_the_background_equals_the_window(app, tmp_path):
+    from viewer.render.image import read_png
+
+    view = settle(app)
+    app.panels.export_size = list(app.render_size)
+    app.panels.export_path = str(tmp_path / "shot.png")
+    app.panels.start_export()
+    n = 0
+    while app.exporter.running or app.exporter.proc is not None:
+        app.step()                                  # the window keeps drawing meanwhile
+        n += 1
+    assert "saved" in app.exporter.message, app.exporter.message
+    assert n > 3
+    png = read_png(tmp_path / "shot.png").astype(int)
+    assert png.shape == view.shape
+    assert np.abs(png - view).max() <= 1
+
+
+def test_bounding_box_overlay_is_drawn_over_the_volume(app):
+    plain = settle(app)
+    app.overlays.show_box = True
+    boxed = app.view_pixels(app.step(capture=True)).astype(int)
+    app.overlays.show_box = False
+    changed = np.abs(boxed - plain).sum(axis=2) > 30
+    assert 0.002 < changed.mean() < 0.1             # thin lines, not a fill
+    assert app.gl_errors == []
+
+
+def test_close_stops_every_thread(app):
+    app.close()
+    left = set(threading.enumerate()) - app.threads_before
+    assert not left, f"threads left behind: {left}"
