@@ -38,33 +38,74 @@ inline float3 mir_to_eye(const float *cam, float4 p) {
                     dx * cam[9] + dy * cam[10] + dz * cam[11]);
 }
 
-// Pixel box [i0, i1] x [j0, j1] of the cell, conservative by one pixel; empty when i0 > i1.
-// A cell reaching to or behind the eye plane (perspective) gets the whole screen: the
-// per-pixel ray test, clipped at depth 0, decides exactly.
-inline int4 mir_pixel_box(const float3 v[4], const float *cam, int W, int H) {
+// The cell's screen footprint: its vertices in continuous pixel coordinates (pixel i's
+// centre at i + 0.5, rows downwards) and its pixel box [i0, i1] x [j0, j1], conservative by
+// one pixel (empty when i0 > i1). A cell reaching to or behind the eye plane (perspective)
+// gets the whole screen ("full"): the per-pixel ray test, clipped at depth 0, decides.
+typedef struct {
+    float2 p[4];
+    int4 box;
+    int full;
+} mir_footprint;
+
+inline void mir_footprint_of(const float3 v[4], const float *cam, int W, int H, mir_footprint *f) {
+    f->full = 0;
+    f->box = (int4)(1, 0, 1, 0);
     float zmax = fmax(fmax(v[0].z, v[1].z), fmax(v[2].z, v[3].z));
-    if (zmax <= 0.0f) return (int4)(1, 0, 1, 0);
+    if (zmax <= 0.0f) return;
     float lx = INFINITY, hx = -INFINITY, ly = INFINITY, hy = -INFINITY;
     int par = cam[14] != 0.0f;
     for (int k = 0; k < 4; k++) {
         float X = v[k].x, Y = v[k].y;
         if (!par) {
-            if (!(v[k].z > 1e-6f * fabs(X) + 1e-6f * fabs(Y) + 1e-30f)) return (int4)(0, W - 1, 0, H - 1);
+            if (!(v[k].z > 1e-6f * fabs(X) + 1e-6f * fabs(Y) + 1e-30f)) {
+                f->full = 1;
+                f->box = (int4)(0, W - 1, 0, H - 1);
+                return;
+            }
             X /= v[k].z;
             Y /= v[k].z;
         }
-        // continuous pixel coordinates: pixel i's centre is at i + 0.5
         float px = (X / cam[12] + 1.0f) * 0.5f * W, py = (1.0f - Y / cam[13]) * 0.5f * H;
+        f->p[k] = (float2)(px, py);
         lx = fmin(lx, px); hx = fmax(hx, px); ly = fmin(ly, py); hy = fmax(hy, py);
     }
     lx = clamp(floor(lx - 0.5f) - 1.0f, 0.0f, (float)W);
     hx = clamp(ceil(hx - 0.5f) + 1.0f, -1.0f, (float)(W - 1));
     ly = clamp(floor(ly - 0.5f) - 1.0f, 0.0f, (float)H);
     hy = clamp(ceil(hy - 0.5f) + 1.0f, -1.0f, (float)(H - 1));
-    return (int4)((int)lx, (int)hx, (int)ly, (int)hy);
+    f->box = (int4)((int)lx, (int)hx, (int)ly, (int)hy);
 }
 
-inline int mir_setup(__global const float4 *cells, int c, const float *cam, int W, int H, ug_tet *t, int4 *box) {
+// Pixels of row j worth a ray test: the x extent of the projected cell (the hull of its
+// 4 projected vertices) within the slab of rows [j - 0.5, j + 1.5], widened by one pixel.
+// Only a speed-up: it skips pixels whose rays surely miss; the exact test decides the rest,
+// and mir_count and mir_write compute the same spans.
+inline int2 mir_row_span(const mir_footprint *f, int j) {
+    if (f->full) return (int2)(f->box.x, f->box.y);
+    float yc = j + 0.5f, lo = INFINITY, hi = -INFINITY;
+    for (int k = 0; k < 4; k++)
+        if (fabs(f->p[k].y - yc) <= 1.0f) { lo = fmin(lo, f->p[k].x); hi = fmax(hi, f->p[k].x); }
+    for (int e = 0; e < 6; e++) {
+        int a = e < 3 ? 0 : (e < 5 ? 1 : 2);
+        int b = e < 3 ? e + 1 : (e < 5 ? e - 1 : 3);
+        float2 pa = f->p[a], pb = f->p[b];
+        for (int side = -1; side <= 1; side += 2) {
+            float y = yc + side;
+            if ((pa.y - y) * (pb.y - y) < 0.0f) {
+                float x = pa.x + (y - pa.y) * (pb.x - pa.x) / (pb.y - pa.y);
+                lo = fmin(lo, x); hi = fmax(hi, x);
+            }
+        }
+    }
+    if (!(lo <= hi)) return (int2)(1, 0);
+    int i0 = (int)clamp(floor(lo - 0.5f) - 1.0f, (float)f->box.x, (float)f->box.y + 1.0f);
+    int i1 = (int)clamp(ceil(hi - 0.5f) + 1.0f, (float)f->box.x - 1.0f, (float)f->box.y);
+    return (int2)(i0, i1);
+}
+
+inline int mir_setup(__global const float4 *cells, int c, const float *cam, int W, int H, ug_tet *t,
+                     mir_footprint *f) {
     float3 v[4], key[4];
     float s[4];
     for (int k = 0; k < 4; k++) {
@@ -73,8 +114,8 @@ inline int mir_setup(__global const float4 *cells, int c, const float *cam, int 
         v[k] = mir_to_eye(cam, p);
         s[k] = p.w;
     }
-    *box = mir_pixel_box(v, cam, W, H);
-    if ((*box).x > (*box).y || (*box).z > (*box).w) return 0;
+    mir_footprint_of(v, cam, W, H, f);
+    if (f->box.x > f->box.y || f->box.z > f->box.w) return 0;
     return ug_tet_setup(v, key, s, t);
 }
 
@@ -93,17 +134,19 @@ __kernel void mir_count(__global const float4 *cells, int first, int n, __consta
     float cam[16];
     for (int k = 0; k < 16; k++) cam[k] = camera[k];
     ug_tet t;
-    int4 b;
+    mir_footprint f;
     uint m = 0;
-    if (mir_setup(cells, c, cam, W, H, &t, &b)) {
-        int j0 = max(b.z, row_lo), j1 = min(b.w, row_hi - 1);
-        for (int j = j0; j <= j1; j++)
-            for (int i = b.x; i <= b.y; i++) {
+    if (mir_setup(cells, c, cam, W, H, &t, &f)) {
+        int j0 = max(f.box.z, row_lo), j1 = min(f.box.w, row_hi - 1);
+        for (int j = j0; j <= j1; j++) {
+            int2 span = mir_row_span(&f, j);
+            for (int i = span.x; i <= span.y; i++) {
                 float3 o, d;
                 float zf, zb, sf, sb;
                 mir_ray(cam, i, j, W, H, &o, &d);
                 m += ug_tet_ray(&t, o, d, 0.0f, &zf, &zb, &sf, &sb);
             }
+        }
     }
     counts[c] = m;
 }
@@ -116,12 +159,13 @@ __kernel void mir_write(__global const float4 *cells, int first, int n, __consta
     float cam[16];
     for (int k = 0; k < 16; k++) cam[k] = camera[k];
     ug_tet t;
-    int4 b;
-    if (!mir_setup(cells, c, cam, W, H, &t, &b)) return;
+    mir_footprint f;
+    if (!mir_setup(cells, c, cam, W, H, &t, &f)) return;
     ulong at = offsets[c] - base;
-    int j0 = max(b.z, row_lo), j1 = min(b.w, row_hi - 1);
-    for (int j = j0; j <= j1; j++)
-        for (int i = b.x; i <= b.y; i++) {
+    int j0 = max(f.box.z, row_lo), j1 = min(f.box.w, row_hi - 1);
+    for (int j = j0; j <= j1; j++) {
+        int2 span = mir_row_span(&f, j);
+        for (int i = span.x; i <= span.y; i++) {
             float3 o, d;
             mir_record r;
             float zf;
@@ -132,4 +176,5 @@ __kernel void mir_write(__global const float4 *cells, int first, int n, __consta
                 out[at++] = r;
             }
         }
+    }
 }
