@@ -9,6 +9,24 @@ from pathlib import Path
 from viewer.errors import UgviewError
 
 
+def return_freed_memory() -> None:
+    """Make glibc give large freed buffers back to the system at once.
+
+    glibc raises its mmap threshold each time a big block is freed, after which
+    NumPy's large temporaries come from the heap and stay resident after use;
+    a fixed threshold keeps the process's RSS near its live data, which is what
+    the memory budget promises. No effect where glibc is absent.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.mallopt(-3, 128 << 10)  # M_MMAP_THRESHOLD: fixed, so no dynamic raising
+    except (OSError, AttributeError):
+        pass
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text.replace("_", ""))
@@ -81,6 +99,7 @@ def _done(args: argparse.Namespace, out: Path, what: str, t0: float) -> None:
 
 
 def cmd_normalize(args: argparse.Namespace) -> int:
+    return_freed_memory()
     from viewer.errors import install_warning_printer
     from viewer.preprocess.normalize import normalize
 
@@ -92,6 +111,7 @@ def cmd_normalize(args: argparse.Namespace) -> int:
 
 
 def cmd_metacells(args: argparse.Namespace) -> int:
+    return_freed_memory()
     from viewer.errors import install_warning_printer
     from viewer.preprocess.metacells import build_metacells
 
@@ -114,6 +134,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_subdivide(args: argparse.Namespace) -> int:
+    return_freed_memory()
     from viewer.errors import install_warning_printer
     from viewer.preprocess.subdivide import subdivide
 

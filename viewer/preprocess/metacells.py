@@ -47,7 +47,7 @@ from viewer.preprocess.extsort import (
     sortable_f32,
     work_folder,
 )
-from viewer.preprocess.normalize import CORNER, _corner_records
+from viewer.preprocess.normalize import _corner_records
 from viewer.preprocess.source import MeshSource, SortedGather, open_source
 
 Fetch = Callable[[int, int], tuple[np.ndarray, ...]]
@@ -290,4 +290,4 @@ def _write(src: MeshSource, plan: _Plan, fetch: Fetch, out_path: Path, m: int, s
     return count
 
 
-__all__ = ["build_metacells", "DEFAULT_VERTICES_PER_METACELL", "CORNER"]
+__all__ = ["build_metacells", "DEFAULT_VERTICES_PER_METACELL"]
