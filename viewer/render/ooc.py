@@ -5,10 +5,13 @@ projected (its 8 corners) to a screen rectangle and to the eye depths of its
 nearest and farthest corners. Per screen tile, in row-band order:
 
 * the metacells whose rectangle meets the tile, ordered by nearest corner;
-* the sweep keeps a *pool* of cells from the metacells loaded so far, in order
-  of their front-most vertex; a metacell is loaded (merged into the pool) when
-  the sweep reaches its nearest corner, and released (evictable) once the sweep
-  passes its farthest corner;
+* the sweep keeps a *pool* of the tile's cells from the metacells loaded so
+  far, in order of their front-most vertex; a metacell is loaded (its cells
+  meeting the tile merged into the pool) when the sweep reaches its nearest
+  corner. From then on only the pool holds its cells, and each leaves the pool
+  as the sweep passes it, so everything of the metacell is freed at the latest
+  when the sweep passes its farthest corner (the prepared metacell itself
+  stays in the LRU cache only while the budget allows);
 * cells are handed to the :class:`~viewer.render.sweep.TileSweeper` with the
   sweep depth ``min(next cell front in the pool, nearest corner of the
   metacells not loaded yet)``: no cell still on disk can start before it.
@@ -30,6 +33,7 @@ not depend on the image size or on the mesh size (only on the metacell size).
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -52,21 +56,26 @@ from viewer.render.sweep import (
     vertex_pixels,
 )
 
-PREPARED_BYTES_PER_CELL = 64 + 4 + 16 + 16  # packed, front, tile ranges, sort temporaries
+PREPARED_BYTES_PER_CELL = 16 + 4 + 8  # cells (local, int32), front, tile ranges (int16)
+PREPARED_BYTES_PER_VERTEX = 16          # eye (x, y, z, s)
 CAPACITY = 64
+TAKE, MIN_TAKE = 1 << 16, 2048  # cells packed and handed to the sweeper per step (bounds the copies)
+STEP_BYTES_PER_CELL = 400  # packed (64) x 3 copies, work items (~5 x 16), row temporaries (~128)
+PREPARE_FACTOR = 6  # raw bytes + id gathers and sorts while a metacell is prepared
 
 
 @dataclass
 class Prepared:
-    """The cells one metacell projects in this view, ordered by front-most vertex depth."""
+    """The cells one metacell projects in this view, ordered by front-most vertex depth (compact)."""
 
-    packed: np.ndarray  # (m, 16) float32
-    front: np.ndarray   # (m,) float32
-    tiles: tuple[np.ndarray, ...]  # tx0, tx1, ty0, ty1 (int32)
+    eye: np.ndarray    # (nv, 4) float32 eye-space vertices and scalar
+    cells: np.ndarray  # (m, 4) int32 local vertices in increasing global id
+    front: np.ndarray  # (m,) float32
+    tiles: np.ndarray  # (m, 4) int16 tx0, tx1, ty0, ty1
 
     @property
     def nbytes(self) -> int:
-        return self.packed.nbytes + self.front.nbytes + sum(t.nbytes for t in self.tiles)
+        return self.eye.nbytes + self.cells.nbytes + self.front.nbytes + self.tiles.nbytes
 
 
 def owned_front_cells(ids: np.ndarray, cells: np.ndarray, n_owned: int, z: np.ndarray) -> np.ndarray:
@@ -89,12 +98,12 @@ def prepare(f: MetacellFile, k: int, camera: Camera, tile: int, width: int, heig
     ev = eye_vertices(camera, mc.points, mc.scalar)
     cells = owned_front_cells(mc.ids, mc.cells.astype(np.int64), mc.n_owned, ev[:, 2])
     tiles = cell_tiles(vertex_pixels(camera, ev, width, height), cells, tile, width, height)
-    visible = tiles[0] <= tiles[1]
+    visible = np.nonzero(tiles[0] <= tiles[1])[0]
     cells = cells[visible]
     front = ev[cells, 2].min(axis=1)
     order = np.argsort(front, kind="stable")
-    cells = cells[order]
-    return Prepared(ev[cells].reshape(-1, 16), front[order], tuple(t[visible][order] for t in tiles))
+    ranges = np.stack([t[visible][order] for t in tiles], axis=1).astype(np.int16)
+    return Prepared(ev, cells[order].astype(np.int32), front[order], ranges)
 
 
 def metacell_screen(index: np.ndarray, camera: Camera, tile: int, width: int,
@@ -148,10 +157,11 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
         n_mc = len(f.index)
         st.update(method="ooc", device=rt.name, cells=int(f.meta.get("n_cells", 0)), tile=tile, width=width,
                   height=height, metacells_total=n_mc, bytes_read=0)
-        budget = _check_budget(f, memory, tile)
+        budget, step = _check_budget(f, memory, tile, prefetch)
         out = sink if sink is not None else ArraySink(width, height)
         try:
-            _render(f, camera, tf, width, height, tile, memory, budget, prefetch, out, st, cancel, on_progress, rt)
+            _render(f, camera, tf, width, height, tile, memory, (budget, step), prefetch, out, st, cancel,
+                    on_progress, rt)
             out.close()
         except BaseException:
             out.abort()
@@ -162,22 +172,35 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
 
 
 def _estimate(index: np.ndarray, k: int) -> int:
-    return int(index["nbytes"][k]) + PREPARED_BYTES_PER_CELL * int(index["n_cells"][k])
+    """Prepared bytes of metacell ``k`` at most (all its cells projected by it)."""
+    return PREPARED_BYTES_PER_VERTEX * int(index["n_vertices"][k]) + PREPARED_BYTES_PER_CELL * int(index["n_cells"][k])
 
 
-def _check_budget(f: MetacellFile, memory: int, tile: int) -> int:
-    """Bytes left for metacells; a clear error when the largest metacell does not fit."""
+def _check_budget(f: MetacellFile, memory: int, tile: int, prefetch: int) -> tuple[int, int]:
+    """Split the budget: ``(bytes for resident metacells, cells packed per sweep step)``.
+
+    The budget covers the tile's pending lists, the working set of a sweep step
+    (packed cells, work items and their temporaries, about :data:`STEP_BYTES_PER_CELL`
+    a cell), the metacells being prepared on the prefetch threads (raw bytes and
+    temporaries, about :data:`PREPARE_FACTOR` times the raw size each) and the
+    prepared metacells kept resident. A budget that cannot hold the largest
+    metacell is a user error.
+    """
     lists = tile * tile * CAPACITY * SEGMENT_BYTES
-    budget = int(memory) - lists
     if len(f.index) == 0:
-        return max(budget, 0)
-    sizes = f.index["nbytes"].astype(np.int64) + PREPARED_BYTES_PER_CELL * f.index["n_cells"].astype(np.int64)
-    largest = int(sizes.max())
-    if budget < largest:
-        raise UgviewError(f"{f.path}: memory budget {memory >> 20} MiB is smaller than the largest metacell "
-                          f"({largest / 2**20:.1f} MiB prepared, plus {lists >> 20} MiB of pending lists); "
-                          f"rebuild the metacells with a smaller --vertices-per-metacell or raise --memory")
-    return budget
+        return max(int(memory) - lists, 0), MIN_TAKE
+    raw = int(f.index["nbytes"].max())
+    prepared = max(_estimate(f.index, k) for k in range(len(f.index)))
+    preparing = max(1, prefetch) * PREPARE_FACTOR * raw
+    step = int(np.clip((int(memory) // 8) // STEP_BYTES_PER_CELL, MIN_TAKE, TAKE))
+    budget = int(memory) - lists - preparing - step * STEP_BYTES_PER_CELL
+    if budget < prepared:
+        need = lists + preparing + MIN_TAKE * STEP_BYTES_PER_CELL + prepared
+        raise UgviewError(f"{f.path}: memory budget {memory / 2**20:.1f} MiB is too small for its largest metacell "
+                          f"({raw / 2**20:.1f} MiB on disk; about {need / 2**20:.1f} MiB needed with "
+                          f"{prefetch} prefetch threads and --tile {tile}); rebuild the metacells with a smaller "
+                          f"--vertices-per-metacell or raise --memory")
+    return budget, step
 
 
 def _tile_lists(near: np.ndarray, tiles: tuple[np.ndarray, ...], tile: int, width: int,
@@ -194,24 +217,33 @@ def _tile_lists(near: np.ndarray, tiles: tuple[np.ndarray, ...], tile: int, widt
 
 
 def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, height: int, tile: int,
-            memory: int, budget: int, prefetch: int, out: object, st: dict, cancel: Event | None,
+            memory: int, plan: tuple[int, int], prefetch: int, out: object, st: dict, cancel: Event | None,
             on_progress: Callable[[int, int], None] | None, rt: object) -> None:
-    near, far, mtiles = metacell_screen(f.index, camera, tile, width, height)
+    near, _, mtiles = metacell_screen(f.index, camera, tile, width, height)
     lists = _tile_lists(near, mtiles, tile, width, height)
 
-    def load(k: int) -> tuple[Prepared, int]:
+    lock = threading.Lock()
+
+    def load(k: int) -> tuple[Prepared, int]:  # on a prefetch thread
         prep = prepare(f, k, camera, tile, width, height)
-        st["bytes_read"] += int(f.index["nbytes"][k])  # += on an int is atomic enough under the GIL
+        with lock:
+            st["bytes_read"] += int(f.index["nbytes"][k])
         return prep, prep.nbytes
 
-    pf = Prefetcher(load, lambda k: _estimate(f.index, k), np.concatenate(lists + [np.zeros(0, int)]).tolist(),
-                    budget, prefetch, st)
     sweeper = TileSweeper(rt, camera, tf, width, height, tile, memory, capacity=CAPACITY, stats=st)
+    base_lists = sweeper.lists_bytes
+
+    def external() -> int:  # held outside the cache: the tile's unswept cells and grown pending lists
+        return st["pool_bytes"] + sweeper.lists_bytes - base_lists
+
+    st["pool_bytes"] = 0
+    pf = Prefetcher(load, lambda k: _estimate(f.index, k), np.concatenate(lists + [np.zeros(0, int)]).tolist(),
+                    plan[0], prefetch, st, external)
     st["projected_cells"] = 0
     try:
         for t, (x0, y0, tw, th) in enumerate(tiles_of(width, height, tile)):
             sweeper.begin(x0, y0, tw, th)
-            _sweep_tile(sweeper, pf, lists[t], near, far, (x0 // tile, y0 // tile), st, cancel)
+            _sweep_tile(sweeper, pf, lists[t], near, (x0 // tile, y0 // tile), plan[1], st, cancel)
             out.put(x0, y0, sweeper.finish())
             pf.release_all()
             if on_progress is not None:
@@ -221,51 +253,73 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
     st["tiles"] = len(lists)
 
 
-def _tile_cells(prep: Prepared, tx: int, ty: int) -> tuple[np.ndarray, np.ndarray]:
-    tx0, tx1, ty0, ty1 = prep.tiles
-    sel = np.nonzero((tx0 <= tx) & (tx1 >= tx) & (ty0 <= ty) & (ty1 >= ty))[0]
-    return prep.packed[sel], prep.front[sel]
+@dataclass
+class Run:
+    """One loaded metacell's cells meeting the tile, front-sorted; ``pos`` is the first not yet swept."""
+
+    eye: np.ndarray
+    cells: np.ndarray
+    front: np.ndarray
+    pos: int = 0
+
+    @property
+    def next_front(self) -> float:
+        return float(self.front[self.pos]) if self.pos < len(self.front) else math.inf
 
 
-def _merge(pool: tuple[np.ndarray, np.ndarray], new: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, ...]:
-    """Merge two front-sorted cell sets (stable: pool first among equals)."""
-    (pp, pfr), (npk, nfr) = pool, new
-    if len(pfr) == 0:
-        return npk, nfr
-    if len(nfr) == 0:
-        return pp, pfr
-    at = np.searchsorted(pfr, nfr, side="right") + np.arange(len(nfr))
-    mask = np.zeros(len(pfr) + len(nfr), bool)
-    mask[at] = True
-    packed = np.empty((len(mask), 16), np.float32)
-    front = np.empty(len(mask), np.float32)
-    packed[mask], front[mask] = npk, nfr
-    packed[~mask], front[~mask] = pp, pfr
-    return packed, front
+def tile_run(prep: Prepared, tx: int, ty: int) -> Run:
+    """The metacell's cells meeting tile (tx, ty), compact (local cells + the metacell's eye vertices)."""
+    t = prep.tiles
+    sel = np.nonzero((t[:, 0] <= tx) & (t[:, 1] >= tx) & (t[:, 2] <= ty) & (t[:, 3] >= ty))[0]
+    return Run(prep.eye, prep.cells[sel], prep.front[sel])
 
 
-def _sweep_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.ndarray, far: np.ndarray,
-                txy: tuple[int, int], st: dict, cancel: Event | None) -> None:
-    pool: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 16), np.float32), np.zeros(0, np.float32))
-    active: list[int] = []
+def take(runs: list[Run], limit: float, most: int = TAKE) -> tuple[np.ndarray, np.ndarray]:
+    """Remove from the runs the cells with front < ``limit`` (at most about ``most``), packed, front-sorted."""
+    heads = [r.front[r.pos:r.pos + most] for r in runs]
+    cand = np.concatenate(heads) if heads else np.zeros(0, np.float32)
+    if len(cand) > most:  # keep the batch bounded: stop at the most-th smallest front
+        limit = min(limit, float(np.partition(cand, most)[most]))
+    parts, fronts = [], []
+    for r in runs:
+        end = r.pos + int(np.searchsorted(r.front[r.pos:r.pos + most], limit, side="left"))
+        if end > r.pos:
+            parts.append(r.eye[r.cells[r.pos:end]].reshape(-1, 16))
+            fronts.append(r.front[r.pos:end])
+            r.pos = end
+    runs[:] = [r for r in runs if r.pos < len(r.front)]
+    if not parts:
+        return np.zeros((0, 16), np.float32), np.zeros(0, np.float32)
+    front = np.concatenate(fronts)
+    order = np.argsort(front, kind="stable")
+    return np.concatenate(parts)[order], front[order]
+
+
+def _sweep_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.ndarray,
+                txy: tuple[int, int], step: int, st: dict, cancel: Event | None) -> None:
+    runs: list[Run] = []
     i = 0
     while not sweeper.done:
+        nf = min((r.next_front for r in runs), default=math.inf)
         # load every metacell whose nearest corner the sweep has reached
-        while i < len(mcs) and (len(pool[1]) == 0 or near[mcs[i]] <= pool[1][0]):
+        while i < len(mcs) and (nf == math.inf or near[mcs[i]] <= nf):
             k = int(mcs[i])
-            new = _tile_cells(pf.get(k), *txy)
-            st["projected_cells"] += len(new[1])
-            pool = _merge(pool, new)
-            active.append(k)
+            run = tile_run(pf.get(k), *txy)
+            pf.release(k)  # the run holds what this tile needs of k; the cache may evict it
+            st["projected_cells"] += len(run.front)
+            if len(run.front):
+                runs.append(run)
+                nf = min(nf, run.next_front)
+                st["pool_bytes"] += run.cells.nbytes + run.front.nbytes
             i += 1
-        if len(pool[1]) == 0:
+        if nf == math.inf:
             break
         limit = float(near[mcs[i]]) if i < len(mcs) else math.inf
-        take = max(1, int(np.searchsorted(pool[1], limit, side="left")))
-        z = min(limit, float(pool[1][take])) if take < len(pool[1]) else limit
-        sweeper.sweep(pool[0][:take], pool[1][:take], z, cancel)
-        pool = (pool[0][take:], pool[1][take:])
-        # metacells whose farthest corner the sweep has passed are no longer needed by this tile
-        for k in [k for k in active if far[k] < z]:
-            pf.release(k)
-            active.remove(k)
+        packed, front = take(runs, limit, step)
+        if len(front) == 0:  # ties at the batch bound: take them
+            packed, front = take(runs, float(np.nextafter(np.float32(nf), np.float32(np.inf))), step)
+        z = min(limit, min((r.next_front for r in runs), default=math.inf))
+        st["pool_bytes"] = sum(r.cells.nbytes + r.front.nbytes for r in runs)
+        st["max_pool_bytes"] = max(st.get("max_pool_bytes", 0), st["pool_bytes"])
+        sweeper.sweep(packed, front, z, cancel)
+    st["pool_bytes"] = 0

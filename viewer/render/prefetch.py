@@ -34,6 +34,8 @@ class Prefetcher:
     sequence : metacell ids in the order :meth:`get` will ask for them.
     budget : bytes for resident + in-flight metacells.
     workers : prefetch threads (0: read synchronously when needed).
+    external : ``external() -> bytes`` the renderer holds outside the cache (its pool
+        of unswept cells, grown pending lists); the cache shrinks to make room.
     stats : dict updated with ``metacells_read``, ``bytes_read`` (by ``load``'s caller),
         ``prefetch_hits``, ``prefetch_waits_seconds``, ``max_resident_metacells``.
 
@@ -46,8 +48,10 @@ class Prefetcher:
     """
 
     def __init__(self, load: Callable[[int], tuple[Any, int]], estimate: Callable[[int], int],
-                 sequence: Sequence[int], budget: int, workers: int, stats: dict) -> None:
+                 sequence: Sequence[int], budget: int, workers: int, stats: dict,
+                 external: Callable[[], int] | None = None) -> None:
         self.load, self.estimate = load, estimate
+        self.external = external or (lambda: 0)
         self.seq, self.cursor = list(sequence), 0
         self.budget, self.workers = int(budget), int(workers)
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ugview-prefetch") \
@@ -120,7 +124,8 @@ class Prefetcher:
         return self.pool.submit(self.load, k)
 
     def _resident(self) -> int:
-        return sum(n for _, n in self.cache.values()) + sum(e for _, e in self.inflight.values())
+        return (sum(n for _, n in self.cache.values()) + sum(e for _, e in self.inflight.values())
+                + int(self.external()))
 
     def _window(self) -> set[int]:
         return set(self.seq[self.cursor:self.cursor + 4 * max(1, self.workers) + 4])

@@ -173,6 +173,11 @@ class TileSweeper:
         self.stats.setdefault("kernel_seconds", 0.0)
         self.done = False
 
+    @property
+    def lists_bytes(self) -> int:
+        """Device bytes of the pending segment lists now."""
+        return self.npx_max * self.capacity * SEGMENT_BYTES
+
     def _segments(self, capacity: int) -> object:
         need = self.npx_max * capacity * SEGMENT_BYTES
         if need > self.memory:
@@ -298,13 +303,16 @@ class TileSweeper:
         self._launch_composite(z)
 
     def _grow(self) -> None:
-        """A single cell overflowed: double every pixel's capacity, keeping the pending segments."""
+        """A single cell overflowed: double every pixel's capacity, keeping the pending segments.
+
+        The lists are re-laid on the device (a rectangular buffer copy), so no
+        host copy of them is ever made.
+        """
         old_k, new_k = self.capacity, 2 * self.capacity
         new = self._segments(new_k)
-        host = np.empty((self.npx_max, old_k, 4), np.float32)
-        self.cl.enqueue_copy(self.q, host, self.seg, is_blocking=True)
-        wide = np.zeros((self.npx_max, new_k, 4), np.float32)
-        wide[:, :old_k] = host
-        self.cl.enqueue_copy(self.q, new, wide, is_blocking=True)
+        row_old, row_new = old_k * SEGMENT_BYTES, new_k * SEGMENT_BYTES
+        self.cl.enqueue_copy(self.q, new, self.seg, src_origin=(0, 0), dst_origin=(0, 0),
+                             region=(row_old, self.npx_max), src_pitches=(row_old,), dst_pitches=(row_new,))
+        self.q.finish()
         self.seg, self.capacity = new, new_k
         self.stats["capacity_growths"] += 1
