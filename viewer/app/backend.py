@@ -38,7 +38,7 @@ class RenderBackend:
         self.last_full: ViewState | None = None
         self.last_method = ""
         self._kind: str | None = None
-        self._metacells: Path | None = None
+        self._metacell_path: Path | None = None
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------ policy
@@ -152,9 +152,9 @@ class RenderBackend:
     def _metacells(self):  # noqa: ANN202 - Path
         from viewer.render import dispatch
 
-        if self._metacells is None:  # built once into the dispatcher's cache, as `ugview render` does
-            self._metacells = dispatch._metacells_for(Path(self.scene.path), None, self.memory, False)
-        return self._metacells
+        if self._metacell_path is None:  # built once into the dispatcher's cache, as `ugview render` does
+            self._metacell_path = dispatch._metacells_for(Path(self.scene.path), None, self.memory, False)
+        return self._metacell_path
 
     def close(self) -> None:
         with self._lock:

@@ -16,6 +16,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from pathlib import Path
 
 from viewer.model.session import Session
@@ -26,6 +27,14 @@ _PERCENT = re.compile(rb"(\d{1,3})%\|")
 def render_command(session_file: str | Path, out: str | Path) -> list[str]:
     """The command line of the export (what a user would type)."""
     return [sys.executable, "-m", "viewer.cli", "render", "--session", str(session_file), "-o", str(out)]
+
+
+def _below_the_ui() -> None:
+    """In the child, before exec: a lower CPU priority than the window (POSIX)."""
+    try:
+        os.nice(10)
+    except (AttributeError, OSError):
+        pass
 
 
 class Exporter:
@@ -39,6 +48,11 @@ class Exporter:
         self._reader: threading.Thread | None = None
         self._stderr = b""
         self._tmp: tempfile.TemporaryDirectory | None = None
+        self._t0 = 0.0
+
+    @property
+    def elapsed(self) -> float:
+        return time.perf_counter() - self._t0
 
     @property
     def running(self) -> bool:
@@ -55,10 +69,11 @@ class Exporter:
         sfile = Path(self._tmp.name) / "session.json"
         s.save(sfile)
         self.output = Path(out)
+        self._t0 = time.perf_counter()
         self.fraction, self.message, self._stderr = 0.0, f"exporting {s.size[0]}x{s.size[1]}...", b""
         env = dict(os.environ, UGVIEW_PROGRESS="1")
         self.proc = subprocess.Popen(render_command(sfile, out), stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.PIPE, env=env)
+                                     stderr=subprocess.PIPE, env=env, preexec_fn=_below_the_ui)
         self._reader = threading.Thread(target=self._read, name="ugview-export-reader", daemon=False)
         self._reader.start()
 

@@ -20,10 +20,10 @@ from viewer.model.session import METHODS, Session
 if TYPE_CHECKING:
     from viewer.app.window import ViewerApp
 
-STAT_LABELS = (  # renderer stats keys worth showing, with their labels
-    ("metacells_resident", "metacells resident"), ("metacells_read", "metacells read"),
-    ("bytes_read", "bytes read"), ("segments", "segments"), ("tiles", "tiles"),
-    ("intersections", "intersections"), ("peak_bytes", "peak bytes"),
+STAT_LABELS = (  # renderer stats keys worth showing (zsweep, ooc, mir), with their labels
+    ("max_resident_metacells", "metacells resident (max)"), ("metacells_read", "metacells read"),
+    ("metacells_total", "metacells in file"), ("bytes_read", "bytes read"), ("segments", "MIR segments"),
+    ("disk_bytes", "MIR cache bytes"), ("tiles", "tiles"),
 )
 
 
@@ -115,10 +115,11 @@ class Panels:
         app = self.app
         st = app.last_stats
         sched = app.scheduler
-        if not self.device:
-            self.device = _device_name()
-        imgui.text(f"method: {st.get('method', app.backend.resolve(app.method) if hasattr(app.backend, 'resolve') else app.method)}")
-        imgui.text(f"device: {self.device}")
+        # the device comes from the renderers' stats: the OpenCL runtime is created on the
+        # (lower-priority) render worker, never on the GL thread
+        self.device = st.get("device", self.device)
+        imgui.text(f"method: {st.get('method', app.method)}")
+        imgui.text_wrapped(f"device: {self.device or '(first render pending)'}")
         secs = float(st.get("seconds", 0.0))
         level = st.get("level", "")
         imgui.text(f"last frame: {secs:.3f} s ({level})")
@@ -149,7 +150,10 @@ class Panels:
         imgui.set_next_item_width(200)
         _, self.export_path = imgui.input_text("file", self.export_path)
         if ex.running:
-            imgui.progress_bar(ex.fraction, imgui.ImVec2(-1, 0))
+            if ex.fraction > 0:
+                imgui.progress_bar(ex.fraction, imgui.ImVec2(-1, 0))
+            else:  # the renderer reports no percentage: an indeterminate bar and the time so far
+                imgui.progress_bar(-1.0 * imgui.get_time(), imgui.ImVec2(-1, 0), f"{ex.elapsed:.0f} s")
             if imgui.button("cancel export"):
                 ex.cancel()
         elif imgui.button("export"):
@@ -181,12 +185,3 @@ class Panels:
                 self.session_message = str(e)
         if self.session_message:
             imgui.text_wrapped(self.session_message)
-
-
-def _device_name() -> str:
-    try:
-        from viewer.render.cl import get_runtime
-
-        return get_runtime().name
-    except Exception as e:  # no OpenCL: the panel says so instead of failing
-        return f"unavailable ({type(e).__name__})"

@@ -28,9 +28,11 @@ def cache_dir() -> Path:
     return base
 
 
-def mesh_bytes(n_points: int, n_cells: int) -> int:
-    """Bytes a mesh takes in memory (float32 points + scalar, int64 cells)."""
-    return n_points * 16 + n_cells * 32
+def fits_in_core(n_points: int, n_cells: int, memory: int) -> bool:
+    """The dispatcher's rule (``--method auto`` picks in-core ZSweep exactly then)."""
+    from viewer.render.dispatch import mesh_bytes
+
+    return mesh_bytes(n_cells, n_points) <= memory
 
 
 @dataclass
@@ -93,7 +95,7 @@ def open_scene(input_path: str | None, memory: int = 64 << 20, demo_cells: int =
 
         with UgmReader(p) as r:
             meta, n_points, n_cells, name = r.meta, r.n_points, r.n_cells, r.scalar_name
-        if mesh_bytes(n_points, n_cells) > memory:
+        if not fits_in_core(n_points, n_cells, memory):
             return Scene(path=p, bounds=tuple(meta["bounds"]), scalar_range=tuple(meta["scalar_range"]),
                          n_points=n_points, n_cells=n_cells, scalar_name=name)
     mesh = load(p)

@@ -108,6 +108,23 @@ def display_rgba8(image: np.ndarray, background: tuple[float, ...]) -> np.ndarra
     return out
 
 
+WORKER_NICE = 10
+
+
+def lower_thread_priority(nice: int = WORKER_NICE) -> None:
+    """Run this thread (and the threads it starts, e.g. PoCL's, which inherit it) below the UI.
+
+    On Linux the nice value is per thread; with few cores the GL thread then gets
+    the CPU it needs for its frames while a render saturates the rest.
+    """
+    import os
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except (AttributeError, OSError):  # not Linux, or not permitted: keep the default priority
+        pass
+
+
 class QueueSink:
     """A tile sink that posts each tile, ready to upload, to the GL thread's queue."""
 
@@ -137,7 +154,8 @@ class Scheduler:
         self.backend = backend
         self.coarse_factor = coarse_factor
         self.settle = settle
-        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ugview-render")
+        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ugview-render",
+                                       initializer=lower_thread_priority)
         self.messages: queue.Queue[Message] = queue.Queue()
         self.generation = 0
         self.target: ViewState | None = None      # the latest view asked for

@@ -27,7 +27,7 @@ from viewer.app.imgui_renderer import ImGuiRenderer
 from viewer.app.interaction import CameraController, axis_view, default_camera, zoom
 from viewer.app.overlays import Overlays
 from viewer.app.scene import Scene
-from viewer.app.scheduler import COARSE, FULL, Message, Scheduler, ViewState
+from viewer.app.scheduler import COARSE, FULL, Message, Scheduler, ViewState, lower_thread_priority
 from viewer.errors import UgviewError
 from viewer.model.session import Session
 
@@ -73,7 +73,8 @@ class ViewerApp:
         self.status = ""
         self.last_stats: dict = {}
         self.gl_errors: list[str] = []
-        self._prep_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ugview-prep")
+        self._prep_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ugview-prep",
+                                             initializer=lower_thread_priority)
         self._prep: Future | None = self._prep_pool.submit(scene.compute_context)
         from viewer.app.panels import Panels
 
@@ -315,6 +316,8 @@ class ViewerApp:
         shot = None
         while time.perf_counter() < t_end and not glfw.window_should_close(self.window):
             shot = self.step(capture=capture)
+            if self.scheduler.last_error:
+                raise RuntimeError(f"viewer: render failed: {self.scheduler.last_error}")
             if condition():
                 return self.step(capture=capture) if capture else shot
             time.sleep(0.002)
