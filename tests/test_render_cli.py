@@ -163,3 +163,30 @@ def test_blunt_fin_end_to_end(tmp_path):
     lit = img.max(axis=2) > 20
     assert 0.15 < lit.mean() < 0.9  # the fin's block fills part of the frame, not all of it
     assert not lit[0].any() and not lit[-1].any()  # framed with a margin, like VTK's ResetCamera
+
+
+def test_methods_agree_and_auto_picks_zsweep_for_a_small_mesh(demo, tmp_path):
+    path, _ = demo
+    imgs = {}
+    for method in ("auto", "mir", "zsweep", "ooc"):
+        st = tmp_path / f"{method}.json"
+        try:
+            rc = main(["render", str(path), "--method", method, "--size", "48x40", "--cache", str(tmp_path / "c"),
+                       "--quiet", "--stats", str(st), "-o", str(tmp_path / f"{method}.png")])
+        except ModuleNotFoundError:  # a renderer that has not landed
+            continue
+        assert rc == 0
+        imgs[method] = read_png(tmp_path / f"{method}.png").astype(int)
+        if method == "auto":
+            assert json.loads(st.read_text())["method"] == "zsweep"
+    for method, img in imgs.items():
+        assert np.abs(img - imgs["mir"]).max() <= 1, method
+
+
+def test_ugn_needs_mir(demo, tmp_path):
+    from viewer.preprocess.normalize import normalize
+
+    ugn = tmp_path / "m.ugn"
+    normalize(demo[1], ugn, progress=False)
+    r = _run("render", str(ugn), "--method", "zsweep", "-o", str(tmp_path / "x.png"))
+    assert r.returncode == 2 and "--method mir" in r.stderr and r.stderr.count("\n") == 1
