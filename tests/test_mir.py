@@ -224,3 +224,19 @@ def test_mirview_reopens_entry(tmp_path):
     with MirView(v.path) as w:
         assert np.array_equal(w.composite(tf), v.image)
         assert w.camera.to_dict() == v.camera.to_dict()
+
+
+def test_tall_thin_image_many_bands(tmp_path):
+    """8 x 3000 pixels with a 64 KB budget: ~100 bands of rows streamed into a PNG."""
+    from viewer.render.image import PngSink, read_png
+
+    mesh = gen.single_tet()
+    cam = _cam(mesh, True, 20, 10)
+    cam.parallel_scale *= 0.25  # the tall thin frame cuts through the cell
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    render_mir(mesh, cam, tf, 8, 3000, cache_dir=tmp_path, memory=64 << 10,
+               sink=PngSink(tmp_path / "t.png", 8, 3000, tf.background))
+    ref = render_reference(mesh, cam, tf, 8, 3000, over_background=True)
+    got = read_png(tmp_path / "t.png").astype(int)
+    assert ref[..., 3].max() > 0.3
+    assert np.abs(got - (np.clip(ref[..., :3], 0, 1) * 255 + 0.5).astype(int)).max() <= 1
