@@ -240,3 +240,11 @@ def test_tall_thin_image_many_bands(tmp_path):
     got = read_png(tmp_path / "t.png").astype(int)
     assert ref[..., 3].max() > 0.3
     assert np.abs(got - (np.clip(ref[..., :3], 0, 1) * 255 + 0.5).astype(int)).max() <= 1
+
+
+def test_eye_inside_the_mesh(tmp_path):
+    """Cells reaching behind the eye plane: their footprint is the whole screen, clipped at depth 0."""
+    mesh = grid(2)
+    cam = Camera(position=[0.7, 0.9, 1.1], focal_point=[2.0, 1.5, 1.2], view_up=[0, 0, 1], view_angle=70)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    _check(mesh, cam, tf, 40, 30, tmp_path, min_alpha=0.3)
