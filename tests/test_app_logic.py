@@ -188,3 +188,30 @@ def test_a_new_view_cancels_stale_full_work_and_drops_its_tiles(tiny_scene):
     finally:
         release.set()
         sched.close()
+
+
+def test_a_transfer_function_change_alone_does_not_cancel_the_full_render(tiny_scene):
+    """Its geometry (e.g. MIR intersections being sorted) is what the next edit re-composites."""
+    from viewer.app.scheduler import FULL, Scheduler, ViewState
+
+    gate = threading.Event()
+
+    def backend(req, sink, cancel, stats, on_progress):
+        if sink is not None:
+            gate.wait(5)
+        return None if sink is not None else np.zeros((req.height, req.width, 4), np.float32)
+
+    cam = default_camera(tiny_scene.bounds)
+    tf = TransferFunction.default(tiny_scene.scalar_range, tiny_scene.bounds)
+    sched = Scheduler(backend, settle=0.0)
+    try:
+        sched.set_view(ViewState.of(cam, tf, "auto", 8, 8))
+        _wait(sched, lambda: sched.job is not None and sched.job[1].level == FULL)
+        running = sched.job[2]
+        sched.set_view(ViewState.of(cam, tf_edit.set_unit_distance(tf, 3.0), "auto", 8, 8))
+        assert not running.is_set()
+        sched.set_view(ViewState.of(cam, tf, "auto", 9, 8))          # a new size is new geometry
+        assert running.is_set()
+    finally:
+        gate.set()
+        sched.close()

@@ -190,6 +190,22 @@ def test_bounding_box_overlay_is_drawn_over_the_volume(app):
     assert app.gl_errors == []
 
 
+def test_overlay_edges_behind_the_front_surface_are_hidden(app):
+    """With the boundary's depth pre-pass, box edges behind the mesh are not drawn; without, they are."""
+    plain = settle(app)
+    ov = app.overlays
+    assert ov.has_depth
+    ov.show_box = True
+    with_depth = np.abs(app.view_pixels(app.step(capture=True)).astype(int) - plain).sum(axis=2) > 30
+    surface, ov._surface = ov._surface, None          # as for a mesh that is not in memory
+    try:
+        no_depth = np.abs(app.view_pixels(app.step(capture=True)).astype(int) - plain).sum(axis=2) > 30
+    finally:
+        ov._surface, ov.show_box = surface, False
+    assert with_depth.sum() < 0.9 * no_depth.sum()    # the hidden edges are gone
+    assert (with_depth & ~no_depth).sum() <= 0.02 * with_depth.sum()  # and nothing new appears
+
+
 def test_close_stops_every_thread(app):
     app.close()
     left = set(threading.enumerate()) - app.threads_before

@@ -175,8 +175,11 @@ class Scheduler:
             return
         self.target = state
         self.changed_at = time.perf_counter()
-        if self.job and self.job[1].level == FULL and not self.job[0].done():
-            self.job[2].set()  # stale full work: stop it now
+        job = self.job
+        if job and job[1].level == FULL and not job[0].done() and not state.same_geometry(job[1].state):
+            # stale full work: stop it now. A transfer-function change alone does not stop it:
+            # its geometry (e.g. the MIR intersections being sorted) is what the next edit reuses.
+            job[2].set()
 
     @property
     def busy(self) -> bool:

@@ -68,7 +68,7 @@ class ViewerApp:
         self.exporter = Exporter()
         self.controller = CameraController()
         self.cursor = (-1.0, -1.0)  # last cursor position seen (window pixels); events carry none
-        self.frame_times: deque[float] = deque(maxlen=1000)
+        self.frame_times: deque[float] = deque(maxlen=100_000)
         self.full_geometry: tuple | None = None   # (camera, w, h) the full texture shows
         self.status = ""
         self.last_stats: dict = {}
