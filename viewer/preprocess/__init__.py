@@ -1,0 +1,1 @@
+"""Out-of-core preprocessing: external sort, normalization (.ugn), metacells (.ugc), generated meshes."""

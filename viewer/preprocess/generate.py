@@ -12,6 +12,10 @@ from __future__ import annotations
 import numpy as np
 
 from viewer.model.mesh import TetMesh
+from viewer.preprocess.subdivide import subdivide  # re-exported: "generate subdivide"
+
+__all__ = ["constant_cube", "cube_5tets", "demo_mesh", "holed_mesh", "layers", "single_tet", "slivers",
+           "subdivide"]
 
 # Hex corner (dx, dy, dz) -> local number b = dx + 2 dy + 4 dz.
 # Even hexes: central tet on the even-bit-sum corners 0, 3, 5, 6; corner tets at 1, 2, 4, 7.
@@ -171,12 +175,3 @@ def constant_cube(s: float = 1.0, n: int = 3) -> TetMesh:
     u = np.linspace(0, 1, n + 1)
     points, cells = hex_grid_tets(_grid(u, u, u))
     return TetMesh(points, cells, np.full(len(points), s, np.float32), "s")
-
-
-def __getattr__(name: str) -> object:
-    # subdivision lives in its own module (it is an out-of-core pass); re-exported here
-    if name == "subdivide":
-        from viewer.preprocess.subdivide import subdivide
-
-        return subdivide
-    raise AttributeError(name)
