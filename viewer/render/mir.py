@@ -32,8 +32,10 @@ projection and sorting dominate; see the results file for the profile.
 from __future__ import annotations
 
 import contextlib
+import queue
 import resource
 import shutil
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -61,6 +63,7 @@ from viewer.render.mir_cache import (
 
 DEFAULT_MEMORY = 64 << 20
 DEFAULT_RESIDENT = 512 << 20
+PREFETCH = 2  # projected batches queued ahead of the sort
 Progress = Callable[[int, int], None] | None
 
 
@@ -232,10 +235,12 @@ def build_entry(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, runt
     W, H = key["width"], key["height"]
     chunk_cells = max(256, min(1 << 16, memory // 16 // 64))  # 4 MB of cells at 64M: few launches
     with UgnReader(ugn) as r:
-        proj = Projector(runtime, camera, W, H, memory // 8 // RECORD.itemsize)
+        proj = Projector(runtime, camera, W, H, memory // 16 // RECORD.itemsize)
         check_disk(path.parent, estimate_records(r, proj))
         meta = {"source": str(Path(ugn).resolve()), "n_cells": r.n_cells,
                 "bounds": r.meta.get("bounds"), "scalar_range": r.meta.get("scalar_range")}
+
+        projected_at = [t0]
 
         def batches() -> Iterator[np.ndarray]:
             done = 0
@@ -247,16 +252,67 @@ def build_entry(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, runt
                     pb.update(len(chunk))
                     if on_progress:
                         on_progress(done, r.n_cells)
+            projected_at[0] = time.perf_counter()
 
-        ordered = external_sort(batches(), _sort_key, max(1 << 20, memory // 2), tmpdir=path.parent,
-                                progress="mir: sort" if progress else None,
+        # projection runs on a worker thread (its kernels release the GIL) while this thread
+        # sorts the runs (NumPy's argsort and take release it too): both cores stay busy
+        ordered = external_sort(in_background(batches(), PREFETCH), _sort_key, max(1 << 20, memory // 2),
+                                tmpdir=path.parent, progress="mir: sort" if progress else None,
                                 out_records=max(1024, memory // 16 // RECORD.itemsize))
         with EntryWriter(path, key, meta) as w:
             for piece in ordered:
                 _check_cancel(cancel)
                 w.append(piece)
-    total = time.perf_counter() - t0
-    return {"project": proj.seconds, "sort": total - proj.seconds}
+    end = time.perf_counter()
+    return {"project": projected_at[0] - t0, "sort": end - projected_at[0]}
+
+
+class _Failure:
+    def __init__(self, exc: BaseException) -> None:
+        self.exc = exc
+
+
+def in_background(items: Iterator[Any], depth: int) -> Iterator[Any]:
+    """Iterate ``items`` on a worker thread, at most ``depth`` items ahead; exceptions are re-raised here."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def put(item: Any) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for item in items:
+                if not put(item):
+                    return
+            put(done)
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer
+            put(_Failure(e))
+        finally:
+            close = getattr(items, "close", None)
+            if close:
+                close()
+
+    t = threading.Thread(target=work, name="mir-project", daemon=True)
+    t.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, _Failure):
+                raise item.exc
+            yield item
+    finally:
+        stop.set()
+        t.join()
 
 
 # -------------------------------------------------------------- compositing
