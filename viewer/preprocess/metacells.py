@@ -208,19 +208,24 @@ def _encode_metacell(rec: np.ndarray, n_cells: int) -> Metacell:
 
 
 def _metacell_groups(records: Iterator[np.ndarray], n_cells: int) -> Iterator[np.ndarray]:
-    """Split a key-sorted record stream into one array per metacell (a loop per metacell, not per record)."""
+    """Split a key-sorted record stream into one array per metacell (a loop per metacell, not per record).
+
+    A metacell may span many sorted chunks: its pieces are collected and joined once.
+    """
     stride = np.uint64(4 * (n_cells + 1))
-    carry = np.empty(0, MREC)
+    pieces: list[np.ndarray] = []
+    current = None
     for chunk in records:
-        rec = np.concatenate([carry, chunk]) if len(carry) else chunk
-        mc = rec["key"] // stride
-        cuts = np.flatnonzero(mc[1:] != mc[:-1]) + 1
-        bounds = [0, *cuts.tolist()]
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            yield rec[a:b]
-        carry = rec[bounds[-1]:].copy()
-    if len(carry):
-        yield carry
+        mc = chunk["key"] // stride
+        starts = [0, *(np.flatnonzero(mc[1:] != mc[:-1]) + 1).tolist()]
+        for a, b in zip(starts, [*starts[1:], len(chunk)], strict=True):
+            if mc[a] != current and pieces:
+                yield np.concatenate(pieces)
+                pieces = []
+            current = mc[a]
+            pieces.append(chunk[a:b])
+    if pieces:
+        yield np.concatenate(pieces)
 
 
 def _private_dir(folder: Path) -> tempfile.TemporaryDirectory:
