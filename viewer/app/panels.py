@@ -55,6 +55,7 @@ class Panels:
         self.export_path = "ugview.png"
         self.session_message = ""
         self.device = ""
+        self.open_sections: set[str] = set()  # headers to open on the next frame (scripts, snapshots)
 
     def draw(self) -> None:
         _, wh = imgui.get_io().display_size
@@ -70,11 +71,17 @@ class Panels:
             self.tf_editor.draw()
         if imgui.collapsing_header("Render stats", imgui.TreeNodeFlags_.default_open):
             self._stats()
-        if imgui.collapsing_header("Export screenshot"):
+        if self._header("Export screenshot"):
             self._export()
-        if imgui.collapsing_header("Session"):
+        if self._header("Session"):
             self._session()
         imgui.end()
+
+    def _header(self, label: str) -> bool:
+        if label in self.open_sections:
+            imgui.set_next_item_open(True)
+            self.open_sections.discard(label)
+        return imgui.collapsing_header(label)
 
     def _title(self) -> None:
         s = self.app.scene
