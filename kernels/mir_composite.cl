@@ -31,13 +31,15 @@ inline ulong mir_lower_bound(__global const mir_record *rec, ulong n, uint p) {
 }
 
 // cam: s0 sx, s1 sy, s2 parallel (0/1)
+// state[sbase + k] is the ray state of pixel pix0 + k
 __kernel void mir_composite(__global const mir_record *rec, ulong n, uint pix0, int npix, int W, int H,
-                            float4 cam, __global const float8 *tf, int ntf, __global float4 *state) {
+                            float4 cam, __global const float8 *tf, int ntf, __global float4 *state,
+                            int sbase) {
     int k = get_global_id(0);
     if (k >= npix) return;
     uint p = pix0 + (uint)k;
     ug_ray ray;
-    float4 st = state[k];
+    float4 st = state[sbase + k];
     ray.rgb = st.xyz;
     ray.T = st.w;
     if (ray.T < 1.0f - UG_OPAQUE) return;
@@ -52,5 +54,5 @@ __kernel void mir_composite(__global const mir_record *rec, ulong n, uint pix0, 
         ug_segment(&ray, tf, ntf, s.sf, s.sb, (s.zb - mir_unsortable(s.zkey)) * dl);
         if (ray.T < 1.0f - UG_OPAQUE) break;
     }
-    state[k] = (float4)(ray.rgb, ray.T);
+    state[sbase + k] = (float4)(ray.rgb, ray.T);
 }

@@ -57,6 +57,7 @@ from viewer.render.mir_cache import (
     entry_key,
     entry_path,
     find_entry,
+    pixel_of,
     prepare_ugn,
     ugn_fingerprint,
 )
@@ -377,12 +378,13 @@ class MirView:
         self.rt.queue.finish()
         self._resident = buf
 
-    def _launch(self, rec_buf: Any, n: int, pix0: int, npix: int, tf_buf: Any, ntf: int, state: Any) -> None:
+    def _launch(self, rec_buf: Any, n: int, pix0: int, npix: int, tf_buf: Any, ntf: int, state: Any,
+                sbase: int = 0) -> None:
         k = self.rt.kernel("mir_composite", "mir_composite")
         with self.rt.launch_lock:
             k(self.rt.queue, _global(npix), (LOCAL,), rec_buf, np.uint64(n), np.uint32(pix0), np.int32(npix),
               np.int32(self.width), np.int32(self.height), self._cam4.view(_cl().cltypes.float4)[0],
-              tf_buf, np.int32(ntf), state)
+              tf_buf, np.int32(ntf), state, np.int32(sbase))
 
     def _buffer(self, name: str, nbytes: int) -> Any:
         """A device buffer kept for reuse (PoCL does not hand freed buffers back promptly)."""
@@ -409,7 +411,9 @@ class MirView:
                 for s in range(a, b, piece):
                     recs = self.entry.read(s, min(b, s + piece))
                     cl.enqueue_copy(self.rt.queue, rb, recs)
-                    self._launch(rb, len(recs), r0 * W, npix, tf_buf, ntf, state)
+                    # only the pixels this piece holds segments of (records are in pixel order)
+                    p0, p1 = (int(x) for x in pixel_of(recs["key"][[0, -1]]))
+                    self._launch(rb, len(recs), p0, p1 - p0 + 1, tf_buf, ntf, state, p0 - r0 * W)
             cl.enqueue_copy(self.rt.queue, st, state)
         st[:, 3] = 1.0 - st[:, 3]
         return st.reshape(r1 - r0, W, 4)
