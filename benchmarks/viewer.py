@@ -142,7 +142,8 @@ def bench_recomposite(path: Path, edits: int) -> dict:
     cam = default_camera(scene.bounds)
     tf = TransferFunction.default(scene.scalar_range, scene.bounds)
     t = time.perf_counter()
-    view = render_mir(path, cam, tf, 512, 512, memory=MEMORY)
+    mst: dict = {}
+    view = render_mir(path, cam, tf, 512, 512, memory=MEMORY, stats=mst)
     build = time.perf_counter() - t
     comp, conv = [], []
     try:
@@ -158,7 +159,7 @@ def bench_recomposite(path: Path, edits: int) -> dict:
         n = view.n_records
         view.close()
     return {"build_s": build, "composite_ms": 1000 * np.array(comp), "convert_ms": 1000 * np.array(conv),
-            "records": n}
+            "records": n, "cache_hit": bool(mst.get("cache_hit"))}
 
 
 def main() -> int:
@@ -193,7 +194,9 @@ def main() -> int:
             markdown_table(["step", "median ms", "max ms"], [
                 ["MirView.composite", statistics.median(rc["composite_ms"]), float(rc["composite_ms"].max())],
                 ["to display bytes", statistics.median(rc["convert_ms"]), float(rc["convert_ms"].max())]]), "",
-            f"{rc['records']:,} cached segments; projecting and sorting them once took {rc['build_s']:.1f} s.",
+            f"{rc['records']:,} cached segments; "
+            + (f"read from the MIR cache of an earlier run in {rc['build_s']:.1f} s." if rc["cache_hit"] else
+               f"projecting and sorting them once took {rc['build_s']:.1f} s."),
             "", f"Machine: {machine()}; 1-minute load average at the end {load:.1f} (the 2 cores are shared). "
             f"`python benchmarks/viewer.py{' --quick' if args.quick else ''}`"]
     text = "\n".join(body)
