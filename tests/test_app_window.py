@@ -206,6 +206,22 @@ def test_overlay_edges_behind_the_front_surface_are_hidden(app):
     assert (with_depth & ~no_depth).sum() <= 0.02 * with_depth.sum()  # and nothing new appears
 
 
+def test_session_saved_from_the_window_reopens_the_same_view(app, tmp_path):
+    from viewer.model.session import Session
+
+    settle(app)
+    app.camera.azimuth(25).orthogonalize_view_up()
+    want = settle(app)
+    path = tmp_path / "view.json"
+    app.to_session().save(path)
+    saved = Session.load(path)
+    assert saved.input == str(app.scene.path.resolve()) and saved.size == app.render_size
+    app.reset_camera()
+    assert np.abs(settle(app) - want).mean() > 1
+    app.apply_session(saved)
+    assert np.abs(settle(app) - want).max() <= 1
+
+
 def test_close_stops_every_thread(app):
     app.close()
     left = set(threading.enumerate()) - app.threads_before
