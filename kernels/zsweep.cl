@@ -13,7 +13,9 @@
 //   zs_composite: one work item per pixel; sorts its list by z_front and composites the
 //                 segments that start before the sweep depth Z (final: every cell not yet
 //                 intersected has its front-most vertex at depth >= Z), keeps the rest.
-//                 flags[1] counts pixels still not opaque (tile early termination).
+//                 flags[1] counts pixels still not opaque (tile early termination), flags[2]
+//                 is the most segments a pixel got from the batch and flags[3] the most a
+//                 pixel keeps pending: the host sizes the next batch from them.
 #include "raytet.h"
 #include "integrate.h"
 
@@ -96,23 +98,30 @@ __kernel void zs_intersect(__global const float16 *cells, __global const int4 *i
     }
 }
 
+inline int zs_less(float4 a, float4 b) {  // by z_front, then z_back
+    return a.x < b.x || (a.x == b.x && a.y < b.y);
+}
+
+// list[0, a) is sorted (kept from the last batch), list[a, n) is this batch's. Insertion sort
+// costs the inversions, i.e. how much the new segments interleave with the kept ones.
+// (A merge of the two runs would be linear but needs a buffer of the new run's size.)
 __kernel void zs_composite(zs_view v, float Z, __global float4 *ray, __global int *count,
-                           __global float4 *seg, int K, __global const float8 *tf, int ntf,
-                           __global int *flags) {
+                           __global const int *before, __global float4 *seg, int K,
+                           __global const float8 *tf, int ntf, __global int *flags) {
     int px = get_global_id(0);
     if (px >= v.tw * v.th) return;
     if (flags[0]) return;  // the batch overflowed: the host rolls it back
     int n = count[px];
+    int a = min(before[px], n);
+    // for the host's next batch size: the most segments one pixel got from this batch
+    if (n > a) atomic_max(&flags[2], n - a);
     float4 r = ray[px];
     if (r.w < UG_T_MIN) { count[px] = 0; return; }
     __global float4 *list = seg + (size_t)px * K;
-    for (int a = 1; a < n; a++) {  // insertion sort: the kept part is already sorted
-        float4 x = list[a];
-        int b = a - 1;
-        while (b >= 0 && (list[b].x > x.x || (list[b].x == x.x && list[b].y > x.y))) {
-            list[b + 1] = list[b];
-            b--;
-        }
+    for (int c = max(a, 1); c < n; c++) {
+        float4 x = list[c];
+        int b = c - 1;
+        while (b >= 0 && zs_less(x, list[b])) { list[b + 1] = list[b]; b--; }
         list[b + 1] = x;
     }
     float3 o, d;
@@ -126,8 +135,9 @@ __kernel void zs_composite(zs_view v, float Z, __global float4 *ray, __global in
         ug_segment(&acc, tf, ntf, g.z, g.w, (g.y - g.x) * dl);
     }
     int keep = acc.T < UG_T_MIN ? 0 : n - done;
-    for (int a = 0; a < keep; a++) list[a] = list[done + a];
+    for (int c = 0; c < keep; c++) list[c] = list[done + c];
     count[px] = keep;
+    if (keep > 0) atomic_max(&flags[3], keep);  // ... and the most kept pending
     ray[px] = (float4)(acc.rgb, acc.T);
     if (acc.T >= UG_T_MIN) atomic_inc(&flags[1]);
 }

@@ -52,6 +52,8 @@ from viewer.render.sweep import (
     cell_tiles,
     default_tile,
     eye_vertices,
+    row_min,
+    sort_rows4,
     tiles_of,
     vertex_pixels,
 )
@@ -84,11 +86,15 @@ def owned_front_cells(ids: np.ndarray, cells: np.ndarray, n_owned: int, z: np.nd
     Front-most: minimum eye depth ``z``, ties broken by the smaller global id
     (``argmin`` takes the first minimum and the vertices are in id order).
     """
-    gid = ids[cells]
-    order = np.argsort(gid, axis=1, kind="stable")
-    by_id = np.take_along_axis(cells, order, axis=1)
-    slot = np.argmin(z[by_id], axis=1)
-    front_vertex = by_id[np.arange(len(by_id)), slot]
+    _, by_id = sort_rows4(ids[cells], cells)
+    zc = z[by_id]
+    # the first minimum in id order: ties go to the smaller global id
+    front_vertex = by_id[:, 0].copy()
+    best = zc[:, 0].copy()
+    for c in (1, 2, 3):
+        better = zc[:, c] < best
+        best = np.where(better, zc[:, c], best)
+        front_vertex = np.where(better, by_id[:, c], front_vertex)
     return by_id[front_vertex < n_owned]
 
 
@@ -100,7 +106,7 @@ def prepare(f: MetacellFile, k: int, camera: Camera, tile: int, width: int, heig
     tiles = cell_tiles(vertex_pixels(camera, ev, width, height), cells, tile, width, height)
     visible = np.nonzero(tiles[0] <= tiles[1])[0]
     cells = cells[visible]
-    front = ev[cells, 2].min(axis=1)
+    front = row_min(ev[cells, 2])
     order = np.argsort(front, kind="stable")
     ranges = np.stack([t[visible][order] for t in tiles], axis=1).astype(np.int16)
     return Prepared(ev, cells[order].astype(np.int32), front[order], ranges)

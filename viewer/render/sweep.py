@@ -10,8 +10,10 @@ caller feeds it cells in front-to-back order of their front-most vertex
 ``limit`` after the last one (out of core: the nearest corner of the
 metacells not loaded yet), so every segment starting before ``Z`` is final.
 
-Batch size is adaptive: it doubles after a batch that fits and halves after
-an overflow (a pixel's list would exceed ``capacity``). An overflowed batch
+Batch size is adaptive: after a batch that fits, the next is sized from
+what the fullest pixel got per cell of this one and from the room left in the
+fullest list (kernel 2 reports both); after an overflow (a pixel's list
+would exceed ``capacity``) it halves. An overflowed batch
 is rolled back (the per-pixel counts are restored from a device-side copy
 taken before it) and retried smaller; a single cell that still overflows
 doubles the capacity. No segment is ever dropped. A tile whose pixels are all
@@ -36,7 +38,7 @@ from viewer.errors import UgviewError
 from viewer.model import Camera, TransferFunction
 
 SEGMENT_BYTES = 16
-ROWS_PER_ITEM = 2  # a big cell is intersected by several work items of this many rows
+ROWS_PER_ITEM = 8  # a big cell is intersected by several work items of this many rows
 FIRST_BATCH = 256
 MAX_BATCH = 1 << 16
 LOCAL = 64  # fixed work-group size: PoCL builds a kernel variant per local size, so never let it vary
@@ -72,6 +74,34 @@ def eye_vertices(camera: Camera, points: np.ndarray, scalar: np.ndarray) -> np.n
     return ev
 
 
+def row_min(a: np.ndarray) -> np.ndarray:
+    """Minimum of each row of an (m, k) array, column by column (NumPy reduces short rows slowly)."""
+    out = a[:, 0].copy()
+    for c in range(1, a.shape[1]):
+        np.minimum(out, a[:, c], out=out)
+    return out
+
+
+def row_max(a: np.ndarray) -> np.ndarray:
+    out = a[:, 0].copy()
+    for c in range(1, a.shape[1]):
+        np.maximum(out, a[:, c], out=out)
+    return out
+
+
+def sort_rows4(keys: np.ndarray, payload: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Sort each row of (m, 4) ``keys`` ascending (a 5-comparator network, column-wise), permuting
+    ``payload`` alike; returns copies."""
+    k = [keys[:, c].copy() for c in range(4)]
+    p = [payload[:, c].copy() for c in range(4)] if payload is not None else None
+    for a, b in ((0, 1), (2, 3), (0, 2), (1, 3), (1, 2)):
+        swap = k[b] < k[a]
+        k[a], k[b] = np.where(swap, k[b], k[a]), np.where(swap, k[a], k[b])
+        if p is not None:
+            p[a], p[b] = np.where(swap, p[b], p[a]), np.where(swap, p[a], p[b])
+    return np.stack(k, axis=1), (np.stack(p, axis=1) if p is not None else None)
+
+
 def pack_cells(eyev: np.ndarray, cells_by_id: np.ndarray) -> np.ndarray:
     """(m, 16) float32 packed cells; ``cells_by_id`` rows sorted by increasing global vertex id."""
     return eyev[cells_by_id].reshape(-1, 16)
@@ -79,7 +109,7 @@ def pack_cells(eyev: np.ndarray, cells_by_id: np.ndarray) -> np.ndarray:
 
 def cell_fronts(packed: np.ndarray) -> np.ndarray:
     """Eye depth of every packed cell's front-most vertex (m,) float32."""
-    return packed[:, 2::4].min(axis=1)
+    return row_min(packed[:, 2::4])
 
 
 def vertex_pixels(camera: Camera, eyev: np.ndarray, width: int, height: int) -> tuple[np.ndarray, ...]:
@@ -110,11 +140,11 @@ def cell_tiles(vpix: tuple[np.ndarray, ...], cells: np.ndarray, tile: int, width
     lo_x, hi_x, lo_y, hi_y = vpix
     ntx, nty = -(-width // tile), -(-height // tile)
     out = []
-    for arr, fn, n, lim in ((lo_x, np.min, ntx, width), (hi_x, np.max, ntx, width),
-                            (lo_y, np.min, nty, height), (hi_y, np.max, nty, height)):
-        v = fn(arr[cells], axis=1).astype(np.float64)
+    for arr, fn, lim in ((lo_x, row_min, width), (hi_x, row_max, width),
+                         (lo_y, row_min, height), (hi_y, row_max, height)):
+        v = fn(arr[cells]).astype(np.float64)
         # the pixel centres within a pixel of the box (as zs_cover), as a tile number
-        v = np.clip(v - 0.5 + (-1.5 if fn is np.min else 1.5), -1, lim)
+        v = np.clip(v - 0.5 + (-1.5 if fn is row_min else 1.5), -1, lim)
         out.append(np.floor(v / tile))
     tx0, tx1, ty0, ty1 = out
     empty = (tx1 < 0) | (tx0 > ntx - 1) | (ty1 < 0) | (ty0 > nty - 1)
@@ -159,14 +189,13 @@ class TileSweeper:
         self.ray = cl.Buffer(runtime.context, mf.READ_WRITE, 16 * self.npx_max)
         self.count = cl.Buffer(runtime.context, mf.READ_WRITE, 4 * self.npx_max)
         self.saved = cl.Buffer(runtime.context, mf.READ_WRITE, 4 * self.npx_max)
-        self.flags = cl.Buffer(runtime.context, mf.READ_WRITE, 8)
+        self.flags = cl.Buffer(runtime.context, mf.READ_WRITE, 16)
         self.seg = self._segments(self.capacity)
         self.cells_buf, self.cells_cap = None, 0
         self.items_buf, self.items_cap = None, 0
-        self.flags_host = np.zeros(2, np.int32)
-        self.zero2 = np.zeros(2, np.int32)
+        self.flags_host = np.zeros(4, np.int32)
+        self.zero2 = np.zeros(4, np.int32)
         self.batch = FIRST_BATCH
-        self.ceiling = MAX_BATCH
         self.stats = stats if stats is not None else {}
         for key in ("batches", "overflow_retries", "capacity_growths", "tiles_early_out"):
             self.stats.setdefault(key, 0)
@@ -216,8 +245,8 @@ class TileSweeper:
                 ny = np.where(z > 1e-6, y / (z * sy), np.nan)
         py = (1 - ny) * 0.5 * h
         behind = np.isnan(py).any(axis=1)
-        lo = np.where(behind, y0, np.floor(np.nan_to_num(py.min(axis=1), nan=0) - 1.5))
-        hi = np.where(behind, y0 + th - 1, np.ceil(np.nan_to_num(py.max(axis=1), nan=0) + 0.5))
+        lo = np.where(behind, y0, np.floor(np.nan_to_num(row_min(py), nan=0) - 1.5))
+        hi = np.where(behind, y0 + th - 1, np.ceil(np.nan_to_num(row_max(py), nan=0) + 0.5))
         return np.clip(lo, y0, y0 + th).astype(np.int32), np.clip(hi, y0 - 1, y0 + th - 1).astype(np.int32)
 
     def upload(self, packed: np.ndarray) -> np.ndarray:
@@ -262,14 +291,20 @@ class TileSweeper:
             z = float(front[pos + b]) if pos + b < n else limit
             if self._batch(int(start[pos]), int(start[pos + b] - start[pos]), z):
                 pos += b
-                # grow fast up to the last size that overflowed, then only slowly past it
-                self.ceiling = min(MAX_BATCH, int(self.ceiling * 1.25) + 1)
-                self.batch = min(2 * self.batch, self.ceiling)
+                self.batch = self._next_batch(b)
             elif b > 1:
                 self.batch = max(1, b // 2)
-                self.ceiling = self.batch
             else:
                 self._grow()
+
+    def _next_batch(self, b: int) -> int:
+        """Size the next batch so that its fullest pixel still fits: the last batch of ``b`` cells
+        gave a pixel at most ``flags[2]`` segments and left at most ``flags[3]`` pending."""
+        added, kept = int(self.flags_host[2]), int(self.flags_host[3])
+        if added == 0:
+            return min(4 * b, MAX_BATCH)
+        room = max(self.capacity - kept, 1)
+        return int(np.clip(0.75 * room * b / added, 1, min(4 * b, MAX_BATCH)))
 
     def _batch(self, first: int, n: int, z: float) -> bool:
         """One batch of ``n`` work items from ``first``; False (rolled back) on overflow."""
@@ -295,11 +330,13 @@ class TileSweeper:
 
     def _launch_composite(self, z: float) -> None:
         zf = np.float32(min(z, 3.0e38))
-        self.k_comp(self.q, _grid(self.npx), (LOCAL,), self.view, zf, self.ray, self.count, self.seg,
-                    np.int32(self.capacity), self.tf_buf, self.ntf, self.flags)
+        self.k_comp(self.q, _grid(self.npx), (LOCAL,), self.view, zf, self.ray, self.count, self.saved,
+                    self.seg, np.int32(self.capacity), self.tf_buf, self.ntf, self.flags)
 
     def _composite(self, z: float) -> None:
         self.cl.enqueue_copy(self.q, self.flags, self.zero2, is_blocking=False)
+        # every list is sorted now (kernel 2 ran after the last batch): all of it counts as kept
+        self.cl.enqueue_copy(self.q, self.saved, self.count, byte_count=4 * self.npx)
         self._launch_composite(z)
 
     def _grow(self) -> None:

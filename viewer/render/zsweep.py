@@ -33,6 +33,8 @@ from viewer.render.sweep import (
     default_tile,
     eye_vertices,
     pack_cells,
+    row_min,
+    sort_rows4,
     tiles_of,
     vertex_pixels,
 )
@@ -43,10 +45,12 @@ CAPACITY = 64  # pending segments per pixel before a batch is split (grows if on
 
 def sweep_order(eyev: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Cells with vertices sorted by id, ordered by front-most vertex depth; and those depths."""
-    by_id = np.sort(cells, axis=1).astype(np.int32 if len(eyev) < 2**31 else np.int64)
+    dtype = np.int32 if len(eyev) < 2**31 else np.int64
+    by_id = np.empty(cells.shape, dtype)
     front = np.empty(len(by_id), np.float32)
     for i in range(0, len(by_id), CHUNK):
-        front[i:i + CHUNK] = eyev[by_id[i:i + CHUNK], 2].min(axis=1)
+        by_id[i:i + CHUNK] = sort_rows4(cells[i:i + CHUNK])[0]
+        front[i:i + CHUNK] = row_min(eyev[by_id[i:i + CHUNK], 2])
     order = np.argsort(front, kind="stable")
     return by_id[order], front[order]
 
