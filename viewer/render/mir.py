@@ -347,6 +347,7 @@ class MirView:
         self._resident: Any = None
         self._bufs: dict[str, Any] = {}
         self._calls = 0
+        self._lock = threading.Lock()  # one composite at a time: they share the state buffers
         sx, sy = self.camera.screen_scale(self.width, self.height)
         self._cam4 = np.array([sx, sy, float(self.camera.parallel_projection), 0], np.float32)
 
@@ -421,7 +422,15 @@ class MirView:
     def composite(self, tf: TransferFunction, sink: Sink | None = None, *, cancel: Any = None,
                   on_progress: Progress = None, progress: bool = False,
                   stats: dict | None = None) -> np.ndarray | None:
-        """Composite the cached segments with ``tf``; the (h, w, 4) array, or None with a sink."""
+        """Composite the cached segments with ``tf``; the (h, w, 4) array, or None with a sink.
+
+        Thread-safe (calls on one view are serialized). ``on_progress(rows_done, height)``.
+        """
+        with self._lock:
+            return self._composite(tf, sink, cancel, on_progress, progress, stats)
+
+    def _composite(self, tf: TransferFunction, sink: Sink | None, cancel: Any, on_progress: Progress,
+                   progress: bool, stats: dict | None) -> np.ndarray | None:
         cl = _cl()
         t0 = time.perf_counter()
         self._calls += 1
@@ -479,6 +488,10 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
     ``source`` is a ``.ugn`` path, or a ``.ugm`` / importable mesh path (or a TetMesh),
     which is normalized into the cache first. The sorted intersection file is
     reused when the cache holds one for the same mesh content, camera and size.
+    ``on_progress(done, total)`` counts cells while projecting (called from the
+    projection worker thread), then rows while compositing. ``stats`` gets
+    ``seconds``, ``phases`` {project, sort, composite}, ``segments``, ``peak_rss_mb``,
+    ``disk_bytes``, ``device``, ``cache_entry``, ``cache_hit``.
     """
     from viewer.render.cl import get_runtime
 
