@@ -158,7 +158,18 @@ def bench_recomposite(path: Path, edits: int) -> dict:
     finally:
         n = view.n_records
         view.close()
-    return {"build_s": build, "composite_ms": 1000 * np.array(comp), "convert_ms": 1000 * np.array(conv),
+    # while a point is being dragged the window shows quarter-resolution composites first
+    small = render_mir(path, cam, tf, 128, 128, memory=MEMORY)
+    coarse = []
+    try:
+        for k in range(edits):
+            tf = tf_edit.move_opacity_point(tf, len(tf.opacity) - 1, 0, 0.4 + 0.6 * (k + 1) / edits)
+            t = time.perf_counter()
+            display_rgba8(small.composite(tf), tf.background)
+            coarse.append(time.perf_counter() - t)
+    finally:
+        small.close()
+    return {"coarse_ms": 1000 * np.array(coarse), "build_s": build, "composite_ms": 1000 * np.array(comp), "convert_ms": 1000 * np.array(conv),
             "records": n, "cache_hit": bool(mst.get("cache_hit"))}
 
 
@@ -193,7 +204,9 @@ def main() -> int:
             "### Transfer-function edit, Blunt Fin 512x512 (MIR re-composite of cached intersections)", "",
             markdown_table(["step", "median ms", "max ms"], [
                 ["MirView.composite", statistics.median(rc["composite_ms"]), float(rc["composite_ms"].max())],
-                ["to display bytes", statistics.median(rc["convert_ms"]), float(rc["convert_ms"].max())]]), "",
+                ["to display bytes", statistics.median(rc["convert_ms"]), float(rc["convert_ms"].max())],
+                ["while dragging: 128x128 composite + bytes", statistics.median(rc["coarse_ms"]),
+                 float(rc["coarse_ms"].max())]]), "",
             f"{rc['records']:,} cached segments; "
             + (f"read from the MIR cache of an earlier run in {rc['build_s']:.1f} s." if rc["cache_hit"] else
                f"projecting and sorting them once took {rc['build_s']:.1f} s."),

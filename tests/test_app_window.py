@@ -147,6 +147,12 @@ def test_dragging_an_opacity_point_recomposites_the_cached_mir_view(app):
     second = settle(app)
     assert app.last_stats["method"] == "mir re-composite"
     assert np.abs(second - offline(app)).max() <= 1
+    # further edits: a coarse composite follows at once, then the full one replaces it
+    editor.set_tf(tf_edit.move_opacity_point(app.tf, len(app.tf.opacity) - 1, 0, 0.5))
+    seen = []
+    app.run_until(lambda: seen.append((app.last_stats.get("level"), app.last_stats.get("method")))
+                  or app.full_done, timeout=60)
+    assert ("coarse", "mir re-composite") in seen and seen[-1] == ("full", "mir re-composite")
 
 
 def test_resizing_the_window_renders_at_the_new_size(app):

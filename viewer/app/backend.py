@@ -33,8 +33,7 @@ class RenderBackend:
         self.force_method = force_method  # 'reference' in tests of the window alone
         self.memory = memory
         self.tf_edits_use_mir = tf_edits_use_mir
-        self.mir_view: Any = None
-        self.mir_key: tuple | None = None
+        self.mir_views: dict[str, tuple[tuple, Any]] = {}  # level -> (geometry, MirView)
         self.last_full: ViewState | None = None
         self.last_method = ""
         self._kind: str | None = None
@@ -53,10 +52,11 @@ class RenderBackend:
             self._kind = detect_kind(self.scene.path) if Path(self.scene.path).exists() else ""
         return choose_method(method, self._kind or None, self.scene.n_cells, self.scene.n_points, self.memory)
 
-    def can_recomposite(self, state: ViewState) -> bool:
-        """A cached MIR view exists for this camera and size: a TF change costs one composite."""
+    def can_recomposite(self, state: ViewState, level: str = FULL) -> bool:
+        """A cached MIR view exists for this camera, size and level: a TF change costs one composite."""
         with self._lock:
-            return self.mir_view is not None and self.mir_key == _geometry(state)
+            kept = self.mir_views.get(level)
+            return kept is not None and kept[0] == _geometry(state)
 
     # ------------------------------------------------------------ render
     def __call__(self, req: RenderRequest, sink: QueueSink | None, cancel: threading.Event,
@@ -64,13 +64,18 @@ class RenderBackend:
         cam, tf = req.state.camera_obj(), req.state.tf_obj()
         method = self.resolve(req.state.method)
         kw = dict(sink=sink, stats=stats, cancel=cancel, on_progress=on_progress)
+        if self.can_recomposite(req.state, req.level):
+            return self._composite(req.level, tf, sink, stats, cancel)
+        use_mir = self.tf_edits_use_mir and method != "reference"
         if req.level == FULL:
-            if self.can_recomposite(req.state):
-                return self._composite(tf, sink, stats, cancel)
             tf_only = req.state.same_geometry(self.last_full) and req.state.tf != self.last_full.tf
             self.last_full = req.state
-            if method == "mir" or (tf_only and self.tf_edits_use_mir and method != "reference"):
+            if method == "mir" or (tf_only and use_mir):
                 return self._mir(req, cam, tf, kw)
+        elif use_mir and self.can_recomposite(req.state, FULL):
+            # the transfer function is being edited with the camera still: a coarse MIR view
+            # too, so the edits while dragging cost a composite of a sixteenth of the pixels
+            return self._mir(req, cam, tf, kw)
         return self._render(method, cam, tf, req.width, req.height, kw)
 
     def _render(self, method: str, cam: Camera, tf: TransferFunction, w: int, h: int,
@@ -97,8 +102,7 @@ class RenderBackend:
         return out
 
     def _mir(self, req: RenderRequest, cam: Camera, tf: TransferFunction, kw: dict) -> np.ndarray | None:
-        out = self._mir_render(cam, tf, req.width, req.height, kw, keep=_geometry(req.state))
-        return out
+        return self._mir_render(cam, tf, req.width, req.height, kw, keep=(req.level, _geometry(req.state)))
 
     def _mir_render(self, cam: Camera, tf: TransferFunction, w: int, h: int, kw: dict,
                     keep: tuple | None = None) -> np.ndarray | None:
@@ -112,18 +116,21 @@ class RenderBackend:
         if keep is None:
             view.close()
             return image
+        level, geometry = keep
         with self._lock:
-            old, self.mir_view, self.mir_key = self.mir_view, view, keep
-        _close(old)
+            old = self.mir_views.get(level)
+            self.mir_views[level] = (geometry, view)
+        _close(old[1] if old else None)
         return image
 
-    def _composite(self, tf: TransferFunction, sink: QueueSink | None, stats: dict,
+    def _composite(self, level: str, tf: TransferFunction, sink: QueueSink | None, stats: dict,
                    cancel: threading.Event) -> np.ndarray | None:
         t0 = time.perf_counter()
+        view = self.mir_views[level][1]
         stats["method"] = "mir re-composite"
-        out = self.mir_view.composite(tf, sink=sink, cancel=cancel, stats=stats)
+        out = view.composite(tf, sink=sink, cancel=cancel, stats=stats)
         stats["seconds"] = time.perf_counter() - t0
-        stats["segments"] = self.mir_view.n_records
+        stats["segments"] = view.n_records
         return out
 
     def _reference(self, cam: Camera, tf: TransferFunction, w: int, h: int, kw: dict) -> np.ndarray | None:
@@ -158,8 +165,9 @@ class RenderBackend:
 
     def close(self) -> None:
         with self._lock:
-            view, self.mir_view = self.mir_view, None
-        _close(view)
+            views, self.mir_views = list(self.mir_views.values()), {}
+        for _, view in views:
+            _close(view)
 
 
 def _geometry(state: ViewState) -> tuple:

@@ -193,15 +193,10 @@ class Scheduler:
         still = time.perf_counter() - self.changed_at >= self.settle
         if self.shown_full == t:
             return
-        if still or self.backend_prefers_full(t):
+        if still:
             self._submit(t, FULL)
         elif self.shown_coarse != t:
             self._submit(t, COARSE)
-
-    def backend_prefers_full(self, state: ViewState) -> bool:
-        """A re-composite of cached MIR intersections is as cheap as a coarse image: go straight to it."""
-        fn = getattr(self.backend, "can_recomposite", None)
-        return bool(fn and fn(state))
 
     def _submit(self, state: ViewState, level: str) -> None:
         self.generation += 1
