@@ -120,7 +120,7 @@ def test_bad_input_one_line_exit_2(demo, tmp_path, args, message):
 def test_not_enough_disk(demo, tmp_path, monkeypatch, capsys):
     import shutil
 
-    import viewer.render.mir as mir
+    import viewer.render.mir_build as mir
 
     real = shutil.disk_usage
     monkeypatch.setattr(mir.shutil, "disk_usage", lambda p: real(p)._replace(free=1000))
