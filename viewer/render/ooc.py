@@ -301,28 +301,41 @@ def take(runs: list[Run], limit: float, most: int = TAKE) -> tuple[np.ndarray, n
     return np.concatenate(parts)[order], front[order]
 
 
+def kth_front(runs: list[Run], k: int) -> float:
+    """The k-th smallest front among the runs' unswept cells (inf if there are fewer)."""
+    heads = [r.front[r.pos:r.pos + k] for r in runs]
+    cand = np.concatenate(heads) if heads else np.zeros(0, np.float32)
+    return float(np.partition(cand, k - 1)[k - 1]) if len(cand) >= k else math.inf
+
+
 def _sweep_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.ndarray,
                 txy: tuple[int, int], step: int, st: dict, cancel: Event | None) -> None:
+    """Sweep one tile over its metacells (ordered by nearest corner ``near``).
+
+    A step hands the sweeper up to ``step`` cells. Before it, every metacell whose
+    nearest corner lies before the step's last cell front is loaded, so the step's
+    cells are the first ``step`` of the whole tile in sweep order; the sweep depth
+    after the step is the smaller of the next cell front and the next unloaded corner.
+    """
     runs: list[Run] = []
     i = 0
     while not sweeper.done:
-        nf = min((r.next_front for r in runs), default=math.inf)
-        # load every metacell whose nearest corner the sweep has reached
-        while i < len(mcs) and (nf == math.inf or near[mcs[i]] <= nf):
+        # load every metacell whose nearest corner this step's sweep will reach
+        while i < len(mcs) and near[mcs[i]] <= kth_front(runs, step):
             k = int(mcs[i])
             run = tile_run(pf.get(k), *txy)
             pf.release(k)  # the run holds what this tile needs of k; the cache may evict it
             st["projected_cells"] += len(run.front)
             if len(run.front):
                 runs.append(run)
-                nf = min(nf, run.next_front)
                 st["pool_bytes"] += run.cells.nbytes + run.front.nbytes
             i += 1
-        if nf == math.inf:
+        if not runs:
             break
         limit = float(near[mcs[i]]) if i < len(mcs) else math.inf
         packed, front = take(runs, limit, step)
         if len(front) == 0:  # ties at the batch bound: take them
+            nf = min(r.next_front for r in runs)
             packed, front = take(runs, float(np.nextafter(np.float32(nf), np.float32(np.inf))), step)
         z = min(limit, min((r.next_front for r in runs), default=math.inf))
         st["pool_bytes"] = sum(r.cells.nbytes + r.front.nbytes for r in runs)

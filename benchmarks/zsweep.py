@@ -1,0 +1,178 @@
+"""ZSweep benchmark: the paper's Tables 3 and 4 (in-core and out-of-core ZSweep) beside VTK's mappers.
+
+For Blunt Fin x1, x8, x64 (1:8 subdivisions, built once into benchmarks/_work/zsweep) and each
+image size, a child ``ugview render --method zsweep`` (the .ugm, in core) and ``--method ooc``
+(the .ugc metacells, ``--memory 64M``) reports its own ``seconds`` (``--stats``: the render,
+not the interpreter start-up nor, in core, reading the mesh) and the wrapper measures the
+child's peak RSS. VTK's three mappers render Blunt Fin x1 with the same camera and transfer
+function in the same run (benchmarks/vtk_peers.py); PSNR is against ugview's 8-bit PNG.
+
+``python benchmarks/zsweep.py [--sets x1,x8,x64] [--sizes 512,1024,2048] [--skip x64:2048,...]
+[--vtk-sizes 512]`` writes the "ZSweep (Tables 3 and 4)" section of benchmarks/results.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common import DATA, WORK, machine, markdown_table, run_measured, ugview_cmd, write_section  # noqa: E402
+
+TITLE = "ZSweep (Tables 3 and 4)"
+LEVELS = {"x1": 0, "x8": 1, "x64": 2}
+OOC_MEMORY = "64M"
+INCORE_MEMORY = "2G"  # in core the mesh is resident anyway; the budget only bounds the pending lists
+
+FINDINGS = (Path(__file__).resolve().parent / "zsweep_findings.md")
+
+
+def prepare(work: Path, level: str) -> tuple[Path, Path]:
+    """The .ugm and .ugc of Blunt Fin at this subdivision level (built once)."""
+    ugm, ugc = work / f"bluntfin-{level}.ugm", work / f"bluntfin-{level}.ugc"
+    if not ugm.exists():
+        base = work / "bluntfin-x1.ugm"
+        if not base.exists():
+            run_measured(ugview_cmd("import", DATA / "bluntfinxyz.bin", "-o", base, "--quiet"))
+        if LEVELS[level]:
+            from viewer.preprocess.subdivide import subdivide
+
+            subdivide(base, LEVELS[level], ugm, memory=256 << 20, progress=False)
+    if not ugc.exists():
+        from viewer.preprocess.metacells import build_metacells
+
+        build_metacells(ugm, ugc, memory=256 << 20, progress=False)
+    return ugm, ugc
+
+
+def view(ugc: Path):
+    from viewer.io.ugc import MetacellFile
+    from viewer.model import Camera, TransferFunction
+
+    with MetacellFile(ugc) as f:
+        bounds, srange = f.meta["bounds"], f.meta["scalar_range"]
+    cam = Camera.reset_to(bounds).azimuth(30).elevation(20).orthogonalize_view_up()
+    return cam, TransferFunction.default(srange, bounds)
+
+
+def render(method: str, src: Path, size: int, work: Path, tag: str) -> tuple[dict, float, Path]:
+    st, png = work / f"{tag}-{method}-{size}.json", work / f"{tag}-{method}-{size}.png"
+    memory = OOC_MEMORY if method == "ooc" else INCORE_MEMORY
+    m = run_measured(ugview_cmd("render", src, "--method", method, "--size", f"{size}x{size}", "--camera",
+                                work / "cam.json", "--tf", work / "tf.json", "--memory", memory, "--stats", st,
+                                "--quiet", "-o", png))
+    return json.loads(st.read_text()), m.peak_mb, png
+
+
+def peers(ugm: Path, png: Path, size: int, cam, tf) -> list[list]:
+    from vtk_peers import MAPPERS, psnr, render_vtk, to_vtk_grid
+
+    from viewer.io import load
+    from viewer.render.image import read_png
+
+    ours = read_png(png)[..., :3]
+    grid = to_vtk_grid(load(ugm))
+    rows = []
+    for kind in ("projected", "zsweep", "raycast"):
+        img, seconds = render_vtk(grid, cam, tf, size, size, kind)
+        rows.append([MAPPERS[kind], f"{size}x{size}", seconds, psnr(img, ours)])
+        print(rows[-1], flush=True)
+    return rows
+
+
+def targets(table: list[list], peer_rows: list[list]) -> list[str]:
+    """The issue's speed targets, each with what was measured."""
+    def sec(level: str, size: int, method: str) -> float | None:
+        for r in table:
+            if r[0] == f"Blunt Fin {level}" and r[2] == f"{size}x{size}" and r[3] == method:
+                return r[4]
+        return None
+
+    out = []
+    zs = sec("x1", 512, "zsweep")
+    vt = {r[0]: r[2] for r in peer_rows if r[1] == "512x512"}
+    if zs is not None and vt:
+        pt, vz = vt.get("vtkProjectedTetrahedraMapper"), vt.get("vtkUnstructuredGridVolumeZSweepMapper")
+        out.append(f"in-core ZSweep, Blunt Fin 512x512: {zs:.2f} s vs vtkProjectedTetrahedraMapper {pt:.2f} s "
+                   f"({'met' if zs <= pt else 'MISSED'}: at least as fast); vs vtkUnstructuredGridVolumeZSweepMapper "
+                   f"{vz:.2f} s = {vz / zs:.1f}x ({'met' if vz / zs >= 50 else 'MISSED'}: >= 50x)")
+    for size in (512, 1024, 2048):
+        a, b = sec("x1", size, "zsweep"), sec("x1", size, "ooc")
+        if a and b:
+            out.append(f"out of core within 2x of in core, Blunt Fin {size}x{size}: {b:.2f} s vs {a:.2f} s = "
+                       f"{b / a:.2f}x ({'met' if b <= 2 * a else 'MISSED'})")
+    x64 = sec("x64", 1024, "ooc")
+    if x64 is not None:
+        out.append(f"Blunt Fin x64 at 1024x1024 out of core: {x64:.1f} s ({'met' if x64 <= 60 else 'MISSED'}: <= 60 s)")
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sets", default="x1,x8,x64")
+    ap.add_argument("--sizes", default="512,1024,2048")
+    ap.add_argument("--methods", default="zsweep,ooc")
+    ap.add_argument("--skip", default="", help="level:size pairs not to run, e.g. x64:2048")
+    ap.add_argument("--vtk-sizes", default="512")
+    ap.add_argument("--no-write", action="store_true", help="print the section instead of writing results.md")
+    args = ap.parse_args()
+    if not (DATA / "bluntfinxyz.bin").exists():
+        print(f"Blunt Fin not found in {DATA}")
+        return 1
+    work = WORK / "zsweep"
+    work.mkdir(parents=True, exist_ok=True)
+    skip = {s for s in args.skip.split(",") if s}
+    table, peer_rows, device = [], [], "?"
+    t_run = time.time()
+    for level in args.sets.split(","):
+        ugm, ugc = prepare(work, level)
+        cam, tf = view(ugc)
+        cam.save(work / "cam.json")
+        tf.save(work / "tf.json")
+        for size in [int(s) for s in args.sizes.split(",")]:
+            if f"{level}:{size}" in skip:
+                continue
+            for method in args.methods.split(","):
+                st, peak, png = render(method, ugm if method == "zsweep" else ugc, size, work, level)
+                device = st["device"]
+                row = [f"Blunt Fin {level}", st["cells"], f"{size}x{size}", method, st["seconds"],
+                       st["us_per_cell"], peak, st["batches"], st["overflow_retries"], st["capacity_growths"],
+                       st.get("metacells_read", "-"), st.get("bytes_read", 0) / 2**20 if method == "ooc" else "-",
+                       st.get("prefetch_waits_seconds", "-")]
+                table.append(row)
+                print(row, flush=True)
+                if level == "x1" and method == "zsweep" and str(size) in args.vtk_sizes.split(","):
+                    peer_rows += peers(ugm, png, size, cam, tf)
+    body = "\n\n".join([
+        markdown_table(["data set", "cells", "image", "method", "seconds", "us / cell", "peak (MB)", "batches",
+                        "overflow retries", "list growths", "metacells read", "MB read", "prefetch waits (s)"],
+                       table),
+        f"`zsweep` = in core (`--memory {INCORE_MEMORY}`, the mesh read from a .ugm first, not timed); `ooc` = out "
+        f"of core from the .ugc metacells (`--memory {OOC_MEMORY}`, 2 prefetch threads). Seconds = the render's own "
+        "`seconds`; peak = the child's ru_maxrss (the interpreter with NumPy, PyOpenCL and PoCL loaded is "
+        "about 100 MB of it). Camera: default framing, azimuth 30, elevation 20; transfer function: the default "
+        f"(cool to warm, opacity ramp, unit distance = diagonal / 10). OpenCL device: {device}. "
+        f"Machine: {machine()}; wall time of this run {time.time() - t_run:.0f} s.",
+        "VTK's mappers in the same run, same camera and transfer function (first `Render()`, setup included), "
+        "PSNR of their 8-bit image against ugview's in-core ZSweep PNG:",
+        markdown_table(["VTK mapper", "image", "seconds", "PSNR vs ugview (dB)"], peer_rows) if peer_rows
+        else "(no VTK runs)",
+        "Targets (2 CPU cores):\n\n" + "\n".join(f"- {t}" for t in targets(table, peer_rows)),
+        FINDINGS.read_text().strip() if FINDINGS.exists() else "",
+        f"`python benchmarks/zsweep.py --sets {args.sets} --sizes {args.sizes}"
+        + (f" --skip {args.skip}" if args.skip else "") + "`",
+    ])
+    if args.no_write:
+        print(body)
+    else:
+        write_section(TITLE, body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
