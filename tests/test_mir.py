@@ -248,3 +248,13 @@ def test_eye_inside_the_mesh(tmp_path):
     cam = Camera(position=[0.7, 0.9, 1.1], focal_point=[2.0, 1.5, 1.2], view_up=[0, 0, 1], view_angle=70)
     tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
     _check(mesh, cam, tf, 40, 30, tmp_path, min_alpha=0.3)
+
+
+def test_view_that_misses_the_mesh(tmp_path):
+    mesh = gen.cube_5tets()
+    cam = Camera(position=[5, 5, 5], focal_point=[10, 10, 10])  # the mesh is behind the eye
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    st: dict = {}
+    v = render_mir(mesh, cam, tf, 32, 32, cache_dir=tmp_path, stats=st)
+    assert st["segments"] == 0 and v.image.shape == (32, 32, 4) and not v.image.any()
+    assert not v.composite(tf).any()
