@@ -36,8 +36,11 @@ inline void zs_ray(const zs_view *v, int i, int j, float3 *o, float3 *d) {
     *d = v->parallel ? (float3)(0.0f, 0.0f, 1.0f) : (float3)(X, Y, 1.0f);
 }
 
-// Conservative pixel range [i0, i1] x [j0, j1] of a cell, clipped to the tile.
-inline int zs_cover(const zs_view *v, const float4 p[4], int *i0, int *i1, int *j0, int *j1) {
+// Conservative pixel range [i0, i1] x [j0, j1] of a cell, clipped to the tile; the projected
+// vertices (continuous pixel coordinates) in px, py. Returns 0 if empty, 2 if a vertex is at or
+// behind the eye (then the range is the whole tile and px, py are not set).
+inline int zs_cover(const zs_view *v, const float4 p[4], float px[4], float py[4],
+                    int *i0, int *i1, int *j0, int *j1) {
     float xlo = INFINITY, xhi = -INFINITY, ylo = INFINITY, yhi = -INFINITY;
     int behind = 0;
     for (int k = 0; k < 4; k++) {
@@ -47,8 +50,8 @@ inline int zs_cover(const zs_view *v, const float4 p[4], int *i0, int *i1, int *
             if (!(p[k].z > 1e-6f)) { behind = 1; break; }
             nx = p[k].x / (p[k].z * v->sx); ny = p[k].y / (p[k].z * v->sy);
         }
-        float px = (nx + 1.0f) * 0.5f * (float)v->W, py = (1.0f - ny) * 0.5f * (float)v->H;
-        xlo = fmin(xlo, px); xhi = fmax(xhi, px); ylo = fmin(ylo, py); yhi = fmax(yhi, py);
+        px[k] = (nx + 1.0f) * 0.5f * (float)v->W; py[k] = (1.0f - ny) * 0.5f * (float)v->H;
+        xlo = fmin(xlo, px[k]); xhi = fmax(xhi, px[k]); ylo = fmin(ylo, py[k]); yhi = fmax(yhi, py[k]);
     }
     float tx0 = (float)v->x0, tx1 = (float)(v->x0 + v->tw - 1);
     float ty0 = (float)v->y0, ty1 = (float)(v->y0 + v->th - 1);
@@ -59,7 +62,31 @@ inline int zs_cover(const zs_view *v, const float4 p[4], int *i0, int *i1, int *
     }
     if (!(xlo <= xhi && ylo <= yhi)) return 0;
     *i0 = (int)xlo; *i1 = (int)xhi; *j0 = (int)ylo; *j1 = (int)yhi;
-    return 1;
+    return behind ? 2 : 1;
+}
+
+// Columns of row j that the projected cell (the hull of its 4 projected vertices) can cover:
+// the x extent of the hull within the band [j - 0.5, j + 1.5] around the row's centres (half a
+// pixel of slack each way against rounding), widened by a pixel. Tests only the row's span
+// instead of the cell's whole box.
+inline int zs_span(const float px[4], const float py[4], int j, int *i0, int *i1) {
+    float ya = (float)j - 0.5f, yb = (float)j + 1.5f;
+    float lo = INFINITY, hi = -INFINITY;
+    for (int a = 0; a < 4; a++) {
+        for (int b = a + 1; b < 4; b++) {
+            float y0 = py[a], y1 = py[b], x0 = px[a], x1 = px[b];
+            if (y1 < y0) { float t = y0; y0 = y1; y1 = t; t = x0; x0 = x1; x1 = t; }
+            if (y1 < ya || y0 > yb) continue;
+            if (y1 - y0 <= 0.0f) { lo = fmin(lo, fmin(x0, x1)); hi = fmax(hi, fmax(x0, x1)); continue; }
+            float t0 = clamp((ya - y0) / (y1 - y0), 0.0f, 1.0f), t1 = clamp((yb - y0) / (y1 - y0), 0.0f, 1.0f);
+            float xa = x0 + t0 * (x1 - x0), xb = x0 + t1 * (x1 - x0);
+            lo = fmin(lo, fmin(xa, xb)); hi = fmax(hi, fmax(xa, xb));
+        }
+    }
+    if (!(lo <= hi)) return 0;
+    *i0 = max(*i0, (int)fmax(ceil(lo - 0.5f) - 1.0f, -1.0f));
+    *i1 = min(*i1, (int)fmin(floor(hi - 0.5f) + 1.0f, 1e9f));
+    return *i0 <= *i1;
 }
 
 // One work item per (cell, row range): a cell covering many pixels is split by rows on the
@@ -78,13 +105,17 @@ __kernel void zs_intersect(__global const float16 *cells, __global const int4 *i
         e[k] = p[k].xyz; s[k] = p[k].w; key[k] = (float3)((float)k, 0.0f, 0.0f);
     }
     int i0, i1, j0, j1;
-    if (!zs_cover(&v, p, &i0, &i1, &j0, &j1)) return;
+    float px_[4], py_[4];
+    int cover = zs_cover(&v, p, px_, py_, &i0, &i1, &j0, &j1);
+    if (!cover) return;
     j0 = max(j0, it.y); j1 = min(j1, it.z);
     if (j0 > j1) return;
     ug_tet t;
     if (!ug_tet_setup(e, key, s, &t)) return;  // flat cell: no volume, no light
     for (int j = j0; j <= j1; j++) {
-        for (int i = i0; i <= i1; i++) {
+        int a0 = i0, a1 = i1;
+        if (cover == 1 && !zs_span(px_, py_, j, &a0, &a1)) continue;
+        for (int i = a0; i <= a1; i++) {
             int px = (j - v.y0) * v.tw + (i - v.x0);
             if (ray[px].w < UG_T_MIN) continue;  // opaque: nothing behind counts
             float3 o, d;

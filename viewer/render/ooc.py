@@ -83,19 +83,19 @@ class Prepared:
 def owned_front_cells(ids: np.ndarray, cells: np.ndarray, n_owned: int, z: np.ndarray) -> np.ndarray:
     """Local cells (vertices sorted by global id) whose front-most vertex this metacell owns.
 
-    Front-most: minimum eye depth ``z``, ties broken by the smaller global id
-    (``argmin`` takes the first minimum and the vertices are in id order).
+    Front-most: minimum eye depth ``z``, ties broken by the smaller global id; the
+    (cheap) choice comes first, the vertex sort only for the cells kept.
     """
-    _, by_id = sort_rows4(ids[cells], cells)
-    zc = z[by_id]
-    # the first minimum in id order: ties go to the smaller global id
-    front_vertex = by_id[:, 0].copy()
-    best = zc[:, 0].copy()
+    gid = ids[cells]
+    zc = z[cells]
+    best_z, best_gid, best = zc[:, 0].copy(), gid[:, 0].copy(), cells[:, 0].copy()
     for c in (1, 2, 3):
-        better = zc[:, c] < best
-        best = np.where(better, zc[:, c], best)
-        front_vertex = np.where(better, by_id[:, c], front_vertex)
-    return by_id[front_vertex < n_owned]
+        better = (zc[:, c] < best_z) | ((zc[:, c] == best_z) & (gid[:, c] < best_gid))
+        best_z = np.where(better, zc[:, c], best_z)
+        best_gid = np.where(better, gid[:, c], best_gid)
+        best = np.where(better, cells[:, c], best)
+    mine = best < n_owned
+    return sort_rows4(gid[mine], cells[mine])[1]
 
 
 def prepare(f: MetacellFile, k: int, camera: Camera, tile: int, width: int, height: int) -> Prepared:
