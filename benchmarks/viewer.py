@@ -50,9 +50,11 @@ MEMORY = 64 << 20
 
 
 def ensure_inputs() -> tuple[Path, Path]:
-    """Blunt Fin and Blunt Fin x8 as .ugm in benchmarks/_work (made once)."""
-    WORK.mkdir(parents=True, exist_ok=True)
-    bf, bf8 = WORK / "bluntfin.ugm", WORK / "bluntfin8.ugm"
+    """Blunt Fin and Blunt Fin x8 as .ugm in benchmarks/_work/viewer (made once; a folder of its own,
+    so other benchmarks rebuilding their inputs do not pull files from under this one)."""
+    work = WORK / "viewer"
+    work.mkdir(parents=True, exist_ok=True)
+    bf, bf8 = work / "bluntfin.ugm", work / "bluntfin8.ugm"
     if not bf.exists():
         if not (DATA / "bluntfinxyz.bin").exists():
             sys.exit(f"benchmarks/viewer.py: {DATA} has no Blunt Fin data")
@@ -179,7 +181,7 @@ def main() -> int:
     ap.add_argument("--size", default="512x512")
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
-    os.environ.setdefault("XDG_CACHE_HOME", str(WORK / "cache"))
+    os.environ.setdefault("XDG_CACHE_HOME", str(WORK / "viewer" / "cache"))
     bf, bf8 = ensure_inputs()
     xvfb = ensure_display()
     try:
