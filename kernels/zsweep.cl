@@ -133,9 +133,11 @@ inline int zs_less(float4 a, float4 b) {  // by z_front, then z_back
     return a.x < b.x || (a.x == b.x && a.y < b.y);
 }
 
-// list[0, a) is sorted (kept from the last batch), list[a, n) is this batch's. Insertion sort
-// costs the inversions, i.e. how much the new segments interleave with the kept ones.
-// (A merge of the two runs would be linear but needs a buffer of the new run's size.)
+// list[0, a) is sorted (kept from the last batch), list[a, n) is this batch's, unsorted.
+// The new run is insertion-sorted on its own (it is short), the two runs are composited in
+// merged order up to Z, and what is left is merged through the free tail of the list:
+// linear in the kept length. When the tail is too short for the new remains, an insertion
+// sort of the remains does it instead.
 __kernel void zs_composite(zs_view v, float Z, __global float4 *ray, __global int *count,
                            __global const int *before, __global float4 *seg, int K,
                            __global const float8 *tf, int ntf, __global int *flags) {
@@ -149,10 +151,10 @@ __kernel void zs_composite(zs_view v, float Z, __global float4 *ray, __global in
     float4 r = ray[px];
     if (r.w < UG_T_MIN) { count[px] = 0; return; }
     __global float4 *list = seg + (size_t)px * K;
-    for (int c = max(a, 1); c < n; c++) {
+    for (int c = a + 1; c < n; c++) {
         float4 x = list[c];
         int b = c - 1;
-        while (b >= 0 && zs_less(x, list[b])) { list[b + 1] = list[b]; b--; }
+        while (b >= a && zs_less(x, list[b])) { list[b + 1] = list[b]; b--; }
         list[b + 1] = x;
     }
     float3 o, d;
@@ -160,13 +162,44 @@ __kernel void zs_composite(zs_view v, float Z, __global float4 *ray, __global in
     float dl = length(d);
     ug_ray acc;
     acc.rgb = r.xyz; acc.T = r.w;
-    int done = 0;
-    while (done < n && list[done].x < Z && acc.T >= UG_T_MIN) {
-        float4 g = list[done++];
+    int i = 0, j = a;  // heads of the kept and of the new run
+    while (acc.T >= UG_T_MIN) {
+        int from_new = i >= a || (j < n && zs_less(list[j], list[i]));
+        if (from_new && j >= n) break;
+        float4 g = from_new ? list[j] : list[i];
+        if (!(g.x < Z)) break;
+        if (from_new) j++; else i++;
         ug_segment(&acc, tf, ntf, g.z, g.w, (g.y - g.x) * dl);
     }
-    int keep = acc.T < UG_T_MIN ? 0 : n - done;
-    for (int c = 0; c < keep; c++) list[c] = list[done + c];
+    int keep = 0;
+    if (acc.T >= UG_T_MIN) {
+        int na = a - i, nb = n - j;
+        keep = na + nb;
+        if (na == 0 || nb == 0 || !zs_less(list[j], list[a - 1])) {
+            // already in order (the usual case: the new segments lie behind the kept ones)
+            for (int c = 0; c < na; c++) list[c] = list[i + c];
+            for (int c = 0; c < nb; c++) list[na + c] = list[j + c];
+        } else if (nb <= K - n) {
+            // the new remains to the free tail, the kept ones to the front, then merge backwards
+            // into [0, keep): the write position never passes an unread kept segment
+            for (int c = 0; c < nb; c++) list[K - nb + c] = list[j + c];
+            for (int c = 0; c < na; c++) list[c] = list[i + c];
+            int ia = na - 1, jb = K - 1, w = keep - 1;
+            while (jb >= K - nb) {
+                if (ia >= 0 && zs_less(list[jb], list[ia])) list[w--] = list[ia--];
+                else list[w--] = list[jb--];
+            }
+        } else {
+            for (int c = 0; c < na; c++) list[c] = list[i + c];
+            for (int c = 0; c < nb; c++) list[na + c] = list[j + c];
+            for (int c = na; c < keep; c++) {
+                float4 x = list[c];
+                int b = c - 1;
+                while (b >= 0 && zs_less(x, list[b])) { list[b + 1] = list[b]; b--; }
+                list[b + 1] = x;
+            }
+        }
+    }
     count[px] = keep;
     if (keep > 0) atomic_max(&flags[3], keep);  // ... and the most kept pending
     ray[px] = (float4)(acc.rgb, acc.T);

@@ -89,6 +89,7 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     from viewer.render.image import ArraySink
 
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
     rt = runtime or get_runtime()
     tile = int(tile or default_tile(rt))
     st = stats if stats is not None else {}
@@ -107,6 +108,7 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
         out.abort()
         raise
     st["seconds"] = time.perf_counter() - t_start
+    st["cpu_seconds"] = time.process_time() - cpu_start  # all threads, the driver's included
     st["us_per_cell"] = 1e6 * st["seconds"] / max(1, mesh.n_cells)
     return out.array if sink is None else None
 
