@@ -55,7 +55,7 @@ class ViewerApp:
         self.camera = session.camera
         self.tf = session.tf
         self.method = session.method
-        self.window = _open_window(session.size, visible)
+        self.window = _open_window(session.size, visible, f"ugview - {Path(scene.path).name}")
         self.ctx = moderngl.create_context()
         _ = self.ctx.error  # context creation may leave a benign error flag; start clean
         self._init_imgui()
@@ -358,7 +358,7 @@ def _no_tqdm_monitor() -> None:
         pass
 
 
-def _open_window(size: tuple[int, int], visible: bool) -> object:
+def _open_window(size: tuple[int, int], visible: bool, title: str = "ugview") -> object:
     if not glfw.init():
         raise UgviewError("cannot open a window: no display (set DISPLAY, or run under xvfb-run)")
     glfw.window_hint(glfw.CONTEXT_VERSION_MAJOR, 3)
@@ -368,7 +368,7 @@ def _open_window(size: tuple[int, int], visible: bool) -> object:
     glfw.window_hint(glfw.VISIBLE, bool(visible))
     glfw.window_hint(glfw.DEPTH_BITS, 24)
     w, h = size
-    window = glfw.create_window(int(w) + PANEL_WIDTH, int(h), "ugview", None, None)
+    window = glfw.create_window(int(w) + PANEL_WIDTH, int(h), title, None, None)
     if not window:
         glfw.terminate()
         raise UgviewError("cannot open an OpenGL 3.3 window (no GL driver? try Mesa llvmpipe)")
