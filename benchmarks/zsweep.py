@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -60,9 +61,10 @@ def view(ugc: Path):
     return cam, TransferFunction.default(srange, bounds)
 
 
-def render(method: str, src: Path, size: int, work: Path, tag: str) -> tuple[dict, float, Path]:
-    st, png = work / f"{tag}-{method}-{size}.json", work / f"{tag}-{method}-{size}.png"
-    memory = OOC_MEMORY if method == "ooc" else INCORE_MEMORY
+def render(method: str, src: Path, size: int, work: Path, tag: str, memory: str | None = None
+           ) -> tuple[dict, float, Path]:
+    st, png = work / f"{tag}-{method}-{size}-{memory}.json", work / f"{tag}-{method}-{size}-{memory}.png"
+    memory = memory or (OOC_MEMORY if method == "ooc" else INCORE_MEMORY)
     m = run_measured(ugview_cmd("render", src, "--method", method, "--size", f"{size}x{size}", "--camera",
                                 work / "cam.json", "--tf", work / "tf.json", "--memory", memory, "--stats", st,
                                 "--quiet", "-o", png))
@@ -103,12 +105,14 @@ def targets(table: list[list], peer_rows: list[list]) -> list[str]:
                    f"{vz:.2f} s = {vz / zs:.1f}x ({'met' if vz / zs >= 50 else 'MISSED'}: >= 50x)")
     for size in (512, 1024, 2048):
         a, b = sec("x1", size, "zsweep"), sec("x1", size, "ooc")
-        if a and b:
+        if a is not None and b is not None:
             out.append(f"out of core within 2x of in core, Blunt Fin {size}x{size}: {b:.2f} s vs {a:.2f} s = "
                        f"{b / a:.2f}x ({'met' if b <= 2 * a else 'MISSED'})")
-    x64 = sec("x64", 1024, "ooc")
-    if x64 is not None:
-        out.append(f"Blunt Fin x64 at 1024x1024 out of core: {x64:.1f} s ({'met' if x64 <= 60 else 'MISSED'}: <= 60 s)")
+    for label in ("ooc", "ooc 256M"):
+        x64 = sec("x64", 1024, label)
+        if x64 is not None:
+            out.append(f"Blunt Fin x64 at 1024x1024 out of core ({label}): {x64:.1f} s "
+                       f"({'met' if x64 <= 60 else 'MISSED'}: <= 60 s)")
     return out
 
 
@@ -119,6 +123,8 @@ def main() -> int:
     ap.add_argument("--methods", default="zsweep,ooc")
     ap.add_argument("--skip", default="", help="level:size pairs not to run, e.g. x64:2048")
     ap.add_argument("--vtk-sizes", default="512")
+    ap.add_argument("--extra-ooc", default="x64:1024:256M",
+                    help="level:size:memory runs of ooc with another budget, comma-separated")
     ap.add_argument("--no-write", action="store_true", help="print the section instead of writing results.md")
     args = ap.parse_args()
     if not (DATA / "bluntfinxyz.bin").exists():
@@ -129,6 +135,7 @@ def main() -> int:
     skip = {s for s in args.skip.split(",") if s}
     table, peer_rows, device = [], [], "?"
     t_run = time.time()
+    load0 = os.getloadavg()[0]
     for level in args.sets.split(","):
         ugm, ugc = prepare(work, level)
         cam, tf = view(ugc)
@@ -137,10 +144,13 @@ def main() -> int:
         for size in [int(s) for s in args.sizes.split(",")]:
             if f"{level}:{size}" in skip:
                 continue
-            for method in args.methods.split(","):
-                st, peak, png = render(method, ugm if method == "zsweep" else ugc, size, work, level)
+            runs = [(m, None) for m in args.methods.split(",")]
+            runs += [("ooc", e.split(":")[2]) for e in args.extra_ooc.split(",") if e.startswith(f"{level}:{size}:")]
+            for method, memory in runs:
+                st, peak, png = render(method, ugm if method == "zsweep" else ugc, size, work, level, memory)
                 device = st["device"]
-                row = [f"Blunt Fin {level}", st["cells"], f"{size}x{size}", method, st["seconds"],
+                row = [f"Blunt Fin {level}", st["cells"], f"{size}x{size}",
+                       method + (f" {memory}" if memory else ""), st["seconds"], st["cpu_seconds"],
                        st["us_per_cell"], peak, st["batches"], st["overflow_retries"], st["capacity_growths"],
                        st.get("metacells_read", "-"), st.get("bytes_read", 0) / 2**20 if method == "ooc" else "-",
                        st.get("prefetch_waits_seconds", "-")]
@@ -149,15 +159,19 @@ def main() -> int:
                 if level == "x1" and method == "zsweep" and str(size) in args.vtk_sizes.split(","):
                     peer_rows += peers(ugm, png, size, cam, tf)
     body = "\n\n".join([
-        markdown_table(["data set", "cells", "image", "method", "seconds", "us / cell", "peak (MB)", "batches",
+        markdown_table(["data set", "cells", "image", "method", "seconds", "CPU s", "us / cell", "peak (MB)",
+                        "batches",
                         "overflow retries", "list growths", "metacells read", "MB read", "prefetch waits (s)"],
                        table),
         f"`zsweep` = in core (`--memory {INCORE_MEMORY}`, the mesh read from a .ugm first, not timed); `ooc` = out "
         f"of core from the .ugc metacells (`--memory {OOC_MEMORY}`, 2 prefetch threads). Seconds = the render's own "
-        "`seconds`; peak = the child's ru_maxrss (the interpreter with NumPy, PyOpenCL and PoCL loaded is "
+        "`seconds`, CPU s its process CPU time (all threads: the OpenCL driver's and the prefetch threads'), "
+        "us / cell = seconds per cell; peak = the child's ru_maxrss (the interpreter with NumPy, PyOpenCL and PoCL loaded is "
         "about 100 MB of it). Camera: default framing, azimuth 30, elevation 20; transfer function: the default "
         f"(cool to warm, opacity ramp, unit distance = diagonal / 10). OpenCL device: {device}. "
-        f"Machine: {machine()}; wall time of this run {time.time() - t_run:.0f} s.",
+        f"Machine: {machine()}; wall time of this run {time.time() - t_run:.0f} s; 1-minute load average "
+        f"{load0:.1f} at the start and {os.getloadavg()[0]:.1f} at the end (the 2 cores are shared with other "
+        "jobs, so wall seconds are pessimistic; CPU s is the steadier measure).",
         "VTK's mappers in the same run, same camera and transfer function (first `Render()`, setup included), "
         "PSNR of their 8-bit image against ugview's in-core ZSweep PNG:",
         markdown_table(["VTK mapper", "image", "seconds", "PSNR vs ugview (dB)"], peer_rows) if peer_rows

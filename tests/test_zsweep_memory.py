@@ -96,8 +96,8 @@ def test_rss_does_not_grow_with_mesh(tmp_path):
     build_metacells(tmp_path / "x8.ugm", tmp_path / "x8.ugc", progress=False)
     cam = Camera.reset_to(mesh.bounds).azimuth(30).elevation(20)
     tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
-    x1, st1 = peak_rss(tmp_path / "x1.ugc", cam, tf, 512, 512, tmp_path)
-    x8, st8 = peak_rss(tmp_path / "x8.ugc", cam, tf, 512, 512, tmp_path)
+    x1, st1 = peak_rss(tmp_path / "x1.ugc", cam, tf, 256, 256, tmp_path)
+    x8, st8 = peak_rss(tmp_path / "x8.ugc", cam, tf, 256, 256, tmp_path)
     assert st8["metacells_total"] > 3 * st1["metacells_total"]
     data8 = (tmp_path / "x8.ugc").stat().st_size
     assert data8 > 1.5 * BUDGET  # the x8 metacells do not fit the budget at once

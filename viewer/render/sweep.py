@@ -251,7 +251,6 @@ class TileSweeper:
 
     def upload(self, packed: np.ndarray) -> np.ndarray:
         """Put packed cells and their work items on the device; returns each cell's first item (m + 1)."""
-        cl = self.cl
         packed = np.ascontiguousarray(packed, np.float32)
         j0, j1 = self._rows(packed)
         n_items = np.maximum(0, (j1 - j0 + ROWS_PER_ITEM) // ROWS_PER_ITEM)
