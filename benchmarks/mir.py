@@ -50,8 +50,9 @@ integral: about 65 ns of CPU a segment in `ug_segment` (two table look-ups, a li
 33 breakpoints of the default transfer function, a double-precision Psi). Walking the records
 alone takes 0.04 s; a one-work-item-per-segment variant was no faster (0.48 vs 0.43 CPU s); a
 binary search instead of the breakpoint walk saved 10-15 % (not adopted: integrate.h is shared);
-single precision saved nothing. Keeping the records resident on a CPU device does not help either
-(the page cache already holds them); it is for GPU devices. **Targets**: missed. Blunt Fin 512 x 512
+single precision saved nothing. Resident records save nothing at 512 x 512 on a CPU device (the
+page cache holds the entry) but 3x at 2048 x 2048, where streaming reads, CRC-checks and copies 2 GB
+per re-composite. **Targets**: missed. Blunt Fin 512 x 512
 takes 3-4.6 s wall here, about 1.6-2.3 s on two idle cores (CPU time / 2); a re-composite about
 0.2 s on two idle cores (0.43 s CPU), twice the 0.1 s target. All timings were taken on a shared
 machine (2 logical CPUs, other jobs running, load average 4 to 7), so wall times are pessimistic
