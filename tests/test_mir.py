@@ -258,3 +258,26 @@ def test_view_that_misses_the_mesh(tmp_path):
     v = render_mir(mesh, cam, tf, 32, 32, cache_dir=tmp_path, stats=st)
     assert st["segments"] == 0 and v.image.shape == (32, 32, 4) and not v.image.any()
     assert not v.composite(tf).any()
+
+
+def test_cache_is_pruned_least_recently_used_first(tmp_path, monkeypatch):
+    import os
+
+    from viewer.render.mir_cache import prune_entries
+
+    mesh = gen.cube_5tets()
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    views = [render_mir(mesh, _cam(mesh, False, az), tf, 32, 32, cache_dir=tmp_path) for az in (0, 40, 80, 120)]
+    for i, v in enumerate(views):
+        v.close()
+        os.utime(v.path, (1000 + i, 1000 + i))
+    render_mir(mesh, _cam(mesh, False, 0), tf, 32, 32, cache_dir=tmp_path).close()  # a hit: touched
+    sizes = [v.path.stat().st_size for v in views]
+    freed = prune_entries(tmp_path, keep=views[3].path, limit=sum(sizes) - sizes[1])
+    left = {p.name for p in tmp_path.glob("*.mir")}
+    assert freed == sizes[1] and left == {views[i].path.name for i in (0, 2, 3)}  # LRU went first
+    assert prune_entries(tmp_path, keep=views[3].path, limit=0) > 0
+    assert [p.name for p in tmp_path.glob("*.mir")] == [views[3].path.name]  # never the one in use
+    monkeypatch.setenv("UGVIEW_CACHE_MAX", "1K")  # renders prune as they go
+    render_mir(mesh, _cam(mesh, False, 160), tf, 32, 32, cache_dir=tmp_path).close()
+    assert len(list(tmp_path.glob("*.mir"))) == 1

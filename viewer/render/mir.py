@@ -68,6 +68,7 @@ from viewer.render.mir_cache import (
     find_entry,
     pixel_of,
     prepare_ugn,
+    prune_entries,
     ugn_fingerprint,
 )
 
@@ -275,6 +276,7 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
         with contextlib.suppress(OSError):
             path.unlink()  # a stale or damaged entry under this name is rebuilt
         phases.update(build_entry(ugn, key, path, camera, rt, memory, cancel, progress, on_progress))
+        prune_entries(cdir, keep=path)
         entry = MirEntry(path, expect=key)
     view = MirView(entry, runtime=rt, memory=memory, resident_bytes=resident_bytes)
     cstats: dict = {}

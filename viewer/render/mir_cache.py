@@ -24,11 +24,13 @@ and its per-MiB-block CRC-32 list, which the container already stores: a
 content hash that costs nothing to compute, even for a 6 GB file.
 
 Importable meshes and ``.ugm`` files are normalized once into the cache as
-``<hash>.ugn`` (:func:`prepare_ugn`).
+``<hash>.ugn`` (:func:`prepare_ugn`). Entries beyond ``UGVIEW_CACHE_MAX``
+(default 8 GiB) are removed least recently used first (:func:`prune_entries`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -45,6 +47,7 @@ KIND = "mir"
 VERSION = 1
 PROJECTION_VERSION = 1  # bump when kernels/mir_project.cl changes what it emits
 RECORD = np.dtype([("key", "<u8"), ("zb", "<f4"), ("sf", "<f4"), ("sb", "<f4")])
+DEFAULT_CACHE_MAX = 8 << 30
 
 
 def default_cache_dir() -> Path:
@@ -258,10 +261,55 @@ class MirEntry:
 
 
 def find_entry(path: Path, key: dict[str, Any]) -> MirEntry | None:
-    """The entry at ``path`` if it exists, is sound and has exactly ``key``; else None (rebuild)."""
+    """The entry at ``path`` if it exists, is sound and has exactly ``key``; else None (rebuild).
+
+    A hit is touched, so :func:`prune_entries` keeps recently used entries longest.
+    """
     if not path.exists():
         return None
     try:
-        return MirEntry(path, expect=key)
+        entry = MirEntry(path, expect=key)
     except FormatError:
         return None
+    with contextlib.suppress(OSError):
+        os.utime(path)
+    return entry
+
+
+def cache_limit() -> int:
+    """Bytes of ``.mir`` entries a cache folder may hold: ``UGVIEW_CACHE_MAX`` (e.g. ``20G``), else 8 GiB."""
+    text = os.environ.get("UGVIEW_CACHE_MAX", "").strip().upper()
+    if not text:
+        return DEFAULT_CACHE_MAX
+    mult = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}.get(text[-1:], 1)
+    try:
+        return int(float(text.rstrip("KMGTB") or "0") * mult)
+    except ValueError:
+        raise UgviewError(f"UGVIEW_CACHE_MAX={text!r} is not a size (e.g. 8G)") from None
+
+
+def prune_entries(folder: Path, keep: Path | None = None, limit: int | None = None) -> int:
+    """Remove the least recently used ``.mir`` entries until the folder's entries fit ``limit``.
+
+    ``keep`` (the entry just made or used) is never removed. Returns the bytes freed.
+    Every view makes its own entry (each can be gigabytes), so without a bound the
+    cache would fill the disk.
+    """
+    limit = cache_limit() if limit is None else limit
+    entries = []
+    for p in folder.glob("*.mir"):
+        with contextlib.suppress(OSError):
+            st = p.stat()
+            entries.append((st.st_mtime, st.st_size, p))
+    total = sum(size for _, size, _ in entries)
+    freed = 0
+    for _, size, p in sorted(entries, key=lambda e: e[0]):
+        if total <= limit:
+            break
+        if keep is not None and p.resolve() == Path(keep).resolve():
+            continue
+        with contextlib.suppress(OSError):
+            p.unlink()
+            total -= size
+            freed += size
+    return freed
