@@ -172,7 +172,7 @@ __kernel void mir_write(__global const float4 *cells, int first, int n, __consta
             mir_ray(cam, i, j, W, H, &o, &d);
             if (ug_tet_ray(&t, o, d, 0.0f, &zf, &r.zb, &r.sf, &r.sb)) {
                 r.zkey = mir_sortable(zf);
-                r.pixel = (uint)(j * W + i);
+                r.pixel = (uint)j * (uint)W + (uint)i;  // up to 2^32 - 1 pixels
                 out[at++] = r;
             }
         }
