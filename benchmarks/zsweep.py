@@ -30,7 +30,41 @@ LEVELS = {"x1": 0, "x8": 1, "x64": 2}
 OOC_MEMORY = "64M"
 INCORE_MEMORY = "2G"  # in core the mesh is resident anyway; the budget only bounds the pending lists
 
-FINDINGS = (Path(__file__).resolve().parent / "zsweep_findings.md")
+FINDINGS = """\
+**Profile** (Blunt Fin 512 x 512 in core, OpenCL event times of each kernel plus cProfile of the
+Python side; about 6.6 M segments): kernel 1 (intersection) ~55 %, kernel 2 (sort and composite)
+~40 %, everything on the host (eye transform, sweep order, tile binning, packing, the Python loop
+over ~300 batches, launches of 20-100 us each) under 10 %; the main thread spends ~80 % of the
+render blocked in the per-batch flag read, i.e. waiting for the kernels. Kernel 2 is bound by the
+exact segment integral (`ug_segment`: table walk over the 33 breakpoints of the default transfer
+function, double-precision Psi per piece), the same cost MIR's composite pays for the same
+segments (0.7-0.85 s, MIR section); a float Psi was tried and was not faster on PoCL. Findings that
+changed the code: (1) PoCL builds a kernel variant per work-group size, so letting it pick the local
+size per launch cost ~0.15 s a new batch size (10x slower renders): launches use a fixed local size
+of 64; (2) one big boundary cell looping over thousands of pixels serialized a batch on one core:
+cells are split into work items of 8 rows, and each row tests only the span of the projected
+hull; (3) batches sized by doubling overflowed in 45 of 137 batches: kernel 2 now reports the
+fullest pixel's new and kept counts and the next batch is sized to fit (7 retries);
+(4) NumPy reductions along short rows (`min(axis=1)` of (m, 4), `argsort(axis=1)`) dominated the
+per-metacell preparation: column-wise reductions and a 5-comparator sorting network cut it from
+12.6 to ~5 ms a metacell (x64); (5) kernel 2 sorts only the new segments and merges them with the
+kept ones (5 % at x8). **Depth of the pending lists**: Blunt Fin's boundary-layer cells are long
+and thin, so a cell's front-most vertex is often far in front of where a ray enters it and many
+segments stay pending: the per-pixel capacity grows from 64 to 128 (x1), 256 (x8) and 512 (x64),
+i.e. 32 MB of lists for a 64 x 64 tile at x64. ZSweep's premise of short lists does not hold for
+such grids; no segment is dropped, but the lists and the pool of loaded, unswept cells (27 MB at
+x64) take most of a 64 MB budget. **Out of core**: per-view preparation of a metacell (eye
+coordinates, ownership of the front-most vertex, tile ranges) runs on the prefetch threads; with
+64 MB at x64 the cache holds few metacells besides the lists and the pool, so metacells are read
+5.7 times on average (2,907 reads, 1.6 GB) and the main thread waits 17 s for them; with 256 MB
+they are read 1.3 times and out of core is as fast as in core. Peak RSS out of core: 115 MB (x1),
+168 MB (x8), 214 MB (x64) at `--memory 64M`, against ~105 MB for the interpreter with PoCL loaded:
+at x64 that is about 45 MB over the budget (the grown lists while being re-laid, the upload
+buffers and allocator slack are not all accounted); in core x64 takes 2.3 GB. The targets against
+VTK are missed: in-core ZSweep is 14x faster than vtkUnstructuredGridVolumeZSweepMapper (26 s here)
+but 3.5x slower than vtkProjectedTetrahedraMapper (0.53 s, approximate: 41.5 dB against our exact
+image); reaching them needs a cheaper exact integral (a Psi table) or fewer pending segments, not
+less host overhead. Not run for time: x8 at 2048 and x64 at 512 and 2048."""
 
 
 def prepare(work: Path, level: str) -> tuple[Path, Path]:
@@ -177,7 +211,7 @@ def main() -> int:
         markdown_table(["VTK mapper", "image", "seconds", "PSNR vs ugview (dB)"], peer_rows) if peer_rows
         else "(no VTK runs)",
         "Targets (2 CPU cores):\n\n" + "\n".join(f"- {t}" for t in targets(table, peer_rows)),
-        FINDINGS.read_text().strip() if FINDINGS.exists() else "",
+        FINDINGS,
         f"`python benchmarks/zsweep.py --sets {args.sets} --sizes {args.sizes}"
         + (f" --skip {args.skip}" if args.skip else "") + "`",
     ])
