@@ -114,3 +114,36 @@ def test_corrupt_metacell_is_named(tmp_path):
     tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
     with pytest.raises(FormatError, match=f"metacell {k} "):
         render_ooc(path, cam, tf, 16, 16, tile=8)
+
+
+def test_command_line_errors_and_render(tmp_path):
+    """``ugview render --method ooc``: a corrupt metacell and a too-small budget are one-line errors (exit 2)."""
+    import subprocess
+    import sys
+
+    mesh = generate.holed_mesh(6)
+    path = tmp_path / "h.ugc"
+    build_metacells(mesh, path, vertices_per_metacell=12, progress=False)
+    run = lambda *a: subprocess.run([sys.executable, "-m", "viewer.cli", "render", str(path), "--method", "ooc",  # noqa: E731
+                                     "--size", "24x24", "--tile", "8", "--quiet", *a], capture_output=True,
+                                    text=True, timeout=120)
+    ok = run("--stats", str(tmp_path / "st.json"), "-o", str(tmp_path / "ok.png"))
+    assert ok.returncode == 0, ok.stderr
+    import json
+
+    st = json.loads((tmp_path / "st.json").read_text())
+    assert st["method"] == "ooc" and all(k in st for k in STAT_KEYS)
+    small = run("--memory", "70K", "-o", str(tmp_path / "small.png"))
+    assert small.returncode == 2 and "vertices-per-metacell" in small.stderr
+    assert small.stderr.count("\n") == 1 and not (tmp_path / "small.png").exists()
+    f = MetacellFile(path)
+    k = 1
+    at = f._data_offset + int(f.index["offset"][k]) + 3
+    f.close()
+    with open(path, "r+b") as fh:
+        fh.seek(at)
+        b = fh.read(1)
+        fh.seek(at)
+        fh.write(bytes([b[0] ^ 0x55]))
+    bad = run("-o", str(tmp_path / "bad.png"))
+    assert bad.returncode == 2 and f"metacell {k} " in bad.stderr and not (tmp_path / "bad.png").exists()

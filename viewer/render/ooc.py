@@ -50,6 +50,7 @@ from viewer.render.sweep import (
     SEGMENT_BYTES,
     TileSweeper,
     cell_tiles,
+    check_cancel,
     default_tile,
     eye_vertices,
     row_min,
@@ -250,6 +251,7 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
     st["projected_cells"] = 0
     try:
         for t, (x0, y0, tw, th) in enumerate(tiles_of(width, height, tile)):
+            check_cancel(cancel)
             sweeper.begin(x0, y0, tw, th)
             _sweep_tile(sweeper, pf, lists[t], near, (x0 // tile, y0 // tile), plan[1], st, cancel)
             out.put(x0, y0, sweeper.finish())

@@ -155,6 +155,14 @@ def cell_tiles(vpix: tuple[np.ndarray, ...], cells: np.ndarray, tile: int, width
     return tx0, tx1, ty0, ty1
 
 
+def check_cancel(cancel: object) -> None:
+    """Raise :class:`viewer.render.Cancelled` if the ``cancel`` event is set."""
+    if cancel is not None and cancel.is_set():
+        from viewer.render import Cancelled
+
+        raise Cancelled()
+
+
 def tiles_of(width: int, height: int, tile: int):
     """Tiles (x0, y0, tw, th) in row-band order."""
     for y0 in range(0, height, tile):
@@ -282,10 +290,7 @@ class TileSweeper:
         start = self.upload(packed)
         pos, n = 0, len(packed)
         while pos < n and not self.done:
-            if cancel is not None and cancel.is_set():
-                from viewer.render import Cancelled
-
-                raise Cancelled()
+            check_cancel(cancel)
             b = min(self.batch, n - pos)
             z = float(front[pos + b]) if pos + b < n else limit
             if self._batch(int(start[pos]), int(start[pos + b] - start[pos]), z):

@@ -30,6 +30,7 @@ from viewer.model import Camera, TetMesh, TransferFunction
 from viewer.render.sweep import (
     TileSweeper,
     cell_tiles,
+    check_cancel,
     default_tile,
     eye_vertices,
     pack_cells,
@@ -121,6 +122,7 @@ def _sweep_tiles(sweeper: TileSweeper, out: object, eyev: np.ndarray, cells: np.
     done, band_cells, projected = 0, None, 0
     st["pack_seconds"] = 0.0
     for x0, y0, tw, th in tiles_of(width, height, tile):
+        check_cancel(cancel)
         if x0 == 0:  # a new row band: the cells whose box meets it, in sweep order
             b = y0 // tile
             band_cells = np.nonzero((ty0 <= b) & (ty1 >= b))[0]
