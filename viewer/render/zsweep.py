@@ -14,7 +14,15 @@ The whole indexed mesh is in memory. Per view:
    finished tile goes to the sink at once.
 
 The only Python loops are over tiles and batches, never over cells.
-Profile and measurements: ``benchmarks/results.md`` (ZSweep section).
+
+Defaults, as measured on PoCL with 2 cores (``benchmarks/results.md``, ZSweep
+section, has the profile): tiles of 64 pixels (32 and 128 were slower: more
+tiles re-bin and re-launch, bigger ones make the pending lists leave the
+caches), 64 pending segments a pixel to start with. ``memory`` bounds the
+pending lists only (the mesh is in memory anyway): a list growth that would
+exceed it is a :class:`~viewer.errors.UgviewError` asking for a smaller
+``--tile``. About 85 % of a render is the two kernels; kernel 2 costs what
+the exact segment integral costs.
 """
 
 from __future__ import annotations
