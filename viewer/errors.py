@@ -20,6 +20,14 @@ class FormatError(UgviewError):
         self.problem = problem
 
 
+class DiskFullError(UgviewError):
+    """A write failed because the disk (or quota) is full; ``path`` is the file or folder."""
+
+    def __init__(self, path: object, message: str) -> None:
+        super().__init__(message)
+        self.path = path
+
+
 class ValidationError(UgviewError):
     """A mesh, camera or transfer function is invalid (NaN, out of range...)."""
 

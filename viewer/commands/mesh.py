@@ -72,6 +72,7 @@ def _describe_big_ugm(path: str) -> dict[str, Any] | None:
     with UgmReader(path) as r:
         if r.n_cells <= TOPOLOGY_CELL_LIMIT:
             return None
+        r.verify()
         meta = r.meta
         print(f"ugview: warning: {path}: {r.n_cells:,} cells; boundary faces and surfaces are not "
               f"computed above {TOPOLOGY_CELL_LIMIT:,}", file=sys.stderr)

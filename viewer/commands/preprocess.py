@@ -3,10 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import os
+import re
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from viewer.errors import UgviewError
+
+T = TypeVar("T")
 
 
 def return_freed_memory() -> None:
@@ -37,48 +44,113 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _memory_args(p: argparse.ArgumentParser) -> None:
-    from viewer.cli import parse_bytes
+MIN_MEMORY = 1 << 20  # below this the sorts' fixed floors (64 KiB buffers, 1024-row chunks) rule anyway
+_UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
 
-    p.add_argument("--memory", type=parse_bytes, default=64 << 20, metavar="SIZE",
-                   help="memory budget for sort buffers, e.g. 64M, 1G (default 64M)")
+
+def parse_memory(text: str) -> int:
+    """``64M`` -> 67108864: a number with an optional K, M, G or T (powers of 1024), B or iB ignored.
+
+    Examples
+    --------
+    >>> parse_memory("64M"), parse_memory("1.5k"), parse_memory("2GiB")
+    (67108864, 1536, 2147483648)
+    """
+    t = text.strip().upper()
+    m = re.fullmatch(r"(-?)(\d+(?:\.\d*)?|\.\d+)(?:E(\d+))?\s*([KMGT]?)(?:I?B)?", t)
+    if m is None:
+        raise argparse.ArgumentTypeError(f"not a size: {text!r} (use e.g. 64M, 1G)")
+    value = float(m[2]) * 10 ** int(m[3] or 0) * _UNITS[m[4]]
+    if m[1] or value < 1:
+        raise argparse.ArgumentTypeError(f"must be positive: {text!r} (use e.g. 64M, 1G)")
+    return int(value)
+
+
+def _physical_memory() -> int | None:
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def _fmt_bytes(n: float) -> str:
+    for unit, size in (("T", 1 << 40), ("G", 1 << 30), ("M", 1 << 20), ("K", 1 << 10)):
+        if n >= size:
+            return f"{n / size:.3g}{unit}"
+    return f"{int(n)} bytes"
+
+
+def checked_memory(memory: int) -> int:
+    """The budget to use: raised to :data:`MIN_MEMORY` with a warning; more than the RAM is an error."""
+    ram = _physical_memory()
+    if ram is not None and memory > ram:
+        raise UgviewError(f"--memory {_fmt_bytes(memory)} is more than this machine's memory "
+                          f"({_fmt_bytes(ram)}); the budget must fit in RAM")
+    if memory < MIN_MEMORY:
+        print(f"ugview: warning: --memory {_fmt_bytes(memory)} is below the minimum of 1M; using 1M",
+              file=sys.stderr)
+        return MIN_MEMORY
+    return memory
+
+
+def _memory_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--memory", type=parse_memory, default=64 << 20, metavar="SIZE",
+                   help="memory budget for sort buffers, e.g. 64M, 1G (default 64M, at least 1M); "
+                        "the sorts spill to temporary files beyond it")
+    p.add_argument("--tmpdir", metavar="DIR", default=None,
+                   help="folder for temporary files (default: the output's folder); "
+                        "they are removed however the run ends")
     p.add_argument("--quiet", action="store_true", help="no progress bars or summary")
 
 
 def _mesh_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("mesh", metavar="MESH", help=".ugm indexed mesh (read in chunks) or any importable mesh")
+    p.add_argument("mesh", metavar="MESH",
+                   help=".ugm indexed mesh (read in chunks, in bounded memory), or any file `ugview import` "
+                        "reads (imported in memory first)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``normalize``, ``metacells`` and ``generate {demo, subdivide}``."""
     p = sub.add_parser("normalize", help="write the normalized cell file (.ugn) that MIR streams",
                        description="Replace vertex indices by vertex values (64 bytes a cell) "
-                                   "by external sorts, in a memory budget.")
+                                   "by external sorts, in a memory budget. The output is written to a "
+                                   "temporary file and renamed into place only when complete.")
     _mesh_arg(p)
-    p.add_argument("-o", "--output", required=True, metavar="OUT.ugn")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.ugn", help="the .ugn file to write")
     _memory_args(p)
     p.set_defaults(func=cmd_normalize)
 
     p = sub.add_parser("metacells", help="write the metacell file (.ugc) for out-of-core ZSweep",
-                       description="Partition the vertices by external sorts on x, y, z into metacells.")
+                       description="Partition the vertices by external sorts on x, y, z into metacells "
+                                   "(index and data in one .ugc file), in a memory budget.")
     _mesh_arg(p)
-    p.add_argument("-o", "--output", required=True, metavar="OUT.ugc")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.ugc", help="the .ugc file to write")
     p.add_argument("--vertices-per-metacell", type=_positive_int, default=None, metavar="M",
                    help="owned vertices per metacell at most (default 4096)")
     _memory_args(p)
     p.set_defaults(func=cmd_metacells)
 
-    p = sub.add_parser("generate", help="make meshes: the demo mesh, or a 1:8 subdivision")
+    p = sub.add_parser("generate", help="make meshes: the demo mesh, or a 1:8 subdivision",
+                       description="Make meshes: the demo mesh (demo), or a 1:8 subdivision of a mesh (subdivide).")
     gen = p.add_subparsers(dest="what", metavar="WHAT", required=True)
-    d = gen.add_parser("demo", help="the demo mesh: a block with a tunnel and a structured scalar")
-    d.add_argument("-o", "--output", required=True, metavar="OUT.ugm")
-    d.add_argument("--cells", type=_positive_int, default=200_000, metavar="N", help="about N cells (200,000)")
-    d.add_argument("--quiet", action="store_true")
+    d = gen.add_parser("demo", help="the demo mesh: a block with a tunnel and a structured scalar",
+                       description="Write the demo mesh: a block with a cylindrical tunnel (rays leave and "
+                                   "re-enter) and a smooth analytic scalar. Deterministic; made in memory.")
+    d.add_argument("-o", "--output", required=True, metavar="OUT.ugm", help="the .ugm file to write")
+    d.add_argument("--cells", type=_positive_int, default=200_000, metavar="N",
+                   help="about N cells (default 200,000; the coarsest demo mesh has 80)")
+    d.add_argument("--quiet", action="store_true", help="no summary line")
     d.set_defaults(func=cmd_demo)
-    s = gen.add_parser("subdivide", help="split every cell 1:8 at edge midpoints, K times")
+    s = gen.add_parser("subdivide", help="split every cell 1:8 at edge midpoints, K times",
+                       description="Split every cell 1:8 at its edge midpoints (scalar interpolated), K times, "
+                                   "streamed by external sorts in a memory budget. Each level multiplies "
+                                   "the cells by 8; a run that cannot fit the output's disk is refused "
+                                   "up front.")
     _mesh_arg(s)
-    s.add_argument("--levels", type=_positive_int, required=True, metavar="K")
-    s.add_argument("-o", "--output", required=True, metavar="OUT.ugm|OUT.ugn")
+    s.add_argument("--levels", type=_positive_int, required=True, metavar="K",
+                   help="number of 1:8 levels (1: x8 cells, 2: x64, 3: x512)")
+    s.add_argument("-o", "--output", required=True, metavar="OUT.ugm|OUT.ugn",
+                   help="a .ugm indexed mesh, or a .ugn (normalized after the last level)")
     _memory_args(s)
     s.set_defaults(func=cmd_subdivide)
 
@@ -87,15 +159,89 @@ def _output(args: argparse.Namespace, *suffixes: str) -> Path:
     out = Path(args.output)
     if out.suffix.lower() not in suffixes:
         raise UgviewError(f"{out}: name the output *{' or *'.join(suffixes)}")
-    if Path(args.mesh).resolve() == out.resolve() if hasattr(args, "mesh") else False:
+    if out.is_dir():
+        raise UgviewError(f"{out}: is a folder; name the output file, e.g. {out / ('out' + suffixes[0])}")
+    if hasattr(args, "mesh") and _same_file(Path(args.mesh), out):
         raise UgviewError(f"{out}: the output would overwrite the input")
+    if getattr(args, "tmpdir", None) is not None and not Path(args.tmpdir).is_dir():
+        raise UgviewError(f"{args.tmpdir}: --tmpdir folder does not exist")
     return out
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """Same path, or two names of one file (a symbolic or hard link)."""
+    try:
+        return a.resolve() == b.resolve() or (b.exists() and os.path.samefile(a, b))
+    except OSError:
+        return False
 
 
 def _done(args: argparse.Namespace, out: Path, what: str, t0: float) -> None:
     if not args.quiet:
         size = out.stat().st_size / (1 << 20)
         print(f"wrote {out}: {what}, {size:,.1f} MB in {time.perf_counter() - t0:.1f} s")
+
+
+def _guard(out: Path, run: Callable[[], T]) -> T:
+    """Run a pass; what escapes as OSError or MemoryError becomes one line (the passes raise
+    UgviewError for everything they expect; this is the net under them)."""
+    from viewer.io.atomic import disk_error
+
+    try:
+        return run()
+    except MemoryError:
+        raise UgviewError(f"{out}: out of memory; give a smaller --memory (or free memory)") from None
+    except OSError as e:
+        raise disk_error(out, e) from None
+
+
+# ------------------------------------------------------------- disk space, checked before a long run
+def _free_bytes(folder: Path) -> int | None:
+    import shutil
+
+    try:
+        return shutil.disk_usage(folder).free
+    except OSError:
+        return None
+
+
+def _ugm_counts(mesh: str) -> tuple[int, int] | None:
+    """``(vertices, cells)`` from a .ugm header (cheap), or None for other inputs."""
+    from viewer.io import kind_of
+
+    if kind_of(mesh) != "ugm":
+        return None
+    from viewer.io.ugm import UgmReader
+
+    with UgmReader(mesh) as r:
+        return r.n_points, r.n_cells
+
+
+def check_space(out: Path, need: int, what: str) -> None:
+    """Refuse a run whose output alone (``need`` bytes, a lower bound) cannot fit the disk."""
+    folder = out.parent if str(out.parent) else Path(".")
+    free = _free_bytes(folder)
+    if free is not None and need > free:
+        raise UgviewError(f"{out}: {what} needs at least {_fmt_bytes(need)} but {folder} has only "
+                          f"{_fmt_bytes(free)} free")
+
+
+def subdivided_counts(n_points: int, n_cells: int, levels: int) -> tuple[int, int]:
+    """Lower bounds of (vertices, cells) after ``levels`` 1:8 levels.
+
+    Each level adds one vertex per edge, and a tetrahedral mesh of a ball has
+    ``e = v + t + f_boundary/2 - 1 >= v + t - 1`` edges (Euler), so
+    ``v' >= 2v + t - 1`` and ``t' = 8t``.
+
+    Examples
+    --------
+    >>> subdivided_counts(4, 1, 1)
+    (8, 8)
+    """
+    v, t = n_points, n_cells
+    for _ in range(levels):
+        v, t = 2 * v + t - 1, 8 * t
+    return v, t
 
 
 def cmd_normalize(args: argparse.Namespace) -> int:
@@ -105,7 +251,12 @@ def cmd_normalize(args: argparse.Namespace) -> int:
 
     install_warning_printer()
     out, t0 = _output(args, ".ugn"), time.perf_counter()
-    n = normalize(args.mesh, out, memory=args.memory, progress=not args.quiet)
+    memory = checked_memory(args.memory)
+    counts = _ugm_counts(args.mesh)
+    if counts:
+        check_space(out, 64 * counts[1], f"normalizing {counts[1]:,} cells")
+    n = _guard(out, lambda: normalize(args.mesh, out, memory=memory, tmpdir=args.tmpdir,
+                                      progress=not args.quiet))
     _done(args, out, f"{n:,} cells", t0)
     return 0
 
@@ -117,9 +268,17 @@ def cmd_metacells(args: argparse.Namespace) -> int:
 
     install_warning_printer()
     out, t0 = _output(args, ".ugc"), time.perf_counter()
-    n = build_metacells(args.mesh, out, args.vertices_per_metacell, memory=args.memory, progress=not args.quiet)
+    memory = checked_memory(args.memory)
+    counts = _ugm_counts(args.mesh)
+    if counts:
+        check_space(out, 24 * counts[0] + 16 * counts[1], f"metacells of {counts[1]:,} cells")
+    n = _guard(out, lambda: build_metacells(args.mesh, out, args.vertices_per_metacell, memory=memory,
+                                            tmpdir=args.tmpdir, progress=not args.quiet))
     _done(args, out, f"{n:,} metacells", t0)
     return 0
+
+
+DEMO_BYTES_PER_CELL = 400  # peak memory while the demo mesh is made (measured: ~300 at 2 M cells)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -127,10 +286,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from viewer.preprocess.generate import demo_mesh
 
     out, t0 = _output(args, ".ugm"), time.perf_counter()
-    mesh = demo_mesh(args.cells)
-    write_ugm(out, mesh, source=f"ugview generate demo --cells {args.cells}")
+    ram = _physical_memory()
+    if ram is not None and args.cells * DEMO_BYTES_PER_CELL > ram:
+        raise UgviewError(f"--cells {args.cells:,}: the demo mesh is made in memory and would need about "
+                          f"{_fmt_bytes(args.cells * DEMO_BYTES_PER_CELL)} ({_fmt_bytes(ram)} here); "
+                          "make a smaller one and use `ugview generate subdivide` to grow it")
+    check_space(out, 32 * args.cells, f"a demo mesh of {args.cells:,} cells")
+    mesh = _guard(out, lambda: demo_mesh(args.cells))
+    _guard(out, lambda: write_ugm(out, mesh, source=f"ugview generate demo --cells {args.cells}"))
     _done(args, out, f"{mesh.n_points:,} vertices, {mesh.n_cells:,} cells", t0)
     return 0
+
+
+MAX_SUBDIVIDED_VERTICES = 1 << 32  # edge keys a * n + b are uint64
 
 
 def cmd_subdivide(args: argparse.Namespace) -> int:
@@ -140,6 +308,21 @@ def cmd_subdivide(args: argparse.Namespace) -> int:
 
     install_warning_printer()
     out, t0 = _output(args, ".ugm", ".ugn"), time.perf_counter()
-    nv, nc = subdivide(args.mesh, args.levels, out, memory=args.memory, progress=not args.quiet)
+    memory = checked_memory(args.memory)
+    counts = _ugm_counts(args.mesh)
+    if counts:
+        _check_subdivision(out, counts, args.levels)
+    nv, nc = _guard(out, lambda: subdivide(args.mesh, args.levels, out, memory=memory, tmpdir=args.tmpdir,
+                                           progress=not args.quiet))
     _done(args, out, f"{nv:,} vertices, {nc:,} cells", t0)
     return 0
+
+
+def _check_subdivision(out: Path, counts: tuple[int, int], levels: int) -> None:
+    """Refuse ``levels`` whose result cannot be indexed or cannot fit the output's disk."""
+    v, t = subdivided_counts(*counts, levels)
+    what = f"{levels} levels of subdivision ({t:,} cells)"
+    if subdivided_counts(*counts, levels - 1)[0] >= MAX_SUBDIVIDED_VERTICES:
+        raise UgviewError(f"{out}: {what} are beyond what ugview can index (a level's input may have "
+                          f"at most {MAX_SUBDIVIDED_VERTICES:,} vertices); use fewer --levels")
+    check_space(out, 64 * t if out.suffix.lower() == ".ugn" else 16 * v + 32 * t, what)

@@ -15,8 +15,11 @@ import errno
 import os
 from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
-from viewer.errors import UgviewError
+import numpy as np
+
+from viewer.errors import DiskFullError, UgviewError
 
 TMP_TAG = ".ugtmp-"
 
@@ -60,10 +63,34 @@ def temp_path_for(target: str | Path, suffix: str = "") -> Path:
     return t.with_name(f".{t.name}{TMP_TAG}{os.getpid()}{suffix}")
 
 
-def disk_error(path: str | Path, e: OSError) -> UgviewError:
-    if e.errno in (errno.ENOSPC, errno.EDQUOT):
-        return UgviewError(f"{path}: disk full while writing ({e.strerror}); nothing was written")
-    return UgviewError(f"{path}: cannot write ({e.strerror})")
+def is_disk_full(e: OSError) -> bool:
+    """True for ENOSPC / EDQUOT, and for NumPy's short write (``tofile`` raises an OSError
+    without errno, "N requested and M written", when the disk fills)."""
+    if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        return True
+    return e.errno is None and "requested and" in str(e) and "written" in str(e)
+
+
+def disk_error(path: str | Path, e: OSError, temporary: bool = False) -> UgviewError:
+    """The one-line error for a failed write to ``path`` (a folder of temporaries when ``temporary``)."""
+    what = " temporary files" if temporary else ""
+    if is_disk_full(e):
+        return DiskFullError(path, f"{path}: disk full while writing{what} (No space left on device); "
+                             "nothing was written" + ("; free space there" if temporary else ""))
+    return UgviewError(f"{path}: cannot write{what} ({e.strerror or str(e) or type(e).__name__})")
+
+
+def write_array(f: BinaryIO, arr: np.ndarray, path: str | Path, temporary: bool = False) -> None:
+    """Write an array's bytes to an open file; a failure becomes :func:`disk_error`.
+
+    ``ndarray.tofile`` reports a full disk as an OSError without errno; ``write`` on a
+    memoryview gives the real ENOSPC.
+    """
+    data = np.ascontiguousarray(arr)
+    try:
+        f.write(memoryview(data.reshape(-1).view(np.uint8)))
+    except OSError as e:
+        raise disk_error(path, e, temporary) from None
 
 
 @contextlib.contextmanager

@@ -97,8 +97,12 @@ class ContainerWriter:
 
     def __enter__(self) -> ContainerWriter:
         tmp = self._stack.enter_context(atomic_output(self.path))
-        self._f = self._stack.enter_context(open(tmp, "wb"))
-        self._write(PREAMBLE.pack(MAGICS[self.kind], self.version, 0))
+        try:  # an unwritable folder fails here: unwind atomic_output so it reports it in one line
+            self._f = self._stack.enter_context(open(tmp, "wb"))
+            self._write(PREAMBLE.pack(MAGICS[self.kind], self.version, 0))
+        except BaseException:
+            if not self._stack.__exit__(*__import__("sys").exc_info()):
+                raise
         return self
 
     def __exit__(self, et: Any, ev: Any, tb: Any) -> bool:
@@ -239,16 +243,36 @@ class ContainerReader:
             raise self._fail("directory checksum mismatch (corrupt file)")
         try:
             d = json.loads(text)
+            if not isinstance(d, dict) or not isinstance(d.get("meta"), dict) \
+                    or not isinstance(d.get("arrays"), dict):
+                raise ValueError("expected an object with 'meta' and 'arrays' objects")
             self.meta: dict[str, Any] = d["meta"]
             self.arrays: dict[str, dict[str, Any]] = d["arrays"]
             for name, a in self.arrays.items():
+                if not isinstance(a, dict):
+                    raise ValueError(f"array {name!r} is not described by an object")
                 a["dtype"] = _descr_dtype(a["dtype"])
                 self._check_array(name, a, off)
-        except (KeyError, TypeError, ValueError) as e:
+        except (KeyError, TypeError, ValueError, SyntaxError) as e:
             raise self._fail(f"malformed directory ({e})") from None
 
     def _check_array(self, name: str, a: dict[str, Any], data_end: int) -> None:
-        shape = [int(x) for x in a["shape"]]
+        def whole(key: str) -> int:  # JSON ints only: no floats, strings or booleans
+            v = a[key]
+            if type(v) is not int:
+                raise ValueError(f"array {name!r}: {key} is {v!r}, not a whole number")
+            return v
+
+        if a["dtype"].hasobject or a["dtype"].itemsize == 0:
+            raise ValueError(f"array {name!r} has an unusable dtype {a['dtype']}")
+        if not isinstance(a["shape"], list) or not a["shape"] or any(type(x) is not int for x in a["shape"]):
+            raise ValueError(f"array {name!r}: shape {a['shape']!r} is not a list of whole numbers")
+        if whole("block_bytes") <= 0:
+            raise ValueError(f"array {name!r}: block size {a['block_bytes']} is not positive")
+        whole("offset"), whole("nbytes")
+        if not isinstance(a["crc32"], list) or any(type(x) is not int for x in a["crc32"]):
+            raise ValueError(f"array {name!r}: block checksums are not a list of whole numbers")
+        shape = list(a["shape"])
         if any(x < 0 for x in shape):
             raise self._fail(f"array {name!r} has a negative size")
         expect = math.prod(shape) * a["dtype"].itemsize
@@ -259,6 +283,38 @@ class ContainerReader:
         if len(a["crc32"]) != -(-a["nbytes"] // a["block_bytes"]):
             raise self._fail(f"array {name!r} has a wrong number of block checksums")
         a["shape"] = shape
+
+    def check_meta(self, schema: dict[str, str]) -> None:
+        """Check the types of the meta entries that are present.
+
+        ``schema`` maps a key to ``"int"`` (a count >= 0), ``"str"``, ``"str?"`` (or null),
+        ``"bounds"`` (6 finite numbers, min <= max per axis) or ``"range"`` (2 finite numbers, min <= max).
+        """
+        for key, kind in schema.items():
+            if key not in self.meta:
+                continue
+            v = self.meta[key]
+            if kind == "int":
+                ok = type(v) is int and v >= 0
+            elif kind in ("str", "str?"):
+                ok = isinstance(v, str) or (kind == "str?" and v is None)
+            else:
+                n = 6 if kind == "bounds" else 2
+                ok = (isinstance(v, list) and len(v) == n
+                      and all(type(x) in (int, float) and math.isfinite(x) for x in v)
+                      and all(v[k] <= v[k + 1] for k in range(0, n, 2)))
+            if not ok:
+                raise self._fail(f"header entry {key!r} is {str(v)[:60]!r}, not a valid {kind.rstrip('?')} "
+                                 "(corrupt file)")
+
+    def verify(self) -> None:
+        """Check the CRC of every block of every array (streamed, one block in memory at a time)."""
+        for name, a in self.arrays.items():
+            bb = a["block_bytes"]
+            for k in range(len(a["crc32"])):
+                n = min(bb, a["nbytes"] - k * bb)
+                if zlib.crc32(self.read_raw(a["offset"] + k * bb, n)) != a["crc32"][k]:
+                    raise self._fail(f"checksum mismatch in array {name!r} block {k} (corrupt file)")
 
     # ------------------------------------------------------------- reading
     def rows(self, name: str) -> int:

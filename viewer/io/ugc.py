@@ -131,6 +131,9 @@ class MetacellFile:
             if r.dtype("index") != INDEX_DTYPE or r.dtype("data") != np.uint8:
                 raise FormatError(self.path, "index or data array has the wrong type")
             self.index: np.ndarray = r.read("index")
+            r.check_meta({"n_metacells": "int", "n_vertices": "int", "n_cells": "int", "scalar_name": "str",
+                          "source_content_hash": "str?", "bounds": "bounds", "scalar_range": "range",
+                          "vertices_per_metacell": "int", "slabs": "int"})
             self.meta: dict[str, Any] = r.meta
             self._data_offset = int(r.arrays["data"]["offset"])
             self.data_bytes = int(r.arrays["data"]["nbytes"])
@@ -144,6 +147,9 @@ class MetacellFile:
         expect = 24 * ix["n_vertices"].astype(np.uint64) + 16 * ix["n_cells"].astype(np.uint64)
         if (ix["nbytes"] != expect).any() or (ix["offset"] + ix["nbytes"] > self.data_bytes).any():
             raise FormatError(self.path, "metacell index disagrees with the data size (corrupt file)")
+        if self.meta.get("n_metacells", len(ix)) != len(ix):
+            raise FormatError(self.path, f"header says {self.meta['n_metacells']} metacells, the index has "
+                              f"{len(ix)} (corrupt file)")
         if (ix["n_owned"] > ix["n_vertices"]).any():
             raise FormatError(self.path, "metacell index has more owned than stored vertices (corrupt file)")
 
@@ -183,6 +189,8 @@ class MetacellFile:
 
 def describe(path: str | Path) -> dict[str, Any]:
     """Summary for ``ugview info`` (``cells`` is the mesh's distinct cell count)."""
+    with ContainerReader(path, KIND, versions=(VERSION,)) as r:
+        r.verify()  # every block of the data and the index: "is this file whole?"
     with MetacellFile(path) as f:
         m = f.meta
         return {"kind": KIND, "vertices": m.get("n_vertices"), "cells": m.get("n_cells"),

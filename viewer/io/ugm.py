@@ -99,6 +99,8 @@ class UgmReader:
         if arrays["scalar"]["shape"][0] != n:
             raise self._fail(f"{arrays['scalar']['shape'][0]} scalar values for {n} points")
         meta = self._r.meta
+        self._r.check_meta({"n_points": "int", "n_cells": "int", "scalar_name": "str", "source": "str",
+                            "content_hash": "str", "bounds": "bounds", "scalar_range": "range"})
         if meta.get("n_points", n) != n or meta.get("n_cells", t) != t:
             raise self._fail("point or cell counts in the header disagree with the arrays")
 
@@ -149,6 +151,10 @@ class UgmReader:
         meta = {"kind": "ugm", "content_hash": self.meta.get("content_hash", ""),
                 "source": self.meta.get("source", "")}
         return TetMesh(self.read_points(), cells, self.read_scalar(), self.scalar_name, meta)
+
+    def verify(self) -> None:
+        """Check every block's CRC (``ugview info`` does, so it answers "is this file whole?")."""
+        self._r.verify()
 
     def close(self) -> None:
         self._r.close()

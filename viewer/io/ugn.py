@@ -54,6 +54,12 @@ class UgnReader:
             raise FormatError(self.path, f"array 'cells' must be float32 rows of {CELL_SHAPE}")
         if self._r.meta.get("n_cells") != info["shape"][0]:
             raise FormatError(self.path, "header cell count disagrees with the data (corrupt file)")
+        self._r.check_meta({"scalar_name": "str", "source_content_hash": "str?", "bounds": "bounds",
+                            "scalar_range": "range"})
+
+    def verify(self) -> None:
+        """Check every block's CRC (streamed)."""
+        self._r.verify()
 
     @property
     def n_cells(self) -> int:
@@ -120,6 +126,7 @@ class UgnWriter:
 def describe(path: str | Path) -> dict[str, Any]:
     """Summary for ``ugview info``."""
     with UgnReader(path) as r:
+        r.verify()
         m = r.meta
         return {"kind": KIND, "vertices": None, "cells": r.n_cells, "bounds": m.get("bounds"),
                 "scalar": m.get("scalar_name"), "scalar_range": m.get("scalar_range"),

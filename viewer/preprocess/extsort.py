@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from viewer.errors import UgviewError
-from viewer.io.atomic import TMP_TAG, clean_stale_temporaries, disk_error
+from viewer.io.atomic import TMP_TAG, clean_stale_temporaries, disk_error, write_array
 from viewer.progress import bar
 
 KeyFunc = Callable[[np.ndarray], np.ndarray]
@@ -98,6 +98,31 @@ def work_folder(out_path: str | Path, tmpdir: str | Path | None = None) -> Path:
     return folder
 
 
+def display_folder(path: str | Path) -> Path:
+    """The folder to name in messages: ``path`` without our private temporary folders below it."""
+    p = Path(path)
+    while TMP_TAG in p.name and p.parent != p:
+        p = p.parent
+    return p
+
+
+@contextlib.contextmanager
+def private_folder(base: str | Path, tag: str) -> Iterator[Path]:
+    """A fresh folder ``.ug<tag>.ugtmp-<pid>.*`` in ``base``, removed however the block ends.
+
+    The pid after the tag lets :func:`~viewer.io.atomic.clean_stale_temporaries` remove it
+    after a SIGKILL; failing to make it (a read-only or full folder) is one clear error.
+    """
+    try:
+        path = Path(tempfile.mkdtemp(prefix=f".ug{tag}{TMP_TAG}{os.getpid()}.", dir=base))
+    except OSError as e:
+        raise disk_error(display_folder(base), e, temporary=True) from None
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
+
+
 def _record_cost(dtype: np.dtype, key_bytes: int) -> int:
     # one copy in a buffer, one in the sorted output, its key and its argsort index
     return 2 * dtype.itemsize + key_bytes + _INDEX_BYTES
@@ -139,7 +164,8 @@ class _RunReader:
         take = min(self.block, self.left)
         self.recs = np.fromfile(self.f, dtype=self.dtype, count=take)
         if len(self.recs) != take:
-            raise OSError(f"temporary sort run {self.f.name} is truncated")
+            raise UgviewError(f"{self.f.name}: temporary sort run is truncated (removed or overwritten "
+                              "while the sort ran)")
         self.left -= take
         self.keys = self.key(self.recs)
 
@@ -208,19 +234,21 @@ class _RunStore:
         base = Path(tmpdir) if tmpdir is not None else Path(tempfile.gettempdir())
         clean_stale_temporaries(base)  # runs left by a killed sort
         # The name carries our pid after TMP_TAG, so clean_stale_temporaries finds it if we are killed.
+        self.base = display_folder(base)  # named in errors
         try:
             self.dir = Path(tempfile.mkdtemp(prefix=f".ugsort{TMP_TAG}{os.getpid()}.", dir=base))
         except OSError as e:
-            raise disk_error(base, e) from None
+            raise disk_error(self.base, e, temporary=True) from None
         self.count = 0
 
     def write(self, recs: np.ndarray) -> tuple[Path, int]:
         path = self.dir / f"run{self.count:06d}"
         self.count += 1
         try:
-            recs.tofile(path)
-        except OSError as e:
-            raise disk_error(path, e) from None
+            with open(path, "wb") as f:
+                write_array(f, recs, self.base, temporary=True)
+        except OSError as e:  # open or close failed (the write itself raises UgviewError)
+            raise disk_error(self.base, e, temporary=True) from None
         return path, len(recs)
 
     def remove(self, path: Path) -> None:
@@ -347,8 +375,8 @@ def _merge_to_file(group: list[tuple[Path, int]], store: _RunStore, dtype: np.dt
     try:
         with open(path, "wb") as f:
             for out in _merge_runs(group, dtype, key, memory, key_bytes):
-                out.tofile(f)
+                write_array(f, out, store.base, temporary=True)
                 n += len(out)
     except OSError as e:
-        raise disk_error(path, e) from None
+        raise disk_error(store.base, e, temporary=True) from None
     return path, n

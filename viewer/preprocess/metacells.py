@@ -28,15 +28,13 @@ finely, big enough that one ``pread`` amortizes its seek.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
 
-from viewer.io.atomic import TMP_TAG
+from viewer.io.atomic import write_array
 from viewer.io.ugc import Metacell, UgcWriter
 from viewer.model.mesh import TetMesh
 from viewer.preprocess.extsort import (
@@ -44,6 +42,7 @@ from viewer.preprocess.extsort import (
     external_sort,
     maybe_bar,
     pack_key,
+    private_folder,
     sortable_f32,
     work_folder,
 )
@@ -126,7 +125,7 @@ def _partition(src: MeshSource, plan: _Plan, m: int, vfile: Path) -> int:
         for chunk in back:
             out = np.empty(len(chunk), VFILE)
             out["xyzs"], out["owner"] = chunk["xyzs"], chunk["group"]
-            out.tofile(f)
+            write_array(f, out, plan.tmpdir, temporary=True)
     return s
 
 
@@ -228,11 +227,6 @@ def _metacell_groups(records: Iterator[np.ndarray], n_cells: int) -> Iterator[np
         yield np.concatenate(pieces)
 
 
-def _private_dir(folder: Path) -> tempfile.TemporaryDirectory:
-    # pid after TMP_TAG: a killed run's folder is removed by the next run (clean_stale_temporaries)
-    return tempfile.TemporaryDirectory(prefix=f".ugmc{TMP_TAG}{os.getpid()}.", dir=folder)
-
-
 def build_metacells(mesh: str | Path | TetMesh, out_path: str | Path,
                     vertices_per_metacell: int | None = None, memory: int = 64 << 20,
                     tmpdir: str | Path | None = None, progress: bool = True) -> int:
@@ -255,7 +249,7 @@ def build_metacells(mesh: str | Path | TetMesh, out_path: str | Path,
         raise ValueError("vertices_per_metacell must be positive")
     folder = work_folder(out_path, tmpdir)
     plan = _Plan(memory, folder, progress)
-    with open_source(mesh) as src, _private_dir(folder) as tmp:
+    with open_source(mesh) as src, private_folder(folder, "mc") as tmp:
         vfile = Path(tmp) / "vertices"
         s = _partition(src, plan, m, vfile)
         fetch, fh = _vertex_file_reader(vfile, src.n_points)

@@ -18,6 +18,7 @@ conforms. Passes (all through :func:`~viewer.preprocess.extsort.external_sort`):
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import tempfile
@@ -26,9 +27,17 @@ from pathlib import Path
 
 import numpy as np
 
-from viewer.io.atomic import TMP_TAG
+from viewer.errors import DiskFullError
+from viewer.io.atomic import TMP_TAG, disk_error, write_array
 from viewer.model.mesh import TetMesh
-from viewer.preprocess.extsort import KeyFunc, external_sort, maybe_bar, work_folder
+from viewer.preprocess.extsort import (
+    KeyFunc,
+    display_folder,
+    external_sort,
+    maybe_bar,
+    private_folder,
+    work_folder,
+)
 from viewer.preprocess.source import MeshSource, SortedGather, UgmStreamWriter, open_source
 
 EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
@@ -60,6 +69,7 @@ class _Budget:
         self.chunk = max(1024, memory // 64 // 48)
         self.window = max(1024, memory // 20 // 16)
         self.tmp, self.progress = tmp, progress
+        self.folder = display_folder(tmp)  # named in errors: the user's folder, not our private one
 
     def sort(self, chunks: Iterator[np.ndarray], key: KeyFunc, desc: str) -> Iterator[np.ndarray]:
         return external_sort(chunks, key, self.sort_mem, self.tmp,
@@ -100,14 +110,15 @@ def _number_edges(edges: Iterator[np.ndarray], src: MeshSource, bud: _Budget, fi
             rank = count + np.cumsum(new) - 1
             out = np.empty(len(key), BREC)  # (ref, new vertex id) reuses the two-int64 layout
             out["b"], out["rank"] = chunk["ref"].astype(np.int64), rank + int(n)
-            out.tofile(refs)
+            write_array(refs, out, bud.folder, temporary=True)
             ukey = key[new]
             a, b = (ukey // n).astype(np.int64), (ukey % n).astype(np.int64)
             points, scalar = gather(a)
-            np.concatenate([points, scalar[:, None]], axis=1).astype(np.float32).tofile(fa)
+            write_array(fa, np.concatenate([points, scalar[:, None]], axis=1).astype(np.float32), bud.folder,
+                        temporary=True)
             brec = np.empty(len(ukey), BREC)
             brec["b"], brec["rank"] = b, rank[new]
-            brec.tofile(fb)
+            write_array(fb, brec, bud.folder, temporary=True)
             count += int(new.sum())
             last = key[-1]
     return count
@@ -129,7 +140,8 @@ def _midpoints(src: MeshSource, bud: _Budget, files: dict[str, Path], n_edges: i
         for chunk in bud.sort(values(), lambda r: r["rank"], "midpoints"):
             va = np.fromfile(fa, np.float32, count=4 * len(chunk)).reshape(-1, 4)
             assert chunk["rank"][0] == done and len(va) == len(chunk)
-            ((va.astype(np.float64) + chunk["xyzs"]) / 2).astype(np.float32).tofile(fm)
+            write_array(fm, ((va.astype(np.float64) + chunk["xyzs"]) / 2).astype(np.float32), bud.folder,
+                        temporary=True)
             done += len(chunk)
     assert done == n_edges
 
@@ -171,8 +183,8 @@ def _children(src: MeshSource, bud: _Budget, files: dict[str, Path]) -> Iterator
 def subdivide_once(mesh: str | Path | TetMesh, out_path: str | Path, memory: int, tmp: Path,
                    progress: bool = True) -> tuple[int, int]:
     """One 1:8 level into a ``.ugm``; returns (vertices, cells) written."""
-    with open_source(mesh) as src, tempfile.TemporaryDirectory(dir=tmp) as work:
-        bud = _Budget(memory, Path(work), progress)
+    with open_source(mesh) as src, private_folder(tmp, "work") as work:
+        bud = _Budget(memory, work, progress)
         files = {k: Path(work) / k for k in ("refs", "b", "a", "mid")}
         edges = bud.sort(_edge_records(src, bud.chunk), lambda r: r["key"], "edges")
         n_edges = _number_edges(edges, src, bud, files)
@@ -217,7 +229,10 @@ def subdivide(mesh: str | Path | TetMesh, levels: int, out_path: str | Path, mem
     if levels < 0:
         raise ValueError("levels must be >= 0")
     folder = work_folder(out_path, tmpdir)
-    work = Path(tempfile.mkdtemp(prefix=f".ugsub{TMP_TAG}{os.getpid()}.", dir=folder))
+    try:
+        work = Path(tempfile.mkdtemp(prefix=f".ugsub{TMP_TAG}{os.getpid()}.", dir=folder))
+    except OSError as e:
+        raise disk_error(folder, e, temporary=True) from None
     try:
         current: str | Path | TetMesh = mesh
         result = (0, 0)
@@ -225,7 +240,12 @@ def subdivide(mesh: str | Path | TetMesh, levels: int, out_path: str | Path, mem
         for level in range(levels):
             last = level == levels - 1 and not to_ugn
             target = out_path if last else work / f"level{level + 1}.ugm"
-            result = subdivide_once(current, target, memory, work, progress)
+            try:
+                result = subdivide_once(current, target, memory, work, progress)
+            except DiskFullError as e:
+                if e.path != target or last:
+                    raise
+                raise disk_error(folder, OSError(errno.ENOSPC, "full"), temporary=True) from None
             current = target
         if levels == 0 or to_ugn:
             result = _finish_unsubdivided(current, out_path, memory, work, progress, to_ugn, result)
