@@ -10,14 +10,18 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import json
 import os
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import time
+import zlib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from viewer.cli import main
@@ -412,3 +416,260 @@ def test_unwritable_temporary_is_one_line(work, capsys, monkeypatch):
         assert_one_line_error(rc, err, "permission denied")
     monkeypatch.undo()
     assert temporaries(work) == []
+
+
+# ---------------------------------------------------------------- 3. corrupt own files
+@pytest.fixture(scope="module")
+def own_files(tmp_path_factory, mesh_file) -> dict[str, Path]:
+    """A small .ugm, .ugn and .ugc (the .ugm's products)."""
+    from viewer.preprocess.metacells import build_metacells
+    from viewer.preprocess.normalize import normalize
+
+    d = tmp_path_factory.mktemp("own")
+    ugm = d / "s.ugm"
+    write_ugm(ugm, demo_mesh(3000), source="test")
+    normalize(ugm, d / "s.ugn", progress=False)
+    build_metacells(ugm, d / "s.ugc", 200, progress=False)
+    return {"ugm": ugm, "ugn": d / "s.ugn", "ugc": d / "s.ugc"}
+
+
+def _consumers(path: Path, out: Path) -> list[tuple[str, ...]]:
+    return [("info", path), ("info", path, "--json"), ("import", path, "-o", out / "o.ugm"),
+            ("normalize", path, "-o", out / "o.ugn"), ("metacells", path, "-o", out / "o.ugc"),
+            ("generate", "subdivide", path, "--levels", "1", "-o", out / "o.ugm")]
+
+
+def _damaged(data: bytes) -> dict[str, bytes]:
+    n = len(data)
+    out = {"empty": b"", "header only": data[:16], "half preamble": data[:8],
+           "cut in the data": data[:n // 2], "cut in the directory": data[:n - 60],
+           "cut in the trailer": data[:n - 10], "appended": data + b"junk"}
+    for where, off in (("data", n // 3), ("directory", n - 50), ("trailer", n - 20)):
+        b = bytearray(data)
+        b[off] ^= 0x40
+        out[f"flip in the {where}"] = bytes(b)
+    return out
+
+
+@pytest.mark.parametrize("kind", ["ugm", "ugn", "ugc"])
+def test_damaged_own_files_give_one_line_everywhere(tmp_path, capsys, own_files, kind):
+    data = own_files[kind].read_bytes()
+    for what, bad in _damaged(data).items():
+        p = tmp_path / f"bad.{kind}"
+        p.write_bytes(bad)
+        for args in _consumers(p, tmp_path):
+            rc, err = run_main(capsys, *args, *(["--quiet"] if args[0] != "info" else []))
+            assert_one_line_error(rc, err, "bad." + kind)
+            assert not any((tmp_path / f"o.{k}").exists() for k in ("ugm", "ugn", "ugc"))
+            assert temporaries(tmp_path) == [], (what, args)
+
+
+@pytest.mark.parametrize("kind, words", [("ugm", "checksum mismatch in array 'points'"),
+                                         ("ugn", "checksum mismatch in array 'cells'"),
+                                         ("ugc", "checksum mismatch in array 'data'")])
+def test_flipped_data_byte_names_the_array(tmp_path, capsys, own_files, kind, words):
+    """``info`` checks every block: a flipped byte in the data is found, and named."""
+    b = bytearray(own_files[kind].read_bytes())
+    b[100] ^= 1
+    p = tmp_path / f"f.{kind}"
+    p.write_bytes(bytes(b))
+    rc, err = run_main(capsys, "info", p)
+    assert_one_line_error(rc, err, words)
+
+
+def test_flipped_metacell_byte_names_the_metacell(tmp_path, own_files):
+    from viewer.errors import FormatError
+    from viewer.io.ugc import MetacellFile
+
+    with MetacellFile(own_files["ugc"]) as f:
+        row = f.index[3]
+        start = f._data_offset + int(row["offset"])
+    b = bytearray(own_files["ugc"].read_bytes())
+    b[start + 5] ^= 1
+    p = tmp_path / "m.ugc"
+    p.write_bytes(bytes(b))
+    with MetacellFile(p) as f:  # opening reads only the index: the renderer reads metacells one by one
+        f.read(2)
+        with pytest.raises(FormatError, match="metacell 3 checksum mismatch"):
+            f.read(3)
+
+
+@pytest.mark.parametrize("real, named", [("ugn", "ugm"), ("ugc", "ugm"), ("ugc", "ugn"), ("ugn", "ugc")])
+def test_own_file_with_the_wrong_extension(tmp_path, capsys, own_files, real, named):
+    p = tmp_path / f"x.{named}"
+    shutil.copy(own_files[real], p)
+    rc, err = run_main(capsys, "normalize", p, "-o", tmp_path / "o.ugn")
+    assert_one_line_error(rc, err, f".{real}", "not a mesh")
+    capsys.readouterr()
+    assert main(["info", str(p), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["kind"] == real
+
+
+def test_info_names_the_real_kind(tmp_path, capsys, own_files):
+    p = tmp_path / "x.ugm"
+    shutil.copy(own_files["ugn"], p)
+    capsys.readouterr()
+    assert main(["info", str(p), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["kind"] == "ugn"
+
+
+def test_directory_and_missing_inputs(tmp_path, capsys):
+    (tmp_path / "d.ugm").mkdir()
+    for args in _consumers(tmp_path / "d.ugm", tmp_path):
+        assert_one_line_error(*run_main(capsys, *args), "is a directory")
+    for args in _consumers(tmp_path / "none.ugm", tmp_path):
+        assert_one_line_error(*run_main(capsys, *args), "no such file")
+
+
+def test_unreadable_input(tmp_path, own_files):
+    if os.geteuid() == 0:
+        pytest.skip("root reads files whatever their mode")
+    p = tmp_path / "u.ugm"
+    shutil.copy(own_files["ugm"], p)
+    q = tmp_path / "uxyz.bin"
+    q.write_bytes(b"\0" * 100)
+    p.chmod(0)
+    q.chmod(0)
+    for f in (p, q):
+        r = subprocess.run([*UGVIEW, "info", str(f)], capture_output=True, text=True)
+        assert r.returncode == 2 and "Permission denied" in r.stderr and len(r.stderr.splitlines()) == 1
+
+
+def test_unreadable_input_says_permission_denied(tmp_path, capsys, monkeypatch):
+    """(As root, simulate it.) A file we cannot open is not an 'unknown file type'."""
+    p = tmp_path / "gridxyz.bin"
+    p.write_bytes(b"\0" * 100)
+    real_open = open
+
+    def deny(file, mode="r", *a, **k):
+        if str(file) == str(p):
+            raise PermissionError(errno.EACCES, "Permission denied", str(file))
+        return real_open(file, mode, *a, **k)
+
+    monkeypatch.setattr("builtins.open", deny)
+    assert_one_line_error(*run_main(capsys, "info", p), "cannot open", "permission denied")
+
+
+def _rewrite_directory(path: Path, change) -> None:
+    """Edit a container's JSON directory and re-seal it with a valid CRC (a crafted file)."""
+    data = path.read_bytes()
+    off, n = struct.unpack("<QQ", data[-24:-8])
+    d = json.loads(data[off:off + n])
+    change(d)
+    text = json.dumps(d).encode()
+    path.write_bytes(data[:off] + text + struct.pack("<8sQQII", b"UGVDIR\0\0", off, len(text),
+                                                     zlib.crc32(text), 0))
+
+
+@pytest.mark.parametrize("change", [
+    lambda d: d.__setitem__("arrays", []), lambda d: d.__setitem__("meta", [1]),
+    lambda d: next(iter(d["arrays"].values())).__setitem__("block_bytes", 0),
+    lambda d: next(iter(d["arrays"].values())).__setitem__("offset", 16.5),
+    lambda d: next(iter(d["arrays"].values())).__setitem__("shape", "abc"),
+    lambda d: next(iter(d["arrays"].values())).__setitem__("dtype", "|O"),
+    lambda d: next(iter(d["arrays"].values())).__setitem__("crc32", ["x"]),
+    lambda d: d["meta"].__setitem__("bounds", "x"), lambda d: d["meta"].__setitem__("scalar_name", [1]),
+    lambda d: d["meta"].__setitem__("scalar_range", [2, 1])],
+    ids=["arrays-list", "meta-list", "block-0", "offset-float", "shape-str", "dtype-object", "crc-str",
+         "bounds-str", "name-list", "range-reversed"])
+@pytest.mark.parametrize("kind", ["ugm", "ugn", "ugc"])
+def test_crafted_directories_are_refused(tmp_path, capsys, own_files, kind, change):
+    p = tmp_path / f"c.{kind}"
+    shutil.copy(own_files[kind], p)
+    _rewrite_directory(p, change)
+    assert_one_line_error(*run_main(capsys, "info", p), f"c.{kind}")
+
+
+def test_ugm_with_nan_or_inverted_cells_written_through_the_api(tmp_path, capsys):
+    from viewer.model.mesh import TetMesh
+
+    m = demo_mesh(3000)
+    p = m.points.copy()
+    p[5] = np.nan
+    write_ugm(tmp_path / "nan.ugm", TetMesh(p, m.cells, m.scalar, "demo"))
+    for args in _consumers(tmp_path / "nan.ugm", tmp_path):
+        assert_one_line_error(*run_main(capsys, *args), "nan")
+    cells = m.cells.copy()
+    cells[:3] = cells[:3][:, [0, 2, 1, 3]]
+    write_ugm(tmp_path / "inv.ugm", TetMesh(m.points, cells, m.scalar, "demo"))
+    rc, err = run_main(capsys, "import", tmp_path / "inv.ugm", "-o", tmp_path / "fixed.ugm", "--quiet")
+    assert rc == 0 and err == [f"ugview: warning: {tmp_path / 'inv.ugm'}: re-oriented 3 inverted cells "
+                               "(swapped two vertices)"]
+    from viewer.io.ugm import read_ugm
+
+    assert (read_ugm(tmp_path / "fixed.ugm").signed_volumes() > 0).all()
+
+
+# ---------------------------------------------------------------- 4. foreign inputs
+def _grid_files(folder: Path, dims=(5, 4, 3), q_dims=None, nan_at=None, q_size=None) -> Path:
+    i, j, k = np.meshgrid(*(np.arange(d) for d in dims), indexing="ij")
+    pts = np.stack([a.ravel(order="F") for a in (i, j, k)]).astype(np.float32)
+    if nan_at is not None:
+        pts[0, nan_at] = np.nan
+    (folder / "gxyz.bin").write_bytes(struct.pack(">3i", *dims) + pts.astype(">f4").tobytes())
+    qd = q_dims or dims
+    body = np.ones(5 * int(np.prod(qd)) if q_size is None else q_size, ">f4").tobytes()
+    (folder / "gq.bin").write_bytes(struct.pack(">3i", *qd) + np.zeros(4, ">f4").tobytes() + body)
+    return folder / "gxyz.bin"
+
+
+@pytest.mark.parametrize("name, content, words", [
+    ("pic.vtu", b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 20, "cannot read as .vtu"),
+    ("r.vtk", np.random.default_rng(1).bytes(5000), "not a valid .vtk file"),
+    ("r.msh", np.random.default_rng(2).bytes(5000), "cannot read as .msh"),
+    ("r.bin", np.random.default_rng(3).bytes(5000), "unknown file type"),
+    ("r.xyz", np.random.default_rng(4).bytes(5000), "unknown file type"),
+    ("e.vtk", b"", "cannot read as .vtk"),
+    ("huge.vtk", b"# vtk DataFile Version 4.2\nx\nASCII\nDATASET UNSTRUCTURED_GRID\nPOINTS 900000000 float\n",
+     "header claims 900,000,000 points"),
+    ("hugexyz.bin", struct.pack(">3i", 1 << 30, 1 << 30, 1 << 30) + b"\0" * 100, "header claims")])
+def test_foreign_files(tmp_path, capsys, name, content, words):
+    p = tmp_path / name
+    p.write_bytes(content)
+    for args in (("import", p, "-o", tmp_path / "o.ugm"), ("info", p), ("normalize", p, "-o", tmp_path / "o.ugn")):
+        assert_one_line_error(*run_main(capsys, *args), words)
+    assert not (tmp_path / "o.ugm").exists()
+
+
+def test_plot3d_q_with_other_dims(tmp_path, capsys):
+    g = _grid_files(tmp_path, q_dims=(5, 4, 4))
+    assert_one_line_error(*run_main(capsys, "import", g, "-o", tmp_path / "o.ugm"),
+                          "gq.bin", "(5, 4, 4) disagree with the grid's (5, 4, 3)")
+
+
+def test_plot3d_q_claiming_more_than_it_holds(tmp_path, capsys):
+    g = _grid_files(tmp_path, q_size=10)
+    assert_one_line_error(*run_main(capsys, "import", g, "-o", tmp_path / "o.ugm"), "gq.bin", "truncated")
+    (tmp_path / "gq.bin").write_bytes(struct.pack(">3i", 100000, 100000, 100000) + b"\0" * 200)
+    assert_one_line_error(*run_main(capsys, "import", g, "-o", tmp_path / "o.ugm"), "gq.bin", "disagree")
+
+
+def test_plot3d_grid_with_nan(tmp_path, capsys):
+    g = _grid_files(tmp_path, nan_at=7)
+    assert_one_line_error(*run_main(capsys, "import", g, "-o", tmp_path / "o.ugm"),
+                          "1 vertex with NaN or Inf coordinates")
+
+
+def test_plot3d_grid_one_point_thick(tmp_path, capsys):
+    g = _grid_files(tmp_path, dims=(5, 4, 1))
+    assert_one_line_error(*run_main(capsys, "import", g, "-o", tmp_path / "o.ugm"),
+                          "has no cells", "5x4x1 grid")
+
+
+def test_q_file_that_is_a_directory(tmp_path, capsys):
+    g = _grid_files(tmp_path)
+    assert_one_line_error(*run_main(capsys, "import", g, "--q", tmp_path, "-o", tmp_path / "o.ugm"),
+                          "is a directory")
+
+
+def test_meshio_format_needing_a_missing_package(tmp_path, capsys, monkeypatch):
+    from meshio._helpers import reader_map
+
+    def needs_h5py(path):
+        raise ModuleNotFoundError("No module named 'h5py'", name="h5py")
+
+    monkeypatch.setitem(reader_map, "vtu", needs_h5py)
+    p = tmp_path / "x.vtu"
+    p.write_bytes(b"<VTKFile/>")
+    assert_one_line_error(*run_main(capsys, "import", p, "-o", tmp_path / "o.ugm"),
+                          "needs the Python package 'h5py'")

@@ -21,6 +21,11 @@ def _check_path(path: Path) -> None:
         raise UgviewError(f"{path}: no such file")
     if path.is_dir():
         raise UgviewError(f"{path}: is a directory, not a mesh file")
+    try:  # say "permission denied", not "unknown file type", for a file we cannot read
+        with open(path, "rb"):
+            pass
+    except OSError as e:
+        raise FormatError(path, f"cannot open ({e.strerror})") from None
 
 
 def _meshio_extensions() -> set[str]:
@@ -64,6 +69,23 @@ def kind_of(path: str | Path) -> str:
                       "not a ugview file, no meshio reader for it)")
 
 
+def _reoriented(mesh: TetMesh, source: str) -> TetMesh:
+    """A ``.ugm`` holds a validated mesh; one that is not (written through the API from an
+    unchecked mesh) is repaired as an import would be, with the same warnings."""
+    import numpy as np
+
+    from viewer.io.validate import FLAT_TOLERANCE, repair_cells, six_volumes
+
+    six_v, scale = six_volumes(mesh.points, mesh.cells)
+    if not (six_v > FLAT_TOLERANCE * scale).all():
+        cells = repair_cells(mesh.points, mesh.cells, source)
+        if len(cells) == 0:
+            raise UgviewError(f"{source}: no valid cells (all {mesh.n_cells:,} are flat)")
+        meta = {k: v for k, v in mesh.meta.items() if k != "content_hash"}  # no longer the file's cells
+        mesh = TetMesh(mesh.points, np.ascontiguousarray(cells), mesh.scalar, mesh.scalar_name, meta)
+    return mesh
+
+
 def load(path: str | Path, scalar: str | None = None, q: str | Path | None = None) -> TetMesh:
     """Read any supported mesh file into a validated :class:`TetMesh`.
 
@@ -91,7 +113,7 @@ def load(path: str | Path, scalar: str | None = None, q: str | Path | None = Non
             raise UgviewError(f"{p}: holds scalar {mesh.scalar_name!r} only; re-import the source "
                               f"mesh with --scalar {scalar}")
         check_finite(mesh, str(p))
-        return mesh
+        return _reoriented(mesh, str(p))
     if kind in OWN_DERIVED:
         raise UgviewError(f"{p}: is a {OWN_DERIVED[kind]} (.{kind}), not a mesh; use the .ugm "
                           "or the mesh it was made from")

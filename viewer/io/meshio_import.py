@@ -284,9 +284,15 @@ def _meshio_read(path: Path) -> object:
         try:
             with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(said):
                 mesh = reader_map[filetype](str(path))
+        except ModuleNotFoundError as e:  # meshio reads some formats through optional packages
+            raise UgviewError(f"{path}: reading {path.suffix} files needs the Python package "
+                              f"{e.name!r} (pip install {e.name})") from None
         except Exception as e:  # noqa: BLE001 - meshio raises anything from a foreign file
             text = str(e).strip().splitlines()
-            problems.append(text[0][:160] if text else type(e).__name__)
+            reason = text[0][:160] if text else type(e).__name__
+            if not text or isinstance(e, (AssertionError, IndexError, KeyError, UnicodeDecodeError)):
+                reason = f"not a valid {path.suffix} file, or truncated: {reason}"
+            problems.append(reason)
             continue
         text = " ".join(said.getvalue().split())
         if text:

@@ -226,6 +226,8 @@ def read_plot3d(xyz: str | Path, q: str | Path | None = None, scalar: str | None
     if qpath is None:
         raise UgviewError(f"{xyz}: no PLOT3D Q file found beside it (name it like the XYZ file "
                           "with 'xyz' replaced by 'q', or pass --q QFILE)")
+    if qpath.is_dir():
+        raise UgviewError(f"{qpath}: is a directory, not a PLOT3D Q file")
     if not qpath.is_file():
         raise UgviewError(f"{qpath}: no such file")
     fields = read_q(qpath, dims)

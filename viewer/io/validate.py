@@ -132,6 +132,10 @@ def validate(mesh: TetMesh, source: str) -> TetMesh:
     check_finite(mesh, source)
     check_indices(mesh.cells, mesh.n_points, source)
     n_raw = mesh.n_cells
+    if n_raw == 0:
+        dims = mesh.meta.get("dims")
+        raise ValidationError(f"{source}: has no cells" + (
+            f" (a {'x'.join(map(str, dims))} grid needs at least 2 points along every axis)" if dims else ""))
     cells = repair_cells(mesh.points, mesh.cells, source)
     if cells.shape[0] == 0:
         raise ValidationError(f"{source}: no valid cells (all {n_raw:,} are flat or duplicates)")

@@ -71,7 +71,12 @@ class UgmSource(MeshSource):
             yield start, self._check_cells(self._r.read_cells(start, start + chunk_cells))
 
     def read_vertices(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
-        return self._r.read_points(start, stop), self._r.read_scalar(start, stop)
+        points, scalar = self._r.read_points(start, stop), self._r.read_scalar(start, stop)
+        if not (np.isfinite(points).all() and np.isfinite(scalar).all()):  # a .ugm holds a validated mesh
+            bad = int(np.count_nonzero(~(np.isfinite(points).all(axis=1) & np.isfinite(scalar))))
+            raise FormatError(self.path, f"{bad:,} vertices in {start:,}..{stop - 1:,} have NaN or Inf "
+                              "coordinates or scalars (corrupt file; re-import the source mesh)")
+        return points, scalar
 
     def close(self) -> None:
         self._r.close()
