@@ -89,59 +89,115 @@ inline real ug_psi(real gf, real gb) {
     return R(2.0) / q * (ug_dawson(gf / q) - zeta * ug_dawson(gb / q));
 }
 
+// Colour and extinction of table entry k as float4 (r, g, b, tau).
+inline float4 ug_tf_entry(__global const float8 *tf, int k) {
+    float8 e = tf[k];
+    return (float4)(e.s1, e.s2, e.s3, e.s4);
+}
+
+// Index of the first table entry with tf[k].s > s (0..n), by binary search.
+inline int ug_tf_upper(__global const float8 *tf, int n, float s) {
+    int lo = 0, hi = n;
+    while (lo < hi) {
+        int mid = (lo + hi) >> 1;
+        if (tf[mid].s0 <= s) lo = mid + 1; else hi = mid;
+    }
+    return lo;
+}
+
+// The transfer function at s, given k = ug_tf_upper(s) (clamped outside the table).
+inline float4 ug_tf_interp(__global const float8 *tf, int n, int k, float s) {
+    if (k <= 0) return ug_tf_entry(tf, 0);
+    if (k >= n) return ug_tf_entry(tf, n - 1);
+    float s0 = tf[k - 1].s0, s1 = tf[k].s0;
+    return mix(ug_tf_entry(tf, k - 1), ug_tf_entry(tf, k), (s - s0) / (s1 - s0));
+}
+
 // Colour and extinction of the transfer function at s, clamped outside the table.
 inline float4 ug_tf_at(__global const float8 *tf, int n, float s) {
-    if (s <= tf[0].s0) return (float4)(tf[0].s1, tf[0].s2, tf[0].s3, tf[0].s4);
-    if (s >= tf[n - 1].s0) return (float4)(tf[n - 1].s1, tf[n - 1].s2, tf[n - 1].s3, tf[n - 1].s4);
-    int lo = 0, hi = n - 1;  // tf[lo].s0 < s < tf[hi].s0
-    while (hi - lo > 1) {
-        int mid = (lo + hi) >> 1;
-        if (tf[mid].s0 <= s) lo = mid; else hi = mid;
-    }
-    float t = (s - tf[lo].s0) / (tf[hi].s0 - tf[lo].s0);
-    float4 a = (float4)(tf[lo].s1, tf[lo].s2, tf[lo].s3, tf[lo].s4);
-    float4 b = (float4)(tf[hi].s1, tf[hi].s2, tf[hi].s3, tf[hi].s4);
-    return mix(a, b, t);
+    return ug_tf_interp(tf, n, ug_tf_upper(tf, n, s), s);
 }
 
 // Accumulated colour (premultiplied) and transmittance of a ray, front to back.
 typedef struct { float3 rgb; float T; } ug_ray;
 
+// One piece with linear colour and extinction: c and tau at its front (cf) and back (cb).
 inline void ug_piece(ug_ray *ray, float4 cf, float4 cb, float len) {
-    real gf = R(cf.w) * R(len), gb = R(cb.w) * R(len);
-    if (gf + gb <= R(0.0)) return;
-    real zeta = exp(-R(0.5) * (gf + gb));
-    real psi = ug_psi(gf, gb);
-    float wf = (float)(R(1.0) - psi), wb = (float)(psi - zeta);
+    float gf = cf.w * len, gb = cb.w * len;
+    if (!(gf + gb > 0.0f)) return;
+    float wf, wb, zeta;
+    if (fmax(gf, gb) <= 0.1f) {
+        // Small optical depth (most pieces): the Taylor series of Psi in single precision,
+        // written for 1 - Psi and 1 - zeta directly so nothing cancels; error < 1e-7.
+        float a = gf, b = 0.5f * (gb - gf);
+        float m1 = a * (1.0f / 2.0f) + b * (1.0f / 3.0f);
+        float m2 = a * a * (1.0f / 3.0f) + a * b * 0.5f + b * b * 0.2f;
+        float m3 = a * a * a * 0.25f + 0.6f * a * a * b + 0.5f * a * b * b + b * b * b * (1.0f / 7.0f);
+        float m4 = a * a * a * a * 0.2f + (2.0f / 3.0f) * a * a * a * b + (6.0f / 7.0f) * a * a * b * b
+                 + 0.5f * a * b * b * b + b * b * b * b * (1.0f / 9.0f);
+        float one_minus_psi = m1 - m2 * 0.5f + m3 * (1.0f / 6.0f) - m4 * (1.0f / 24.0f);
+        float x = 0.5f * (gf + gb);  // <= 0.1: a polynomial beats the libm call (error < 3e-11)
+        float one_minus_zeta = x * (1.0f - x * (0.5f - x * ((1.0f / 6.0f) - x * ((1.0f / 24.0f)
+                             - x * ((1.0f / 120.0f) - x * (1.0f / 720.0f))))));
+        wf = one_minus_psi;
+        wb = one_minus_zeta - one_minus_psi;
+        zeta = 1.0f - one_minus_zeta;
+    } else {
+        real z = exp(-R(0.5) * (R(gf) + R(gb)));
+        real psi = ug_psi(R(gf), R(gb));
+        wf = (float)(R(1.0) - psi);
+        wb = (float)(psi - z);
+        zeta = (float)z;
+    }
     ray->rgb += ray->T * (cf.xyz * wf + cb.xyz * wb);
-    ray->T *= (float)zeta;
+    ray->T *= zeta;
 }
 
 // Composite one segment: scalar linear from sf to sb over world length len.
-inline void ug_segment(ug_ray *ray, __global const float8 *tf, int n, float sf, float sb, float len) {
-    if (!(len > 0.0f)) return;
-    float4 cf = ug_tf_at(tf, n, sf);
+// *hint is a table index near sf (callers pass the previous segment's, since
+// neighbouring segments of a ray share their scalar at the shared face); it is
+// moved to the first entry above sf, the walk visits only the entries the
+// segment crosses, in ray order, and *hint is left near sb.
+inline void ug_segment_from(ug_ray *ray, __global const float8 *tf, int n, float sf, float sb, float len,
+                            int *hint) {
+    int k = clamp(*hint, 0, n);
+    while (k < n && tf[k].s0 <= sf) k++;
+    while (k > 0 && tf[k - 1].s0 > sf) k--;  // now tf[k-1].s <= sf < tf[k].s
+    if (!(len > 0.0f)) { *hint = k; return; }
+    float4 cf = ug_tf_interp(tf, n, k, sf);
     float ds = sb - sf;
-    if (ds == 0.0f) {
-        ug_piece(ray, cf, cf, len);
-        return;
-    }
-    // walk the table entries strictly between sf and sb, in ray order
-    int step = ds > 0.0f ? 1 : -1;
-    int k;
-    if (step > 0) { k = 0; while (k < n && tf[k].s0 <= sf) k++; }
-    else { k = n - 1; while (k >= 0 && tf[k].s0 >= sf) k--; }
     float u0 = 0.0f;
-    for (; k >= 0 && k < n; k += step) {
-        float sk = tf[k].s0;
-        if (step > 0 ? sk >= sb : sk <= sb) break;
-        float u1 = (sk - sf) / ds;
-        float4 ck = (float4)(tf[k].s1, tf[k].s2, tf[k].s3, tf[k].s4);
-        ug_piece(ray, cf, ck, len * (u1 - u0));
-        cf = ck;
-        u0 = u1;
+    if (ds > 0.0f) {
+        for (; k < n && tf[k].s0 < sb; k++) {
+            float u1 = (tf[k].s0 - sf) / ds;
+            float4 ck = ug_tf_entry(tf, k);
+            ug_piece(ray, cf, ck, len * (u1 - u0));
+            cf = ck;
+            u0 = u1;
+        }
+        ug_piece(ray, cf, ug_tf_interp(tf, n, k, sb), len * (1.0f - u0));
+    } else if (ds < 0.0f) {
+        int j = k - 1;  // entries at or below sf, walked downwards; entries equal to sf are not crossed
+        while (j >= 0 && tf[j].s0 == sf) j--;
+        for (; j >= 0 && tf[j].s0 > sb; j--) {
+            float u1 = (tf[j].s0 - sf) / ds;
+            float4 cj = ug_tf_entry(tf, j);
+            ug_piece(ray, cf, cj, len * (u1 - u0));
+            cf = cj;
+            u0 = u1;
+        }
+        k = j + 1;
+        ug_piece(ray, cf, ug_tf_interp(tf, n, k, sb), len * (1.0f - u0));
+    } else {
+        ug_piece(ray, cf, cf, len);
     }
-    ug_piece(ray, cf, ug_tf_at(tf, n, sb), len * (1.0f - u0));
+    *hint = k;
+}
+
+// As ug_segment_from, without a hint (one binary search).
+inline void ug_segment(ug_ray *ray, __global const float8 *tf, int n, float sf, float sb, float len) {
+    int k = ug_tf_upper(tf, n, sf);
+    ug_segment_from(ray, tf, n, sf, sb, len, &k);
 }
 
 #endif
