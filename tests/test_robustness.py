@@ -673,3 +673,64 @@ def test_meshio_format_needing_a_missing_package(tmp_path, capsys, monkeypatch):
     p.write_bytes(b"<VTKFile/>")
     assert_one_line_error(*run_main(capsys, "import", p, "-o", tmp_path / "o.ugm"),
                           "needs the Python package 'h5py'")
+
+
+# ---------------------------------------------------------------- 6. help and README
+OWN_COMMANDS = [("import",), ("info",), ("normalize",), ("metacells",), ("generate",), ("generate", "demo"),
+                ("generate", "subdivide")]
+
+
+def _subparser(names: tuple[str, ...]):
+    import argparse
+
+    from viewer.cli import build_parser
+
+    p = build_parser()
+    for name in names:
+        sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+        p = sub.choices[name]
+    return p
+
+
+@pytest.mark.parametrize("names", OWN_COMMANDS, ids=" ".join)
+def test_every_option_and_argument_is_explained(names):
+    import argparse
+
+    p = _subparser(names)
+    assert p.description, names
+    for a in p._actions:
+        if isinstance(a, argparse._HelpAction):
+            continue
+        assert a.help and a.help != argparse.SUPPRESS, (names, a.dest)
+    text = p.format_help()
+    for a in p._actions:
+        for flag in a.option_strings:
+            assert flag in text
+
+
+def test_help_mentions_what_the_commands_do_with_memory_and_temporaries():
+    for names in (("normalize",), ("metacells",), ("generate", "subdivide")):
+        text = " ".join(_subparser(names).format_help().split())
+        assert "--memory SIZE" in text and "at least 1M" in text and "--tmpdir DIR" in text
+    assert "every block's checksum is verified" in " ".join(_subparser(("info",)).format_help().split())
+
+
+@pytest.mark.slow
+def test_readme_tour_lines_for_import_and_preprocessing_run_as_written(tmp_path):
+    """The Tour's import / info / normalize / metacells / generate lines, from a checkout beside
+    ../shared (the render, composite and view lines belong to the renderers' tests)."""
+    if not (DATA / "bluntfinxyz.bin").exists():
+        pytest.skip("NASA data not found in ../shared/data")
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    tour = readme.split("## Tour", 1)[1].split("```")[1]
+    lines = [ln for ln in tour.strip().splitlines()
+             if ln.split()[1] in ("import", "info", "normalize", "metacells", "generate")]
+    assert len(lines) == 6
+    repo = tmp_path / "checkout"
+    repo.mkdir()
+    (tmp_path / "shared").symlink_to(DATA.parent)
+    for line in lines:
+        r = subprocess.run([*UGVIEW, *line.split()[1:]], cwd=repo, capture_output=True, text=True)
+        assert r.returncode == 0, (line, r.stderr)
+    info = subprocess.run([*UGVIEW, "info", "bluntfin8.ugm", "--json"], cwd=repo, capture_output=True, text=True)
+    assert json.loads(info.stdout)["cells"] == 8 * 187_318

@@ -19,7 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``import`` and ``info`` sub-commands."""
     p = sub.add_parser("import", help="import a mesh (PLOT3D, .vtk, .vtu, .msh, ...) into a .ugm file",
                        description="Read, validate and write a mesh as ugview's indexed mesh file (.ugm).")
-    p.add_argument("input", metavar="INPUT", help="PLOT3D XYZ grid, or any meshio format with volume cells")
+    p.add_argument("input", metavar="INPUT",
+                   help="PLOT3D XYZ grid, any meshio format with volume cells (.vtk, .vtu, .msh, ...), or a .ugm")
     p.add_argument("--q", metavar="QFILE", help="PLOT3D Q (solution) file; found by name when omitted")
     p.add_argument("--scalar", metavar="NAME", help="scalar field (default: density, or the first array)")
     p.add_argument("-o", "--output", metavar="OUT.ugm", required=True, help="the .ugm file to write")
@@ -27,8 +28,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_import)
 
     p = sub.add_parser("info", help="describe a mesh or a ugview file",
-                       description="Vertices, cells, bounds, scalar, boundary faces and surfaces.")
-    p.add_argument("file", metavar="FILE")
+                       description="Kind, vertices, cells, bounds, scalar and its range, boundary faces and "
+                                   "connected boundary surfaces. Own files (.ugm, .ugn, .ugc) are checked "
+                                   "whole: every block's checksum is verified.")
+    p.add_argument("file", metavar="FILE", help="any file `ugview import` reads, or a .ugm, .ugn, .ugc file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--q", metavar="QFILE", help="PLOT3D Q (solution) file")
     p.add_argument("--scalar", metavar="NAME", help="scalar field to report")
@@ -44,8 +47,14 @@ def cmd_import(args: argparse.Namespace) -> int:
     out = Path(args.output)
     if out.suffix.lower() != ".ugm":
         raise UgviewError(f"{out}: the output of import is an indexed mesh; name it *.ugm")
-    mesh = load(args.input, scalar=args.scalar, q=args.q)
-    write_ugm(out, mesh, source=str(args.input))
+    if out.is_dir():
+        raise UgviewError(f"{out}: is a folder; name the output file, e.g. {out / 'mesh.ugm'}")
+    try:  # the net under the importers, which raise UgviewError for what they expect
+        mesh = load(args.input, scalar=args.scalar, q=args.q)
+        write_ugm(out, mesh, source=str(args.input))
+    except MemoryError:
+        raise UgviewError(f"{args.input}: out of memory while importing (import holds the mesh in "
+                          "memory)") from None
     if not args.quiet:
         lo, hi = mesh.scalar_range
         print(f"wrote {out}: {mesh.n_points:,} vertices, {mesh.n_cells:,} cells, "

@@ -132,7 +132,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("generate", help="make meshes: the demo mesh, or a 1:8 subdivision",
                        description="Make meshes: the demo mesh (demo), or a 1:8 subdivision of a mesh (subdivide).")
-    gen = p.add_subparsers(dest="what", metavar="WHAT", required=True)
+    gen = p.add_subparsers(dest="what", metavar="WHAT", required=True, help="what to make")
     d = gen.add_parser("demo", help="the demo mesh: a block with a tunnel and a structured scalar",
                        description="Write the demo mesh: a block with a cylindrical tunnel (rays leave and "
                                    "re-enter) and a smooth analytic scalar. Deterministic; made in memory.")
