@@ -734,3 +734,27 @@ def test_readme_tour_lines_for_import_and_preprocessing_run_as_written(tmp_path)
         assert r.returncode == 0, (line, r.stderr)
     info = subprocess.run([*UGVIEW, "info", "bluntfin8.ugm", "--json"], cwd=repo, capture_output=True, text=True)
     assert json.loads(info.stdout)["cells"] == 8 * 187_318
+
+
+# ---------------------------------------------------------------- odds and ends a user meets
+def test_q_file_for_a_mesh_that_is_not_plot3d(work, capsys):
+    assert_one_line_error(*run_main(capsys, "import", work / "m.ugm", "--q", work / "q.bin", "-o", work / "x.ugm"),
+                          "--q gives the Q file of a PLOT3D grid", ".ugm")
+
+
+def test_output_folder_that_is_a_file(work, capsys):
+    for args in (("import", work / "m.ugm", "-o", work / "m.ugm" / "x.ugm"),
+                 ("normalize", work / "m.ugm", "-o", work / "m.ugm" / "x.ugn")):
+        assert_one_line_error(*run_main(capsys, *args), "is a file, not a folder")
+
+
+def test_output_name_too_long(work, capsys):
+    rc, err = run_main(capsys, "normalize", work / "m.ugm", "-o", work / ("a" * 250 + ".ugn"), "--quiet")
+    assert_one_line_error(rc, err, "file name too long")
+    assert temporaries(work) == []
+
+
+def test_info_into_a_closed_pipe_is_quiet(own_files):
+    r = subprocess.run(f"{sys.executable} -m viewer.cli info {own_files['ugm']} --json | true", shell=True,
+                       capture_output=True, text=True)
+    assert r.stderr == ""

@@ -135,11 +135,16 @@ def _format_value(key: str, value: Any) -> str:
 def print_record(record: dict[str, Any], as_json: bool) -> None:
     """One JSON object, or one aligned ``key  value`` line per entry."""
     if as_json:
-        print(json.dumps(record))
-        return
-    width = max(len(k) for k in record) + 2
-    for key, value in record.items():
-        print(f"{key:<{width}}{_format_value(key, value)}")
+        text = json.dumps(record)
+    else:
+        width = max(len(k) for k in record) + 2
+        text = "\n".join(f"{key:<{width}}{_format_value(key, value)}" for key, value in record.items())
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:  # `ugview info x | head -1`: the reader left; not an error of ours
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit flush is quiet
 
 
 def cmd_info(args: argparse.Namespace) -> int:

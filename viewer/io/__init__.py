@@ -105,6 +105,9 @@ def load(path: str | Path, scalar: str | None = None, q: str | Path | None = Non
 
     p = Path(path)
     kind = kind_of(p)
+    if q is not None and kind != "plot3d":
+        raise UgviewError(f"{p}: --q gives the Q file of a PLOT3D grid, but this is a "
+                          f"{'.' + kind if kind in ('ugm', *OWN_DERIVED) else p.suffix or kind} file")
     if kind == "ugm":
         from viewer.io.ugm import read_ugm
 

@@ -109,7 +109,8 @@ def atomic_output(target: str | Path) -> Iterator[Path]:
     target = Path(target)
     folder = target.parent if str(target.parent) else Path(".")
     if not folder.is_dir():
-        raise UgviewError(f"{target}: output folder {folder} does not exist")
+        raise UgviewError(f"{target}: output folder {folder} " +
+                          ("is a file, not a folder" if folder.exists() else "does not exist"))
     clean_stale_temporaries(folder)
     tmp = temp_path_for(target)
     try:

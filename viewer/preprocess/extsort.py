@@ -93,7 +93,8 @@ def work_folder(out_path: str | Path, tmpdir: str | Path | None = None) -> Path:
     out = Path(out_path)
     folder = Path(tmpdir) if tmpdir is not None else (out.parent if str(out.parent) else Path("."))
     if not folder.is_dir():
-        raise UgviewError(f"{out}: folder {folder} does not exist")
+        raise UgviewError(f"{out}: folder {folder} " +
+                          ("is a file, not a folder" if folder.exists() else "does not exist"))
     clean_stale_temporaries(folder)
     return folder
 
