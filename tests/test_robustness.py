@@ -758,3 +758,22 @@ def test_info_into_a_closed_pipe_is_quiet(own_files):
     r = subprocess.run(f"{sys.executable} -m viewer.cli info {own_files['ugm']} --json | true", shell=True,
                        capture_output=True, text=True)
     assert r.stderr == ""
+
+
+def test_preprocessing_a_plot3d_grid_takes_q_and_scalar(tmp_path, capsys):
+    """The 'pass --q QFILE' hint must be something these commands accept."""
+    g = _grid_files(tmp_path)
+    q = tmp_path / "solution.bin"
+    (tmp_path / "gq.bin").rename(q)
+    rc, err = run_main(capsys, "normalize", g, "-o", tmp_path / "g.ugn", "--quiet")
+    assert_one_line_error(rc, err, "pass --q QFILE")
+    assert run_main(capsys, "normalize", g, "--q", q, "-o", tmp_path / "g.ugn", "--quiet")[0] == 0
+    assert run_main(capsys, "metacells", g, "--q", q, "--scalar", "energy", "-o", tmp_path / "g.ugc",
+                    "--quiet")[0] == 0
+    assert run_main(capsys, "generate", "subdivide", g, "--q", q, "--levels", "1", "-o", tmp_path / "g.ugm",
+                    "--quiet")[0] == 0
+    from viewer.io.ugc import describe as ugc_describe
+    from viewer.io.ugn import describe as ugn_describe
+
+    assert ugn_describe(tmp_path / "g.ugn")["cells"] == 5 * 4 * 3 * 2
+    assert ugc_describe(tmp_path / "g.ugc")["scalar"] == "energy"

@@ -107,6 +107,17 @@ def _mesh_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("mesh", metavar="MESH",
                    help=".ugm indexed mesh (read in chunks, in bounded memory), or any file `ugview import` "
                         "reads (imported in memory first)")
+    p.add_argument("--q", metavar="QFILE", help="PLOT3D Q file of a PLOT3D MESH (found by name when omitted)")
+    p.add_argument("--scalar", metavar="NAME", help="scalar field of an imported MESH (as for import)")
+
+
+def _source(args: argparse.Namespace) -> object:
+    """The MESH argument: its path, or the imported mesh when --q or --scalar choose how to import it."""
+    if args.q is None and args.scalar is None:
+        return args.mesh
+    from viewer.io import load
+
+    return load(args.mesh, scalar=args.scalar, q=args.q)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -255,7 +266,8 @@ def cmd_normalize(args: argparse.Namespace) -> int:
     counts = _ugm_counts(args.mesh)
     if counts:
         check_space(out, 64 * counts[1], f"normalizing {counts[1]:,} cells")
-    n = _guard(out, lambda: normalize(args.mesh, out, memory=memory, tmpdir=args.tmpdir,
+    mesh = _source(args)
+    n = _guard(out, lambda: normalize(mesh, out, memory=memory, tmpdir=args.tmpdir,
                                       progress=not args.quiet))
     _done(args, out, f"{n:,} cells", t0)
     return 0
@@ -272,7 +284,8 @@ def cmd_metacells(args: argparse.Namespace) -> int:
     counts = _ugm_counts(args.mesh)
     if counts:
         check_space(out, 24 * counts[0] + 16 * counts[1], f"metacells of {counts[1]:,} cells")
-    n = _guard(out, lambda: build_metacells(args.mesh, out, args.vertices_per_metacell, memory=memory,
+    mesh = _source(args)
+    n = _guard(out, lambda: build_metacells(mesh, out, args.vertices_per_metacell, memory=memory,
                                             tmpdir=args.tmpdir, progress=not args.quiet))
     _done(args, out, f"{n:,} metacells", t0)
     return 0
@@ -312,7 +325,8 @@ def cmd_subdivide(args: argparse.Namespace) -> int:
     counts = _ugm_counts(args.mesh)
     if counts:
         _check_subdivision(out, counts, args.levels)
-    nv, nc = _guard(out, lambda: subdivide(args.mesh, args.levels, out, memory=memory, tmpdir=args.tmpdir,
+    mesh = _source(args)
+    nv, nc = _guard(out, lambda: subdivide(mesh, args.levels, out, memory=memory, tmpdir=args.tmpdir,
                                            progress=not args.quiet))
     _done(args, out, f"{nv:,} vertices, {nc:,} cells", t0)
     return 0
