@@ -256,13 +256,16 @@ def _interrupt_part_way(folder: Path, args: list[str], sig: int) -> tuple[int, s
 
 @pytest.mark.slow
 def test_interrupted_runs_leave_the_old_output_and_clean_up(tmp_path):
-    """Ctrl-C: exit 130, one line, old output intact, temporaries gone at once. SIGKILL: old
+    """Ctrl-C and SIGTERM: exit 130, one line, old output intact, temporaries gone at once. SIGKILL: old
     output intact; the next run removes the killed run's temporaries and succeeds."""
     write_ugm(tmp_path / "big.ugm", demo_mesh(400_000), source="test")
     for name, args in INTERRUPTIBLE.items():
         out = tmp_path / args[-1]
         out.write_bytes(b"old good output")
         rc, err = _interrupt_part_way(tmp_path, args, signal.SIGINT)
+        assert rc == 130 and err.strip().splitlines() == ["ugview: interrupted"], (name, rc, err)
+        assert out.read_bytes() == b"old good output" and temporaries(tmp_path) == [], name
+        rc, err = _interrupt_part_way(tmp_path, args, signal.SIGTERM)  # `kill`: as Ctrl-C
         assert rc == 130 and err.strip().splitlines() == ["ugview: interrupted"], (name, rc, err)
         assert out.read_bytes() == b"old good output" and temporaries(tmp_path) == [], name
         rc, err = _interrupt_part_way(tmp_path, args, signal.SIGKILL)

@@ -40,9 +40,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_import(args: argparse.Namespace) -> int:
     """Load, validate and write ``args.output`` atomically."""
+    from viewer.commands.preprocess import stop_cleanly_on_sigterm
     from viewer.io import load
     from viewer.io.ugm import write_ugm
 
+    stop_cleanly_on_sigterm()
     install_warning_printer()
     out = Path(args.output)
     if out.suffix.lower() != ".ugm":

@@ -34,6 +34,19 @@ def return_freed_memory() -> None:
         pass
 
 
+def stop_cleanly_on_sigterm() -> None:
+    """Treat SIGTERM (``kill``, ``timeout``) like Ctrl-C: temporaries removed, the old output kept,
+    ``ugview: interrupted``, exit status 130. Only from the main thread."""
+    import signal
+    import threading
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, interrupt)
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text.replace("_", ""))
@@ -256,6 +269,7 @@ def subdivided_counts(n_points: int, n_cells: int, levels: int) -> tuple[int, in
 
 
 def cmd_normalize(args: argparse.Namespace) -> int:
+    stop_cleanly_on_sigterm()
     return_freed_memory()
     from viewer.errors import install_warning_printer
     from viewer.preprocess.normalize import normalize
@@ -274,6 +288,7 @@ def cmd_normalize(args: argparse.Namespace) -> int:
 
 
 def cmd_metacells(args: argparse.Namespace) -> int:
+    stop_cleanly_on_sigterm()
     return_freed_memory()
     from viewer.errors import install_warning_printer
     from viewer.preprocess.metacells import build_metacells
@@ -295,6 +310,7 @@ DEMO_BYTES_PER_CELL = 400  # peak memory while the demo mesh is made (measured: 
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    stop_cleanly_on_sigterm()
     from viewer.io.ugm import write_ugm
     from viewer.preprocess.generate import demo_mesh
 
@@ -315,6 +331,7 @@ MAX_SUBDIVIDED_VERTICES = 1 << 32  # edge keys a * n + b are uint64
 
 
 def cmd_subdivide(args: argparse.Namespace) -> int:
+    stop_cleanly_on_sigterm()
     return_freed_memory()
     from viewer.errors import install_warning_printer
     from viewer.preprocess.subdivide import subdivide
