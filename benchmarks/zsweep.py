@@ -60,7 +60,10 @@ coordinates, ownership of the front-most vertex, tile ranges) runs on the prefet
 they are read 1.3 times and out of core is as fast as in core. Peak RSS out of core: 115 MB (x1),
 168 MB (x8), 214 MB (x64) at `--memory 64M`, against ~105 MB for the interpreter with PoCL loaded:
 at x64 that is about 45 MB over the budget (the grown lists while being re-laid, the upload
-buffers and allocator slack are not all accounted); in core x64 takes 2.3 GB. The targets against
+buffers and allocator slack are not all accounted). After this run, `render_ooc` fixes glibc's
+mmap threshold at 1 MiB and its heaps at 2 (`limit_allocator_slack`): x64 at 1024 x 1024 then
+peaked at 184 MB (CPU 59.7 s, same metacell reads), about 15 MB over budget plus baseline. In core
+x64 takes 2.3 GB. The targets against
 VTK are missed: in-core ZSweep is 14x faster than vtkUnstructuredGridVolumeZSweepMapper (26 s here)
 but 3.5x slower than vtkProjectedTetrahedraMapper (0.53 s, approximate: 41.5 dB against our exact
 image); reaching them needs a cheaper exact integral (a Psi table) or fewer pending segments, not

@@ -130,6 +130,34 @@ def metacell_screen(index: np.ndarray, camera: Camera, tile: int, width: int,
     return near.astype(np.float32), far.astype(np.float32), tiles
 
 
+_M_MMAP_THRESHOLD, _M_ARENA_MAX = -3, -8  # glibc malloc.h
+
+
+def limit_allocator_slack() -> bool:
+    """Keep freed metacell arrays from lingering in the C heap (glibc only; once per process).
+
+    glibc raises its mmap threshold each time a big block is freed, after which
+    big NumPy arrays come from the heap and, freed, stay in the process; every
+    thread also gets its own heap. A fixed 1 MiB threshold and two heaps took the
+    peak RSS of Blunt Fin x64 at 1024 x 1024 (``--memory 64M``) from 217 to 183
+    MB for about 7 % more CPU time (benchmarks/results.md). Returns whether it applied.
+    """
+    global _ALLOCATOR_SET
+    if _ALLOCATOR_SET is not None:
+        return _ALLOCATOR_SET
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        _ALLOCATOR_SET = bool(libc.mallopt(_M_MMAP_THRESHOLD, 1 << 20)) and bool(libc.mallopt(_M_ARENA_MAX, 2))
+    except (OSError, AttributeError):
+        _ALLOCATOR_SET = False
+    return _ALLOCATOR_SET
+
+
+_ALLOCATOR_SET: bool | None = None
+
+
 def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction, width: int, height: int, *,
                tile: int | None = None, memory: int = 64 << 20, prefetch: int = 2, sink: object = None,
                stats: dict | None = None, cancel: Event | None = None,
@@ -158,6 +186,7 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
 
     t_start = time.perf_counter()
     cpu_start = time.process_time()
+    limit_allocator_slack()
     rt = runtime or get_runtime()
     tile = int(tile or default_tile(rt))
     st = stats if stats is not None else {}
