@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from viewer.cli import main
+from viewer.errors import UgviewError
 from viewer.io import container as container_mod
 from viewer.io.ugm import write_ugm
 from viewer.preprocess import extsort, metacells, subdivide
@@ -780,3 +781,24 @@ def test_preprocessing_a_plot3d_grid_takes_q_and_scalar(tmp_path, capsys):
 
     assert ugn_describe(tmp_path / "g.ugn")["cells"] == 5 * 4 * 3 * 2
     assert ugc_describe(tmp_path / "g.ugc")["scalar"] == "energy"
+
+
+def test_a_pipe_is_refused_without_blocking(tmp_path, capsys):
+    fifo = tmp_path / "p.vtk"
+    os.mkfifo(fifo)
+    for args in (("info", fifo), ("import", fifo, "-o", tmp_path / "o.ugm"),
+                 ("normalize", fifo, "-o", tmp_path / "o.ugn")):
+        assert_one_line_error(*run_main(capsys, *args), "not a regular file")
+    from viewer.preprocess.normalize import normalize
+
+    with pytest.raises(UgviewError, match="not a regular file"):
+        normalize(fifo, tmp_path / "o.ugn", progress=False)
+
+
+def test_info_on_a_mir_entry_is_one_error_line(tmp_path, capsys, own_files):
+    p = tmp_path / "e.mir"
+    data = bytearray(own_files["ugn"].read_bytes())
+    data[:8] = b"UGVMIRX\0"
+    p.write_bytes(bytes(data))
+    rc, err = run_main(capsys, "info", p)
+    assert_one_line_error(rc, err, "e.mir", ".mir file")

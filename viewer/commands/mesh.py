@@ -158,8 +158,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     if kind in ("ugn", "ugc", "mir"):
         record = _describe_derived(kind, args.file)
         if record is None:
-            print(f"ugview: info on .{kind} files is not supported yet", file=sys.stderr)
-            return 2
+            raise UgviewError(f"{args.file}: is a .{kind} file; info does not describe those yet")
         print_record(record, args.json)
         return 0
     print_record(describe_mesh(args.file, scalar=args.scalar, q=args.q), args.json)

@@ -21,6 +21,8 @@ def _check_path(path: Path) -> None:
         raise UgviewError(f"{path}: no such file")
     if path.is_dir():
         raise UgviewError(f"{path}: is a directory, not a mesh file")
+    if not path.is_file():  # a pipe would block the open below; a device has no size to check
+        raise UgviewError(f"{path}: not a regular file (a pipe, device or socket); give a mesh file")
     try:  # say "permission denied", not "unknown file type", for a file we cannot read
         with open(path, "rb"):
             pass

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from viewer.errors import FormatError
-from viewer.io.container import ContainerWriter, detect_kind
+from viewer.io.container import ContainerWriter
 from viewer.model.mesh import TetMesh
 
 
@@ -103,12 +103,12 @@ def open_source(mesh: str | Path | TetMesh) -> MeshSource:
     """A chunked source for a ``.ugm`` path, any importable mesh path, or a :class:`TetMesh`."""
     if isinstance(mesh, TetMesh):
         return MemorySource(mesh)
+    # the importers (PLOT3D, meshio) hold their mesh in memory anyway
+    from viewer.io import kind_of, load
+
     path = Path(mesh)
-    if detect_kind(path) == "ugm":
+    if kind_of(path) == "ugm":  # kind_of refuses missing files, folders and pipes first
         return UgmSource(path)
-    if not path.exists():
-        raise FormatError(path, "no such file")
-    from viewer.io import load  # the importers (PLOT3D, meshio) hold their mesh in memory anyway
 
     return MemorySource(load(str(path)), path)
 
