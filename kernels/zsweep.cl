@@ -163,13 +163,14 @@ __kernel void zs_composite(zs_view v, float Z, __global float4 *ray, __global in
     ug_ray acc;
     acc.rgb = r.xyz; acc.T = r.w;
     int i = 0, j = a;  // heads of the kept and of the new run
+    int hint = 0;       // TF table index, carried from segment to segment along the ray
     while (acc.T >= UG_T_MIN) {
         int from_new = i >= a || (j < n && zs_less(list[j], list[i]));
         if (from_new && j >= n) break;
         float4 g = from_new ? list[j] : list[i];
         if (!(g.x < Z)) break;
         if (from_new) j++; else i++;
-        ug_segment(&acc, tf, ntf, g.z, g.w, (g.y - g.x) * dl);
+        ug_segment_from(&acc, tf, ntf, g.z, g.w, (g.y - g.x) * dl, &hint);
     }
     int keep = 0;
     if (acc.T >= UG_T_MIN) {
