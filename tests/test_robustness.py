@@ -73,6 +73,7 @@ def mesh_file(tmp_path_factory) -> Path:
 def work(tmp_path, mesh_file) -> Path:
     """A folder with the input mesh and a known good output of every kind."""
     shutil.copy(mesh_file, tmp_path / "m.ugm")
+    write_ugm(tmp_path / "s.ugm", demo_mesh(2000), source="test")
     for name in ("good.ugm", "good.ugn", "good.ugc"):
         (tmp_path / name).write_bytes(b"a good file " + name.encode())
     return tmp_path
@@ -129,7 +130,7 @@ PASSES = {
     "metacells": ("metacells", "m.ugm", "-o", "good.ugc", "--memory", "1M", "--quiet"),
     "subdivide": ("generate", "subdivide", "m.ugm", "--levels", "1", "-o", "good.ugm", "--memory", "1M",
                   "--quiet"),
-    "subdivide2": ("generate", "subdivide", "m.ugm", "--levels", "2", "-o", "good.ugn", "--memory", "4M",
+    "subdivide2": ("generate", "subdivide", "s.ugm", "--levels", "2", "-o", "good.ugn", "--memory", "1M",
                    "--quiet"),
     "import": ("import", "m.ugm", "-o", "good.ugm", "--quiet"),
     "demo": ("generate", "demo", "--cells", "5000", "-o", "good.ugm", "--quiet"),
@@ -144,7 +145,7 @@ def test_disk_full_part_way_keeps_the_good_file(work, capsys, monkeypatch, disk_
     args = PASSES[name]
     out = work / args[args.index("-o") + 1]
     before = digest(out)
-    budgets = {"subdivide2": [0, 2_000_000, 12_000_000], "import": [0, 20_000, 300_000],
+    budgets = {"subdivide2": [0, 500_000, 3_000_000], "import": [0, 20_000, 300_000],
                "demo": [0, 20_000, 100_000]}.get(name, [0, 20_000, 300_000, 1_500_000])
     for budget in budgets:
         disk_fills(budget)
@@ -259,7 +260,7 @@ def _interrupt_part_way(folder: Path, args: list[str], sig: int) -> tuple[int, s
 def test_interrupted_runs_leave_the_old_output_and_clean_up(tmp_path):
     """Ctrl-C and SIGTERM: exit 130, one line, old output intact, temporaries gone at once. SIGKILL: old
     output intact; the next run removes the killed run's temporaries and succeeds."""
-    write_ugm(tmp_path / "big.ugm", demo_mesh(400_000), source="test")
+    write_ugm(tmp_path / "big.ugm", demo_mesh(250_000), source="test")
     for name, args in INTERRUPTIBLE.items():
         out = tmp_path / args[-1]
         out.write_bytes(b"old good output")
