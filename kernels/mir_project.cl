@@ -45,12 +45,14 @@ inline float3 mir_to_eye(const float *cam, float4 p) {
 typedef struct {
     float2 p[4];
     int4 box;
-    int full;
+    int full, wide;  // wide: a vertex far off screen, its coordinates too large to prune by row
 } mir_footprint;
 
 inline void mir_footprint_of(const float3 v[4], const float *cam, int W, int H, mir_footprint *f) {
     f->full = 0;
+    f->wide = 0;
     f->box = (int4)(1, 0, 1, 0);
+    float big = 4.0f * (float)max(W, H);
     float zmax = fmax(fmax(v[0].z, v[1].z), fmax(v[2].z, v[3].z));
     if (zmax <= 0.0f) return;
     float lx = INFINITY, hx = -INFINITY, ly = INFINITY, hy = -INFINITY;
@@ -68,6 +70,7 @@ inline void mir_footprint_of(const float3 v[4], const float *cam, int W, int H, 
         }
         float px = (X / cam[12] + 1.0f) * 0.5f * W, py = (1.0f - Y / cam[13]) * 0.5f * H;
         f->p[k] = (float2)(px, py);
+        f->wide |= !(fabs(px) <= big && fabs(py) <= big);
         lx = fmin(lx, px); hx = fmax(hx, px); ly = fmin(ly, py); hy = fmax(hy, py);
     }
     lx = clamp(floor(lx - 0.5f) - 1.0f, 0.0f, (float)W);
@@ -82,7 +85,8 @@ inline void mir_footprint_of(const float3 v[4], const float *cam, int W, int H, 
 // Only a speed-up: it skips pixels whose rays surely miss; the exact test decides the rest,
 // and mir_count and mir_write compute the same spans.
 inline int2 mir_row_span(const mir_footprint *f, int j) {
-    if (f->full) return (int2)(f->box.x, f->box.y);
+    // far vertices: edge intersections lose their precision to cancellation; test the box row
+    if (f->full || f->wide) return (int2)(f->box.x, f->box.y);
     float yc = j + 0.5f, lo = INFINITY, hi = -INFINITY;
     for (int k = 0; k < 4; k++)
         if (fabs(f->p[k].y - yc) <= 1.0f) { lo = fmin(lo, f->p[k].x); hi = fmax(hi, f->p[k].x); }

@@ -281,3 +281,13 @@ def test_cache_is_pruned_least_recently_used_first(tmp_path, monkeypatch):
     monkeypatch.setenv("UGVIEW_CACHE_MAX", "1K")  # renders prune as they go
     render_mir(mesh, _cam(mesh, False, 160), tf, 32, 32, cache_dir=tmp_path).close()
     assert len(list(tmp_path.glob("*.mir"))) == 1
+
+
+@pytest.mark.parametrize("parallel", [False, True], ids=["perspective", "parallel"])
+def test_zoomed_in_cells_far_off_screen(parallel, tmp_path):
+    """Vertices project hundreds of screens away: no row pruning for them, still exact."""
+    mesh = grid(2)
+    cam = Camera(position=[0.93, 1.07, -6.0], focal_point=[0.93, 1.07, 1.0], view_up=[0.2, 1, 0],
+                 view_angle=0.3, parallel_projection=parallel, parallel_scale=0.02)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    _check(mesh, cam, tf, 24, 24, tmp_path, min_alpha=0.3)
