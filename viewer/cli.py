@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 
 from viewer.errors import UgviewError
@@ -16,16 +17,26 @@ from viewer.errors import UgviewError
 COMMAND_MODULES = ("mesh", "preprocess", "render", "view")
 
 
+_UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+
+
 def parse_bytes(text: str) -> int:
-    """``64M`` -> 67108864; accepts K, M, G (powers of 1024) or plain bytes."""
-    t = text.strip().upper().removesuffix("B").removesuffix("I")
-    mult = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}.get(t[-1:], 1)
-    try:
-        value = float(t[:-1] if t[-1:] in "KMG" else t) * mult
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a size: {text!r} (use e.g. 64M, 1G)") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"size must be positive: {text!r}")
+    """``64M`` -> 67108864: a number with an optional K, M, G or T (powers of 1024), B or iB ignored.
+
+    Examples
+    --------
+    >>> parse_bytes("64M"), parse_bytes("1.5k"), parse_bytes("2GiB")
+    (67108864, 1536, 2147483648)
+    """
+    t = text.strip().upper()
+    m = re.fullmatch(r"(-?)(\d+(?:\.\d*)?|\.\d+)(?:E(\d+))?\s*([KMGT]?)(?:I?B)?", t)
+    if m is None:
+        raise argparse.ArgumentTypeError(f"not a size: {text!r} (use e.g. 64M, 1G)")
+    value = float(m[2]) * 10 ** int(m[3] or 0) * _UNITS[m[4]]
+    if m[1] or value < 1:
+        raise argparse.ArgumentTypeError(f"must be positive: {text!r} (use e.g. 64M, 1G)")
+    if value > 1 << 60:
+        raise argparse.ArgumentTypeError(f"not a usable size: {text!r}")
     return int(value)
 
 

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
+from viewer.cli import parse_bytes
 from viewer.errors import UgviewError
 
 T = TypeVar("T")
@@ -58,25 +58,9 @@ def _positive_int(text: str) -> int:
 
 
 MIN_MEMORY = 1 << 20  # below this the sorts' fixed floors (64 KiB buffers, 1024-row chunks) rule anyway
-_UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
 
 
-def parse_memory(text: str) -> int:
-    """``64M`` -> 67108864: a number with an optional K, M, G or T (powers of 1024), B or iB ignored.
-
-    Examples
-    --------
-    >>> parse_memory("64M"), parse_memory("1.5k"), parse_memory("2GiB")
-    (67108864, 1536, 2147483648)
-    """
-    t = text.strip().upper()
-    m = re.fullmatch(r"(-?)(\d+(?:\.\d*)?|\.\d+)(?:E(\d+))?\s*([KMGT]?)(?:I?B)?", t)
-    if m is None:
-        raise argparse.ArgumentTypeError(f"not a size: {text!r} (use e.g. 64M, 1G)")
-    value = float(m[2]) * 10 ** int(m[3] or 0) * _UNITS[m[4]]
-    if m[1] or value < 1:
-        raise argparse.ArgumentTypeError(f"must be positive: {text!r} (use e.g. 64M, 1G)")
-    return int(value)
+parse_memory = parse_bytes  # one parser for every --memory
 
 
 def _physical_memory() -> int | None:
