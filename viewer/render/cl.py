@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 import threading
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 from importlib import resources
 from pathlib import Path
 
@@ -125,7 +125,7 @@ class Runtime:
     launch_lock: threading.RLock = field(default_factory=threading.RLock)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _runtime_for(spec: str | None) -> Runtime:
     cl = _cl()
     dev = choose_device(spec)
