@@ -49,9 +49,10 @@ __kernel void mir_composite(__global const mir_record *rec, ulong n, uint pix0, 
     float X = (2.0f * (i + 0.5f) / W - 1.0f) * cam.s0;
     float Y = (1.0f - 2.0f * (j + 0.5f) / H) * cam.s1;
     float dl = cam.s2 != 0.0f ? 1.0f : sqrt(X * X + Y * Y + 1.0f);  // |d| with d.z == 1
+    int hint = 0;  // TF table index, carried along the ray (neighbouring segments share a scalar)
     for (; r < n && rec[r].pixel == p; r++) {
         mir_record s = rec[r];
-        ug_segment(&ray, tf, ntf, s.sf, s.sb, (s.zb - mir_unsortable(s.zkey)) * dl);
+        ug_segment_from(&ray, tf, ntf, s.sf, s.sb, (s.zb - mir_unsortable(s.zkey)) * dl, &hint);
         if (ray.T < 1.0f - UG_OPAQUE) break;
     }
     state[sbase + k] = (float4)(ray.rgb, ray.T);
