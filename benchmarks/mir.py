@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the package before benchmarks/viewer.py
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root first
 
 from common import DATA, WORK, machine, markdown_table, run_measured, ugview_cmd, write_section  # noqa: E402
 

@@ -10,7 +10,7 @@
    (``MirView.composite``) plus the window's conversion to display bytes; the
    issue asks for at most 100 ms an edit.
 
-``python benchmarks/viewer.py`` (needs an X display or Xvfb); writes the
+``python benchmarks/window.py`` (needs an X display or Xvfb); writes the
 "Viewer" section of benchmarks/results.md. ``--quick`` uses a shorter script.
 """
 
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-# this file is named viewer.py: its folder must not shadow the `viewer` package on sys.path
+# the benchmarks folder is not a package; keep it off sys.path so nothing there shadows `viewer`
 _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
@@ -57,7 +57,7 @@ def ensure_inputs() -> tuple[Path, Path]:
     bf, bf8 = work / "bluntfin.ugm", work / "bluntfin8.ugm"
     if not bf.exists():
         if not (DATA / "bluntfinxyz.bin").exists():
-            sys.exit(f"benchmarks/viewer.py: {DATA} has no Blunt Fin data")
+            sys.exit(f"benchmarks/window.py: {DATA} has no Blunt Fin data")
         subprocess.run(ugview_cmd("import", DATA / "bluntfinxyz.bin", "--q", DATA / "bluntfinq.bin",
                                   "-o", bf, "--quiet"), check=True)
     if not bf8.exists():
@@ -71,7 +71,7 @@ def ensure_display() -> subprocess.Popen | None:
         return None
     xvfb = shutil.which("Xvfb")
     if xvfb is None:
-        sys.exit("benchmarks/viewer.py: no DISPLAY and no Xvfb")
+        sys.exit("benchmarks/window.py: no DISPLAY and no Xvfb")
     r, w = os.pipe()
     proc = subprocess.Popen([xvfb, "-displayfd", str(w), "-screen", "0", "1280x1024x24", "-nolisten", "tcp"],
                             pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -213,7 +213,7 @@ def main() -> int:
             + (f"read from the MIR cache of an earlier run in {rc['build_s']:.1f} s." if rc["cache_hit"] else
                f"projecting and sorting them once took {rc['build_s']:.1f} s."),
             "", f"Machine: {machine()}; 1-minute load average at the end {load:.1f} (the 2 cores are shared). "
-            f"`python benchmarks/viewer.py{' --quick' if args.quick else ''}`"]
+            f"`python benchmarks/window.py{' --quick' if args.quick else ''}`"]
     text = "\n".join(body)
     print(text)
     write_section("Viewer", text)
