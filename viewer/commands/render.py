@@ -53,9 +53,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Composite the sorted intersections of a cached MIR view again, "
                                    "without projecting or sorting.")
     p.add_argument("entry", metavar="ENTRY", help="a .mir cache entry (see 'cache_entry' in --stats)")
-    p.add_argument("--tf", required=True, metavar="TF.json")
-    p.add_argument("--alpha", action="store_true")
-    p.add_argument("--format", choices=("png", "npy"), default=None)
+    p.add_argument("--tf", required=True, metavar="TF.json", help="the new transfer function JSON")
+    p.add_argument("--alpha", action="store_true", help="PNG with straight alpha instead of the background")
+    p.add_argument("--format", choices=("png", "npy"), default=None, help="default: from the output name")
     _common(p, cache=False)
     p.add_argument("-o", "--output", metavar="OUT.png", help="default: ENTRY's name with .png, here")
     p.set_defaults(func=cmd_composite)
@@ -187,7 +187,18 @@ def cmd_render(args: argparse.Namespace) -> int:
     stats["seconds_with_setup"] = time.perf_counter() - t0
     stats["output"] = str(args.output)
     _write_stats(args.stats, stats)
+    _summary(args, stats, w, h)
     return 0
+
+
+def _summary(args: argparse.Namespace, stats: dict[str, Any], w: int, h: int) -> None:
+    """One line on what was written; the MIR cache entry is what ``ugview composite`` takes."""
+    if args.quiet:
+        return
+    line = f"wrote {stats['output']}: {w}x{h}, {stats.get('method', '?')}, {stats.get('seconds', 0.0):.2f} s"
+    if stats.get("cache_entry"):
+        line += f"; cache entry {stats['cache_entry']}"
+    print(line)
 
 
 def cmd_composite(args: argparse.Namespace) -> int:
@@ -215,6 +226,7 @@ def cmd_composite(args: argparse.Namespace) -> int:
     finally:
         entry.close()
     _write_stats(args.stats, stats)
+    _summary(args, stats, stats["width"], stats["height"])
     return 0
 
 
