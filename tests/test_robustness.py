@@ -721,24 +721,29 @@ def test_help_mentions_what_the_commands_do_with_memory_and_temporaries():
 
 
 @pytest.mark.slow
-def test_readme_tour_lines_for_import_and_preprocessing_run_as_written(tmp_path):
-    """The Tour's import / info / normalize / metacells / generate lines, from a checkout beside
-    ../shared (the render, composite and view lines belong to the renderers' tests)."""
+def test_readme_tour_lines_run_as_written(tmp_path):
+    """Every Tour line of the README, from a checkout beside ../shared, as a new user types it
+    (comments stripped; `view` needs a window and `composite` a pasted cache entry: the
+    viewer's and the renderers' tests cover those)."""
     if not (DATA / "bluntfinxyz.bin").exists():
         pytest.skip("NASA data not found in ../shared/data")
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
     tour = readme.split("## Tour", 1)[1].split("```")[1]
-    lines = [ln for ln in tour.strip().splitlines()
-             if ln.split()[1] in ("import", "info", "normalize", "metacells", "generate")]
-    assert len(lines) == 6
+    lines = [ln.split("#", 1)[0].split() for ln in tour.strip().splitlines()]
+    lines = [ln for ln in lines if ln and ln[1] not in ("view", "composite")]
+    assert len(lines) >= 9
     repo = tmp_path / "checkout"
     repo.mkdir()
+    (repo / "assets").symlink_to(root / "assets")
     (tmp_path / "shared").symlink_to(DATA.parent)
     for line in lines:
-        r = subprocess.run([*UGVIEW, *line.split()[1:]], cwd=repo, capture_output=True, text=True)
+        r = subprocess.run([*UGVIEW, *line[1:], *(["--quiet"] if line[1] == "render" else [])],
+                           cwd=repo, capture_output=True, text=True)
         assert r.returncode == 0, (line, r.stderr)
     info = subprocess.run([*UGVIEW, "info", "bluntfin8.ugm", "--json"], cwd=repo, capture_output=True, text=True)
     assert json.loads(info.stdout)["cells"] == 8 * 187_318
+    assert all((repo / f).stat().st_size > 1000 for f in ("bluntfin.png", "bluntfin-mir.png", "bluntfin-ooc.png"))
 
 
 # ---------------------------------------------------------------- odds and ends a user meets
