@@ -62,18 +62,10 @@ def read_dims(path: str | Path) -> tuple[int, int, int] | None:
     A file is taken for an XYZ grid when its three big-endian dimensions are
     positive and ``idim*jdim*kdim*12 + 12`` equals its size exactly.
     """
-    try:
-        size = os.path.getsize(path)
-        with open(path, "rb") as f:
-            head = f.read(12)
-    except OSError:
+    claim = xyz_claim(path)
+    if claim is None or claim[1] != claim[2]:
         return None
-    if len(head) < 12:
-        return None
-    dims = tuple(int(x) for x in np.frombuffer(head, dtype=_DIMS))
-    if min(dims) <= 0 or dims[0] * dims[1] * dims[2] * 12 + 12 != size:
-        return None
-    return dims  # type: ignore[return-value]
+    return claim[0]
 
 
 def xyz_claim(path: str | Path) -> tuple[tuple[int, int, int], int, int] | None:
