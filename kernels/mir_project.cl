@@ -8,12 +8,14 @@
 // pixel of the cell's screen bounding box whose ray hits the cell gives one
 // record (pixel, z_front, z_back, s_front, s_back).
 //
-// Output counts are unknown up front, so each batch runs twice:
-//   mir_count  -> counts[c] = records of cell c inside rows [row_lo, row_hi)
-//   (host: exclusive prefix sum -> offsets)
-//   mir_write  -> records of cell c at out[offsets[c] ...], in pixel order
-// Both passes make the same decisions (same code), so no record is dropped and
-// the output order is deterministic (cell order, then pixel order).
+// Output counts are unknown up front. The ray tests run once per cell:
+//   mir_area   -> area[c] = projected hull area of cell c (expected records, no ray test);
+//                 the host packs consecutive cells into batches expected to fill most of `out`
+//   mir_append -> every record of the batch takes a slot of `out` from an atomic counter;
+//                 on overflow the host re-runs the batch in smaller pieces (nothing is dropped)
+//   mir_count  -> counts[c] = records of cell c (only to sample the total for the disk check)
+// The order of records within a batch is not deterministic; the host sorts them by their
+// key and puts records of equal key in a fixed order, so the cache entry is.
 #pragma OPENCL FP_CONTRACT OFF
 #include "raytet.h"
 
@@ -83,7 +85,7 @@ inline void mir_footprint_of(const float3 v[4], const float *cam, int W, int H, 
 // Pixels of row j worth a ray test: the x extent of the projected cell (the hull of its
 // 4 projected vertices) within the slab of rows [j - 0.5, j + 1.5], widened by one pixel.
 // Only a speed-up: it skips pixels whose rays surely miss; the exact test decides the rest,
-// and mir_count and mir_write compute the same spans.
+// and mir_count and mir_append compute the same spans.
 inline int2 mir_row_span(const mir_footprint *f, int j) {
     // far vertices: edge intersections lose their precision to cancellation; test the box row
     if (f->full || f->wide) return (int2)(f->box.x, f->box.y);
@@ -131,6 +133,32 @@ inline void mir_ray(const float *cam, int i, int j, int W, int H, float3 *o, flo
     else { *o = (float3)(0.0f); *d = (float3)(X, Y, 1.0f); }
 }
 
+// The expected record count of each cell, without a ray test: the area in pixels of its
+// projected hull (half the summed areas of the 4 triangles of its projected vertices),
+// at most its pixel box. The host packs batches by it; a batch that still overflows is
+// re-run in pieces, so it only has to be close on average over a batch.
+__kernel void mir_area(__global const float4 *cells, int first, int n, __constant float *camera, int W, int H,
+                       __global float *area) {
+    int c = first + get_global_id(0);
+    if (c >= first + n) return;
+    float cam[16];
+    for (int k = 0; k < 16; k++) cam[k] = camera[k];
+    float3 v[4];
+    for (int k = 0; k < 4; k++) v[k] = mir_to_eye(cam, cells[4 * c + k]);
+    mir_footprint f;
+    mir_footprint_of(v, cam, W, H, &f);
+    float box = (float)max(0, f.box.y - f.box.x + 1) * (float)max(0, f.box.w - f.box.z + 1);
+    float a = box;
+    if (!f.full && !f.wide && box > 0.0f) {
+        float2 p0 = f.p[0], p1 = f.p[1], p2 = f.p[2], p3 = f.p[3];
+        float2 a1 = p1 - p0, a2 = p2 - p0, a3 = p3 - p0, b2 = p2 - p1, b3 = p3 - p1;
+        a = 0.25f * (fabs(a1.x * a2.y - a1.y * a2.x) + fabs(a1.x * a3.y - a1.y * a3.x) +
+                     fabs(a2.x * a3.y - a2.y * a3.x) + fabs(b2.x * b3.y - b2.y * b3.x));
+        a = fmin(a, box);
+    }
+    area[c - first] = a;
+}
+
 __kernel void mir_count(__global const float4 *cells, int first, int n, __constant float *camera, int W, int H,
                         int row_lo, int row_hi, __global uint *counts) {
     int c = first + get_global_id(0);
@@ -155,9 +183,13 @@ __kernel void mir_count(__global const float4 *cells, int first, int n, __consta
     counts[c] = m;
 }
 
-__kernel void mir_write(__global const float4 *cells, int first, int n, __constant float *camera, int W, int H,
-                        int row_lo, int row_hi, __global const ulong *offsets, ulong base,
-                        __global mir_record *out) {
+// One pass: every hit takes the next slot of `out` from the batch's atomic counter. Once a
+// work item draws a slot past `cap` the batch has overflowed (the host re-runs it in pieces
+// and keeps nothing of it): it stops, so the wasted pass is short and the counter, raised at
+// most once more per work item, cannot wrap.
+__kernel void mir_append(__global const float4 *cells, int first, int n, __constant float *camera, int W,
+                         int H, int row_lo, int row_hi, __global mir_record *out, uint cap,
+                         volatile __global uint *counter) {
     int c = first + get_global_id(0);
     if (c >= first + n) return;
     float cam[16];
@@ -165,7 +197,6 @@ __kernel void mir_write(__global const float4 *cells, int first, int n, __consta
     ug_tet t;
     mir_footprint f;
     if (!mir_setup(cells, c, cam, W, H, &t, &f)) return;
-    ulong at = offsets[c] - base;
     int j0 = max(f.box.z, row_lo), j1 = min(f.box.w, row_hi - 1);
     for (int j = j0; j <= j1; j++) {
         int2 span = mir_row_span(&f, j);
@@ -177,7 +208,9 @@ __kernel void mir_write(__global const float4 *cells, int first, int n, __consta
             if (ug_tet_ray(&t, o, d, 0.0f, &zf, &r.zb, &r.sf, &r.sb)) {
                 r.zkey = mir_sortable(zf);
                 r.pixel = (uint)j * (uint)W + (uint)i;  // up to 2^32 - 1 pixels
-                out[at++] = r;
+                uint at = atomic_inc(counter);
+                if (at >= cap) return;
+                out[at] = r;
             }
         }
     }

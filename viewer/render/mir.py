@@ -2,19 +2,23 @@
 
 1. **Project** (``kernels/mir_project.cl``, driven by :mod:`viewer.render.mir_build`):
    the normalized ``.ugn`` file is streamed in chunks of cells; per chunk a
-   count pass gives every cell's number of (cell, pixel) hits, a prefix sum its
-   output offset, and a write pass emits the records (pixel, z_front, z_back,
-   s_front, s_back) in cell order. Eye coordinates are computed in the kernel
-   from the camera basis as floats, the same way for every vertex, so shared
-   faces agree bitwise (``raytet.h`` is watertight). A batch holds at most
-   ``memory / 16`` bytes of records; a cell with more hits than that (a
-   tetrahedron filling a huge image) is written in windows of rows. No record
-   is ever dropped; the order is deterministic.
+   cheap pass gives every cell its projected hull area (its expected number of
+   (cell, pixel) hits), consecutive cells are packed into batches by it, and
+   one ray-test pass per batch appends the records (pixel, z_front, z_back,
+   s_front, s_back) through an atomic counter. Eye coordinates are computed in
+   the kernel from the camera basis as floats, the same way for every vertex,
+   so shared faces agree bitwise (``raytet.h`` is watertight). A batch holds at
+   most ``memory / 16`` bytes of records; one that overflows is re-run in
+   pieces, and a cell with more hits than that (a tetrahedron filling a huge
+   image) is written in windows of rows. No record is ever dropped.
 2. **Sort**: the batches, projected on a worker thread, feed
    :func:`viewer.preprocess.extsort.external_sort` (the project's one external
    sort; its runs go to disk in the cache folder) on the main thread, keyed by
    the u64 ``pixel << 32 | sortable_f32(z_front)`` that the kernel writes into
-   each record, within ``memory / 2``. The sorted stream is the cache entry
+   each record, within ``memory / 2``. Records of equal key (two cells giving
+   one pixel the same z_front) are then put in a fixed order by their payload,
+   so the cache entry and the image are the same run to run although the
+   append order is not. The sorted stream is the cache entry
    (:mod:`viewer.render.mir_cache`).
 3. **Composite** (``kernels/mir_composite.cl``): one work item per pixel walks
    its segments front to back with the exact integral of ``integrate.h``

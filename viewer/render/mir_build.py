@@ -1,12 +1,14 @@
 """MIR steps 1 and 2: project the normalized cells to segments, sort them into a cache entry.
 
 See :mod:`viewer.render.mir` for the method. Here: :class:`Projector` runs the
-``kernels/mir_project.cl`` count and write passes over chunks of cells (batches
-of at most ``memory / 16`` bytes of records; a cell with more hits than a batch
-holds is written in windows of rows), :func:`estimate_records` samples the
-count pass for the disk check, and :func:`build_entry` feeds the batches,
-produced on a worker thread (:func:`in_background`), to the project's one
-external sort and streams the sorted records into the entry.
+``kernels/mir_project.cl`` area and append passes over chunks of cells (one
+ray-test pass; batches of at most ``memory / 16`` bytes of records; a cell with
+more hits than a batch holds is written in windows of rows),
+:func:`estimate_records` samples the count kernel for the disk check, and
+:func:`build_entry` feeds the batches, produced on a worker thread
+(:func:`in_background`), to the project's one external sort and streams the
+sorted records, their ties put in a fixed order (:func:`canonical_ties`), into
+the entry.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import queue
 import shutil
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -65,8 +67,22 @@ def _sort_key(recs: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------- projection
+FILL = 0.9  # a batch's expected records / its capacity: headroom for the error of the hull areas
+
+
 class Projector:
-    """Runs mir_count / mir_write over chunks of cells; yields record batches (RECORD arrays)."""
+    """Runs mir_area and mir_append over chunks of cells; yields record batches (RECORD arrays).
+
+    One ray-test pass per cell: mir_area gives each cell of a chunk its
+    projected hull area (its expected record count, without a ray test), and
+    consecutive cells are packed into batches expected to fill ``FILL`` of the
+    ``cap``-record buffer (the areas corrected by the records-per-area ratio
+    seen so far; Blunt Fin: 0.9998). mir_append then appends each batch's
+    records through an atomic counter. A batch that overflows anyway is re-run
+    in smaller pieces; a single cell with more hits than a batch holds is
+    written in windows of rows. No record is dropped; their order within a
+    batch is not deterministic (see :func:`canonical_ties`).
+    """
 
     def __init__(self, runtime: Any, camera: Camera, width: int, height: int, batch_records: int) -> None:
         cl = _cl()
@@ -75,9 +91,15 @@ class Projector:
                              hostbuf=projection_params(camera, width, height))
         self.cap = max(self.W, int(batch_records))
         self.count_k = runtime.kernel("mir_project", "mir_count")
-        self.write_k = runtime.kernel("mir_project", "mir_write")
+        self.area_k = runtime.kernel("mir_project", "mir_area")
+        self.append_k = runtime.kernel("mir_project", "mir_append")
         self.out = cl.Buffer(runtime.context, cl.mem_flags.WRITE_ONLY, self.cap * RECORD.itemsize)
+        self.counter = cl.Buffer(runtime.context, cl.mem_flags.READ_WRITE, 4)
         self._bufs: dict[str, Any] = {}
+        self.records = 0  # records projected so far ...
+        self.expected = 0.0  # ... and their cells' summed hull areas
+        self.ratio = 1.0  # records per pixel of hull area: corrects the areas when packing batches
+        self.reruns = 0  # overflowing batches (each re-run in pieces)
         self.seconds = 0.0
 
     def buffer(self, name: str, nbytes: int) -> Any:
@@ -98,6 +120,7 @@ class Projector:
                 np.int32(rows[0]), np.int32(rows[1])]
 
     def count(self, cells_buf: Any, first: int, n: int, counts_buf: Any, rows: tuple[int, int]) -> np.ndarray:
+        """Records of each of cells ``first .. first + n`` within ``rows`` (mir_count)."""
         cl = _cl()
         with self.rt.launch_lock:
             self.count_k(self.rt.queue, _global(n), (LOCAL,), cells_buf, *self._args(first, n, rows), counts_buf)
@@ -105,58 +128,88 @@ class Projector:
             cl.enqueue_copy(self.rt.queue, counts, counts_buf, src_offset=4 * first)
         return counts
 
-    def _write(self, cells_buf: Any, first: int, n: int, rows: tuple[int, int], offsets_buf: Any,
-               base: int, m: int) -> np.ndarray:
+    def _append(self, cells_buf: Any, first: int, n: int, rows: tuple[int, int]) -> tuple[np.ndarray, int]:
+        """One mir_append launch: its records (the first ``cap`` of them) and its true record count."""
         cl = _cl()
-        recs = np.empty(m, RECORD)
-        if m:
-            with self.rt.launch_lock:
-                self.write_k(self.rt.queue, _global(n), (LOCAL,), cells_buf, *self._args(first, n, rows),
-                             offsets_buf, np.uint64(base), self.out)
+        total = np.zeros(1, np.uint32)
+        with self.rt.launch_lock:
+            cl.enqueue_copy(self.rt.queue, self.counter, total)
+            self.append_k(self.rt.queue, _global(n), (LOCAL,), cells_buf, *self._args(first, n, rows),
+                          self.out, np.uint32(self.cap), self.counter)
+            cl.enqueue_copy(self.rt.queue, total, self.counter)
+            recs = np.empty(min(int(total[0]), self.cap), RECORD)
+            if len(recs):
                 cl.enqueue_copy(self.rt.queue, recs, self.out)
-        return recs
+        return recs, int(total[0])
+
+    def areas(self, cells_buf: Any, k: int) -> np.ndarray:
+        """Expected records of each of the chunk's ``k`` cells: projected hull areas (mir_area)."""
+        cl = _cl()
+        buf = self.buffer("areas", 4 * k)
+        out = np.empty(k, np.float32)
+        with self.rt.launch_lock:
+            self.area_k(self.rt.queue, _global(k), (LOCAL,), cells_buf, np.int32(0), np.int32(k), self.cam,
+                        np.int32(self.W), np.int32(self.H), buf)
+            cl.enqueue_copy(self.rt.queue, out, buf)
+        return out
 
     def project(self, cells: np.ndarray) -> Iterator[np.ndarray]:
         """All records of a chunk of ``(k, 4, 4)`` float32 cells, in batches of at most ``cap``."""
         t0 = time.perf_counter()
         k = len(cells)
         cells_buf = self.upload("cells", cells)
-        counts_buf = self.buffer("counts", 4 * k)
-        counts = self.count(cells_buf, 0, k, counts_buf, (0, self.H))
-        ends = np.cumsum(counts, dtype=np.uint64)
-        offsets = ends - counts
-        offsets_buf = self.upload("offsets", offsets)
+        ends = np.cumsum(self.areas(cells_buf, k), dtype=np.float64)
         self.seconds += time.perf_counter() - t0
         start = 0
         while start < k:
-            t0 = time.perf_counter()
-            base = int(offsets[start])
-            stop = int(np.searchsorted(ends, base + self.cap, side="right"))
-            if stop == start:  # one cell with more hits than a batch holds: windows of rows
-                batches = self._windows(cells_buf, start, counts_buf, offsets_buf, base)
-                stop = start + 1
-            else:
-                batches = iter([self._write(cells_buf, start, stop - start, (0, self.H), offsets_buf,
-                                            base, int(ends[stop - 1]) - base)])
-            self.seconds += time.perf_counter() - t0
-            yield from batches
+            before = float(ends[start - 1]) if start else 0.0
+            stop = int(np.searchsorted(ends, before + FILL * self.cap / self.ratio, side="right"))
+            stop = min(k, max(start + 1, stop))
+            total = yield from self._batch(cells_buf, start, stop - start)
+            expected = float(ends[stop - 1]) - before
+            self.records += total
+            self.expected += expected
+            self.ratio = max(1e-3, self.records / max(self.expected, 1.0))
             start = stop
 
-    def _windows(self, cells_buf: Any, c: int, counts_buf: Any, offsets_buf: Any,
-                 base: int) -> Iterator[np.ndarray]:
+    def _batch(self, cells_buf: Any, first: int, n: int) -> Generator[np.ndarray, None, int]:
+        """Yield the records of cells ``first .. first + n`` in batches of at most ``cap``; return their count."""
+        t0 = time.perf_counter()
+        recs, total = self._append(cells_buf, first, n, (0, self.H))
+        self.seconds += time.perf_counter() - t0
+        if total <= self.cap:
+            if total:
+                yield recs
+            return total
+        # overflow (``total`` is then only a lower bound): nothing of this launch is kept
+        self.reruns += 1
+        if n == 1:  # one cell with more hits than a batch holds: windows of rows
+            return (yield from self._windows(cells_buf, first))
+        pieces = min(n, max(2, -(-total // int(FILL * self.cap))))
+        cuts = np.linspace(first, first + n, pieces + 1).astype(np.int64)
+        done = 0
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+            if b > a:
+                done += yield from self._batch(cells_buf, int(a), int(b - a))
+        return done
+
+    def _windows(self, cells_buf: Any, c: int) -> Generator[np.ndarray, None, int]:
         step = max(1, self.cap // self.W)  # a convex cell meets each ray once: <= W hits a row
+        done = 0
         for r0 in range(0, self.H, step):
             t0 = time.perf_counter()
-            rows = (r0, min(self.H, r0 + step))
-            m = int(self.count(cells_buf, c, 1, counts_buf, rows)[0])
-            recs = self._write(cells_buf, c, 1, rows, offsets_buf, base, m)
+            recs, total = self._append(cells_buf, c, 1, (r0, min(self.H, r0 + step)))
             self.seconds += time.perf_counter() - t0
-            if m:
+            if total > self.cap:
+                raise RuntimeError(f"mir_append: {total} hits in {step} rows of {self.W} pixels")
+            if total:
+                done += total
                 yield recs
+        return done
 
 
 def estimate_records(reader: UgnReader, projector: Projector, samples: int = 64, per: int = 256) -> int:
-    """Expected record count from the count pass on ``samples`` evenly spread slices of cells."""
+    """Expected record count from the count kernel (mir_count) on ``samples`` evenly spread slices of cells."""
     n = reader.n_cells
     if n == 0:
         return 0
@@ -194,7 +247,8 @@ def build_entry(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, runt
     chunk_cells = max(256, min(1 << 16, memory // 16 // 64))  # 4 MB of cells at 64M: few launches
     with UgnReader(ugn) as r:
         proj = Projector(runtime, camera, W, H, memory // 16 // RECORD.itemsize)
-        check_disk(path.parent, estimate_records(r, proj))
+        expected = estimate_records(r, proj)
+        check_disk(path.parent, expected)
         meta = {"source": str(Path(ugn).resolve()), "n_cells": r.n_cells,
                 "bounds": r.meta.get("bounds"), "scalar_range": r.meta.get("scalar_range")}
 
@@ -218,11 +272,68 @@ def build_entry(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, runt
                                 tmpdir=path.parent, progress="mir: sort" if progress else None,
                                 out_records=max(1024, memory // 16 // RECORD.itemsize))
         with EntryWriter(path, key, meta) as w:
-            for piece in ordered:
+            for piece in canonical_ties(ordered):
                 _check_cancel(cancel)
                 w.append(piece)
     end = time.perf_counter()
     return {"project": projected_at[0] - t0, "sort": end - projected_at[0]}
+
+
+def _rows(recs: np.ndarray) -> np.ndarray:
+    """Records as an (n, 5) uint32 view: NumPy copies structured records field by field, rows as blocks."""
+    return np.ascontiguousarray(recs).view(np.uint32).reshape(len(recs), RECORD.itemsize // 4)
+
+
+def _records(rows: np.ndarray) -> np.ndarray:
+    return rows.view(RECORD).reshape(len(rows))
+
+
+def _order_ties(recs: np.ndarray) -> np.ndarray:
+    """``recs`` (sorted by key) with each run of equal keys ordered by its payload bits."""
+    k = recs["key"]
+    eq = k[1:] == k[:-1]
+    if not eq.any():
+        return recs
+    tied = np.zeros(len(recs), bool)
+    tied[1:] |= eq
+    tied[:-1] |= eq
+    idx = np.flatnonzero(tied)
+    rows = _rows(recs).copy()
+    sub = rows[idx]  # columns: key (2), z_back, s_front, s_back
+    rows[idx] = sub[np.lexsort((sub[:, 4], sub[:, 3], sub[:, 2], k[idx]))]  # the key keeps each run in place
+    return _records(rows)
+
+
+def canonical_ties(pieces: Iterable[np.ndarray]) -> Iterator[np.ndarray]:
+    """The sorted stream with records of equal key (same pixel and z_front) in a fixed order.
+
+    Projection appends records in whatever order the work items reach their
+    atomic counter, and the stable sort keeps that order among equal keys. Two
+    cells can give one pixel positive-length segments with the same z_front
+    (Blunt Fin 512 x 512: 281 of 6.6 M records), and compositing depends on
+    their order, so each such run is ordered by its (z_back, s_front, s_back)
+    bits: the entry, and every image, is the same run to run. The last key's
+    records of a piece wait for the next piece, so a run never straddles two.
+    """
+    held: np.ndarray | None = None
+    for piece in pieces:
+        if not len(piece):
+            continue
+        k = piece["key"]
+        if held is not None:
+            j = int(np.searchsorted(k, held["key"][0], side="right"))
+            if j:
+                held = _records(np.concatenate([_rows(held), _rows(piece[:j])]))
+            if j == len(piece):
+                continue
+            yield _order_ties(held)
+            piece, k = piece[j:], k[j:]
+        cut = int(np.searchsorted(k, k[-1], side="left"))
+        held = _records(_rows(piece[cut:]).copy())  # the sort may reuse the piece's memory
+        if cut:
+            yield _order_ties(piece[:cut])
+    if held is not None:
+        yield _order_ties(held)
 
 
 class _Failure:
