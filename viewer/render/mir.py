@@ -41,7 +41,9 @@ promptly). Measured peak RSS: Blunt Fin x1 vs x8 at 1024 x 1024 differ by
 
 Speed (benchmarks/results.md, "MIR (Table 2)", PoCL on 2 shared CPU cores):
 Blunt Fin 512 x 512 renders in about 3 to 4.6 s wall (about 3.2 s of CPU time,
-so about 1.6 to 2.3 s on two idle cores); a resident re-composite takes about
+so about 1.6 to 2.3 s on two idle cores) with the former two ray-test passes;
+one pass (hull-area packing, atomic append) cut a render's CPU time by about
+a quarter (median 3.8 -> 2.9 s, wall 2.4 -> 2.1 s, 9 runs each, same machine); a resident re-composite takes about
 0.43 s of CPU time (0.19 to 0.7 s wall), above the 0.1 s target: the exact
 segment integral per segment dominates.
 """
