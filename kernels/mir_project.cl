@@ -135,8 +135,11 @@ inline void mir_ray(const float *cam, int i, int j, int W, int H, float3 *o, flo
 
 // The expected record count of each cell, without a ray test: the area in pixels of its
 // projected hull (half the summed areas of the 4 triangles of its projected vertices),
-// at most its pixel box. The host packs batches by it; a batch that still overflows is
-// re-run in pieces, so it only has to be close on average over a batch.
+// times the on-screen fraction of its pixel box. The host packs batches by it; a batch
+// that still overflows is re-run in pieces, so it only has to be close on average over a
+// batch. Cells reaching behind the eye or far off screen get their (clamped) pixel box,
+// negated: the host packs by the magnitude but leaves them out of its records-per-area
+// correction, which such loose upper bounds would skew.
 __kernel void mir_area(__global const float4 *cells, int first, int n, __constant float *camera, int W, int H,
                        __global float *area) {
     int c = first + get_global_id(0);
@@ -148,13 +151,16 @@ __kernel void mir_area(__global const float4 *cells, int first, int n, __constan
     mir_footprint f;
     mir_footprint_of(v, cam, W, H, &f);
     float box = (float)max(0, f.box.y - f.box.x + 1) * (float)max(0, f.box.w - f.box.z + 1);
-    float a = box;
+    float a = -box;
     if (!f.full && !f.wide && box > 0.0f) {
         float2 p0 = f.p[0], p1 = f.p[1], p2 = f.p[2], p3 = f.p[3];
         float2 a1 = p1 - p0, a2 = p2 - p0, a3 = p3 - p0, b2 = p2 - p1, b3 = p3 - p1;
-        a = 0.25f * (fabs(a1.x * a2.y - a1.y * a2.x) + fabs(a1.x * a3.y - a1.y * a3.x) +
-                     fabs(a2.x * a3.y - a2.y * a3.x) + fabs(b2.x * b3.y - b2.y * b3.x));
-        a = fmin(a, box);
+        float hull = 0.25f * (fabs(a1.x * a2.y - a1.y * a2.x) + fabs(a1.x * a3.y - a1.y * a3.x) +
+                              fabs(a2.x * a3.y - a2.y * a3.x) + fabs(b2.x * b3.y - b2.y * b3.x));
+        float lx = fmin(fmin(p0.x, p1.x), fmin(p2.x, p3.x)), hx = fmax(fmax(p0.x, p1.x), fmax(p2.x, p3.x));
+        float ly = fmin(fmin(p0.y, p1.y), fmin(p2.y, p3.y)), hy = fmax(fmax(p0.y, p1.y), fmax(p2.y, p3.y));
+        float whole = (ceil(hx - 0.5f) - floor(lx - 0.5f) + 3.0f) * (ceil(hy - 0.5f) - floor(ly - 0.5f) + 3.0f);
+        a = fmin(hull * fmin(1.0f, box / whole), box);
     }
     area[c - first] = a;
 }

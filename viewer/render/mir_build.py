@@ -68,6 +68,7 @@ def _sort_key(recs: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------- projection
 FILL = 0.9  # a batch's expected records / its capacity: headroom for the error of the hull areas
+RATIO_MIN = 0.5  # lowest records-per-area correction (Blunt Fin: 0.9998)
 
 
 class Projector:
@@ -143,7 +144,7 @@ class Projector:
         return recs, int(total[0])
 
     def areas(self, cells_buf: Any, k: int) -> np.ndarray:
-        """Expected records of each of the chunk's ``k`` cells: projected hull areas (mir_area)."""
+        """Expected records of each of the chunk's ``k`` cells (mir_area; negative: a loose upper bound)."""
         cl = _cl()
         buf = self.buffer("areas", 4 * k)
         out = np.empty(k, np.float32)
@@ -158,18 +159,19 @@ class Projector:
         t0 = time.perf_counter()
         k = len(cells)
         cells_buf = self.upload("cells", cells)
-        ends = np.cumsum(self.areas(cells_buf, k), dtype=np.float64)
+        area = self.areas(cells_buf, k)
+        ends = np.cumsum(np.abs(area), dtype=np.float64)  # packing: every cell's estimate
+        fair = np.cumsum(np.maximum(area, 0.0), dtype=np.float64)  # ratio: the hull estimates only
         self.seconds += time.perf_counter() - t0
         start = 0
         while start < k:
             before = float(ends[start - 1]) if start else 0.0
             stop = int(np.searchsorted(ends, before + FILL * self.cap / self.ratio, side="right"))
             stop = min(k, max(start + 1, stop))
-            total = yield from self._batch(cells_buf, start, stop - start)
-            expected = float(ends[stop - 1]) - before
-            self.records += total
-            self.expected += expected
-            self.ratio = max(1e-3, self.records / max(self.expected, 1.0))
+            self.records += yield from self._batch(cells_buf, start, stop - start)
+            self.expected += float(fair[stop - 1]) - (float(fair[start - 1]) if start else 0.0)
+            # below 1 it makes batches bigger: bounded, as a wrong guess then costs re-runs
+            self.ratio = max(RATIO_MIN, self.records / max(self.expected, 1.0))
             start = stop
 
     def _batch(self, cells_buf: Any, first: int, n: int) -> Generator[np.ndarray, None, int]:
