@@ -58,18 +58,31 @@ inline float ug_scalar_at(const ug_tet *t, float3 p) {
     return wsum > 0.0f ? s / wsum : t->s[0];
 }
 
+// Scalar at depth z from the face terms of ug_tet_ray: lambda_i = (num_i - z den_i) w_i,
+// the same barycentric as ug_scalar_at(o + z d) without a dot product per face.
+inline float ug_scalar_on_ray(const ug_tet *t, const float num[4], const float den[4], float z) {
+    float s = 0.0f, wsum = 0.0f;
+    for (int i = 0; i < 4; i++) {
+        float l = clamp((num[i] - z * den[i]) * t->w[i], 0.0f, 1.0f);
+        s += l * t->s[i];
+        wsum += l;
+    }
+    return wsum > 0.0f ? s / wsum : t->s[0];
+}
+
 // Intersect ray o + z d (z >= znear) with the cell. On a hit returns 1 and the
 // front/back depths and scalars.
 inline int ug_tet_ray(const ug_tet *t, float3 o, float3 d, float znear,
                       float *zf, float *zb, float *sf, float *sb) {
     float zin = znear, zout = INFINITY;
+    float num[4], den[4];
     for (int i = 0; i < 4; i++) {
-        float den = dot(t->n[i], d);
-        float num = t->h[i] - dot(t->n[i], o);
-        if (den < 0.0f) zin = fmax(zin, num / den);
-        else if (den > 0.0f) zout = fmin(zout, num / den);
-        else if (num < 0.0f) return 0;
-        else if (num == 0.0f) {  // ray inside the plane: perturbed origin decides
+        den[i] = dot(t->n[i], d);
+        num[i] = t->h[i] - dot(t->n[i], o);
+        if (den[i] < 0.0f) zin = fmax(zin, num[i] / den[i]);
+        else if (den[i] > 0.0f) zout = fmin(zout, num[i] / den[i]);
+        else if (num[i] < 0.0f) return 0;
+        else if (num[i] == 0.0f) {  // ray inside the plane: perturbed origin decides
             float3 n = t->n[i];
             if (!(n.x < 0.0f || (n.x == 0.0f && n.y < 0.0f))) return 0;
         }
@@ -77,8 +90,8 @@ inline int ug_tet_ray(const ug_tet *t, float3 o, float3 d, float znear,
     if (!(zin < zout)) return 0;
     *zf = zin;
     *zb = zout;
-    *sf = ug_scalar_at(t, o + zin * d);
-    *sb = ug_scalar_at(t, o + zout * d);
+    *sf = ug_scalar_on_ray(t, num, den, zin);
+    *sb = ug_scalar_on_ray(t, num, den, zout);
     return 1;
 }
 
