@@ -86,17 +86,17 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def _load_session(path: str | None) -> dict[str, Any]:
+    from viewer.model.jsonfile import load_json
+
     if not path:
         return {}
-    try:
-        d = json.loads(Path(path).read_text())
-    except OSError as e:
-        raise ValidationError(f"{path}: cannot read session file ({e.strerror})") from None
-    except json.JSONDecodeError as e:
-        raise ValidationError(f"{path}: session file is not valid JSON ({e.msg}, line {e.lineno})") from None
-    if not isinstance(d, dict):
-        raise ValidationError(f"{path}: session file must hold a JSON object")
-    return d
+
+    def as_object(d: object) -> dict[str, Any]:
+        if not isinstance(d, dict):
+            raise ValidationError("session file must hold a JSON object")
+        return d
+
+    return load_json(path, "session file", as_object)
 
 
 def _camera(args: argparse.Namespace, session: dict[str, Any], bounds: Any) -> Any:

@@ -68,9 +68,8 @@ def read_dims(path: str | Path) -> tuple[int, int, int] | None:
     return claim[0]
 
 
-def xyz_claim(path: str | Path) -> tuple[tuple[int, int, int], int, int] | None:
-    """``(dims, bytes the header claims, file size)`` when the file starts with 3 positive
-    big-endian int32 (so a truncated grid can be told apart from a foreign file)."""
+def _header_dims(path: str | Path) -> tuple[list[int], int] | None:
+    """The three big-endian int32 at the start of ``path`` and the file size (None if unreadable)."""
     try:
         size = os.path.getsize(path)
         with open(path, "rb") as f:
@@ -79,23 +78,25 @@ def xyz_claim(path: str | Path) -> tuple[tuple[int, int, int], int, int] | None:
         return None
     if len(head) < 12:
         return None
-    dims = tuple(int(x) for x in np.frombuffer(head, dtype=_DIMS))
-    if min(dims) <= 0:
+    return [int(x) for x in np.frombuffer(head, dtype=_DIMS)], size
+
+
+def xyz_claim(path: str | Path) -> tuple[tuple[int, int, int], int, int] | None:
+    """``(dims, bytes the header claims, file size)`` when the file starts with 3 positive
+    big-endian int32 (so a truncated grid can be told apart from a foreign file)."""
+    header = _header_dims(path)
+    if header is None or min(header[0]) <= 0:
         return None
-    return dims, dims[0] * dims[1] * dims[2] * 12 + 12, size  # type: ignore[return-value]
+    dims, size = header
+    return tuple(dims), dims[0] * dims[1] * dims[2] * 12 + 12, size  # type: ignore[return-value]
 
 
 def looks_like_q(path: str | Path) -> bool:
     """True when ``path`` has a PLOT3D Q header that its size can hold (used to give a hint)."""
-    try:
-        size = os.path.getsize(path)
-        with open(path, "rb") as f:
-            head = f.read(12)
-    except OSError:
+    header = _header_dims(path)
+    if header is None:
         return False
-    if len(head) < 12:
-        return False
-    dims = [int(x) for x in np.frombuffer(head, dtype=_DIMS)]
+    dims, size = header
     return min(dims) > 0 and Q_HEADER_BYTES + 20 * dims[0] * dims[1] * dims[2] <= size
 
 

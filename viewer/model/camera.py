@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from viewer.errors import ValidationError
+from viewer.model.jsonfile import load_json
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -95,18 +96,7 @@ class Camera:
 
     @classmethod
     def load(cls, path: str | Path) -> Camera:
-        try:
-            text = Path(path).read_text()
-        except OSError as e:
-            raise ValidationError(f"{path}: cannot read camera file ({e.strerror})") from None
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise ValidationError(f"{path}: camera file is not valid JSON ({e.msg}, line {e.lineno})") from None
-        try:
-            return cls.from_dict(d)
-        except ValidationError as e:
-            raise ValidationError(f"{path}: {e}") from None
+        return load_json(path, "camera file", cls.from_dict)
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")

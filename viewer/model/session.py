@@ -14,6 +14,7 @@ from pathlib import Path
 
 from viewer.errors import ValidationError
 from viewer.model.camera import Camera
+from viewer.model.jsonfile import load_json
 from viewer.model.transfer import TransferFunction
 
 METHODS = ("auto", "mir", "zsweep", "ooc")
@@ -92,16 +93,7 @@ class Session:
     @classmethod
     def load(cls, path: str | Path) -> Session:
         """Read a session file; a relative ``input`` is taken relative to the session's folder."""
-        try:
-            d = json.loads(Path(path).read_text())
-        except OSError as e:
-            raise ValidationError(f"{path}: cannot read session ({e.strerror})") from None
-        except json.JSONDecodeError as e:
-            raise ValidationError(f"{path}: session is not valid JSON ({e.msg}, line {e.lineno})") from None
-        try:
-            s = cls.from_dict(d)
-        except ValidationError as e:
-            raise ValidationError(f"{path}: {e}") from None
+        s = load_json(path, "session", cls.from_dict)
         if s.input is not None and not os.path.isabs(s.input):
             s.input = os.path.normpath(Path(path).resolve().parent / s.input)
         return s

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from viewer.errors import ValidationError
+from viewer.model.jsonfile import load_json
 
 
 def _check_points(name: str, pts: object, width: int) -> np.ndarray:
@@ -110,16 +111,7 @@ class TransferFunction:
 
     @classmethod
     def load(cls, path: str | Path) -> TransferFunction:
-        try:
-            d = json.loads(Path(path).read_text())
-        except OSError as e:
-            raise ValidationError(f"{path}: cannot read transfer function ({e.strerror})") from None
-        except json.JSONDecodeError as e:
-            raise ValidationError(f"{path}: transfer function is not valid JSON ({e.msg}, line {e.lineno})") from None
-        try:
-            return cls.from_dict(d)
-        except ValidationError as e:
-            raise ValidationError(f"{path}: {e}") from None
+        return load_json(path, "transfer function", cls.from_dict)
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
