@@ -15,6 +15,8 @@
 #ifndef UGVIEW_INTEGRATE_H
 #define UGVIEW_INTEGRATE_H
 
+#include "ugmath.h"
+
 #ifdef cl_khr_fp64
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 typedef double real;
@@ -30,7 +32,7 @@ typedef float real;
 #define UG_OPAQUE 0.999f
 
 // Scaled complementary error function exp(x^2) erfc(x), x >= 0.
-inline real ug_erfcx(real x) {
+UG_INLINE real ug_erfcx(real x) {
     if (x < ERFCX_DIRECT) return exp(x * x) * erfc(x);
     real r = R(1.0) / (x * x);
     return (R(1.0) - R(0.5) * r * (R(1.0) - R(1.5) * r * (R(1.0) - R(2.5) * r))) / (x * UG_SQRT_PI);
@@ -38,7 +40,7 @@ inline real ug_erfcx(real x) {
 
 // Dawson's integral F(x) = exp(-x^2) integral_0^x exp(t^2) dt, x >= 0
 // (Rybicki's method, Numerical Recipes 6.10; relative error ~2e-7).
-inline real ug_dawson(real x) {
+UG_INLINE real ug_dawson(real x) {
     if (x < R(0.2)) {
         real x2 = x * x;
         return x * (R(1.0) - R(2.0 / 3.0) * x2 * (R(1.0) - R(0.4) * x2 * (R(1.0) - R(2.0 / 7.0) * x2)));
@@ -66,8 +68,8 @@ inline real ug_dawson(real x) {
 }
 
 // Psi(gf, gb) = integral_0^1 exp(-gf u - (gb - gf) u^2 / 2) du, gf, gb >= 0.
-inline real ug_psi(real gf, real gb) {
-    real big = fmax(gf, gb);
+UG_INLINE real ug_psi(real gf, real gb) {
+    real big = ug_fmax(gf, gb);
     if (big <= R(0.1)) {  // Taylor series of exp(-T), T = a u + b u^2 <= 0.1; error < 1e-7
         real a = gf, b = R(0.5) * (gb - gf);
         real m1 = a / R(2.0) + b / R(3.0);
@@ -79,10 +81,10 @@ inline real ug_psi(real gf, real gb) {
     }
     real zeta = exp(-R(0.5) * (gf + gb));
     real delta = gb - gf;
-    if (fabs(delta) < R(1e-6) * big) {  // constant extinction
+    if (ug_fabs(delta) < R(1e-6) * big) {  // constant extinction
         return (R(1.0) - zeta) / (R(0.5) * (gf + gb));
     }
-    real q = sqrt(R(2.0) * fabs(delta));
+    real q = sqrt(R(2.0) * ug_fabs(delta));
     if (delta > R(0.0)) {
         return UG_SQRT_PI / q * (ug_erfcx(gf / q) - zeta * ug_erfcx(gb / q));
     }
@@ -90,13 +92,13 @@ inline real ug_psi(real gf, real gb) {
 }
 
 // Colour and extinction of table entry k as float4 (r, g, b, tau).
-inline float4 ug_tf_entry(__global const float8 *tf, int k) {
+UG_INLINE float4 ug_tf_entry(__global const float8 *tf, int k) {
     float8 e = tf[k];
     return (float4)(e.s1, e.s2, e.s3, e.s4);
 }
 
 // Index of the first table entry with tf[k].s > s (0..n), by binary search.
-inline int ug_tf_upper(__global const float8 *tf, int n, float s) {
+UG_INLINE int ug_tf_upper(__global const float8 *tf, int n, float s) {
     int lo = 0, hi = n;
     while (lo < hi) {
         int mid = (lo + hi) >> 1;
@@ -106,15 +108,15 @@ inline int ug_tf_upper(__global const float8 *tf, int n, float s) {
 }
 
 // The transfer function at s, given k = ug_tf_upper(s) (clamped outside the table).
-inline float4 ug_tf_interp(__global const float8 *tf, int n, int k, float s) {
+UG_INLINE float4 ug_tf_interp(__global const float8 *tf, int n, int k, float s) {
     if (k <= 0) return ug_tf_entry(tf, 0);
     if (k >= n) return ug_tf_entry(tf, n - 1);
     float s0 = tf[k - 1].s0, s1 = tf[k].s0;
-    return mix(ug_tf_entry(tf, k - 1), ug_tf_entry(tf, k), (s - s0) / (s1 - s0));
+    return ug_mix(ug_tf_entry(tf, k - 1), ug_tf_entry(tf, k), (s - s0) / (s1 - s0));
 }
 
 // Colour and extinction of the transfer function at s, clamped outside the table.
-inline float4 ug_tf_at(__global const float8 *tf, int n, float s) {
+UG_INLINE float4 ug_tf_at(__global const float8 *tf, int n, float s) {
     return ug_tf_interp(tf, n, ug_tf_upper(tf, n, s), s);
 }
 
@@ -122,11 +124,11 @@ inline float4 ug_tf_at(__global const float8 *tf, int n, float s) {
 typedef struct { float3 rgb; float T; } ug_ray;
 
 // One piece with linear colour and extinction: c and tau at its front (cf) and back (cb).
-inline void ug_piece(ug_ray *ray, float4 cf, float4 cb, float len) {
+UG_INLINE void ug_piece(ug_ray *ray, float4 cf, float4 cb, float len) {
     float gf = cf.w * len, gb = cb.w * len;
     if (!(gf + gb > 0.0f)) return;
     float wf, wb, zeta;
-    if (fmax(gf, gb) <= 0.1f) {
+    if (ug_fmax(gf, gb) <= 0.1f) {
         // Small optical depth (most pieces): the Taylor series of Psi in single precision,
         // written for 1 - Psi and 1 - zeta directly so nothing cancels; error < 1e-7.
         float a = gf, b = 0.5f * (gb - gf);
@@ -158,9 +160,9 @@ inline void ug_piece(ug_ray *ray, float4 cf, float4 cb, float len) {
 // neighbouring segments of a ray share their scalar at the shared face); it is
 // moved to the first entry above sf, the walk visits only the entries the
 // segment crosses, in ray order, and *hint is left near sb.
-inline void ug_segment_from(ug_ray *ray, __global const float8 *tf, int n, float sf, float sb, float len,
+UG_INLINE void ug_segment_from(ug_ray *ray, __global const float8 *tf, int n, float sf, float sb, float len,
                             int *hint) {
-    int k = clamp(*hint, 0, n);
+    int k = ug_clamp(*hint, 0, n);
     while (k < n && tf[k].s0 <= sf) k++;
     while (k > 0 && tf[k - 1].s0 > sf) k--;  // now tf[k-1].s <= sf < tf[k].s
     if (!(len > 0.0f)) { *hint = k; return; }
@@ -195,7 +197,7 @@ inline void ug_segment_from(ug_ray *ray, __global const float8 *tf, int n, float
 }
 
 // As ug_segment_from, without a hint (one binary search).
-inline void ug_segment(ug_ray *ray, __global const float8 *tf, int n, float sf, float sb, float len) {
+UG_INLINE void ug_segment(ug_ray *ray, __global const float8 *tf, int n, float sf, float sb, float len) {
     int k = ug_tf_upper(tf, n, sf);
     ug_segment_from(ray, tf, n, sf, sb, len, &k);
 }

@@ -16,12 +16,12 @@ typedef struct {
     float zb, sf, sb;
 } mir_record;
 
-inline float mir_unsortable(uint k) {  // inverse of mir_sortable / sortable_f32
+UG_INLINE float mir_unsortable(uint k) {  // inverse of mir_sortable / sortable_f32
     return as_float((k >> 31) ? (k & 0x7fffffffu) : ~k);
 }
 
 // first index in [0, n) whose pixel is >= p
-inline ulong mir_lower_bound(__global const mir_record *rec, ulong n, uint p) {
+UG_INLINE ulong mir_lower_bound(__global const mir_record *rec, ulong n, uint p) {
     ulong lo = 0, hi = n;
     while (lo < hi) {
         ulong mid = (lo + hi) >> 1;

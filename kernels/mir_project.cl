@@ -26,14 +26,14 @@ typedef struct {
     float zb, sf, sb;
 } mir_record;
 
-inline uint mir_sortable(float z) {  // as viewer.preprocess.extsort.sortable_f32
+UG_INLINE uint mir_sortable(float z) {  // as viewer.preprocess.extsort.sortable_f32
     uint u = as_uint(z);
     return (u >> 31) ? ~u : (u | 0x80000000u);
 }
 
 // cam (the kernel's `camera` buffer, copied to a private array):
 // 0-2 eye position, 3-5 right, 6-8 up, 9-11 forward, 12 sx, 13 sy, 14 parallel (0/1)
-inline float3 mir_to_eye(const float *cam, float4 p) {
+UG_INLINE float3 mir_to_eye(const float *cam, float4 p) {
     float dx = p.x - cam[0], dy = p.y - cam[1], dz = p.z - cam[2];
     return (float3)(dx * cam[3] + dy * cam[4] + dz * cam[5],
                     dx * cam[6] + dy * cam[7] + dz * cam[8],
@@ -50,19 +50,19 @@ typedef struct {
     int full, wide;  // wide: a vertex far off screen, its coordinates too large to prune by row
 } mir_footprint;
 
-inline void mir_footprint_of(const float3 v[4], const float *cam, int W, int H, mir_footprint *f) {
+UG_INLINE void mir_footprint_of(const float3 v[4], const float *cam, int W, int H, mir_footprint *f) {
     f->full = 0;
     f->wide = 0;
     f->box = (int4)(1, 0, 1, 0);
-    float big = 4.0f * (float)max(W, H);
-    float zmax = fmax(fmax(v[0].z, v[1].z), fmax(v[2].z, v[3].z));
+    float big = 4.0f * (float)ug_max(W, H);
+    float zmax = ug_fmax(ug_fmax(v[0].z, v[1].z), ug_fmax(v[2].z, v[3].z));
     if (zmax <= 0.0f) return;
     float lx = INFINITY, hx = -INFINITY, ly = INFINITY, hy = -INFINITY;
     int par = cam[14] != 0.0f;
     for (int k = 0; k < 4; k++) {
         float X = v[k].x, Y = v[k].y;
         if (!par) {
-            if (!(v[k].z > 1e-6f * fabs(X) + 1e-6f * fabs(Y) + 1e-30f)) {
+            if (!(v[k].z > 1e-6f * ug_fabs(X) + 1e-6f * ug_fabs(Y) + 1e-30f)) {
                 f->full = 1;
                 f->box = (int4)(0, W - 1, 0, H - 1);
                 return;
@@ -72,13 +72,13 @@ inline void mir_footprint_of(const float3 v[4], const float *cam, int W, int H, 
         }
         float px = (X / cam[12] + 1.0f) * 0.5f * W, py = (1.0f - Y / cam[13]) * 0.5f * H;
         f->p[k] = (float2)(px, py);
-        f->wide |= !(fabs(px) <= big && fabs(py) <= big);
-        lx = fmin(lx, px); hx = fmax(hx, px); ly = fmin(ly, py); hy = fmax(hy, py);
+        f->wide |= !(ug_fabs(px) <= big && ug_fabs(py) <= big);
+        lx = ug_fmin(lx, px); hx = ug_fmax(hx, px); ly = ug_fmin(ly, py); hy = ug_fmax(hy, py);
     }
-    lx = clamp(floor(lx - 0.5f) - 1.0f, 0.0f, (float)W);
-    hx = clamp(ceil(hx - 0.5f) + 1.0f, -1.0f, (float)(W - 1));
-    ly = clamp(floor(ly - 0.5f) - 1.0f, 0.0f, (float)H);
-    hy = clamp(ceil(hy - 0.5f) + 1.0f, -1.0f, (float)(H - 1));
+    lx = ug_clamp(ug_floor(lx - 0.5f) - 1.0f, 0.0f, (float)W);
+    hx = ug_clamp(ug_ceil(hx - 0.5f) + 1.0f, -1.0f, (float)(W - 1));
+    ly = ug_clamp(ug_floor(ly - 0.5f) - 1.0f, 0.0f, (float)H);
+    hy = ug_clamp(ug_ceil(hy - 0.5f) + 1.0f, -1.0f, (float)(H - 1));
     f->box = (int4)((int)lx, (int)hx, (int)ly, (int)hy);
 }
 
@@ -86,12 +86,12 @@ inline void mir_footprint_of(const float3 v[4], const float *cam, int W, int H, 
 // 4 projected vertices) within the slab of rows [j - 0.5, j + 1.5], widened by one pixel.
 // Only a speed-up: it skips pixels whose rays surely miss; the exact test decides the rest,
 // and mir_count and mir_append compute the same spans.
-inline int2 mir_row_span(const mir_footprint *f, int j) {
+UG_INLINE int2 mir_row_span(const mir_footprint *f, int j) {
     // far vertices: edge intersections lose their precision to cancellation; test the box row
     if (f->full || f->wide) return (int2)(f->box.x, f->box.y);
     float yc = j + 0.5f, lo = INFINITY, hi = -INFINITY;
     for (int k = 0; k < 4; k++)
-        if (fabs(f->p[k].y - yc) <= 1.0f) { lo = fmin(lo, f->p[k].x); hi = fmax(hi, f->p[k].x); }
+        if (ug_fabs(f->p[k].y - yc) <= 1.0f) { lo = ug_fmin(lo, f->p[k].x); hi = ug_fmax(hi, f->p[k].x); }
     for (int e = 0; e < 6; e++) {
         int a = e < 3 ? 0 : (e < 5 ? 1 : 2);
         int b = e < 3 ? e + 1 : (e < 5 ? e - 1 : 3);
@@ -100,17 +100,17 @@ inline int2 mir_row_span(const mir_footprint *f, int j) {
             float y = yc + side;
             if ((pa.y - y) * (pb.y - y) < 0.0f) {
                 float x = pa.x + (y - pa.y) * (pb.x - pa.x) / (pb.y - pa.y);
-                lo = fmin(lo, x); hi = fmax(hi, x);
+                lo = ug_fmin(lo, x); hi = ug_fmax(hi, x);
             }
         }
     }
     if (!(lo <= hi)) return (int2)(1, 0);
-    int i0 = (int)clamp(floor(lo - 0.5f) - 1.0f, (float)f->box.x, (float)f->box.y + 1.0f);
-    int i1 = (int)clamp(ceil(hi - 0.5f) + 1.0f, (float)f->box.x - 1.0f, (float)f->box.y);
+    int i0 = (int)ug_clamp(ug_floor(lo - 0.5f) - 1.0f, (float)f->box.x, (float)f->box.y + 1.0f);
+    int i1 = (int)ug_clamp(ug_ceil(hi - 0.5f) + 1.0f, (float)f->box.x - 1.0f, (float)f->box.y);
     return (int2)(i0, i1);
 }
 
-inline int mir_setup(__global const float4 *cells, int c, const float *cam, int W, int H, ug_tet *t,
+UG_INLINE int mir_setup(__global const float4 *cells, int c, const float *cam, int W, int H, ug_tet *t,
                      mir_footprint *f) {
     float3 v[4], key[4];
     float s[4];
@@ -126,7 +126,7 @@ inline int mir_setup(__global const float4 *cells, int c, const float *cam, int 
 }
 
 // The ray through the centre of pixel (i, j), as in Camera.rays.
-inline void mir_ray(const float *cam, int i, int j, int W, int H, float3 *o, float3 *d) {
+UG_INLINE void mir_ray(const float *cam, int i, int j, int W, int H, float3 *o, float3 *d) {
     float X = (2.0f * (i + 0.5f) / W - 1.0f) * cam[12];
     float Y = (1.0f - 2.0f * (j + 0.5f) / H) * cam[13];
     if (cam[14] != 0.0f) { *o = (float3)(X, Y, 0.0f); *d = (float3)(0.0f, 0.0f, 1.0f); }
@@ -150,17 +150,17 @@ __kernel void mir_area(__global const float4 *cells, int first, int n, __constan
     for (int k = 0; k < 4; k++) v[k] = mir_to_eye(cam, cells[4 * c + k]);
     mir_footprint f;
     mir_footprint_of(v, cam, W, H, &f);
-    float box = (float)max(0, f.box.y - f.box.x + 1) * (float)max(0, f.box.w - f.box.z + 1);
+    float box = (float)ug_max(0, f.box.y - f.box.x + 1) * (float)ug_max(0, f.box.w - f.box.z + 1);
     float a = -box;
     if (!f.full && !f.wide && box > 0.0f) {
         float2 p0 = f.p[0], p1 = f.p[1], p2 = f.p[2], p3 = f.p[3];
         float2 a1 = p1 - p0, a2 = p2 - p0, a3 = p3 - p0, b2 = p2 - p1, b3 = p3 - p1;
-        float hull = 0.25f * (fabs(a1.x * a2.y - a1.y * a2.x) + fabs(a1.x * a3.y - a1.y * a3.x) +
-                              fabs(a2.x * a3.y - a2.y * a3.x) + fabs(b2.x * b3.y - b2.y * b3.x));
-        float lx = fmin(fmin(p0.x, p1.x), fmin(p2.x, p3.x)), hx = fmax(fmax(p0.x, p1.x), fmax(p2.x, p3.x));
-        float ly = fmin(fmin(p0.y, p1.y), fmin(p2.y, p3.y)), hy = fmax(fmax(p0.y, p1.y), fmax(p2.y, p3.y));
-        float whole = (ceil(hx - 0.5f) - floor(lx - 0.5f) + 3.0f) * (ceil(hy - 0.5f) - floor(ly - 0.5f) + 3.0f);
-        a = fmin(hull * fmin(1.0f, box / whole), box);
+        float hull = 0.25f * (ug_fabs(a1.x * a2.y - a1.y * a2.x) + ug_fabs(a1.x * a3.y - a1.y * a3.x) +
+                              ug_fabs(a2.x * a3.y - a2.y * a3.x) + ug_fabs(b2.x * b3.y - b2.y * b3.x));
+        float lx = ug_fmin(ug_fmin(p0.x, p1.x), ug_fmin(p2.x, p3.x)), hx = ug_fmax(ug_fmax(p0.x, p1.x), ug_fmax(p2.x, p3.x));
+        float ly = ug_fmin(ug_fmin(p0.y, p1.y), ug_fmin(p2.y, p3.y)), hy = ug_fmax(ug_fmax(p0.y, p1.y), ug_fmax(p2.y, p3.y));
+        float whole = (ug_ceil(hx - 0.5f) - ug_floor(lx - 0.5f) + 3.0f) * (ug_ceil(hy - 0.5f) - ug_floor(ly - 0.5f) + 3.0f);
+        a = ug_fmin(hull * ug_fmin(1.0f, box / whole), box);
     }
     area[c - first] = a;
 }
@@ -175,7 +175,7 @@ __kernel void mir_count(__global const float4 *cells, int first, int n, __consta
     mir_footprint f;
     uint m = 0;
     if (mir_setup(cells, c, cam, W, H, &t, &f)) {
-        int j0 = max(f.box.z, row_lo), j1 = min(f.box.w, row_hi - 1);
+        int j0 = ug_max(f.box.z, row_lo), j1 = ug_min(f.box.w, row_hi - 1);
         for (int j = j0; j <= j1; j++) {
             int2 span = mir_row_span(&f, j);
             for (int i = span.x; i <= span.y; i++) {
@@ -203,7 +203,7 @@ __kernel void mir_append(__global const float4 *cells, int first, int n, __const
     ug_tet t;
     mir_footprint f;
     if (!mir_setup(cells, c, cam, W, H, &t, &f)) return;
-    int j0 = max(f.box.z, row_lo), j1 = min(f.box.w, row_hi - 1);
+    int j0 = ug_max(f.box.z, row_lo), j1 = ug_min(f.box.w, row_hi - 1);
     for (int j = j0; j <= j1; j++) {
         int2 span = mir_row_span(&f, j);
         for (int i = span.x; i <= span.y; i++) {

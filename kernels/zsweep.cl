@@ -17,6 +17,7 @@
 //                 is the most segments a pixel got from the batch and flags[3] the most a
 //                 pixel keeps pending: the host sizes the next batch from them.
 #include "raytet.h"
+#include "raster.h"
 #include "integrate.h"
 
 #define UG_T_MIN (1.0f - UG_OPAQUE)
@@ -28,7 +29,7 @@ typedef struct {
     int parallel;
 } zs_view;
 
-inline void zs_ray(const zs_view *v, int i, int j, float3 *o, float3 *d) {
+UG_INLINE void zs_ray(const zs_view *v, int i, int j, float3 *o, float3 *d) {
     // exactly as tests/test_raytet.py and every other renderer: pixel centres in float32
     float X = (2.0f * ((float)i + 0.5f) / (float)v->W - 1.0f) * v->sx;
     float Y = (1.0f - 2.0f * ((float)j + 0.5f) / (float)v->H) * v->sy;
@@ -39,7 +40,7 @@ inline void zs_ray(const zs_view *v, int i, int j, float3 *o, float3 *d) {
 // Conservative pixel range [i0, i1] x [j0, j1] of a cell, clipped to the tile; the projected
 // vertices (continuous pixel coordinates) in px, py. Returns 0 if empty, 2 if a vertex is at or
 // behind the eye (then the range is the whole tile and px, py are not set).
-inline int zs_cover(const zs_view *v, const float4 p[4], float px[4], float py[4],
+UG_INLINE int zs_cover(const zs_view *v, const float4 p[4], float px[4], float py[4],
                     int *i0, int *i1, int *j0, int *j1) {
     float xlo = INFINITY, xhi = -INFINITY, ylo = INFINITY, yhi = -INFINITY;
     int behind = 0;
@@ -51,42 +52,18 @@ inline int zs_cover(const zs_view *v, const float4 p[4], float px[4], float py[4
             nx = p[k].x / (p[k].z * v->sx); ny = p[k].y / (p[k].z * v->sy);
         }
         px[k] = (nx + 1.0f) * 0.5f * (float)v->W; py[k] = (1.0f - ny) * 0.5f * (float)v->H;
-        xlo = fmin(xlo, px[k]); xhi = fmax(xhi, px[k]); ylo = fmin(ylo, py[k]); yhi = fmax(yhi, py[k]);
+        xlo = ug_fmin(xlo, px[k]); xhi = ug_fmax(xhi, px[k]); ylo = ug_fmin(ylo, py[k]); yhi = ug_fmax(yhi, py[k]);
     }
     float tx0 = (float)v->x0, tx1 = (float)(v->x0 + v->tw - 1);
     float ty0 = (float)v->y0, ty1 = (float)(v->y0 + v->th - 1);
     if (behind) { xlo = tx0; xhi = tx1; ylo = ty0; yhi = ty1; }
     else {  // pixel i's centre i + 0.5 inside [lo, hi], widened by a pixel against rounding
-        xlo = fmax(ceil(xlo - 0.5f) - 1.0f, tx0); xhi = fmin(floor(xhi - 0.5f) + 1.0f, tx1);
-        ylo = fmax(ceil(ylo - 0.5f) - 1.0f, ty0); yhi = fmin(floor(yhi - 0.5f) + 1.0f, ty1);
+        xlo = ug_fmax(ug_ceil(xlo - 0.5f) - 1.0f, tx0); xhi = ug_fmin(ug_floor(xhi - 0.5f) + 1.0f, tx1);
+        ylo = ug_fmax(ug_ceil(ylo - 0.5f) - 1.0f, ty0); yhi = ug_fmin(ug_floor(yhi - 0.5f) + 1.0f, ty1);
     }
     if (!(xlo <= xhi && ylo <= yhi)) return 0;
     *i0 = (int)xlo; *i1 = (int)xhi; *j0 = (int)ylo; *j1 = (int)yhi;
     return behind ? 2 : 1;
-}
-
-// Columns of row j that the projected cell (the hull of its 4 projected vertices) can cover:
-// the x extent of the hull within the band [j - 0.5, j + 1.5] around the row's centres (half a
-// pixel of slack each way against rounding), widened by a pixel. Tests only the row's span
-// instead of the cell's whole box.
-inline int zs_span(const float px[4], const float py[4], int j, int *i0, int *i1) {
-    float ya = (float)j - 0.5f, yb = (float)j + 1.5f;
-    float lo = INFINITY, hi = -INFINITY;
-    for (int a = 0; a < 4; a++) {
-        for (int b = a + 1; b < 4; b++) {
-            float y0 = py[a], y1 = py[b], x0 = px[a], x1 = px[b];
-            if (y1 < y0) { float t = y0; y0 = y1; y1 = t; t = x0; x0 = x1; x1 = t; }
-            if (y1 < ya || y0 > yb) continue;
-            if (y1 - y0 <= 0.0f) { lo = fmin(lo, fmin(x0, x1)); hi = fmax(hi, fmax(x0, x1)); continue; }
-            float t0 = clamp((ya - y0) / (y1 - y0), 0.0f, 1.0f), t1 = clamp((yb - y0) / (y1 - y0), 0.0f, 1.0f);
-            float xa = x0 + t0 * (x1 - x0), xb = x0 + t1 * (x1 - x0);
-            lo = fmin(lo, fmin(xa, xb)); hi = fmax(hi, fmax(xa, xb));
-        }
-    }
-    if (!(lo <= hi)) return 0;
-    *i0 = max(*i0, (int)fmax(ceil(lo - 0.5f) - 1.0f, -1.0f));
-    *i1 = min(*i1, (int)fmin(floor(hi - 0.5f) + 1.0f, 1e9f));
-    return *i0 <= *i1;
 }
 
 // One work item per (cell, row range): a cell covering many pixels is split by rows on the
@@ -108,20 +85,35 @@ __kernel void zs_intersect(__global const float16 *cells, __global const int4 *i
     float px_[4], py_[4];
     int cover = zs_cover(&v, p, px_, py_, &i0, &i1, &j0, &j1);
     if (!cover) return;
-    j0 = max(j0, it.y); j1 = min(j1, it.z);
+    j0 = ug_max(j0, it.y); j1 = ug_min(j1, it.z);
     if (j0 > j1) return;
     ug_tet t;
     if (!ug_tet_setup(e, key, s, &t)) return;  // flat cell: no volume, no light
+    // a vertex far off screen: its crossings lose precision to cancellation; test the box
+    float big = 131072.0f;
+    int wide = cover == 2;
+    for (int k = 0; k < 4 && !wide; k++) wide = !(ug_fabs(px_[k]) <= big && ug_fabs(py_[k]) <= big);
+    ug_raster r;
+    if (!wide) ug_raster_setup(&t, px_, py_, v.parallel, &r);
     for (int j = j0; j <= j1; j++) {
         int a0 = i0, a1 = i1;
-        if (cover == 1 && !zs_span(px_, py_, j, &a0, &a1)) continue;
+        ug_row row;
+        if (!wide) {
+            float Y = (1.0f - 2.0f * ((float)j + 0.5f) / (float)v.H) * v.sy;  // as zs_ray
+            ug_raster_row(&t, &r, v.parallel, (float)j + 0.5f, Y, &row);
+            int2 c = ug_raster_cols(&row);
+            a0 = ug_max(a0, c.x); a1 = ug_min(a1, c.y);
+        }
         for (int i = a0; i <= a1; i++) {
             int px = (j - v.y0) * v.tw + (i - v.x0);
             if (ray[px].w < UG_T_MIN) continue;  // opaque: nothing behind counts
             float3 o, d;
             zs_ray(&v, i, j, &o, &d);
             float zf, zb, sf, sb;
-            if (!ug_tet_ray(&t, o, d, 0.0f, &zf, &zb, &sf, &sb)) continue;
+            int hit = wide ? -1 : ug_raster_pixel(&r, &row, (float)i + 0.5f, v.parallel ? o.x : d.x,
+                                                  &zf, &zb, &sf, &sb);
+            if (hit < 0) hit = ug_tet_ray(&t, o, d, 0.0f, &zf, &zb, &sf, &sb);
+            if (!hit) continue;
             int slot = atomic_inc(&count[px]);
             if (slot < K) seg[px * K + slot] = (float4)(zf, zb, sf, sb);
             else flags[0] = 1;
@@ -129,7 +121,7 @@ __kernel void zs_intersect(__global const float16 *cells, __global const int4 *i
     }
 }
 
-inline int zs_less(float4 a, float4 b) {  // by z_front, then z_back
+UG_INLINE int zs_less(float4 a, float4 b) {  // by z_front, then z_back
     return a.x < b.x || (a.x == b.x && a.y < b.y);
 }
 
@@ -145,7 +137,7 @@ __kernel void zs_composite(zs_view v, float Z, __global float4 *ray, __global in
     if (px >= v.tw * v.th) return;
     if (flags[0]) return;  // the batch overflowed: the host rolls it back
     int n = count[px];
-    int a = min(before[px], n);
+    int a = ug_min(before[px], n);
     // for the host's next batch size: the most segments one pixel got from this batch
     if (n > a) atomic_max(&flags[2], n - a);
     float4 r = ray[px];
