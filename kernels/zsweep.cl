@@ -1,21 +1,26 @@
-// ZSweep batched for data-parallel kernels (DESIGN.md section 4), one screen tile at a time.
+// ZSweep batched for data-parallel kernels (DESIGN.md section 4), one work-group per screen tile.
 //
 // Cells come packed: float16 = 4 vertices x (x_eye, y_eye, z_eye, s), the 4 vertices in
 // increasing global vertex id. The canonical face order of ug_tet_setup then only needs the
 // local index as key: every cell sharing a face orders its vertices alike, so shared faces
 // give bitwise the same plane (watertight), whichever batch, tile or metacell a cell came from.
 //
-// Per tile pixel: a pending list of at most K segments (z_front, z_back, s_front, s_back)
-// and the accumulated ray (premultiplied rgb, T).
-//   zs_intersect: one work item per batch cell (or rows of a big cell); appends a segment to every pixel it covers.
-//                 A full list sets flags[0] (overflow); the host restores the counts and
-//                 retries a smaller batch, so no segment is ever dropped.
-//   zs_composite: one work item per pixel; sorts its list by z_front and composites the
-//                 segments that start before the sweep depth Z (final: every cell not yet
-//                 intersected has its front-most vertex at depth >= Z), keeps the rest.
-//                 flags[1] counts pixels still not opaque (tile early termination), flags[2]
-//                 is the most segments a pixel got from the batch and flags[3] the most a
-//                 pixel keeps pending: the host sizes the next batch from them.
+// A job is a pixel rectangle (a tile, or a strip of one) and a range of packed cells sorted by
+// front-most vertex depth. Per pixel its state slot holds a pending list of at most K segments
+// (z_front, z_back, s_front, s_back) and the accumulated ray (premultiplied rgb, T). One
+// work-group sweeps a job's cells front to back in batches, without the host:
+//   intersect: a work item per batch cell rasterizes it (raster.h) and appends a segment to
+//              every pixel it covers; a full list sets the overflow flag, the counts are
+//              restored from the copy taken before the batch and the batch is retried at half
+//              the size, so no segment is ever dropped (one cell that overflows: the job
+//              stops with status ZS_GROW and the host doubles K);
+//   composite: a work item per pixel sorts its list by z_front and composites the segments
+//              that start before the sweep depth Z (the front of the next cell, or the job's
+//              limit after its last one: every cell not yet intersected has its front-most
+//              vertex at depth >= Z), keeping the rest;
+// and sizes the next batch from the most segments one pixel got and the most it keeps pending.
+// A job whose pixels are all opaque stops early. Work-groups take jobs from a counter, so the
+// cores stay busy and no two cores ever write the same pixel.
 #include "raytet.h"
 #include "raster.h"
 #include "integrate.h"
@@ -66,15 +71,11 @@ UG_INLINE int zs_cover(const zs_view *v, const float4 p[4], float px[4], float p
     return behind ? 2 : 1;
 }
 
-// One work item per (cell, row range): a cell covering many pixels is split by rows on the
-// host, so one big cell does not serialize a batch on one core.
-__kernel void zs_intersect(__global const float16 *cells, __global const int4 *items, int first, int n,
-                           zs_view v, __global const float4 *ray, __global int *count,
-                           __global float4 *seg, int K, __global int *flags) {
-    int w = get_global_id(0);
-    if (w >= n) return;
-    int4 it = items[first + w];  // (cell, first row, last row, 0)
-    float16 q = cells[it.x];
+// Rasterize one packed cell into the job's pending lists.
+UG_INLINE void zs_cell(__global const float16 *cell, const zs_view *vp, __global const float4 *ray, __global int *count,
+                       __global float4 *seg, int K, volatile __local int *flags) {
+    const zs_view v = *vp;
+    float16 q = *cell;
     float4 p[4] = {q.s0123, q.s4567, q.s89ab, q.scdef};
     float3 e[4], key[4];
     float s[4];
@@ -85,8 +86,6 @@ __kernel void zs_intersect(__global const float16 *cells, __global const int4 *i
     float px_[4], py_[4];
     int cover = zs_cover(&v, p, px_, py_, &i0, &i1, &j0, &j1);
     if (!cover) return;
-    j0 = ug_max(j0, it.y); j1 = ug_min(j1, it.z);
-    if (j0 > j1) return;
     ug_tet t;
     if (!ug_tet_setup(e, key, s, &t)) return;  // flat cell: no volume, no light
     // a vertex far off screen: its crossings lose precision to cancellation; test the box
@@ -130,16 +129,14 @@ UG_INLINE int zs_less(float4 a, float4 b) {  // by z_front, then z_back
 // merged order up to Z, and what is left is merged through the free tail of the list:
 // linear in the kept length. When the tail is too short for the new remains, an insertion
 // sort of the remains does it instead.
-__kernel void zs_composite(zs_view v, float Z, __global float4 *ray, __global int *count,
-                           __global const int *before, __global float4 *seg, int K,
-                           __global const float8 *tf, int ntf, __global int *flags) {
-    int px = get_global_id(0);
-    if (px >= v.tw * v.th) return;
-    if (flags[0]) return;  // the batch overflowed: the host rolls it back
+UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global float4 *ray, __global int *count,
+                                int before, __global float4 *seg, int K, __global const float8 *tf, int ntf,
+                                volatile __local int *flags) {
+    const zs_view v = *vp;
     int n = count[px];
-    int a = ug_min(before[px], n);
+    int a = ug_min(before, n);
     // for the host's next batch size: the most segments one pixel got from this batch
-    if (n > a) atomic_max(&flags[2], n - a);
+    if (n > a && n - a > flags[2]) atomic_max(&flags[2], n - a);
     float4 r = ray[px];
     if (r.w < UG_T_MIN) { count[px] = 0; return; }
     __global float4 *list = seg + (size_t)px * K;
@@ -194,14 +191,104 @@ __kernel void zs_composite(zs_view v, float Z, __global float4 *ray, __global in
         }
     }
     count[px] = keep;
-    if (keep > 0) atomic_max(&flags[3], keep);  // ... and the most kept pending
+    if (keep > flags[3]) atomic_max(&flags[3], keep);  // ... and the most kept pending
     ray[px] = (float4)(acc.rgb, acc.T);
-    if (acc.T >= UG_T_MIN) atomic_inc(&flags[1]);
+    if (acc.T >= UG_T_MIN) flags[1] = 1;
 }
 
-__kernel void zs_reset(__global float4 *ray, __global int *count, int npx) {
-    int px = get_global_id(0);
-    if (px >= npx) return;
-    ray[px] = (float4)(0.0f, 0.0f, 0.0f, 1.0f);
-    count[px] = 0;
+typedef struct {
+    int x0, y0, tw, th;   // pixel rectangle
+    int start, end;       // packed cells [start, end), sorted by front
+    int slot;             // state slot; -1: the work-group's own (the job runs from reset to final)
+    int flags;            // ZS_RESET: start from transparent rays; ZS_FINAL: composite all, write out
+    float limit;          // sweep depth after the last cell (no later cell starts before it)
+    int out;              // output tile index for ZS_FINAL (premultiplied RGBA, alpha = 1 - T)
+    int pad0, pad1;
+} zs_job;
+
+#define ZS_RESET 1
+#define ZS_FINAL 2
+#define ZS_GROW 1          // status: one cell overflows the lists; pos = its index
+#define ZS_MAX_BATCH 65536
+
+// Job status: (code, pos = first cell not swept, done = all opaque, batches); retries[job].
+// Slot state: (batch size for the next batch, done).
+__kernel void zs_sweep(__global const float16 *cells, __global const float *front,
+                       __global const zs_job *jobs, int njobs, volatile __global int *next_job,
+                       zs_view view, int NPX, __global float4 *rays, __global int *counts,
+                       __global int *saved, __global float4 *segs, int K, __global int2 *slots,
+                       __global int4 *status, __global int *retries, __global float4 *out,
+                       __global const float8 *tf, int ntf, int first_batch) {
+    volatile __local int l_job;
+    volatile __local int flags[4];  // overflow, any pixel not opaque, most added, most kept
+    int lid = get_local_id(0), L = get_local_size(0);
+    for (;;) {
+        barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
+        if (lid == 0) l_job = atomic_inc(next_job);
+        barrier(CLK_LOCAL_MEM_FENCE);
+        int jn = l_job;
+        if (jn >= njobs) break;
+        zs_job jb = jobs[jn];
+        int slot = jb.slot >= 0 ? jb.slot : (int)get_group_id(0);
+        zs_view v = view;
+        v.x0 = jb.x0; v.y0 = jb.y0; v.tw = jb.tw; v.th = jb.th;
+        int npx = jb.tw * jb.th;
+        __global float4 *ray = rays + (size_t)slot * NPX;
+        __global int *count = counts + (size_t)slot * NPX;
+        __global int *save = saved + (size_t)slot * NPX;
+        __global float4 *seg = segs + (size_t)slot * NPX * K;
+        if (jb.flags & ZS_RESET) {
+            for (int px = lid; px < npx; px += L) { ray[px] = (float4)(0.0f, 0.0f, 0.0f, 1.0f); count[px] = 0; }
+            if (lid == 0) slots[slot] = (int2)(first_batch > 0 ? first_batch : ug_max(slots[slot].x, 1), 0);
+        }
+        barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
+        int2 st = slots[slot];
+        int batch = st.x, done = st.y, pos = jb.start, code = 0, nbatch = 0, nretry = 0;
+        while (!done && pos < jb.end) {
+            int b = ug_min(batch, jb.end - pos);
+            float Z = pos + b < jb.end ? front[pos + b] : jb.limit;
+            barrier(CLK_LOCAL_MEM_FENCE);  // everyone has read the last batch's flags
+            if (lid < 4) flags[lid] = 0;
+            for (int px = lid; px < npx; px += L) save[px] = count[px];
+            barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
+            for (int c = pos + lid; c < pos + b; c += L) zs_cell(cells + c, &v, ray, count, seg, K, flags);
+            barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
+            nbatch++;
+            if (flags[0]) {  // overflow: roll the batch back, retry smaller
+                for (int px = lid; px < npx; px += L) count[px] = save[px];
+                nretry++;
+                if (b == 1) { code = ZS_GROW; break; }
+                batch = ug_max(1, b / 2);
+                continue;
+            }
+            for (int px = lid; px < npx; px += L)
+                zs_composite_px(&v, px, Z, ray, count, save[px], seg, K, tf, ntf, flags);
+            barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
+            pos += b;
+            int added = flags[2], kept = flags[3];
+            if (!flags[1]) done = 1;
+            if (added == 0) batch = ug_min(4 * b, ZS_MAX_BATCH);
+            else {
+                float room = (float)ug_max(K - kept, 1);
+                batch = (int)ug_clamp(0.75f * room * (float)b / (float)added, 1.0f, (float)ug_min(4 * b, ZS_MAX_BATCH));
+            }
+        }
+        if (code == 0 && !done && (jb.flags & ZS_FINAL)) {  // composite everything left (all lists sorted)
+            barrier(CLK_LOCAL_MEM_FENCE);
+            if (lid < 4) flags[lid] = 0;
+            barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
+            for (int px = lid; px < npx; px += L)
+                zs_composite_px(&v, px, jb.limit, ray, count, count[px], seg, K, tf, ntf, flags);
+            barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
+        }
+        if (code == 0 && (jb.flags & ZS_FINAL) && jb.out >= 0) {
+            __global float4 *o = out + (size_t)jb.out * NPX;
+            for (int px = lid; px < npx; px += L) { float4 r = ray[px]; o[px] = (float4)(r.xyz, 1.0f - r.w); }
+        }
+        if (lid == 0) {
+            slots[slot] = (int2)(batch, done);
+            status[jn] = (int4)(code, pos, done, nbatch);
+            retries[jn] = nretry;
+        }
+    }
 }

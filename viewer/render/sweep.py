@@ -1,23 +1,28 @@
 """The tile sweep shared by in-core and out-of-core ZSweep (DESIGN.md section 4).
 
-A :class:`TileSweeper` owns one screen tile's OpenCL state: per pixel a
-pending list of at most ``capacity`` segments and the accumulated ray. The
-caller feeds it cells in front-to-back order of their front-most vertex
-(:meth:`TileSweeper.sweep`); it cuts them into batches, and per batch runs
-``zs_intersect`` (kernel 1, a work item per cell) and ``zs_composite``
-(kernel 2, a work item per pixel) of ``kernels/zsweep.cl``. The sweep depth
-``Z`` of a batch is the front depth of the next cell, or the caller's
-``limit`` after the last one (out of core: the nearest corner of the
-metacells not loaded yet), so every segment starting before ``Z`` is final.
+The sweep itself runs on the device: ``zs_sweep`` of ``kernels/zsweep.cl``
+takes *jobs* (a pixel rectangle and a range of packed cells sorted by the
+depth of their front-most vertex) and sweeps each job with one work-group,
+batch after batch, without the host: kernel phase 1 rasterizes the batch's
+cells into per-pixel pending lists of at most ``capacity`` segments, phase 2
+sorts each pixel's list and composites the segments that start before the
+batch's sweep depth ``Z`` (the front of the next cell, or the job's ``limit``
+after its last one, so every segment starting before ``Z`` is final). Batch
+sizes adapt on the device from what the fullest pixel got and keeps; an
+overflowing batch is rolled back and retried at half the size, and a single
+cell that overflows stops the job with a status asking the host to double the
+capacity (the lists are re-laid on the device, nothing is dropped). A job
+whose pixels are all opaque (T < 1 - UG_OPAQUE) stops early. Work-groups take
+jobs from a counter, so each core owns whole tiles: no two cores write the
+same pixel and the host waits once per launch, not once per batch.
 
-Batch size is adaptive: after a batch that fits, the next is sized from
-what the fullest pixel got per cell of this one and from the room left in the
-fullest list (kernel 2 reports both); after an overflow (a pixel's list
-would exceed ``capacity``) it halves. An overflowed batch
-is rolled back (the per-pixel counts are restored from a device-side copy
-taken before it) and retried smaller; a single cell that still overflows
-doubles the capacity. No segment is ever dropped. A tile whose pixels are all
-opaque (T < 1 - UG_OPAQUE) stops early.
+* :class:`SweepState`: the device state of ``slots`` pixel rectangles (rays,
+  counts, pending lists) and the launch of jobs on it.
+* :class:`TileSweeper`: one tile at a time, fed cells in sweep order in steps
+  (out-of-core ZSweep); the tile is cut into row strips, one per compute unit,
+  so every core works on it.
+* :func:`sweep_tiles`: whole tiles, each from reset to its final image
+  (in-core ZSweep).
 
 Packed cells are float32 ``(m, 16)``: 4 vertices x (x, y, z, s) in eye space,
 ordered by increasing *global* vertex id (:func:`pack_cells`), so the
@@ -29,7 +34,6 @@ vertex gets bitwise the same eye coordinates whichever array it is in.
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -38,17 +42,16 @@ from viewer.errors import UgviewError
 from viewer.model import Camera, TransferFunction
 
 SEGMENT_BYTES = 16
-ROWS_PER_ITEM = 8  # a big cell is intersected by several work items of this many rows
 FIRST_BATCH = 256
-MAX_BATCH = 1 << 16
 LOCAL = 64  # fixed work-group size: PoCL builds a kernel variant per local size, so never let it vary
-
-
-def _grid(n: int) -> tuple[int]:
-    return (-(-max(n, 1) // LOCAL) * LOCAL,)
+RESET, FINAL = 1, 2  # job flags (kernels/zsweep.cl)
+GROW = 1  # job status: one cell overflows the pending lists
 
 VIEW_DTYPE = np.dtype([("x0", "<i4"), ("y0", "<i4"), ("tw", "<i4"), ("th", "<i4"), ("W", "<i4"),
                        ("H", "<i4"), ("sx", "<f4"), ("sy", "<f4"), ("parallel", "<i4")])
+JOB_DTYPE = np.dtype([("x0", "<i4"), ("y0", "<i4"), ("tw", "<i4"), ("th", "<i4"), ("start", "<i4"),
+                      ("end", "<i4"), ("slot", "<i4"), ("flags", "<i4"), ("limit", "<f4"), ("out", "<i4"),
+                      ("pad0", "<i4"), ("pad1", "<i4")])
 
 
 def default_tile(runtime: object) -> int:
@@ -155,14 +158,6 @@ def cell_tiles(vpix: tuple[np.ndarray, ...], cells: np.ndarray, tile: int, width
     return tx0, tx1, ty0, ty1
 
 
-def check_cancel(cancel: object) -> None:
-    """Raise :class:`viewer.render.Cancelled` if the ``cancel`` event is set."""
-    if cancel is not None and cancel.is_set():
-        from viewer.render import Cancelled
-
-        raise Cancelled()
-
-
 def tiles_of(width: int, height: int, tile: int):
     """Tiles (x0, y0, tw, th) in row-band order."""
     for y0 in range(0, height, tile):
@@ -170,20 +165,26 @@ def tiles_of(width: int, height: int, tile: int):
             yield x0, y0, min(tile, width - x0), min(tile, height - y0)
 
 
-class TileSweeper:
-    """One tile's pending lists and rays on the device; see the module docstring."""
+def compute_units(runtime: object) -> int:
+    return max(1, int(getattr(runtime.device, "max_compute_units", 1) or 1))
+
+
+class SweepState:
+    """Device state for ``slots`` pixel rectangles of at most ``npx`` pixels, and job launches on it.
+
+    Per slot: the accumulated rays, the pending-list counts (and their copy
+    from before the current batch), and ``npx x capacity`` pending segments.
+    ``memory`` bounds the pending lists of all slots together: a growth past
+    it is a :class:`~viewer.errors.UgviewError` asking for a smaller ``--tile``.
+    """
 
     def __init__(self, runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int,
-                 tile: int, memory: int, capacity: int = 64, stats: dict | None = None) -> None:
+                 npx: int, slots: int, memory: int, capacity: int, stats: dict) -> None:
         import pyopencl as cl
 
-        self.cl, self.rt = cl, runtime
-        self.q = runtime.queue
-        self.k_int = runtime.kernel("zsweep", "zs_intersect")
-        self.k_comp = runtime.kernel("zsweep", "zs_composite")
-        self.k_reset = runtime.kernel("zsweep", "zs_reset")
-        self.npx_max = tile * tile
-        self.memory = int(memory)
+        self.cl, self.rt, self.q = cl, runtime, runtime.queue
+        self.kernel = runtime.kernel("zsweep", "zs_sweep")
+        self.npx, self.slots, self.memory = int(npx), int(slots), int(memory)
         self.capacity = int(capacity)
         sx, sy = camera.screen_scale(width, height)
         self.view = np.zeros((), VIEW_DTYPE)
@@ -191,160 +192,42 @@ class TileSweeper:
         self.view["sx"], self.view["sy"] = sx, sy
         self.view["parallel"] = int(bool(camera.parallel_projection))
         mf = cl.mem_flags
+        ctx = runtime.context
         table = np.ascontiguousarray(tf.table())
         self.ntf = np.int32(len(table))
-        self.tf_buf = cl.Buffer(runtime.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=table)
-        self.ray = cl.Buffer(runtime.context, mf.READ_WRITE, 16 * self.npx_max)
-        self.count = cl.Buffer(runtime.context, mf.READ_WRITE, 4 * self.npx_max)
-        self.saved = cl.Buffer(runtime.context, mf.READ_WRITE, 4 * self.npx_max)
-        self.flags = cl.Buffer(runtime.context, mf.READ_WRITE, 16)
+        self.tf_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=table)
+        n = self.npx * self.slots
+        self.ray = cl.Buffer(ctx, mf.READ_WRITE, 16 * n)
+        self.count = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
+        self.saved = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
+        self.slot_buf = cl.Buffer(ctx, mf.READ_WRITE, 8 * self.slots)
+        self.next_job = cl.Buffer(ctx, mf.READ_WRITE, 4)
         self.seg = self._segments(self.capacity)
-        self.cells_buf, self.cells_cap = None, 0
-        self.items_buf, self.items_cap = None, 0
-        self.flags_host = np.zeros(4, np.int32)
-        self.zero2 = np.zeros(4, np.int32)
-        self.batch = FIRST_BATCH
-        self.stats = stats if stats is not None else {}
+        init = np.zeros((self.slots, 2), np.int32)
+        init[:, 0] = FIRST_BATCH
+        cl.enqueue_copy(self.q, self.slot_buf, init, is_blocking=True)
+        self.first_batch = FIRST_BATCH  # a reset job starts from it; 0: from the slot's last batch size
+        self._bufs: dict[str, tuple[object, int]] = {}
+        self.stats = stats
         for key in ("batches", "overflow_retries", "capacity_growths", "tiles_early_out"):
-            self.stats.setdefault(key, 0)
-        self.stats.setdefault("kernel_seconds", 0.0)
-        self.done = False
+            stats.setdefault(key, 0)
+        stats.setdefault("kernel_seconds", 0.0)
 
     @property
     def lists_bytes(self) -> int:
         """Device bytes of the pending segment lists now."""
-        return self.npx_max * self.capacity * SEGMENT_BYTES
+        return self.npx * self.slots * self.capacity * SEGMENT_BYTES
 
     def _segments(self, capacity: int) -> object:
-        need = self.npx_max * capacity * SEGMENT_BYTES
+        need = self.npx * self.slots * capacity * SEGMENT_BYTES
         if need > self.memory:
             raise UgviewError(f"pending segment lists need {need >> 20} MiB for a depth complexity of "
                               f"{capacity} at this tile size, over the memory budget of "
                               f"{self.memory >> 20} MiB; use a smaller --tile or a larger --memory")
         return self.cl.Buffer(self.rt.context, self.cl.mem_flags.READ_WRITE, need)
 
-    # ------------------------------------------------------------------ tile
-    def begin(self, x0: int, y0: int, tw: int, th: int) -> None:
-        """Start a tile: transparent rays, empty lists."""
-        self.view["x0"], self.view["y0"], self.view["tw"], self.view["th"] = x0, y0, tw, th
-        self.npx = tw * th
-        self.k_reset(self.q, _grid(self.npx), (LOCAL,), self.ray, self.count, np.int32(self.npx))
-        self.done = False
-
-    def finish(self) -> np.ndarray:
-        """Composite what is left and return the tile (th, tw, 4) float32 premultiplied RGBA."""
-        if not self.done:
-            self._composite(math.inf)
-        out = np.empty((self.npx, 4), np.float32)
-        self.cl.enqueue_copy(self.q, out, self.ray, is_blocking=True)
-        out[:, 3] = 1.0 - out[:, 3]
-        return out.reshape(int(self.view["th"]), int(self.view["tw"]), 4)
-
-    # ----------------------------------------------------------------- sweep
-    def _rows(self, packed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Each cell's conservative pixel rows inside the tile (j0 > j1: none), as zs_cover."""
-        y, z = packed[:, 1::4].astype(np.float64), packed[:, 2::4].astype(np.float64)
-        sy, h = float(self.view["sy"]), int(self.view["H"])
-        y0, th = int(self.view["y0"]), int(self.view["th"])
-        if self.view["parallel"]:
-            ny = y / sy
-        else:
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ny = np.where(z > 1e-6, y / (z * sy), np.nan)
-        py = (1 - ny) * 0.5 * h
-        behind = np.isnan(py).any(axis=1)
-        lo = np.where(behind, y0, np.floor(np.nan_to_num(row_min(py), nan=0) - 1.5))
-        hi = np.where(behind, y0 + th - 1, np.ceil(np.nan_to_num(row_max(py), nan=0) + 0.5))
-        return np.clip(lo, y0, y0 + th).astype(np.int32), np.clip(hi, y0 - 1, y0 + th - 1).astype(np.int32)
-
-    def upload(self, packed: np.ndarray) -> np.ndarray:
-        """Put packed cells and their work items on the device; returns each cell's first item (m + 1)."""
-        packed = np.ascontiguousarray(packed, np.float32)
-        j0, j1 = self._rows(packed)
-        n_items = np.maximum(0, (j1 - j0 + ROWS_PER_ITEM) // ROWS_PER_ITEM)
-        start = np.zeros(len(packed) + 1, np.int64)
-        np.cumsum(n_items, out=start[1:])
-        cell = np.repeat(np.arange(len(packed), dtype=np.int32), n_items)
-        rank = np.arange(len(cell), dtype=np.int32) - start[:-1][cell].astype(np.int32)
-        items = np.zeros((len(cell), 4), np.int32)
-        items[:, 0] = cell
-        items[:, 1] = j0[cell] + rank * ROWS_PER_ITEM
-        items[:, 2] = np.minimum(items[:, 1] + ROWS_PER_ITEM - 1, j1[cell])
-        self.cells_buf, self.cells_cap = self._fit(self.cells_buf, self.cells_cap, packed)
-        self.items_buf, self.items_cap = self._fit(self.items_buf, self.items_cap, items)
-        self._pinned = (packed, items)  # keep the host arrays alive for the non-blocking copies
-        return start
-
-    def _fit(self, buf: object, cap: int, host: np.ndarray) -> tuple[object, int]:
-        if host.nbytes > cap:
-            cap = max(host.nbytes, 2 * cap, 1 << 16)
-            buf = self.cl.Buffer(self.rt.context, self.cl.mem_flags.READ_ONLY, cap)
-        if host.nbytes:
-            self.cl.enqueue_copy(self.q, buf, host, is_blocking=False)
-        return buf, cap
-
-    def sweep(self, packed: np.ndarray, front: np.ndarray, limit: float, cancel: object = None) -> None:
-        """Intersect and composite ``packed`` cells (sorted by ``front``); no later cell starts before ``limit``."""
-        if self.done or len(packed) == 0:
-            return
-        start = self.upload(packed)
-        pos, n = 0, len(packed)
-        while pos < n and not self.done:
-            check_cancel(cancel)
-            b = min(self.batch, n - pos)
-            z = float(front[pos + b]) if pos + b < n else limit
-            if self._batch(int(start[pos]), int(start[pos + b] - start[pos]), z):
-                pos += b
-                self.batch = self._next_batch(b)
-            elif b > 1:
-                self.batch = max(1, b // 2)
-            else:
-                self._grow()
-
-    def _next_batch(self, b: int) -> int:
-        """Size the next batch so that its fullest pixel still fits: the last batch of ``b`` cells
-        gave a pixel at most ``flags[2]`` segments and left at most ``flags[3]`` pending."""
-        added, kept = int(self.flags_host[2]), int(self.flags_host[3])
-        if added == 0:
-            return min(4 * b, MAX_BATCH)
-        room = max(self.capacity - kept, 1)
-        return int(np.clip(0.75 * room * b / added, 1, min(4 * b, MAX_BATCH)))
-
-    def _batch(self, first: int, n: int, z: float) -> bool:
-        """One batch of ``n`` work items from ``first``; False (rolled back) on overflow."""
-        cl, q = self.cl, self.q
-        t0 = time.perf_counter()
-        cl.enqueue_copy(q, self.flags, self.zero2, is_blocking=False)
-        cl.enqueue_copy(q, self.saved, self.count, byte_count=4 * self.npx)
-        if n:
-            self.k_int(q, _grid(n), (LOCAL,), self.cells_buf, self.items_buf, np.int32(first), np.int32(n),
-                       self.view, self.ray, self.count, self.seg, np.int32(self.capacity), self.flags)
-        self._launch_composite(z)
-        cl.enqueue_copy(q, self.flags_host, self.flags, is_blocking=True)
-        self.stats["batches"] += 1
-        self.stats["kernel_seconds"] += time.perf_counter() - t0
-        if self.flags_host[0]:
-            cl.enqueue_copy(q, self.count, self.saved, byte_count=4 * self.npx)
-            self.stats["overflow_retries"] += 1
-            return False
-        if self.flags_host[1] == 0:
-            self.done = True
-            self.stats["tiles_early_out"] += 1
-        return True
-
-    def _launch_composite(self, z: float) -> None:
-        zf = np.float32(min(z, 3.0e38))
-        self.k_comp(self.q, _grid(self.npx), (LOCAL,), self.view, zf, self.ray, self.count, self.saved,
-                    self.seg, np.int32(self.capacity), self.tf_buf, self.ntf, self.flags)
-
-    def _composite(self, z: float) -> None:
-        self.cl.enqueue_copy(self.q, self.flags, self.zero2, is_blocking=False)
-        # every list is sorted now (kernel 2 ran after the last batch): all of it counts as kept
-        self.cl.enqueue_copy(self.q, self.saved, self.count, byte_count=4 * self.npx)
-        self._launch_composite(z)
-
-    def _grow(self) -> None:
-        """A single cell overflowed: double every pixel's capacity, keeping the pending segments.
+    def grow(self) -> None:
+        """One cell overflowed: double every pixel's capacity, keeping the pending segments.
 
         The lists are re-laid on the device (a rectangular buffer copy), so no
         host copy of them is ever made.
@@ -353,7 +236,189 @@ class TileSweeper:
         new = self._segments(new_k)
         row_old, row_new = old_k * SEGMENT_BYTES, new_k * SEGMENT_BYTES
         self.cl.enqueue_copy(self.q, new, self.seg, src_origin=(0, 0), dst_origin=(0, 0),
-                             region=(row_old, self.npx_max), src_pitches=(row_old,), dst_pitches=(row_new,))
+                             region=(row_old, self.npx * self.slots), src_pitches=(row_old,),
+                             dst_pitches=(row_new,))
         self.q.finish()
         self.seg, self.capacity = new, new_k
         self.stats["capacity_growths"] += 1
+
+    def buffer(self, name: str, host: np.ndarray, flags: object = None) -> object:
+        """A device buffer ``name`` holding ``host`` (reused while big enough; the copy is not blocking)."""
+        buf, cap = self._bufs.get(name, (None, 0))
+        if host.nbytes > cap or buf is None:
+            cap = max(host.nbytes, 2 * cap, 1 << 12)
+            buf = self.cl.Buffer(self.rt.context, flags or self.cl.mem_flags.READ_WRITE, cap)
+            self._bufs[name] = (buf, cap)
+        if host.nbytes:
+            self.cl.enqueue_copy(self.q, buf, host, is_blocking=False)
+        return buf
+
+    def upload(self, packed: np.ndarray, front: np.ndarray) -> None:
+        """Packed cells (m, 16) and their fronts (m,) for the next launches."""
+        self._host = (np.ascontiguousarray(packed, np.float32), np.ascontiguousarray(front, np.float32))
+        self.cells_buf = self.buffer("cells", self._host[0], self.cl.mem_flags.READ_ONLY)
+        self.front_buf = self.buffer("front", self._host[1], self.cl.mem_flags.READ_ONLY)
+
+    def run(self, jobs: np.ndarray, groups: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Sweep ``jobs`` (JOB_DTYPE) with ``groups`` work-groups; returns their status (n, 4):
+        (code, first cell not swept, done, batches). ``out`` (n_out, npx, 4) receives the final tiles."""
+        cl, q = self.cl, self.q
+        t0 = time.perf_counter()
+        n = len(jobs)
+        self._jobs_host = np.ascontiguousarray(jobs)
+        jobs_buf = self.buffer("jobs", self._jobs_host, cl.mem_flags.READ_ONLY)
+        status = np.zeros((n, 4), np.int32)
+        retries = np.zeros(n, np.int32)
+        status_buf = self.buffer("status", status)
+        retries_buf = self.buffer("retries", retries)
+        nout = 1 if out is None else len(out)
+        out_buf, _ = self._bufs.get("out", (None, 0))
+        if out_buf is None or self._bufs["out"][1] < nout * self.npx * 16:
+            out_buf = self.cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, nout * self.npx * 16)
+            self._bufs["out"] = (out_buf, nout * self.npx * 16)
+        cl.enqueue_copy(q, self.next_job, np.zeros(1, np.int32), is_blocking=False)
+        groups = max(1, min(int(groups), self.slots, n))
+        self.kernel(q, (groups * LOCAL,), (LOCAL,), self.cells_buf, self.front_buf, jobs_buf, np.int32(n),
+                    self.next_job, self.view, np.int32(self.npx), self.ray, self.count, self.saved, self.seg,
+                    np.int32(self.capacity), self.slot_buf, status_buf, retries_buf, out_buf, self.tf_buf,
+                    self.ntf, np.int32(self.first_batch))
+        cl.enqueue_copy(q, status, status_buf, is_blocking=False)
+        cl.enqueue_copy(q, retries, retries_buf, is_blocking=False)
+        if out is not None:
+            cl.enqueue_copy(q, out, out_buf, is_blocking=False)
+        q.finish()
+        self.stats["batches"] += int(status[:, 3].sum())
+        self.stats["overflow_retries"] += int(retries.sum())
+        self.stats["kernel_seconds"] += time.perf_counter() - t0
+        return status
+
+
+def check_cancel(cancel: object) -> None:
+    """Raise :class:`viewer.render.Cancelled` if the ``cancel`` event is set."""
+    if cancel is not None and cancel.is_set():
+        from viewer.render import Cancelled
+
+        raise Cancelled()
+
+
+class TileSweeper:
+    """One tile at a time on the device, fed cells in sweep order (out-of-core ZSweep).
+
+    :meth:`begin` starts a tile, :meth:`sweep` hands it the next cells (sorted by
+    front, with the depth before which no later cell starts) and :meth:`finish`
+    composites what is left and returns the tile. The tile is cut into one row
+    strip per compute unit, each a job with its own state slot, so every core
+    sweeps its strip of the same cells.
+    """
+
+    def __init__(self, runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int,
+                 tile: int, memory: int, capacity: int = 64, stats: dict | None = None) -> None:
+        self.tile = int(tile)
+        self.strips = max(1, min(compute_units(runtime), self.tile))
+        self.strip_rows = -(-self.tile // self.strips)
+        self.stats = stats if stats is not None else {}
+        self.state = SweepState(runtime, camera, tf, width, height, self.tile * self.strip_rows, self.strips,
+                                memory, capacity, self.stats)
+        self.done = False
+
+    @property
+    def lists_bytes(self) -> int:
+        return self.state.lists_bytes
+
+    @property
+    def capacity(self) -> int:
+        return self.state.capacity
+
+    def begin(self, x0: int, y0: int, tw: int, th: int) -> None:
+        """Start a tile: transparent rays, empty lists."""
+        self.rect = (x0, y0, tw, th)
+        jobs = []
+        for k in range(self.strips):
+            r0 = k * self.strip_rows
+            if r0 < th:
+                jobs.append((x0, y0 + r0, tw, min(self.strip_rows, th - r0), 0, 0, k, RESET, 0.0, -1, 0, 0))
+        self.jobs = np.array(jobs, JOB_DTYPE)
+        self.strip_done = np.zeros(self.strips, bool)
+        self.fresh = True
+        self.done = False
+
+    def sweep(self, packed: np.ndarray, front: np.ndarray, limit: float, cancel: object = None) -> None:
+        """Intersect and composite ``packed`` cells (sorted by ``front``); no later cell starts before ``limit``."""
+        if self.done or len(packed) == 0:
+            return
+        check_cancel(cancel)
+        self.state.upload(packed, front)
+        jobs = self.jobs.copy()
+        jobs["start"], jobs["end"] = 0, len(packed)
+        jobs["limit"] = np.float32(min(limit, 3.0e38))
+        jobs["flags"] = RESET if self.fresh else 0
+        self.fresh = False
+        self._run(jobs)
+
+    def _run(self, jobs: np.ndarray, out: np.ndarray | None = None) -> None:
+        while True:
+            status = self.state.run(jobs, len(jobs), out)
+            self.strip_done[jobs["slot"]] = status[:, 2] != 0
+            grow = status[:, 0] == GROW
+            if not grow.any():
+                break
+            self.state.grow()
+            jobs = jobs[grow].copy()  # the others kept their state and are through these cells
+            jobs["start"] = status[grow, 1]
+            jobs["flags"] &= ~RESET
+        if out is None and self.strip_done.all():
+            self.done = True
+            self.stats["tiles_early_out"] += 1
+
+    def finish(self) -> np.ndarray:
+        """Composite what is left and return the tile (th, tw, 4) float32 premultiplied RGBA."""
+        x0, y0, tw, th = self.rect
+        jobs = self.jobs.copy()
+        jobs["start"] = jobs["end"] = 0
+        jobs["limit"] = np.float32(3.0e38)
+        jobs["flags"] = FINAL | (RESET if self.fresh else 0)
+        jobs["out"] = np.arange(len(jobs))
+        out = np.empty((len(jobs), self.state.npx, 4), np.float32)
+        if not hasattr(self.state, "cells_buf"):
+            self.state.upload(np.zeros((1, 16), np.float32), np.zeros(1, np.float32))
+        self._run(jobs, out)
+        tile = np.empty((th, tw, 4), np.float32)
+        for k, job in enumerate(jobs):
+            r0, rows = int(job["y0"]) - y0, int(job["th"])
+            tile[r0:r0 + rows] = out[k, :rows * tw].reshape(rows, tw, 4)
+        return tile
+
+
+def sweep_tiles(runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int, tile: int,
+                memory: int, capacity: int, stats: dict, launches, cancel: object = None):
+    """In-core ZSweep of whole tiles: for each launch ``(tiles, packed, front, offsets)`` from the
+    ``launches`` iterator (tiles as (x0, y0, tw, th), their cells concatenated, tile k's cells at
+    ``offsets[k]:offsets[k + 1]``), yields ``(x0, y0, image)`` per tile in the given order.
+
+    Jobs run longest first (longest-processing-time order keeps the cores busy to the end);
+    a job that overflows with a single cell is run again from the start after the lists grow.
+    """
+    groups = compute_units(runtime) if getattr(runtime, "is_cpu", True) else 4 * compute_units(runtime)
+    per_slot = tile * tile * capacity * SEGMENT_BYTES
+    slots = max(1, min(groups, memory // max(per_slot, 1)))
+    state = SweepState(runtime, camera, tf, width, height, tile * tile, slots, memory, capacity, stats)
+    state.first_batch = 0  # a group's next tile starts from the batch size its last one ended with
+    for tiles, packed, front, offsets in launches:
+        check_cancel(cancel)
+        n = len(tiles)
+        jobs = np.zeros(n, JOB_DTYPE)
+        for k, (x0, y0, tw, th) in enumerate(tiles):
+            jobs[k] = (x0, y0, tw, th, offsets[k], offsets[k + 1], -1, RESET | FINAL, 3.0e38, k, 0, 0)
+        order = np.argsort(-(jobs["end"] - jobs["start"]), kind="stable")
+        state.upload(packed, front)
+        out = np.empty((n, state.npx, 4), np.float32)
+        todo = jobs[order]
+        while len(todo):
+            status = state.run(todo, slots, out)
+            grow = status[:, 0] == GROW
+            stats["tiles_early_out"] += int(status[~grow, 2].sum())
+            todo = todo[grow]
+            if len(todo):
+                state.grow()
+        for k, (x0, y0, tw, th) in enumerate(tiles):
+            yield x0, y0, out[k, :tw * th].reshape(th, tw, 4)

@@ -27,7 +27,6 @@ the exact segment integral costs.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from threading import Event
@@ -36,20 +35,20 @@ import numpy as np
 
 from viewer.model import Camera, TetMesh, TransferFunction
 from viewer.render.sweep import (
-    TileSweeper,
     cell_tiles,
-    check_cancel,
     default_tile,
     eye_vertices,
     pack_cells,
     row_min,
     sort_rows4,
+    sweep_tiles,
     tiles_of,
     vertex_pixels,
 )
 
 CHUNK = 1 << 20  # cells per vectorized pass (bounds the temporaries)
-CAPACITY = 64  # pending segments per pixel before a batch is split (grows if one cell overflows)
+CAPACITY = 128  # pending segments per pixel before a batch is split (grows if one cell overflows)
+LAUNCH_BYTES = 32 << 20  # packed cells per kernel launch (whole row bands; bounds the host copy)
 
 
 def sweep_order(eyev: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,9 +108,8 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
         cells, front = sweep_order(eyev, mesh.cells)
         tx0, tx1, ty0, ty1 = bin_cells(camera, eyev, cells, tile, width, height)
         st["setup_seconds"] = time.perf_counter() - t_start
-        sweeper = TileSweeper(rt, camera, tf, width, height, tile, memory, capacity=CAPACITY, stats=st)
-        _sweep_tiles(sweeper, out, eyev, cells, front, (tx0, tx1, ty0, ty1), tile, width, height, st,
-                     cancel, on_progress)
+        _sweep_tiles(rt, camera, tf, out, eyev, cells, front, (tx0, tx1, ty0, ty1), tile, width, height,
+                     memory, st, cancel, on_progress)
         out.close()
     except BaseException:
         out.abort()
@@ -122,29 +120,54 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     return out.array if sink is None else None
 
 
-def _sweep_tiles(sweeper: TileSweeper, out: object, eyev: np.ndarray, cells: np.ndarray,
-                 front: np.ndarray, ranges: tuple[np.ndarray, ...], tile: int, width: int, height: int,
-                 st: dict, cancel: Event | None, on_progress: Callable[[int, int], None] | None) -> None:
+def _launches(eyev: np.ndarray, cells: np.ndarray, front: np.ndarray, ranges: tuple[np.ndarray, ...],
+              tile: int, width: int, height: int, st: dict):
+    """Whole row bands of tiles per launch, with their cells packed in sweep order, until a launch
+    holds ``LAUNCH_BYTES`` of packed cells (yields ``(tiles, packed, front, offsets)``)."""
     tx0, tx1, ty0, ty1 = ranges
-    total = -(-width // tile) * -(-height // tile)
-    done, band_cells, projected = 0, None, 0
+    tiles: list[tuple[int, int, int, int]] = []
+    parts: list[np.ndarray] = []
+    fronts: list[np.ndarray] = []
+    offsets = [0]
+    band_cells = None
     st["pack_seconds"] = 0.0
+    st["cells_projected"] = 0  # cells x tiles they meet
+
+    def launch():
+        out = (list(tiles), np.concatenate(parts), np.concatenate(fronts), np.array(offsets, np.int64))
+        tiles.clear(), parts.clear(), fronts.clear()
+        del offsets[1:]
+        return out
+
     for x0, y0, tw, th in tiles_of(width, height, tile):
-        check_cancel(cancel)
         if x0 == 0:  # a new row band: the cells whose box meets it, in sweep order
+            if tiles and offsets[-1] * 64 >= LAUNCH_BYTES:
+                yield launch()
             b = y0 // tile
             band_cells = np.nonzero((ty0 <= b) & (ty1 >= b))[0]
         t = x0 // tile
         sel = band_cells[(tx0[band_cells] <= t) & (tx1[band_cells] >= t)]
         t0 = time.perf_counter()
-        packed = pack_cells(eyev, cells[sel])
+        parts.append(pack_cells(eyev, cells[sel]))
+        fronts.append(front[sel])
         st["pack_seconds"] += time.perf_counter() - t0
-        projected += len(sel)
-        sweeper.begin(x0, y0, tw, th)
-        sweeper.sweep(packed, front[sel], math.inf, cancel)
-        out.put(x0, y0, sweeper.finish())
+        st["cells_projected"] += len(sel)
+        tiles.append((x0, y0, tw, th))
+        offsets.append(offsets[-1] + len(sel))
+    if tiles:
+        yield launch()
+
+
+def _sweep_tiles(rt: object, camera: Camera, tf: TransferFunction, out: object, eyev: np.ndarray,
+                 cells: np.ndarray, front: np.ndarray, ranges: tuple[np.ndarray, ...], tile: int, width: int,
+                 height: int, memory: int, st: dict, cancel: Event | None,
+                 on_progress: Callable[[int, int], None] | None) -> None:
+    total = -(-width // tile) * -(-height // tile)
+    done = 0
+    launches = _launches(eyev, cells, front, ranges, tile, width, height, st)
+    for x0, y0, img in sweep_tiles(rt, camera, tf, width, height, tile, memory, CAPACITY, st, launches, cancel):
+        out.put(x0, y0, img)
         done += 1
         if on_progress is not None:
             on_progress(done, total)
     st["tiles"] = total
-    st["cells_projected"] = projected  # cells x tiles they meet
