@@ -25,6 +25,16 @@
 #include "raster.h"
 #include "integrate.h"
 
+// ZS_SERIAL (CPU drivers): the host launches work-groups of one work item, so a core sweeps its
+// tile as a plain sequential loop: no atomics (a locked add per segment was 15 % of the kernel).
+#ifdef ZS_SERIAL
+#define ZS_INC(x) ((x)++)
+#define ZS_MAX(x, v) ((x) = ug_max((x), (v)))
+#else
+#define ZS_INC(x) atomic_inc(&(x))
+#define ZS_MAX(x, v) atomic_max(&(x), (v))
+#endif
+
 #define UG_T_MIN (1.0f - UG_OPAQUE)
 
 typedef struct {
@@ -72,11 +82,9 @@ UG_INLINE int zs_cover(const zs_view *v, const float4 p[4], float px[4], float p
 }
 
 // Rasterize one packed cell into the job's pending lists.
-UG_INLINE void zs_cell(__global const float16 *cell, const zs_view *vp, __global const float4 *ray, __global int *count,
+UG_INLINE void zs_cell(const float4 p[4], const zs_view *vp, __global const float4 *ray, __global int *count,
                        __global float4 *seg, int K, volatile __local int *flags) {
     const zs_view v = *vp;
-    float16 q = *cell;
-    float4 p[4] = {q.s0123, q.s4567, q.s89ab, q.scdef};
     float3 e[4], key[4];
     float s[4];
     for (int k = 0; k < 4; k++) {
@@ -113,15 +121,15 @@ UG_INLINE void zs_cell(__global const float16 *cell, const zs_view *vp, __global
                                                   &zf, &zb, &sf, &sb);
             if (hit < 0) hit = ug_tet_ray(&t, o, d, 0.0f, &zf, &zb, &sf, &sb);
             if (!hit) continue;
-            int slot = atomic_inc(&count[px]);
+            int slot = ZS_INC(count[px]);
             if (slot < K) seg[px * K + slot] = (float4)(zf, zb, sf, sb);
             else flags[0] = 1;
         }
     }
 }
 
-UG_INLINE int zs_less(float4 a, float4 b) {  // by z_front, then z_back
-    return a.x < b.x || (a.x == b.x && a.y < b.y);
+UG_INLINE int zs_less(float4 a, float4 b) {  // by z_front, then z_back (no branch)
+    return (a.x < b.x) | ((a.x == b.x) & (a.y < b.y));
 }
 
 // list[0, a) is sorted (kept from the last batch), list[a, n) is this batch's, unsorted.
@@ -136,7 +144,7 @@ UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global floa
     int n = count[px];
     int a = ug_min(before, n);
     // for the host's next batch size: the most segments one pixel got from this batch
-    if (n > a && n - a > flags[2]) atomic_max(&flags[2], n - a);
+    if (n > a && n - a > flags[2]) ZS_MAX(flags[2], n - a);
     float4 r = ray[px];
     if (r.w < UG_T_MIN) { count[px] = 0; return; }
     __global float4 *list = seg + (size_t)px * K;
@@ -191,7 +199,7 @@ UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global floa
         }
     }
     count[px] = keep;
-    if (keep > flags[3]) atomic_max(&flags[3], keep);  // ... and the most kept pending
+    if (keep > flags[3]) ZS_MAX(flags[3], keep);  // ... and the most kept pending
     ray[px] = (float4)(acc.rgb, acc.T);
     if (acc.T >= UG_T_MIN) flags[1] = 1;
 }
@@ -213,7 +221,27 @@ typedef struct {
 
 // Job status: (code, pos = first cell not swept, done = all opaque, batches); retries[job].
 // Slot state: (batch size for the next batch, done).
-__kernel void zs_sweep(__global const float16 *cells, __global const float *front,
+// Cells: ZS_INDEXED (in core): list[c] is a cell, cellv[list[c]] its 4 vertex ids (ascending)
+// into verts, front[list[c]] its front depth; else (out of core) cell c is packed as
+// verts[4c .. 4c + 3] with front[c], and cellv, list are not read.
+#ifdef ZS_INDEXED
+#define ZS_FRONT(c) front[list[c]]
+#else
+#define ZS_FRONT(c) front[c]
+#endif
+
+UG_INLINE void zs_fetch(__global const float4 *verts, __global const int4 *cellv, __global const int *list,
+                        int c, float4 p[4]) {
+#ifdef ZS_INDEXED
+    int4 id = cellv[list[c]];
+    p[0] = verts[id.x]; p[1] = verts[id.y]; p[2] = verts[id.z]; p[3] = verts[id.w];
+#else
+    for (int k = 0; k < 4; k++) p[k] = verts[4 * c + k];
+#endif
+}
+
+__kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv, __global const int *list,
+                       __global const float *front,
                        __global const zs_job *jobs, int njobs, volatile __global int *next_job,
                        zs_view view, int NPX, __global float4 *rays, __global int *counts,
                        __global int *saved, __global float4 *segs, int K, __global int2 *slots,
@@ -246,12 +274,19 @@ __kernel void zs_sweep(__global const float16 *cells, __global const float *fron
         int batch = st.x, done = st.y, pos = jb.start, code = 0, nbatch = 0, nretry = 0;
         while (!done && pos < jb.end) {
             int b = ug_min(batch, jb.end - pos);
-            float Z = pos + b < jb.end ? front[pos + b] : jb.limit;
+            float Z = pos + b < jb.end ? ZS_FRONT(pos + b) : jb.limit;
             barrier(CLK_LOCAL_MEM_FENCE);  // everyone has read the last batch's flags
-            if (lid < 4) flags[lid] = 0;
+            for (int k = lid; k < 4; k += L) flags[k] = 0;
             for (int px = lid; px < npx; px += L) save[px] = count[px];
             barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
-            for (int c = pos + lid; c < pos + b; c += L) zs_cell(cells + c, &v, ray, count, seg, K, flags);
+            // a contiguous run of cells per work item: where the items of a group run one after
+            // another (CPU drivers) segments arrive nearly in depth order and sort in linear time
+            int per = (b + L - 1) / L, c0 = pos + lid * per, c1 = ug_min(c0 + per, pos + b);
+            for (int c = c0; c < c1; c++) {
+                float4 p[4];
+                zs_fetch(verts, cellv, list, c, p);
+                zs_cell(p, &v, ray, count, seg, K, flags);
+            }
             barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
             nbatch++;
             if (flags[0]) {  // overflow: roll the batch back, retry smaller
@@ -275,7 +310,7 @@ __kernel void zs_sweep(__global const float16 *cells, __global const float *fron
         }
         if (code == 0 && !done && (jb.flags & ZS_FINAL)) {  // composite everything left (all lists sorted)
             barrier(CLK_LOCAL_MEM_FENCE);
-            if (lid < 4) flags[lid] = 0;
+            for (int k = lid; k < 4; k += L) flags[k] = 0;
             barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
             for (int px = lid; px < npx; px += L)
                 zs_composite_px(&v, px, jb.limit, ray, count, count[px], seg, K, tf, ntf, flags);

@@ -43,7 +43,7 @@ from viewer.model import Camera, TransferFunction
 
 SEGMENT_BYTES = 16
 FIRST_BATCH = 256
-LOCAL = 64  # fixed work-group size: PoCL builds a kernel variant per local size, so never let it vary
+LOCAL = 64  # work-group size on GPUs (fixed: drivers build a kernel variant per local size); 1 on CPUs
 RESET, FINAL = 1, 2  # job flags (kernels/zsweep.cl)
 GROW = 1  # job status: one cell overflows the pending lists
 
@@ -179,11 +179,17 @@ class SweepState:
     """
 
     def __init__(self, runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int,
-                 npx: int, slots: int, memory: int, capacity: int, stats: dict) -> None:
+                 npx: int, slots: int, memory: int, capacity: int, stats: dict, indexed: bool = False) -> None:
         import pyopencl as cl
 
         self.cl, self.rt, self.q = cl, runtime, runtime.queue
-        self.kernel = runtime.kernel("zsweep", "zs_sweep")
+        # CPU drivers: a work-group is one work item sweeping its tile sequentially (no atomics)
+        self.serial = bool(getattr(runtime, "is_cpu", True))
+        self.local = 1 if self.serial else LOCAL
+        defines = {"ZS_SERIAL": 1} if self.serial else {}
+        if indexed:
+            defines["ZS_INDEXED"] = 1
+        self.kernel = runtime.kernel("zsweep", "zs_sweep", defines or None)
         self.npx, self.slots, self.memory = int(npx), int(slots), int(memory)
         self.capacity = int(capacity)
         sx, sy = camera.screen_scale(width, height)
@@ -254,10 +260,26 @@ class SweepState:
         return buf
 
     def upload(self, packed: np.ndarray, front: np.ndarray) -> None:
-        """Packed cells (m, 16) and their fronts (m,) for the next launches."""
+        """Packed cells (m, 16) and their fronts (m,) for the next launches (not indexed)."""
         self._host = (np.ascontiguousarray(packed, np.float32), np.ascontiguousarray(front, np.float32))
-        self.cells_buf = self.buffer("cells", self._host[0], self.cl.mem_flags.READ_ONLY)
-        self.front_buf = self.buffer("front", self._host[1], self.cl.mem_flags.READ_ONLY)
+        ro = self.cl.mem_flags.READ_ONLY
+        self.verts_buf = self.buffer("verts", self._host[0], ro)
+        self.front_buf = self.buffer("front", self._host[1], ro)
+        self.cellv_buf = self.list_buf = self.buffer("dummy", np.zeros(4, np.int32), ro)
+
+    def upload_mesh(self, verts: np.ndarray, cellv: np.ndarray, front: np.ndarray) -> None:
+        """Indexed: eye vertices (n, 4), cells' vertex ids (m, 4) ascending, fronts (m,)."""
+        self._mesh = (np.ascontiguousarray(verts, np.float32), np.ascontiguousarray(cellv, np.int32),
+                      np.ascontiguousarray(front, np.float32))
+        ro = self.cl.mem_flags.READ_ONLY
+        self.verts_buf = self.buffer("verts", self._mesh[0], ro)
+        self.cellv_buf = self.buffer("cellv", self._mesh[1], ro)
+        self.front_buf = self.buffer("front", self._mesh[2], ro)
+
+    def upload_list(self, cells: np.ndarray) -> None:
+        """Indexed: the cells of the next launch's jobs (job ranges index this list)."""
+        self._list = np.ascontiguousarray(cells, np.int32)
+        self.list_buf = self.buffer("list", self._list, self.cl.mem_flags.READ_ONLY)
 
     def run(self, jobs: np.ndarray, groups: int, out: np.ndarray | None = None) -> np.ndarray:
         """Sweep ``jobs`` (JOB_DTYPE) with ``groups`` work-groups; returns their status (n, 4):
@@ -278,7 +300,8 @@ class SweepState:
             self._bufs["out"] = (out_buf, nout * self.npx * 16)
         cl.enqueue_copy(q, self.next_job, np.zeros(1, np.int32), is_blocking=False)
         groups = max(1, min(int(groups), self.slots, n))
-        self.kernel(q, (groups * LOCAL,), (LOCAL,), self.cells_buf, self.front_buf, jobs_buf, np.int32(n),
+        self.kernel(q, (groups * self.local,), (self.local,), self.verts_buf, self.cellv_buf, self.list_buf,
+                    self.front_buf, jobs_buf, np.int32(n),
                     self.next_job, self.view, np.int32(self.npx), self.ray, self.count, self.saved, self.seg,
                     np.int32(self.capacity), self.slot_buf, status_buf, retries_buf, out_buf, self.tf_buf,
                     self.ntf, np.int32(self.first_batch))
@@ -379,7 +402,7 @@ class TileSweeper:
         jobs["flags"] = FINAL | (RESET if self.fresh else 0)
         jobs["out"] = np.arange(len(jobs))
         out = np.empty((len(jobs), self.state.npx, 4), np.float32)
-        if not hasattr(self.state, "cells_buf"):
+        if not hasattr(self.state, "verts_buf"):
             self.state.upload(np.zeros((1, 16), np.float32), np.zeros(1, np.float32))
         self._run(jobs, out)
         tile = np.empty((th, tw, 4), np.float32)
@@ -390,10 +413,12 @@ class TileSweeper:
 
 
 def sweep_tiles(runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int, tile: int,
-                memory: int, capacity: int, stats: dict, launches, cancel: object = None):
-    """In-core ZSweep of whole tiles: for each launch ``(tiles, packed, front, offsets)`` from the
-    ``launches`` iterator (tiles as (x0, y0, tw, th), their cells concatenated, tile k's cells at
-    ``offsets[k]:offsets[k + 1]``), yields ``(x0, y0, image)`` per tile in the given order.
+                memory: int, capacity: int, stats: dict, mesh: tuple[np.ndarray, np.ndarray, np.ndarray],
+                launches, cancel: object = None):
+    """In-core ZSweep of whole tiles. ``mesh`` is (eye vertices (n, 4), cells' vertex ids (m, 4)
+    ascending, cell fronts (m,)); each launch ``(tiles, cells, offsets)`` from the ``launches``
+    iterator lists tiles (x0, y0, tw, th) and tile k's cells in sweep order at
+    ``cells[offsets[k]:offsets[k + 1]]``. Yields ``(x0, y0, image)`` per tile in the given order.
 
     Jobs run longest first (longest-processing-time order keeps the cores busy to the end);
     a job that overflows with a single cell is run again from the start after the lists grow.
@@ -401,16 +426,20 @@ def sweep_tiles(runtime: object, camera: Camera, tf: TransferFunction, width: in
     groups = compute_units(runtime) if getattr(runtime, "is_cpu", True) else 4 * compute_units(runtime)
     per_slot = tile * tile * capacity * SEGMENT_BYTES
     slots = max(1, min(groups, memory // max(per_slot, 1)))
-    state = SweepState(runtime, camera, tf, width, height, tile * tile, slots, memory, capacity, stats)
+    state = SweepState(runtime, camera, tf, width, height, tile * tile, slots, memory, capacity, stats,
+                       indexed=True)
     state.first_batch = 0  # a group's next tile starts from the batch size its last one ended with
-    for tiles, packed, front, offsets in launches:
+    state.upload_mesh(*mesh)
+    for tiles, cells, offsets in launches:
         check_cancel(cancel)
         n = len(tiles)
         jobs = np.zeros(n, JOB_DTYPE)
-        for k, (x0, y0, tw, th) in enumerate(tiles):
-            jobs[k] = (x0, y0, tw, th, offsets[k], offsets[k + 1], -1, RESET | FINAL, 3.0e38, k, 0, 0)
+        t = np.asarray(tiles, np.int32).reshape(n, 4)
+        jobs["x0"], jobs["y0"], jobs["tw"], jobs["th"] = t.T
+        jobs["start"], jobs["end"] = offsets[:-1], offsets[1:]
+        jobs["slot"], jobs["flags"], jobs["limit"], jobs["out"] = -1, RESET | FINAL, 3.0e38, np.arange(n)
         order = np.argsort(-(jobs["end"] - jobs["start"]), kind="stable")
-        state.upload(packed, front)
+        state.upload_list(cells)
         out = np.empty((n, state.npx, 4), np.float32)
         todo = jobs[order]
         while len(todo):

@@ -38,7 +38,6 @@ from viewer.render.sweep import (
     cell_tiles,
     default_tile,
     eye_vertices,
-    pack_cells,
     row_min,
     sort_rows4,
     sweep_tiles,
@@ -48,19 +47,28 @@ from viewer.render.sweep import (
 
 CHUNK = 1 << 20  # cells per vectorized pass (bounds the temporaries)
 CAPACITY = 128  # pending segments per pixel before a batch is split (grows if one cell overflows)
-LAUNCH_BYTES = 32 << 20  # packed cells per kernel launch (whole row bands; bounds the host copy)
+LAUNCH_CELLS = 1 << 20  # listed cells per kernel launch (whole row bands; bounds the list and the output)
 
 
-def sweep_order(eyev: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Cells with vertices sorted by id, ordered by front-most vertex depth; and those depths."""
-    dtype = np.int32 if len(eyev) < 2**31 else np.int64
-    by_id = np.empty(cells.shape, dtype)
+def cells_by_id(mesh: TetMesh) -> np.ndarray:
+    """The mesh's cells with each row's vertex ids ascending (int32), computed once per mesh."""
+    cached = getattr(mesh, "_ug_cells_by_id", None)
+    if cached is not None and cached[0] is mesh.cells:
+        return cached[1]
+    dtype = np.int32 if mesh.n_points < 2**31 else np.int64
+    by_id = np.empty(mesh.cells.shape, dtype)
+    for i in range(0, len(by_id), CHUNK):
+        by_id[i:i + CHUNK] = sort_rows4(mesh.cells[i:i + CHUNK])[0]
+    mesh._ug_cells_by_id = (mesh.cells, by_id)
+    return by_id
+
+
+def sweep_order(eyev: np.ndarray, by_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each cell's front-most vertex depth, and the cells in sweep order (by that depth)."""
     front = np.empty(len(by_id), np.float32)
     for i in range(0, len(by_id), CHUNK):
-        by_id[i:i + CHUNK] = sort_rows4(cells[i:i + CHUNK])[0]
         front[i:i + CHUNK] = row_min(eyev[by_id[i:i + CHUNK], 2])
-    order = np.argsort(front, kind="stable")
-    return by_id[order], front[order]
+    return front, np.argsort(front, kind="stable").astype(np.int32)
 
 
 def bin_cells(camera: Camera, eyev: np.ndarray, cells: np.ndarray, tile: int, width: int,
@@ -71,6 +79,24 @@ def bin_cells(camera: Camera, eyev: np.ndarray, cells: np.ndarray, tile: int, wi
     if not parts:
         return tuple(np.zeros(0, np.int32) for _ in range(4))
     return tuple(np.concatenate([p[k] for p in parts]) for k in range(4))
+
+
+def tile_lists(ranges: tuple[np.ndarray, ...], order: np.ndarray, ntx: int, nty: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Every tile's cells in sweep order, concatenated tile after tile (row-band order), and the
+    offsets (ntx * nty + 1) of each tile's run: one expansion of (cell, tile) pairs and one
+    stable sort by tile, no loop over tiles."""
+    tx0, tx1, ty0, ty1 = (r[order].astype(np.int64) for r in ranges)
+    wx = np.maximum(tx1 - tx0 + 1, 0)
+    n = wx * np.maximum(ty1 - ty0 + 1, 0)
+    pos = np.repeat(np.arange(len(order), dtype=np.int64), n)  # index into `order`, ascending
+    k = np.arange(len(pos), dtype=np.int64) - np.repeat(np.cumsum(n) - n, n)
+    w = wx[pos]
+    tid = (ty0[pos] + k // w) * ntx + tx0[pos] + k % w
+    by_tile = np.argsort(tid.astype(np.int16 if ntx * nty < 2**15 else np.int32), kind="stable")
+    offsets = np.zeros(ntx * nty + 1, np.int64)
+    np.cumsum(np.bincount(tid, minlength=ntx * nty), out=offsets[1:])
+    return order[pos[by_tile]], offsets
 
 
 def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: int, height: int, *,
@@ -105,11 +131,15 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     out = sink if sink is not None else ArraySink(width, height)
     try:
         eyev = eye_vertices(camera, mesh.points, mesh.scalar)
-        cells, front = sweep_order(eyev, mesh.cells)
-        tx0, tx1, ty0, ty1 = bin_cells(camera, eyev, cells, tile, width, height)
+        by_id = cells_by_id(mesh)
+        front, order = sweep_order(eyev, by_id)
+        ranges = bin_cells(camera, eyev, by_id, tile, width, height)
+        ntx, nty = -(-width // tile), -(-height // tile)
+        cells, offsets = tile_lists(ranges, order, ntx, nty)
+        st["cells_projected"] = len(cells)  # cells x tiles they meet
         st["setup_seconds"] = time.perf_counter() - t_start
-        _sweep_tiles(rt, camera, tf, out, eyev, cells, front, (tx0, tx1, ty0, ty1), tile, width, height,
-                     memory, st, cancel, on_progress)
+        _sweep_tiles(rt, camera, tf, out, (eyev, by_id, front), cells, offsets, tile, width, height, memory,
+                     st, cancel, on_progress)
         out.close()
     except BaseException:
         out.abort()
@@ -120,52 +150,28 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     return out.array if sink is None else None
 
 
-def _launches(eyev: np.ndarray, cells: np.ndarray, front: np.ndarray, ranges: tuple[np.ndarray, ...],
-              tile: int, width: int, height: int, st: dict):
-    """Whole row bands of tiles per launch, with their cells packed in sweep order, until a launch
-    holds ``LAUNCH_BYTES`` of packed cells (yields ``(tiles, packed, front, offsets)``)."""
-    tx0, tx1, ty0, ty1 = ranges
-    tiles: list[tuple[int, int, int, int]] = []
-    parts: list[np.ndarray] = []
-    fronts: list[np.ndarray] = []
-    offsets = [0]
-    band_cells = None
-    st["pack_seconds"] = 0.0
-    st["cells_projected"] = 0  # cells x tiles they meet
-
-    def launch():
-        out = (list(tiles), np.concatenate(parts), np.concatenate(fronts), np.array(offsets, np.int64))
-        tiles.clear(), parts.clear(), fronts.clear()
-        del offsets[1:]
-        return out
-
-    for x0, y0, tw, th in tiles_of(width, height, tile):
-        if x0 == 0:  # a new row band: the cells whose box meets it, in sweep order
-            if tiles and offsets[-1] * 64 >= LAUNCH_BYTES:
-                yield launch()
-            b = y0 // tile
-            band_cells = np.nonzero((ty0 <= b) & (ty1 >= b))[0]
-        t = x0 // tile
-        sel = band_cells[(tx0[band_cells] <= t) & (tx1[band_cells] >= t)]
-        t0 = time.perf_counter()
-        parts.append(pack_cells(eyev, cells[sel]))
-        fronts.append(front[sel])
-        st["pack_seconds"] += time.perf_counter() - t0
-        st["cells_projected"] += len(sel)
-        tiles.append((x0, y0, tw, th))
-        offsets.append(offsets[-1] + len(sel))
-    if tiles:
-        yield launch()
+def _launches(cells: np.ndarray, offsets: np.ndarray, tile: int, width: int, height: int):
+    """Whole row bands of tiles per launch until a launch lists ``LAUNCH_CELLS`` cells
+    (yields ``(tiles, cells, offsets)`` with offsets relative to the launch)."""
+    ntx = -(-width // tile)
+    tiles = list(tiles_of(width, height, tile))
+    first = 0
+    for band_end in range(ntx, len(tiles) + 1, ntx):
+        if band_end == len(tiles) or offsets[band_end] - offsets[first] >= LAUNCH_CELLS:
+            lo, hi = int(offsets[first]), int(offsets[band_end])
+            yield tiles[first:band_end], cells[lo:hi], offsets[first:band_end + 1] - lo
+            first = band_end
 
 
-def _sweep_tiles(rt: object, camera: Camera, tf: TransferFunction, out: object, eyev: np.ndarray,
-                 cells: np.ndarray, front: np.ndarray, ranges: tuple[np.ndarray, ...], tile: int, width: int,
-                 height: int, memory: int, st: dict, cancel: Event | None,
+def _sweep_tiles(rt: object, camera: Camera, tf: TransferFunction, out: object,
+                 mesh: tuple[np.ndarray, np.ndarray, np.ndarray], cells: np.ndarray, offsets: np.ndarray,
+                 tile: int, width: int, height: int, memory: int, st: dict, cancel: Event | None,
                  on_progress: Callable[[int, int], None] | None) -> None:
     total = -(-width // tile) * -(-height // tile)
     done = 0
-    launches = _launches(eyev, cells, front, ranges, tile, width, height, st)
-    for x0, y0, img in sweep_tiles(rt, camera, tf, width, height, tile, memory, CAPACITY, st, launches, cancel):
+    launches = _launches(cells, offsets, tile, width, height)
+    for x0, y0, img in sweep_tiles(rt, camera, tf, width, height, tile, memory, CAPACITY, st, mesh, launches,
+                                   cancel):
         out.put(x0, y0, img)
         done += 1
         if on_progress is not None:
