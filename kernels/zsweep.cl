@@ -219,7 +219,8 @@ typedef struct {
 #define ZS_GROW 1          // status: one cell overflows the lists; pos = its index
 #define ZS_MAX_BATCH 65536
 
-// Job status: (code, pos = first cell not swept, done = all opaque, batches); retries[job].
+// ctrl: [0] the job counter (zero at launch), then per job 5 ints: code, pos = first cell not
+// swept, done = all opaque, batches, overflow retries.
 // Slot state: (batch size for the next batch, done).
 // Cells: ZS_INDEXED (in core): list[c] is a cell, cellv[list[c]] its 4 vertex ids (ascending)
 // into verts, front[list[c]] its front depth; else (out of core) cell c is packed as
@@ -242,17 +243,17 @@ UG_INLINE void zs_fetch(__global const float4 *verts, __global const int4 *cellv
 
 __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv, __global const int *list,
                        __global const float *front,
-                       __global const zs_job *jobs, int njobs, volatile __global int *next_job,
+                       __global const zs_job *jobs, int njobs, volatile __global int *ctrl,
                        zs_view view, int NPX, __global float4 *rays, __global int *counts,
                        __global int *saved, __global float4 *segs, int K, __global int2 *slots,
-                       __global int4 *status, __global int *retries, __global float4 *out,
+                       __global float4 *out,
                        __global const float8 *tf, int ntf, int first_batch) {
     volatile __local int l_job;
     volatile __local int flags[4];  // overflow, any pixel not opaque, most added, most kept
     int lid = get_local_id(0), L = get_local_size(0);
     for (;;) {
         barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
-        if (lid == 0) l_job = atomic_inc(next_job);
+        if (lid == 0) l_job = atomic_inc(ctrl);
         barrier(CLK_LOCAL_MEM_FENCE);
         int jn = l_job;
         if (jn >= njobs) break;
@@ -322,8 +323,8 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
         }
         if (lid == 0) {
             slots[slot] = (int2)(batch, done);
-            status[jn] = (int4)(code, pos, done, nbatch);
-            retries[jn] = nretry;
+            __global int *st = (__global int *)ctrl + 4 + 5 * jn;
+            st[0] = code; st[1] = pos; st[2] = done; st[3] = nbatch; st[4] = nretry;
         }
     }
 }

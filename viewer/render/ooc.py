@@ -33,6 +33,7 @@ not depend on the image size or on the mesh size (only on the metacell size).
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -61,7 +62,7 @@ from viewer.render.sweep import (
 
 PREPARED_BYTES_PER_CELL = 16 + 4 + 8  # cells (local, int32), front, tile ranges (int16)
 PREPARED_BYTES_PER_VERTEX = 16          # eye (x, y, z, s)
-CAPACITY = 64
+CAPACITY = 128
 TAKE, MIN_TAKE = 1 << 16, 2048  # cells packed and handed to the sweeper per step (bounds the copies)
 STEP_BYTES_PER_CELL = 400  # packed (64) x 3 copies, work items (~5 x 16), row temporaries (~128)
 PREPARE_FACTOR = 6  # raw bytes + id gathers and sorts while a metacell is prepared
@@ -373,5 +374,5 @@ def _sweep_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.
         z = min(limit, min((r.next_front for r in runs), default=math.inf))
         st["pool_bytes"] = sum(r.cells.nbytes + r.front.nbytes for r in runs)
         st["max_pool_bytes"] = max(st.get("max_pool_bytes", 0), st["pool_bytes"])
-        sweeper.sweep(packed, front, z, cancel)
+        sweeper.sweep(packed, front, z, cancel, final=not runs and i >= len(mcs) and os.environ.get("FIN", "1") == "1")
     st["pool_bytes"] = 0

@@ -207,13 +207,13 @@ class SweepState:
         self.count = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
         self.saved = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
         self.slot_buf = cl.Buffer(ctx, mf.READ_WRITE, 8 * self.slots)
-        self.next_job = cl.Buffer(ctx, mf.READ_WRITE, 4)
         self.seg = self._segments(self.capacity)
         init = np.zeros((self.slots, 2), np.int32)
         init[:, 0] = FIRST_BATCH
         cl.enqueue_copy(self.q, self.slot_buf, init, is_blocking=True)
         self.first_batch = FIRST_BATCH  # a reset job starts from it; 0: from the slot's last batch size
         self._bufs: dict[str, tuple[object, int]] = {}
+        self._inputs: dict[int, tuple] = {}
         self.stats = stats
         for key in ("batches", "overflow_retries", "capacity_growths", "tiles_early_out"):
             stats.setdefault(key, 0)
@@ -259,60 +259,71 @@ class SweepState:
             self.cl.enqueue_copy(self.q, buf, host, is_blocking=False)
         return buf
 
-    def upload(self, packed: np.ndarray, front: np.ndarray) -> None:
-        """Packed cells (m, 16) and their fronts (m,) for the next launches (not indexed)."""
-        self._host = (np.ascontiguousarray(packed, np.float32), np.ascontiguousarray(front, np.float32))
+    def upload(self, packed: np.ndarray, front: np.ndarray, tag: int = 0) -> None:
+        """Packed cells (m, 16) and their fronts (m,) for launches with this ``tag`` (not indexed).
+
+        Two tags double-buffer: cells for the next launch are copied while the last one runs."""
+        host = (np.ascontiguousarray(packed, np.float32), np.ascontiguousarray(front, np.float32))
         ro = self.cl.mem_flags.READ_ONLY
-        self.verts_buf = self.buffer("verts", self._host[0], ro)
-        self.front_buf = self.buffer("front", self._host[1], ro)
-        self.cellv_buf = self.list_buf = self.buffer("dummy", np.zeros(4, np.int32), ro)
+        dummy = self.buffer("dummy", np.zeros(4, np.int32), ro)
+        self._inputs[tag] = (self.buffer(f"verts{tag}", host[0], ro), dummy, dummy,
+                             self.buffer(f"front{tag}", host[1], ro), host)
 
     def upload_mesh(self, verts: np.ndarray, cellv: np.ndarray, front: np.ndarray) -> None:
         """Indexed: eye vertices (n, 4), cells' vertex ids (m, 4) ascending, fronts (m,)."""
-        self._mesh = (np.ascontiguousarray(verts, np.float32), np.ascontiguousarray(cellv, np.int32),
-                      np.ascontiguousarray(front, np.float32))
+        host = (np.ascontiguousarray(verts, np.float32), np.ascontiguousarray(cellv, np.int32),
+                np.ascontiguousarray(front, np.float32))
         ro = self.cl.mem_flags.READ_ONLY
-        self.verts_buf = self.buffer("verts", self._mesh[0], ro)
-        self.cellv_buf = self.buffer("cellv", self._mesh[1], ro)
-        self.front_buf = self.buffer("front", self._mesh[2], ro)
+        self._mesh = (self.buffer("verts", host[0], ro), self.buffer("cellv", host[1], ro),
+                      self.buffer("front", host[2], ro), host)
 
-    def upload_list(self, cells: np.ndarray) -> None:
-        """Indexed: the cells of the next launch's jobs (job ranges index this list)."""
-        self._list = np.ascontiguousarray(cells, np.int32)
-        self.list_buf = self.buffer("list", self._list, self.cl.mem_flags.READ_ONLY)
+    def upload_list(self, cells: np.ndarray, tag: int = 0) -> None:
+        """Indexed: the cells of the next launches' jobs (job ranges index this list)."""
+        cells = np.ascontiguousarray(cells, np.int32)
+        verts, cellv, front, _ = self._mesh
+        self._inputs[tag] = (verts, cellv, self.buffer(f"list{tag}", cells, self.cl.mem_flags.READ_ONLY),
+                             front, cells)
 
-    def run(self, jobs: np.ndarray, groups: int, out: np.ndarray | None = None) -> np.ndarray:
-        """Sweep ``jobs`` (JOB_DTYPE) with ``groups`` work-groups; returns their status (n, 4):
-        (code, first cell not swept, done, batches). ``out`` (n_out, npx, 4) receives the final tiles."""
+    def run(self, jobs: np.ndarray, groups: int, out: np.ndarray | None = None, tag: int = 0) -> np.ndarray:
+        """Sweep ``jobs`` (JOB_DTYPE) with ``groups`` work-groups and wait; see :meth:`launch`."""
+        return self.wait(self.launch(jobs, groups, out, tag))
+
+    def launch(self, jobs: np.ndarray, groups: int, out: np.ndarray | None = None, tag: int = 0) -> tuple:
+        """Start sweeping ``jobs`` (JOB_DTYPE) over the cells uploaded with ``tag``, with ``groups``
+        work-groups; :meth:`wait` returns their status (n, 5): (code, first cell not swept, done,
+        batches, overflow retries). ``out`` (n_out, npx, 4) receives the final tiles."""
         cl, q = self.cl, self.q
         t0 = time.perf_counter()
         n = len(jobs)
-        self._jobs_host = np.ascontiguousarray(jobs)
-        jobs_buf = self.buffer("jobs", self._jobs_host, cl.mem_flags.READ_ONLY)
-        status = np.zeros((n, 4), np.int32)
-        retries = np.zeros(n, np.int32)
-        status_buf = self.buffer("status", status)
-        retries_buf = self.buffer("retries", retries)
+        jobs = np.ascontiguousarray(jobs)
+        jobs_buf = self.buffer(f"jobs{tag}", jobs, cl.mem_flags.READ_ONLY)
+        ctrl = np.zeros(4 + 5 * n, np.int32)  # job counter, then per job (code, pos, done, batches, retries)
+        ctrl_buf = self.buffer(f"ctrl{tag}", ctrl)
         nout = 1 if out is None else len(out)
-        out_buf, _ = self._bufs.get("out", (None, 0))
-        if out_buf is None or self._bufs["out"][1] < nout * self.npx * 16:
+        out_buf, cap = self._bufs.get("out", (None, 0))
+        if out_buf is None or cap < nout * self.npx * 16:
             out_buf = self.cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, nout * self.npx * 16)
             self._bufs["out"] = (out_buf, nout * self.npx * 16)
-        cl.enqueue_copy(q, self.next_job, np.zeros(1, np.int32), is_blocking=False)
+        verts, cellv, cells, front, _ = self._inputs[tag]
         groups = max(1, min(int(groups), self.slots, n))
-        self.kernel(q, (groups * self.local,), (self.local,), self.verts_buf, self.cellv_buf, self.list_buf,
-                    self.front_buf, jobs_buf, np.int32(n),
-                    self.next_job, self.view, np.int32(self.npx), self.ray, self.count, self.saved, self.seg,
-                    np.int32(self.capacity), self.slot_buf, status_buf, retries_buf, out_buf, self.tf_buf,
+        self.kernel(q, (groups * self.local,), (self.local,), verts, cellv, cells, front, jobs_buf,
+                    np.int32(n), ctrl_buf, self.view, np.int32(self.npx), self.ray, self.count,
+                    self.saved, self.seg, np.int32(self.capacity), self.slot_buf, out_buf, self.tf_buf,
                     self.ntf, np.int32(self.first_batch))
-        cl.enqueue_copy(q, status, status_buf, is_blocking=False)
-        cl.enqueue_copy(q, retries, retries_buf, is_blocking=False)
+        done = [cl.enqueue_copy(q, ctrl, ctrl_buf, is_blocking=False)]
         if out is not None:
-            cl.enqueue_copy(q, out, out_buf, is_blocking=False)
-        q.finish()
-        self.stats["batches"] += int(status[:, 3].sum())
-        self.stats["overflow_retries"] += int(retries.sum())
+            done.append(cl.enqueue_copy(q, out, out_buf, is_blocking=False))
         self.stats["kernel_seconds"] += time.perf_counter() - t0
+        return done, ctrl, jobs  # the host arrays stay alive until the copies ran
+
+    def wait(self, handle: tuple) -> np.ndarray:
+        t0 = time.perf_counter()
+        events, ctrl, _ = handle
+        self.cl.wait_for_events(events)
+        status = ctrl[4:].reshape(-1, 5)
+        self.stats["batches"] += int(status[:, 3].sum())
+        self.stats["overflow_retries"] += int(status[:, 4].sum())
+        self.stats["kernel_seconds"] += time.perf_counter() - t0  # the host waiting on the device
         return status
 
 
@@ -343,6 +354,9 @@ class TileSweeper:
         self.state = SweepState(runtime, camera, tf, width, height, self.tile * self.strip_rows, self.strips,
                                 memory, capacity, self.stats)
         self.done = False
+        self.pending = None
+        self.final_out = None
+        self.tag = 0
 
     @property
     def lists_bytes(self) -> int:
@@ -364,23 +378,46 @@ class TileSweeper:
         self.strip_done = np.zeros(self.strips, bool)
         self.fresh = True
         self.done = False
+        self.pending = None
+        self.final_out = None
 
-    def sweep(self, packed: np.ndarray, front: np.ndarray, limit: float, cancel: object = None) -> None:
-        """Intersect and composite ``packed`` cells (sorted by ``front``); no later cell starts before ``limit``."""
+    def sweep(self, packed: np.ndarray, front: np.ndarray, limit: float, cancel: object = None,
+              final: bool = False) -> None:
+        """Intersect and composite ``packed`` cells (sorted by ``front``); no later cell starts before ``limit``.
+
+        Returns once the cells are on their way to the device and the previous step has finished:
+        the caller prepares the next step while this one runs. :attr:`done` reflects the steps
+        finished so far. ``final``: these are the tile's last cells; the same launch composites
+        what is left and :meth:`finish` only collects the tile."""
         if self.done or len(packed) == 0:
             return
         check_cancel(cancel)
-        self.state.upload(packed, front)
+        tag, self.tag = self.tag, 1 - self.tag
+        self.state.upload(packed, front, tag)
+        self._settle()
+        if self.done:
+            return
         jobs = self.jobs.copy()
         jobs["start"], jobs["end"] = 0, len(packed)
         jobs["limit"] = np.float32(min(limit, 3.0e38))
         jobs["flags"] = RESET if self.fresh else 0
+        out = None
+        if final:
+            jobs["flags"] |= FINAL
+            jobs["out"] = np.arange(len(jobs))
+            out = self.final_out = np.empty((len(jobs), self.state.npx, 4), np.float32)
         self.fresh = False
-        self._run(jobs)
+        self.pending = (self.state.launch(jobs, len(jobs), out, tag=tag), jobs, tag)
 
-    def _run(self, jobs: np.ndarray, out: np.ndarray | None = None) -> None:
+    def _settle(self) -> None:
+        """Wait for the step in flight; a strip that overflowed with one cell gets its lists grown
+        and the rest of that step (whose cells are still on the device)."""
+        if self.pending is None:
+            return
+        handle, jobs, tag = self.pending
+        self.pending = None
+        status = self.state.wait(handle)
         while True:
-            status = self.state.run(jobs, len(jobs), out)
             self.strip_done[jobs["slot"]] = status[:, 2] != 0
             grow = status[:, 0] == GROW
             if not grow.any():
@@ -389,22 +426,34 @@ class TileSweeper:
             jobs = jobs[grow].copy()  # the others kept their state and are through these cells
             jobs["start"] = status[grow, 1]
             jobs["flags"] &= ~RESET
-        if out is None and self.strip_done.all():
+            if self.final_out is not None:  # their final tiles come from this run
+                part = np.empty((len(jobs), self.state.npx, 4), np.float32)
+                jobs["out"] = np.arange(len(jobs))
+                status = self.state.run(jobs, len(jobs), part, tag=tag)
+                self.final_out[jobs["slot"]] = part
+            else:
+                status = self.state.run(jobs, len(jobs), tag=tag)
+        if self.strip_done.all() and not self.done:
             self.done = True
             self.stats["tiles_early_out"] += 1
 
     def finish(self) -> np.ndarray:
         """Composite what is left and return the tile (th, tw, 4) float32 premultiplied RGBA."""
+        self._settle()
         x0, y0, tw, th = self.rect
-        jobs = self.jobs.copy()
-        jobs["start"] = jobs["end"] = 0
-        jobs["limit"] = np.float32(3.0e38)
-        jobs["flags"] = FINAL | (RESET if self.fresh else 0)
-        jobs["out"] = np.arange(len(jobs))
-        out = np.empty((len(jobs), self.state.npx, 4), np.float32)
-        if not hasattr(self.state, "verts_buf"):
-            self.state.upload(np.zeros((1, 16), np.float32), np.zeros(1, np.float32))
-        self._run(jobs, out)
+        jobs = self.jobs
+        out = self.final_out
+        if out is None:  # no final step ran (no cells, or the tile went opaque first)
+            jobs = self.jobs.copy()
+            jobs["start"] = jobs["end"] = 0
+            jobs["limit"] = np.float32(3.0e38)
+            jobs["flags"] = FINAL | (RESET if self.fresh else 0)
+            jobs["out"] = np.arange(len(jobs))
+            out = np.empty((len(jobs), self.state.npx, 4), np.float32)
+            if self.tag not in self.state._inputs:
+                self.state.upload(np.zeros((1, 16), np.float32), np.zeros(1, np.float32), self.tag)
+            status = self.state.run(jobs, len(jobs), out, tag=self.tag)
+            assert not (status[:, 0] == GROW).any(), "a final composite adds no segments"
         tile = np.empty((th, tw, 4), np.float32)
         for k, job in enumerate(jobs):
             r0, rows = int(job["y0"]) - y0, int(job["th"])
