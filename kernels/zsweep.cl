@@ -114,12 +114,17 @@ UG_INLINE void zs_cell(const float4 p[4], const zs_view *vp, __global const floa
         for (int i = a0; i <= a1; i++) {
             int px = (j - v.y0) * v.tw + (i - v.x0);
             if (ray[px].w < UG_T_MIN) continue;  // opaque: nothing behind counts
-            float3 o, d;
-            zs_ray(&v, i, j, &o, &d);
             float zf, zb, sf, sb;
-            int hit = wide ? -1 : ug_raster_pixel(&r, &row, (float)i + 0.5f, v.parallel ? o.x : d.x,
-                                                  &zf, &zb, &sf, &sb);
-            if (hit < 0) hit = ug_tet_ray(&t, o, d, 0.0f, &zf, &zb, &sf, &sb);
+            int hit = -1;
+            if (!wide) {
+                float X = (2.0f * ((float)i + 0.5f) / (float)v.W - 1.0f) * v.sx;  // as zs_ray
+                hit = ug_raster_pixel(&r, &row, (float)i + 0.5f, X, &zf, &zb, &sf, &sb);
+            }
+            if (hit < 0) {
+                float3 o, d;
+                zs_ray(&v, i, j, &o, &d);
+                hit = ug_tet_ray(&t, o, d, 0.0f, &zf, &zb, &sf, &sb);
+            }
             if (!hit) continue;
             int slot = ZS_INC(count[px]);
             if (slot < K) seg[px * K + slot] = (float4)(zf, zb, sf, sb);

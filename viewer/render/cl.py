@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
@@ -118,8 +119,11 @@ class Runtime:
         key = (program, kernel, tuple(sorted((defines or {}).items())))
         k = self._kernels.get(key)
         if k is None:
-            k = getattr(self.program(program, defines), kernel)
-            self._kernels[key] = k
+            prg = self.program(program, defines)
+            with self._lock:
+                k = self._kernels.get(key)
+                if k is None:
+                    k = self._kernels[key] = getattr(prg, kernel)
         return k
 
     launch_lock: threading.RLock = field(default_factory=threading.RLock)
@@ -133,6 +137,27 @@ def _runtime_for(spec: str | None) -> Runtime:
     return Runtime(device=dev, context=ctx, queue=cl.CommandQueue(ctx))
 
 
+_runtime_lock = threading.Lock()
+
+
 def get_runtime(spec: str | None = None) -> Runtime:
     """The process-wide runtime for the chosen device (see module docstring)."""
-    return _runtime_for(spec if spec is not None else os.environ.get("UGVIEW_CL_DEVICE"))
+    with _runtime_lock:
+        return _runtime_for(spec if spec is not None else os.environ.get("UGVIEW_CL_DEVICE"))
+
+
+def prewarm(kernels: Callable[[Runtime], list[tuple[str, str, dict | None]]]) -> threading.Thread:
+    """Create the runtime and build ``kernels(runtime)`` (``(program, kernel, defines)`` triples) on a
+    background thread, so the OpenCL start-up (~0.1 s) overlaps reading the input. Errors are left
+    for the renderer's own first call to raise."""
+    def work() -> None:
+        try:
+            rt = get_runtime()
+            for program, kernel, defines in kernels(rt):
+                rt.kernel(program, kernel, defines)
+        except Exception:  # noqa: BLE001 - the render reports it
+            pass
+
+    t = threading.Thread(target=work, name="ugview-cl-prewarm", daemon=True)
+    t.start()
+    return t

@@ -126,6 +126,11 @@ def render(input_path: str | Path, camera: Camera, tf: TransferFunction, width: 
         if info[k] is None and hint:
             info[k] = hint.get(k)
     chosen = choose_method(method, info["kind"], info["cells"], info["points"], memory)
+    if runtime is None and chosen in ("zsweep", "ooc"):  # OpenCL start-up overlaps reading the input
+        from viewer.render.cl import prewarm
+        from viewer.render.sweep import sweep_kernel
+
+        prewarm(lambda rt: [sweep_kernel(rt, indexed=chosen == "zsweep")])
     stats = stats if stats is not None else {}
     common = {"memory": memory, "sink": sink, "stats": stats, "cancel": cancel,
               "on_progress": on_progress, "runtime": runtime}

@@ -165,6 +165,15 @@ def tiles_of(width: int, height: int, tile: int):
             yield x0, y0, min(tile, width - x0), min(tile, height - y0)
 
 
+def sweep_kernel(runtime: object, indexed: bool) -> tuple[str, str, dict | None]:
+    """``(program, kernel, defines)`` of the sweep kernel on this runtime. CPU drivers get
+    ZS_SERIAL: a work-group is one work item sweeping its tile sequentially (no atomics)."""
+    defines = {"ZS_SERIAL": 1} if getattr(runtime, "is_cpu", True) else {}
+    if indexed:
+        defines["ZS_INDEXED"] = 1
+    return "zsweep", "zs_sweep", defines or None
+
+
 def compute_units(runtime: object) -> int:
     return max(1, int(getattr(runtime.device, "max_compute_units", 1) or 1))
 
@@ -183,13 +192,9 @@ class SweepState:
         import pyopencl as cl
 
         self.cl, self.rt, self.q = cl, runtime, runtime.queue
-        # CPU drivers: a work-group is one work item sweeping its tile sequentially (no atomics)
         self.serial = bool(getattr(runtime, "is_cpu", True))
         self.local = 1 if self.serial else LOCAL
-        defines = {"ZS_SERIAL": 1} if self.serial else {}
-        if indexed:
-            defines["ZS_INDEXED"] = 1
-        self.kernel = runtime.kernel("zsweep", "zs_sweep", defines or None)
+        self.kernel = runtime.kernel(*sweep_kernel(runtime, indexed))
         self.npx, self.slots, self.memory = int(npx), int(slots), int(memory)
         self.capacity = int(capacity)
         sx, sy = camera.screen_scale(width, height)

@@ -125,6 +125,7 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     t_start = time.perf_counter()
     cpu_start = time.process_time()
     rt = runtime or get_runtime()
+    st_rt = time.perf_counter() - t_start
     tile = int(tile or default_tile(rt))
     st = stats if stats is not None else {}
     st.update(method="zsweep", device=rt.name, cells=mesh.n_cells, tile=tile, width=width, height=height)
@@ -138,6 +139,7 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
         cells, offsets = tile_lists(ranges, order, ntx, nty)
         st["cells_projected"] = len(cells)  # cells x tiles they meet
         st["setup_seconds"] = time.perf_counter() - t_start
+        st["runtime_seconds"] = st_rt
         _sweep_tiles(rt, camera, tf, out, (eyev, by_id, front), cells, offsets, tile, width, height, memory,
                      st, cancel, on_progress)
         out.close()
