@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -108,7 +109,7 @@ def render(method: str, src: Path, size: int, work: Path, tag: str, memory: str 
     return json.loads(st.read_text()), m.peak_mb, png
 
 
-def peers(ugm: Path, png: Path, size: int, cam, tf) -> list[list]:
+def peers(ugm: Path, png: Path, size: int, cam, tf, repeats: int = 1) -> list[list]:
     from vtk_peers import MAPPERS, psnr, render_vtk, to_vtk_grid
 
     from viewer.io import load
@@ -118,8 +119,11 @@ def peers(ugm: Path, png: Path, size: int, cam, tf) -> list[list]:
     grid = to_vtk_grid(load(ugm))
     rows = []
     for kind in ("projected", "zsweep", "raycast"):
-        img, seconds = render_vtk(grid, cam, tf, size, size, kind)
-        rows.append([MAPPERS[kind], f"{size}x{size}", seconds, psnr(img, ours)])
+        times = []
+        for _ in range(repeats):  # each a fresh mapper and window, timed by its first Render()
+            img, seconds = render_vtk(grid, cam, tf, size, size, kind)
+            times.append(seconds)
+        rows.append([MAPPERS[kind], f"{size}x{size}", statistics.median(times), psnr(img, ours)])
         print(rows[-1], flush=True)
     return rows
 
@@ -162,6 +166,8 @@ def main() -> int:
     ap.add_argument("--vtk-sizes", default="512")
     ap.add_argument("--extra-ooc", default="x64:1024:256M",
                     help="level:size:memory runs of ooc with another budget, comma-separated")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="runs of each x1 render and each VTK mapper (the median is reported)")
     ap.add_argument("--no-write", action="store_true", help="print the section instead of writing results.md")
     args = ap.parse_args()
     if not (DATA / "bluntfinxyz.bin").exists():
@@ -184,7 +190,12 @@ def main() -> int:
             runs = [(m, None) for m in args.methods.split(",")]
             runs += [("ooc", e.split(":")[2]) for e in args.extra_ooc.split(",") if e.startswith(f"{level}:{size}:")]
             for method, memory in runs:
-                st, peak, png = render(method, ugm if method == "zsweep" else ugc, size, work, level, memory)
+                reps = []
+                for _ in range(args.repeats if level == "x1" else 1):
+                    reps.append(render(method, ugm if method == "zsweep" else ugc, size, work, level, memory))
+                reps.sort(key=lambda r: r[0]["seconds"])
+                st, peak, png = reps[len(reps) // 2]  # the median run
+                peak = max(r[1] for r in reps)
                 device = st["device"]
                 row = [f"Blunt Fin {level}", st["cells"], f"{size}x{size}",
                        method + (f" {memory}" if memory else ""), st["seconds"], st["cpu_seconds"],
@@ -194,7 +205,7 @@ def main() -> int:
                 table.append(row)
                 print(row, flush=True)
                 if level == "x1" and method == "zsweep" and str(size) in args.vtk_sizes.split(","):
-                    peer_rows += peers(ugm, png, size, cam, tf)
+                    peer_rows += peers(ugm, png, size, cam, tf, args.repeats)
     body = "\n\n".join([
         markdown_table(["data set", "cells", "image", "method", "seconds", "CPU s", "us / cell", "peak (MB)",
                         "batches",
@@ -209,13 +220,14 @@ def main() -> int:
         f"Machine: {machine()}; wall time of this run {time.time() - t_run:.0f} s; 1-minute load average "
         f"{load0:.1f} at the start and {os.getloadavg()[0]:.1f} at the end (the 2 cores are shared with other "
         "jobs, so wall seconds are pessimistic; CPU s is the steadier measure).",
-        "VTK's mappers in the same run, same camera and transfer function (first `Render()`, setup included), "
-        "PSNR of their 8-bit image against ugview's in-core ZSweep PNG:",
+        f"Blunt Fin x1 rows are the median of {args.repeats} runs (each a fresh process). VTK's mappers in the "
+        "same run, same camera and transfer function (first `Render()` of a fresh mapper and window, setup "
+        f"included; median of {args.repeats}), PSNR of their 8-bit image against ugview's in-core ZSweep PNG:",
         markdown_table(["VTK mapper", "image", "seconds", "PSNR vs ugview (dB)"], peer_rows) if peer_rows
         else "(no VTK runs)",
         "Targets (2 CPU cores):\n\n" + "\n".join(f"- {t}" for t in targets(table, peer_rows)),
         FINDINGS,
-        f"`python benchmarks/zsweep.py --sets {args.sets} --sizes {args.sizes}"
+        f"`python benchmarks/zsweep.py --sets {args.sets} --sizes {args.sizes} --repeats {args.repeats}"
         + (f" --skip {args.skip}" if args.skip else "") + "`",
     ])
     if args.no_write:

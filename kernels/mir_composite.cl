@@ -30,6 +30,24 @@ UG_INLINE ulong mir_lower_bound(__global const mir_record *rec, ulong n, uint p)
     return lo;
 }
 
+// Composite pixel p's records [r, n) (stopping at the first record of another pixel) onto ray.
+// cam: s0 sx, s1 sy, s2 parallel (0/1)
+UG_INLINE ug_ray mir_ray_composite(__global const mir_record *rec, ulong r, ulong n, uint p, int W, int H,
+                                   float4 cam, __global const float8 *tf, int ntf, ug_ray ray) {
+    if (ray.T < 1.0f - UG_OPAQUE) return ray;
+    int i = (int)(p % (uint)W), j = (int)(p / (uint)W);
+    float X = (2.0f * (i + 0.5f) / W - 1.0f) * cam.s0;
+    float Y = (1.0f - 2.0f * (j + 0.5f) / H) * cam.s1;
+    float dl = cam.s2 != 0.0f ? 1.0f : sqrt(X * X + Y * Y + 1.0f);  // |d| with d.z == 1
+    int hint = 0;  // TF table index, carried along the ray (neighbouring segments share a scalar)
+    for (; r < n && rec[r].pixel == p; r++) {
+        mir_record s = rec[r];
+        ug_segment_from(&ray, tf, ntf, s.sf, s.sb, (s.zb - mir_unsortable(s.zkey)) * dl, &hint);
+        if (ray.T < 1.0f - UG_OPAQUE) break;
+    }
+    return ray;
+}
+
 // cam: s0 sx, s1 sy, s2 parallel (0/1)
 // state[sbase + k] is the ray state of pixel pix0 + k
 __kernel void mir_composite(__global const mir_record *rec, ulong n, uint pix0, int npix, int W, int H,
@@ -45,15 +63,21 @@ __kernel void mir_composite(__global const mir_record *rec, ulong n, uint pix0, 
     if (ray.T < 1.0f - UG_OPAQUE) return;
     ulong r = mir_lower_bound(rec, n, p);
     if (r >= n || rec[r].pixel != p) return;
-    int i = (int)(p % (uint)W), j = (int)(p / (uint)W);
-    float X = (2.0f * (i + 0.5f) / W - 1.0f) * cam.s0;
-    float Y = (1.0f - 2.0f * (j + 0.5f) / H) * cam.s1;
-    float dl = cam.s2 != 0.0f ? 1.0f : sqrt(X * X + Y * Y + 1.0f);  // |d| with d.z == 1
-    int hint = 0;  // TF table index, carried along the ray (neighbouring segments share a scalar)
-    for (; r < n && rec[r].pixel == p; r++) {
-        mir_record s = rec[r];
-        ug_segment_from(&ray, tf, ntf, s.sf, s.sb, (s.zb - mir_unsortable(s.zkey)) * dl, &hint);
-        if (ray.T < 1.0f - UG_OPAQUE) break;
-    }
+    ray = mir_ray_composite(rec, r, n, p, W, H, cam, tf, ntf, ray);
     state[sbase + k] = (float4)(ray.rgb, ray.T);
+}
+
+// The records all resident, with first[p] the first record of pixel p (first[W * H] = n).
+__kernel void mir_composite_resident(__global const mir_record *rec, __global const ulong *first, uint pix0,
+                                     int npix, int W, int H, float4 cam, __global const float8 *tf, int ntf,
+                                     __global float4 *state) {
+    int k = get_global_id(0);
+    if (k >= npix) return;
+    uint p = pix0 + (uint)k;
+    ug_ray ray;
+    float4 st = state[k];
+    ray.rgb = st.xyz;
+    ray.T = st.w;
+    ray = mir_ray_composite(rec, first[p], first[p + 1], p, W, H, cam, tf, ntf, ray);
+    state[k] = (float4)(ray.rgb, ray.T);
 }

@@ -101,7 +101,7 @@ class Runtime:
             prg = self._programs.get(key)
             if prg is None:
                 src = (kernels_dir() / f"{name}.cl").read_text()
-                opts = ["-g"] * (os.environ.get("UG_CL_DEBUG") == "1") + [f"-I{kernels_dir()}"] + [f"-D{k}={v}" for k, v in sorted((defines or {}).items())]
+                opts = [f"-I{kernels_dir()}"] + [f"-D{k}={v}" for k, v in sorted((defines or {}).items())]
                 try:
                     prg = cl.Program(self.context, src).build(options=opts)
                 except cl.RuntimeError as e:

@@ -143,12 +143,20 @@ class MirView:
         return 0 < n <= min(self.resident_bytes, dev.max_mem_alloc_size, dev.global_mem_size // 2)
 
     def _make_resident(self) -> None:
+        """Upload the records, and every pixel's first record (so a composite needs no search)."""
         cl = _cl()
         buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY, self.entry.nbytes)
         step = max(1, (8 << 20) // RECORD.itemsize)
+        npx = self.width * self.height
+        counts = np.zeros(npx, np.int64)
         for s in range(0, self.entry.n_records, step):
             recs = self.entry.read(s, s + step)
+            counts += np.bincount(pixel_of(recs["key"]), minlength=npx)
             cl.enqueue_copy(self.rt.queue, buf, recs, dst_offset=s * RECORD.itemsize)
+        first = np.zeros(npx + 1, np.uint64)
+        np.cumsum(counts, out=first[1:])
+        self._first = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                                hostbuf=first)
         self.rt.queue.finish()
         self._resident = buf
 
@@ -178,7 +186,11 @@ class MirView:
             state = self._buffer("state", st.nbytes)
             cl.enqueue_copy(self.rt.queue, state, st)
             if self._resident is not None:
-                self._launch(self._resident, self.entry.n_records, r0 * W, npix, tf_buf, ntf, state)
+                k = self.rt.kernel("mir_composite", "mir_composite_resident")
+                with self.rt.launch_lock:
+                    k(self.rt.queue, _global(npix), (LOCAL,), self._resident, self._first, np.uint32(r0 * W),
+                      np.int32(npix), np.int32(self.width), np.int32(self.height),
+                      self._cam4.view(_cl().cltypes.float4)[0], tf_buf, np.int32(ntf), state)
             else:
                 piece = max(1024, self.memory // 8 // RECORD.itemsize)
                 rb = self._buffer("records", min(b - a, piece) * RECORD.itemsize)

@@ -33,7 +33,6 @@ not depend on the image size or on the mesh size (only on the metacell size).
 from __future__ import annotations
 
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -374,5 +373,5 @@ def _sweep_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.
         z = min(limit, min((r.next_front for r in runs), default=math.inf))
         st["pool_bytes"] = sum(r.cells.nbytes + r.front.nbytes for r in runs)
         st["max_pool_bytes"] = max(st.get("max_pool_bytes", 0), st["pool_bytes"])
-        sweeper.sweep(packed, front, z, cancel, final=not runs and i >= len(mcs) and os.environ.get("FIN", "1") == "1")
+        sweeper.sweep(packed, front, z, cancel, final=not runs and i >= len(mcs))
     st["pool_bytes"] = 0

@@ -2,27 +2,28 @@
 
 The whole indexed mesh is in memory. Per view:
 
-1. every vertex to eye space once (:func:`viewer.render.sweep.eye_points`),
-   every cell's vertices sorted by global id (the kernels' canonical order),
-   cells ordered by the eye depth of their front-most vertex (one argsort);
+1. every vertex to eye space once (:func:`viewer.render.sweep.eye_points`);
+   every cell's vertex ids sorted ascending (the kernels' canonical order,
+   computed once per mesh); cells ordered by the eye depth of their
+   front-most vertex (one argsort);
 2. cells binned to screen tiles by their projected bounding box, vectorized:
-   per row band the cells whose box meets the band, per tile of the band a
-   boolean mask over those (the order by front depth is kept);
-3. per tile, in row-band order, a :class:`~viewer.render.sweep.TileSweeper`
-   sweeps the tile's cells front to back in adaptive batches (kernel 1
-   intersects, kernel 2 sorts and composites the final segments) and the
-   finished tile goes to the sink at once.
+   one expansion of (cell, tile) pairs and one stable sort by tile give every
+   tile's cells in sweep order (:func:`tile_lists`);
+3. whole row bands of tiles go to :func:`viewer.render.sweep.sweep_tiles`:
+   one kernel launch sweeps many tiles, a work-group per tile, each front to
+   back in adaptive batches on the device (rasterize into pending lists, sort
+   and composite the final segments), and the finished tiles go to the sink
+   in row-band order. The kernel reads the cells by index from the eye
+   vertices; nothing is packed on the host.
 
-The only Python loops are over tiles and batches, never over cells.
+The only Python loops are over launches, never over cells or batches.
 
 Defaults, as measured on PoCL with 2 cores (``benchmarks/results.md``, ZSweep
-section, has the profile): tiles of 64 pixels (32 and 128 were slower: more
-tiles re-bin and re-launch, bigger ones make the pending lists leave the
-caches), 64 pending segments a pixel to start with. ``memory`` bounds the
-pending lists only (the mesh is in memory anyway): a list growth that would
-exceed it is a :class:`~viewer.errors.UgviewError` asking for a smaller
-``--tile``. About 85 % of a render is the two kernels; kernel 2 costs what
-the exact segment integral costs.
+section, has the profile): tiles of 64 pixels, 128 pending segments a pixel
+to start with (64 made Blunt Fin grow the lists once, and in core a growth
+re-runs the tile). ``memory`` bounds the pending lists only (the mesh is in
+memory anyway): a list growth that would exceed it is a
+:class:`~viewer.errors.UgviewError` asking for a smaller ``--tile``.
 """
 
 from __future__ import annotations
@@ -125,7 +126,6 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     t_start = time.perf_counter()
     cpu_start = time.process_time()
     rt = runtime or get_runtime()
-    st_rt = time.perf_counter() - t_start
     tile = int(tile or default_tile(rt))
     st = stats if stats is not None else {}
     st.update(method="zsweep", device=rt.name, cells=mesh.n_cells, tile=tile, width=width, height=height)
@@ -139,7 +139,6 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
         cells, offsets = tile_lists(ranges, order, ntx, nty)
         st["cells_projected"] = len(cells)  # cells x tiles they meet
         st["setup_seconds"] = time.perf_counter() - t_start
-        st["runtime_seconds"] = st_rt
         _sweep_tiles(rt, camera, tf, out, (eyev, by_id, front), cells, offsets, tile, width, height, memory,
                      st, cancel, on_progress)
         out.close()
