@@ -152,6 +152,7 @@ UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global floa
     if (n > a && n - a > flags[2]) ZS_MAX(flags[2], n - a);
     float4 r = ray[px];
     if (r.w < UG_T_MIN) { count[px] = 0; return; }
+    if (n == 0) { flags[1] = 1; return; }  // nothing pending: the ray waits as it is
     __global float4 *list = seg + (size_t)px * K;
     for (int c = a + 1; c < n; c++) {
         float4 x = list[c];
@@ -161,18 +162,27 @@ UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global floa
     }
     float3 o, d;
     zs_ray(&v, v.x0 + px % v.tw, v.y0 + px / v.tw, &o, &d);
-    float dl = length(d);
+    float dl = sqrt(d.x * d.x + d.y * d.y + d.z * d.z);
     ug_ray acc;
     acc.rgb = r.xyz; acc.T = r.w;
     int i = 0, j = a;  // heads of the kept and of the new run
     int hint = 0;       // TF table index, carried from segment to segment along the ray
-    while (acc.T >= UG_T_MIN) {
-        int from_new = i >= a || (j < n && zs_less(list[j], list[i]));
-        if (from_new && j >= n) break;
-        float4 g = from_new ? list[j] : list[i];
-        if (!(g.x < Z)) break;
-        if (from_new) j++; else i++;
-        ug_segment_from(&acc, tf, ntf, g.z, g.w, (g.y - g.x) * dl, &hint);
+    if (a == 0) {  // nothing kept from earlier batches (the usual case): one sorted run
+        while (acc.T >= UG_T_MIN && j < n) {
+            float4 g = list[j];
+            if (!(g.x < Z)) break;
+            j++;
+            ug_segment_from(&acc, tf, ntf, g.z, g.w, (g.y - g.x) * dl, &hint);
+        }
+    } else {
+        while (acc.T >= UG_T_MIN) {
+            int from_new = i >= a || (j < n && zs_less(list[j], list[i]));
+            if (from_new && j >= n) break;
+            float4 g = from_new ? list[j] : list[i];
+            if (!(g.x < Z)) break;
+            if (from_new) j++; else i++;
+            ug_segment_from(&acc, tf, ntf, g.z, g.w, (g.y - g.x) * dl, &hint);
+        }
     }
     int keep = 0;
     if (acc.T >= UG_T_MIN) {

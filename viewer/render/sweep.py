@@ -54,9 +54,14 @@ JOB_DTYPE = np.dtype([("x0", "<i4"), ("y0", "<i4"), ("tw", "<i4"), ("th", "<i4")
                       ("pad0", "<i4"), ("pad1", "<i4")])
 
 
-def default_tile(runtime: object) -> int:
-    """Tile edge in pixels: 64 on a CPU device (caches, 2 cores), 128 on a GPU (more pixels in flight)."""
-    return 64 if getattr(runtime, "is_cpu", True) else 128
+def default_tile(runtime: object, in_core: bool = False) -> int:
+    """Tile edge in pixels: on a CPU device 32 in core (a core's pending lists stay in its L2 cache,
+    and more tiles balance the cores; 5-10 % faster than 64 on Blunt Fin up to 1024 x 1024) and 64
+    out of core (per tile the host gathers the cells of every metacell it meets); 128 on a GPU
+    (more pixels in flight)."""
+    if not getattr(runtime, "is_cpu", True):
+        return 128
+    return 32 if in_core else 64
 
 
 def eye_points(camera: Camera, points: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ The whole indexed mesh is in memory. Per view:
 The only Python loops are over launches, never over cells or batches.
 
 Defaults, as measured on PoCL with 2 cores (``benchmarks/results.md``, ZSweep
-section, has the profile): tiles of 64 pixels, 128 pending segments a pixel
+section, has the profile): tiles of 32 pixels on a CPU, 128 pending segments a pixel
 to start with (64 made Blunt Fin grow the lists once, and in core a growth
 re-runs the tile). ``memory`` bounds the pending lists only (the mesh is in
 memory anyway): a list growth that would exceed it is a
@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from threading import Event
 
 import numpy as np
@@ -126,15 +127,17 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     t_start = time.perf_counter()
     cpu_start = time.process_time()
     rt = runtime or get_runtime()
-    tile = int(tile or default_tile(rt))
+    tile = int(tile or default_tile(rt, in_core=True))
     st = stats if stats is not None else {}
     st.update(method="zsweep", device=rt.name, cells=mesh.n_cells, tile=tile, width=width, height=height)
     out = sink if sink is not None else ArraySink(width, height)
     try:
         eyev = eye_vertices(camera, mesh.points, mesh.scalar)
         by_id = cells_by_id(mesh)
-        front, order = sweep_order(eyev, by_id)
-        ranges = bin_cells(camera, eyev, by_id, tile, width, height)
+        with ThreadPoolExecutor(1) as pool:  # NumPy releases the GIL: bin while the main thread sorts
+            binned = pool.submit(bin_cells, camera, eyev, by_id, tile, width, height)
+            front, order = sweep_order(eyev, by_id)
+            ranges = binned.result()
         ntx, nty = -(-width // tile), -(-height // tile)
         cells, offsets = tile_lists(ranges, order, ntx, nty)
         st["cells_projected"] = len(cells)  # cells x tiles they meet
