@@ -165,6 +165,9 @@ def cmd_render(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     install_warning_printer()
+    from viewer.render.cl import prewarm
+
+    prewarm(lambda rt: [])  # the OpenCL start-up overlaps reading the session, camera and input
     session = _load_session(args.session)
     if not args.input and session.get("input"):  # a viewer session names its input (relative: to itself)
         args.input = str(Path(args.session).resolve().parent / session["input"])

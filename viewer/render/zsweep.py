@@ -37,10 +37,8 @@ import numpy as np
 
 from viewer.model import Camera, TetMesh, TransferFunction
 from viewer.render.sweep import (
-    cell_tiles,
     default_tile,
     eye_vertices,
-    row_min,
     sort_rows4,
     sweep_tiles,
     tiles_of,
@@ -67,20 +65,45 @@ def cells_by_id(mesh: TetMesh) -> np.ndarray:
 
 def sweep_order(eyev: np.ndarray, by_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each cell's front-most vertex depth, and the cells in sweep order (by that depth)."""
+    z = np.ascontiguousarray(eyev[:, 2])
     front = np.empty(len(by_id), np.float32)
     for i in range(0, len(by_id), CHUNK):
-        front[i:i + CHUNK] = row_min(eyev[by_id[i:i + CHUNK], 2])
+        c = by_id[i:i + CHUNK]
+        front[i:i + CHUNK] = np.minimum(np.minimum(z[c[:, 0]], z[c[:, 1]]), np.minimum(z[c[:, 2]], z[c[:, 3]]))
     return front, np.argsort(front, kind="stable").astype(np.int32)
 
 
 def bin_cells(camera: Camera, eyev: np.ndarray, cells: np.ndarray, tile: int, width: int,
               height: int) -> tuple[np.ndarray, ...]:
-    """Tile ranges (tx0, tx1, ty0, ty1) of every cell, computed chunk by chunk."""
-    vpix = vertex_pixels(camera, eyev, width, height)
-    parts = [cell_tiles(vpix, cells[i:i + CHUNK], tile, width, height) for i in range(0, len(cells), CHUNK)]
-    if not parts:
-        return tuple(np.zeros(0, np.int32) for _ in range(4))
-    return tuple(np.concatenate([p[k] for p in parts]) for k in range(4))
+    """Tile ranges (tx0, tx1, ty0, ty1) int32 of every cell (empty: tx0 > tx1), as
+    :func:`viewer.render.sweep.cell_tiles` computes them: the vertices' tile numbers first (floor
+    and clip are monotonic, so the min / max over a cell's vertices commute with them), then one
+    min / max of 4 gathered int16 columns per cell."""
+    lo_x, hi_x, lo_y, hi_y = vertex_pixels(camera, eyev, width, height)
+    ntx, nty = -(-width // tile), -(-height // tile)
+
+    def tiles_of_vertices(v: np.ndarray, shift: float, lim: int) -> np.ndarray:
+        t = np.floor(np.clip(v.astype(np.float64) - 0.5 + shift, -1, lim) / tile)
+        return t.astype(np.int16 if max(ntx, nty) < 2**14 else np.int32)
+
+    per_vertex = [(tiles_of_vertices(lo_x, -1.5, width), np.minimum),
+                  (tiles_of_vertices(hi_x, 1.5, width), np.maximum),
+                  (tiles_of_vertices(lo_y, -1.5, height), np.minimum),
+                  (tiles_of_vertices(hi_y, 1.5, height), np.maximum)]
+    out = [np.empty(len(cells), np.int32) for _ in range(4)]
+    for i in range(0, len(cells), CHUNK):
+        c = cells[i:i + CHUNK]
+        for k, (t, fn) in enumerate(per_vertex):
+            out[k][i:i + CHUNK] = fn(fn(t[c[:, 0]], t[c[:, 1]]), fn(t[c[:, 2]], t[c[:, 3]]))
+    tx0, tx1, ty0, ty1 = out
+    empty = (tx1 < 0) | (tx0 > ntx - 1) | (ty1 < 0) | (ty0 > nty - 1)
+    np.clip(tx0, 0, ntx - 1, out=tx0)
+    np.clip(tx1, 0, ntx - 1, out=tx1)
+    np.clip(ty0, 0, nty - 1, out=ty0)
+    np.clip(ty1, 0, nty - 1, out=ty1)
+    tx0[empty] = 1
+    tx1[empty] = 0
+    return tx0, tx1, ty0, ty1
 
 
 def tile_lists(ranges: tuple[np.ndarray, ...], order: np.ndarray, ntx: int, nty: int
@@ -88,14 +111,17 @@ def tile_lists(ranges: tuple[np.ndarray, ...], order: np.ndarray, ntx: int, nty:
     """Every tile's cells in sweep order, concatenated tile after tile (row-band order), and the
     offsets (ntx * nty + 1) of each tile's run: one expansion of (cell, tile) pairs and one
     stable sort by tile, no loop over tiles."""
-    tx0, tx1, ty0, ty1 = (r[order].astype(np.int64) for r in ranges)
+    tx0, tx1, ty0, ty1 = (r[order] for r in ranges)
     wx = np.maximum(tx1 - tx0 + 1, 0)
     n = wx * np.maximum(ty1 - ty0 + 1, 0)
-    pos = np.repeat(np.arange(len(order), dtype=np.int64), n)  # index into `order`, ascending
-    k = np.arange(len(pos), dtype=np.int64) - np.repeat(np.cumsum(n) - n, n)
-    w = wx[pos]
-    tid = (ty0[pos] + k // w) * ntx + tx0[pos] + k % w
-    by_tile = np.argsort(tid.astype(np.int16 if ntx * nty < 2**15 else np.int32), kind="stable")
+    pos = np.repeat(np.arange(len(order), dtype=np.int32), n)  # index into `order`, ascending
+    tid = (ty0 * ntx + tx0)[pos]  # the first tile of each pair's cell ...
+    multi = np.nonzero(n[pos] > 1)[0]  # ... plus, for cells meeting several tiles, the pair's offset
+    if len(multi):
+        k = multi - (np.cumsum(n) - n)[pos[multi]]
+        w = wx[pos[multi]]
+        tid[multi] += (k // w) * ntx + k % w
+    by_tile = np.argsort(tid.astype(np.int16) if ntx * nty < 2**15 else tid, kind="stable")
     offsets = np.zeros(ntx * nty + 1, np.int64)
     np.cumsum(np.bincount(tid, minlength=ntx * nty), out=offsets[1:])
     return order[pos[by_tile]], offsets
