@@ -166,8 +166,12 @@ def cmd_render(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     install_warning_printer()
     from viewer.render.cl import prewarm
+    from viewer.render.sweep import sweep_kernel
 
-    prewarm(lambda rt: [])  # the OpenCL start-up overlaps reading the session, camera and input
+    # the OpenCL start-up and the sweep kernels' builds overlap reading the session, camera and input
+    if args.method in (None, "auto", "zsweep", "ooc"):
+        prewarm(lambda rt: [sweep_kernel(rt, indexed=args.method != "ooc"), sweep_kernel(rt, indexed=False)]
+                [:1 if args.method in ("zsweep", "ooc") else 2])
     session = _load_session(args.session)
     if not args.input and session.get("input"):  # a viewer session names its input (relative: to itself)
         args.input = str(Path(args.session).resolve().parent / session["input"])

@@ -279,14 +279,18 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
                     plan[0], prefetch, st, external)
     st["projected_cells"] = 0
     try:
+        done = 0
         for t, (x0, y0, tw, th) in enumerate(tiles_of(width, height, tile)):
             check_cancel(cancel)
             sweeper.begin(x0, y0, tw, th)
             _sweep_tile(sweeper, pf, lists[t], near, (x0 // tile, y0 // tile), plan[1], st, cancel)
-            out.put(x0, y0, sweeper.finish())
+            sweeper.finish()  # the next tile's first step is prepared while the device finishes this one
             pf.release_all()
-            if on_progress is not None:
-                on_progress(t + 1, len(lists))
+            for tx0, ty0, img in sweeper.completed() + (sweeper.flush() if t == len(lists) - 1 else []):
+                out.put(tx0, ty0, img)
+                done += 1
+                if on_progress is not None:
+                    on_progress(done, len(lists))
     finally:
         pf.close()
     st["tiles"] = len(lists)

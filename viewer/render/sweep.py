@@ -345,14 +345,28 @@ def check_cancel(cancel: object) -> None:
         raise Cancelled()
 
 
+class _Tile:
+    """One tile's host-side state in a :class:`TileSweeper`."""
+
+    def __init__(self, rect: tuple[int, int, int, int], jobs: np.ndarray, strips: int) -> None:
+        self.rect, self.jobs = rect, jobs
+        self.strip_done = np.zeros(strips, bool)
+        self.fresh = True   # no launch has reset its strips yet
+        self.done = False   # every strip opaque
+        self.final_out: np.ndarray | None = None  # its final image, once a final launch is queued
+
+
 class TileSweeper:
     """One tile at a time on the device, fed cells in sweep order (out-of-core ZSweep).
 
     :meth:`begin` starts a tile, :meth:`sweep` hands it the next cells (sorted by
     front, with the depth before which no later cell starts) and :meth:`finish`
-    composites what is left and returns the tile. The tile is cut into one row
-    strip per compute unit, each a job with its own state slot, so every core
-    sweeps its strip of the same cells.
+    queues what is left; :meth:`completed` returns the tiles whose last launch has
+    finished and :meth:`flush` waits for the rest, in tile order. Nothing waits for
+    the device until the next launch needs the previous one's status, so the host
+    prepares the next step (or the next tile's first) while the device sweeps. The
+    tile is cut into one row strip per compute unit, each a job with its own state
+    slot, so every core sweeps its strip of the same cells.
     """
 
     def __init__(self, runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int,
@@ -363,10 +377,16 @@ class TileSweeper:
         self.stats = stats if stats is not None else {}
         self.state = SweepState(runtime, camera, tf, width, height, self.tile * self.strip_rows, self.strips,
                                 memory, capacity, self.stats)
-        self.done = False
-        self.pending = None
-        self.final_out = None
+        self.cur: _Tile | None = None
+        self.pending: tuple | None = None  # (launch handle, jobs, tag, tile) in flight
+        self.queue: list[_Tile] = []       # finished tiles whose final launch may still run
+        self.ready: list[tuple[int, int, np.ndarray]] = []
         self.tag = 0
+
+    @property
+    def done(self) -> bool:
+        """The current tile is opaque everywhere (as far as the steps finished so far tell)."""
+        return self.cur is not None and self.cur.done
 
     @property
     def lists_bytes(self) -> int:
@@ -377,98 +397,105 @@ class TileSweeper:
         return self.state.capacity
 
     def begin(self, x0: int, y0: int, tw: int, th: int) -> None:
-        """Start a tile: transparent rays, empty lists."""
-        self.rect = (x0, y0, tw, th)
+        """Start a tile: transparent rays, empty lists (the device resets them with its first launch)."""
         jobs = []
         for k in range(self.strips):
             r0 = k * self.strip_rows
             if r0 < th:
                 jobs.append((x0, y0 + r0, tw, min(self.strip_rows, th - r0), 0, 0, k, RESET, 0.0, -1, 0, 0))
-        self.jobs = np.array(jobs, JOB_DTYPE)
-        self.strip_done = np.zeros(self.strips, bool)
-        self.fresh = True
-        self.done = False
-        self.pending = None
-        self.final_out = None
+        self.cur = _Tile((x0, y0, tw, th), np.array(jobs, JOB_DTYPE), self.strips)
 
     def sweep(self, packed: np.ndarray, front: np.ndarray, limit: float, cancel: object = None,
               final: bool = False) -> None:
         """Intersect and composite ``packed`` cells (sorted by ``front``); no later cell starts before ``limit``.
 
-        Returns once the cells are on their way to the device and the previous step has finished:
-        the caller prepares the next step while this one runs. :attr:`done` reflects the steps
-        finished so far. ``final``: these are the tile's last cells; the same launch composites
-        what is left and :meth:`finish` only collects the tile."""
-        if self.done or len(packed) == 0:
+        Returns once the cells are on their way to the device and the previous launch has
+        finished: the caller prepares the next step while this one runs. :attr:`done` reflects
+        the steps finished so far. ``final``: these are the tile's last cells; the same launch
+        composites what is left."""
+        t = self.cur
+        if t is None or t.done or len(packed) == 0:
             return
         check_cancel(cancel)
         tag, self.tag = self.tag, 1 - self.tag
         self.state.upload(packed, front, tag)
         self._settle()
-        if self.done:
+        if t.done:
             return
-        jobs = self.jobs.copy()
+        jobs = t.jobs.copy()
         jobs["start"], jobs["end"] = 0, len(packed)
         jobs["limit"] = np.float32(min(limit, 3.0e38))
-        jobs["flags"] = RESET if self.fresh else 0
+        jobs["flags"] = RESET if t.fresh else 0
         out = None
         if final:
             jobs["flags"] |= FINAL
             jobs["out"] = np.arange(len(jobs))
-            out = self.final_out = np.empty((len(jobs), self.state.npx, 4), np.float32)
-        self.fresh = False
-        self.pending = (self.state.launch(jobs, len(jobs), out, tag=tag), jobs, tag)
+            out = t.final_out = np.empty((len(jobs), self.state.npx, 4), np.float32)
+        t.fresh = False
+        self.pending = (self.state.launch(jobs, len(jobs), out, tag=tag), jobs, tag, t)
 
     def _settle(self) -> None:
-        """Wait for the step in flight; a strip that overflowed with one cell gets its lists grown
-        and the rest of that step (whose cells are still on the device)."""
-        if self.pending is None:
-            return
-        handle, jobs, tag = self.pending
-        self.pending = None
-        status = self.state.wait(handle)
-        while True:
-            self.strip_done[jobs["slot"]] = status[:, 2] != 0
-            grow = status[:, 0] == GROW
-            if not grow.any():
-                break
-            self.state.grow()
-            jobs = jobs[grow].copy()  # the others kept their state and are through these cells
-            jobs["start"] = status[grow, 1]
-            jobs["flags"] &= ~RESET
-            if self.final_out is not None:  # their final tiles come from this run
-                part = np.empty((len(jobs), self.state.npx, 4), np.float32)
-                jobs["out"] = np.arange(len(jobs))
-                status = self.state.run(jobs, len(jobs), part, tag=tag)
-                self.final_out[jobs["slot"]] = part
-            else:
-                status = self.state.run(jobs, len(jobs), tag=tag)
-        if self.strip_done.all() and not self.done:
-            self.done = True
-            self.stats["tiles_early_out"] += 1
+        """Wait for the launch in flight; a strip that overflowed with one cell gets its lists grown
+        and the rest of that launch's cells (still on the device) again."""
+        if self.pending is not None:
+            handle, jobs, tag, t = self.pending
+            self.pending = None
+            status = self.state.wait(handle)
+            while True:
+                t.strip_done[jobs["slot"]] = status[:, 2] != 0
+                grow = status[:, 0] == GROW
+                if not grow.any():
+                    break
+                self.state.grow()
+                jobs = jobs[grow].copy()  # the others kept their state and are through these cells
+                jobs["start"] = status[grow, 1]
+                jobs["flags"] &= ~RESET
+                if jobs["flags"][0] & FINAL:  # their final images come from this run
+                    part = np.empty((len(jobs), self.state.npx, 4), np.float32)
+                    jobs["out"] = np.arange(len(jobs))
+                    status = self.state.run(jobs, len(jobs), part, tag=tag)
+                    t.final_out[jobs["slot"]] = part
+                else:
+                    status = self.state.run(jobs, len(jobs), tag=tag)
+            if t.strip_done.all() and not t.done:
+                t.done = True
+                self.stats["tiles_early_out"] += 1
+        # every queued tile but one still in flight is complete now
+        while self.queue and (self.pending is None or self.pending[3] is not self.queue[0]):
+            t = self.queue.pop(0)
+            x0, y0, tw, th = t.rect
+            img = np.empty((th, tw, 4), np.float32)
+            for k, job in enumerate(t.jobs):
+                r0, rows = int(job["y0"]) - y0, int(job["th"])
+                img[r0:r0 + rows] = t.final_out[k, :rows * tw].reshape(rows, tw, 4)
+            self.ready.append((x0, y0, img))
 
-    def finish(self) -> np.ndarray:
-        """Composite what is left and return the tile (th, tw, 4) float32 premultiplied RGBA."""
-        self._settle()
-        x0, y0, tw, th = self.rect
-        jobs = self.jobs
-        out = self.final_out
-        if out is None:  # no final step ran (no cells, or the tile went opaque first)
-            jobs = self.jobs.copy()
+    def finish(self) -> None:
+        """The current tile has no more cells: queue its final composite (if no final step did)."""
+        t, self.cur = self.cur, None
+        if t.final_out is None:  # no final step ran (no cells, or the tile went opaque first)
+            self._settle()  # its strips' state must be final before the composite is queued
+            jobs = t.jobs.copy()
             jobs["start"] = jobs["end"] = 0
             jobs["limit"] = np.float32(3.0e38)
-            jobs["flags"] = FINAL | (RESET if self.fresh else 0)
+            jobs["flags"] = FINAL | (RESET if t.fresh else 0)
             jobs["out"] = np.arange(len(jobs))
-            out = np.empty((len(jobs), self.state.npx, 4), np.float32)
+            t.final_out = np.empty((len(jobs), self.state.npx, 4), np.float32)
             if self.tag not in self.state._inputs:
                 self.state.upload(np.zeros((1, 16), np.float32), np.zeros(1, np.float32), self.tag)
-            status = self.state.run(jobs, len(jobs), out, tag=self.tag)
-            assert not (status[:, 0] == GROW).any(), "a final composite adds no segments"
-        tile = np.empty((th, tw, 4), np.float32)
-        for k, job in enumerate(jobs):
-            r0, rows = int(job["y0"]) - y0, int(job["th"])
-            tile[r0:r0 + rows] = out[k, :rows * tw].reshape(rows, tw, 4)
-        return tile
+            self.pending = (self.state.launch(jobs, len(jobs), t.final_out, tag=self.tag), jobs, self.tag, t)
+        self.queue.append(t)
+
+    def completed(self) -> list[tuple[int, int, np.ndarray]]:
+        """Tiles finished on the device since the last call, in order: (x0, y0, (th, tw, 4) image)."""
+        out, self.ready = self.ready, []
+        return out
+
+    def flush(self) -> list[tuple[int, int, np.ndarray]]:
+        """Wait for everything queued; the remaining tiles in order."""
+        self._settle()
+        self._settle()
+        return self.completed()
 
 
 def sweep_tiles(runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int, tile: int,
