@@ -147,3 +147,18 @@ def test_command_line_errors_and_render(tmp_path):
         fh.write(bytes([b[0] ^ 0x55]))
     bad = run("-o", str(tmp_path / "bad.png"))
     assert bad.returncode == 2 and f"metacell {k} " in bad.stderr and not (tmp_path / "bad.png").exists()
+
+
+def test_deep_layers_overflow_grows_strips_and_never_drops(monkeypatch, ugc_dir):
+    """Out of core the strips' lists grow in place, also in a tile's last (final) launch."""
+    import viewer.render.ooc as ooc
+
+    monkeypatch.setattr(ooc, "CAPACITY", 8)
+    mesh = generate.layers(120)
+    cam = Camera.reset_to(mesh.bounds).elevation(12).azimuth(8)
+    tf = TransferFunction(color=[[0, 1, 0, 0], [1, 0, 0, 1]], opacity=[[0, 0.01], [1, 0.04]], unit_distance=1.0)
+    st: dict = {}
+    got = render_ooc(metacells_of(mesh, ugc_dir, "layers", per=400), cam, tf, 12, 12, tile=12, stats=st)
+    ref = render_reference(mesh, cam, tf, 12, 12)
+    assert st["capacity_growths"] > 0
+    assert np.abs(got - ref).max() < TOL

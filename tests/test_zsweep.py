@@ -62,7 +62,25 @@ def oracle_cases() -> list[tuple[str, TetMesh, Camera, TransferFunction, int]]:
     # looking straight down the hole: rays leave and re-enter / miss the mesh
     m = generate.holed_mesh(6)
     out.append(("holed-axis", m, Camera.reset_to(m.bounds), TransferFunction.default(m.scalar_range, m.bounds), 24))
+    # the eye inside the mesh: cells reaching behind the eye plane take the 3D ray test over the tile
+    m = small_grid(2)
+    tf = TransferFunction.default(m.scalar_range, m.bounds)
+    out.append(("eye-inside", m, Camera(position=[0.7, 0.9, 1.1], focal_point=[2.0, 1.5, 1.2], view_up=[0, 0, 1],
+                                        view_angle=70), tf, 28))
+    # zoomed in: vertices project hundreds of screens away (the rasterizer hands them to the ray test)
+    for parallel in (False, True):
+        cam = Camera(position=[0.93, 1.07, -6.0], focal_point=[0.93, 1.07, 1.0], view_up=[0.2, 1, 0],
+                     view_angle=0.3, parallel_projection=parallel, parallel_scale=0.02)
+        out.append((f"zoomed-{'par' if parallel else 'persp'}", m, cam, tf, 20))
     return out
+
+
+def small_grid(n: int) -> TetMesh:
+    """A cube of n^3 hexahedra split into tetrahedra, with a smooth scalar."""
+    u = np.arange(n + 1, dtype=np.float64)
+    points, cells = generate.hex_grid_tets(np.stack(np.meshgrid(u, u, u, indexing="ij"), -1))
+    s = np.sin(points[:, 0]) + 0.3 * points[:, 1] * points[:, 2] / n
+    return TetMesh(points, cells, s.astype(np.float32), "s")
 
 
 CASES = oracle_cases()
@@ -149,3 +167,30 @@ def test_progress_and_tile_independence():
     b = render_zsweep(mesh, cam, tf, 30, 22, tile=64)
     assert calls[-1] == (20, 20)
     assert np.abs(a - b).max() < 1e-6
+
+
+def test_tile_lists_match_a_loop_over_tiles():
+    """Binning by vertex tile numbers and one stable sort give each tile its cells in sweep order."""
+    from viewer.render.sweep import cell_tiles, eye_vertices, vertex_pixels
+    from viewer.render.zsweep import bin_cells, cells_by_id, sweep_order, tile_lists
+
+    mesh = generate.holed_mesh(6)
+    for cam, size, tile in ((Camera.reset_to(mesh.bounds).azimuth(30), 50, 8),
+                            (Camera.reset_to(mesh.bounds).dolly(3.0), 40, 7)):
+        eyev = eye_vertices(cam, mesh.points, mesh.scalar)
+        by_id = cells_by_id(mesh)
+        front, order = sweep_order(eyev, by_id)
+        assert np.all(np.diff(front[order]) >= 0)
+        ranges = bin_cells(cam, eyev, by_id, tile, size, size + 5)
+        ref = cell_tiles(vertex_pixels(cam, eyev, size, size + 5), by_id, tile, size, size + 5)
+        assert all(np.array_equal(a, b) for a, b in zip(ranges, ref, strict=True))
+        ntx, nty = -(-size // tile), -(-(size + 5) // tile)
+        cells, offsets = tile_lists(ranges, order, ntx, nty)
+        tx0, tx1, ty0, ty1 = (r[order] for r in ranges)
+        spans = ((tx1 - tx0 + 1) * (ty1 - ty0 + 1)).clip(0)
+        assert len(cells) == spans.sum() and spans.max() > 1  # some cells meet several tiles
+        for ty in range(nty):
+            for tx in range(ntx):
+                want = order[(tx0 <= tx) & (tx1 >= tx) & (ty0 <= ty) & (ty1 >= ty)]
+                t = ty * ntx + tx
+                assert np.array_equal(cells[offsets[t]:offsets[t + 1]], want)
