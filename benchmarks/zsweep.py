@@ -32,43 +32,37 @@ OOC_MEMORY = "64M"
 INCORE_MEMORY = "2G"  # in core the mesh is resident anyway; the budget only bounds the pending lists
 
 FINDINGS = """\
-**Profile** (Blunt Fin 512 x 512 in core, OpenCL event times of each kernel plus cProfile of the
-Python side; about 6.6 M segments): kernel 1 (intersection) ~55 %, kernel 2 (sort and composite)
-~40 %, everything on the host (eye transform, sweep order, tile binning, packing, the Python loop
-over ~300 batches, launches of 20-100 us each) under 10 %; the main thread spends ~80 % of the
-render blocked in the per-batch flag read, i.e. waiting for the kernels. Kernel 2 is bound by the
-exact segment integral (`ug_segment`: table walk over the 33 breakpoints of the default transfer
-function, double-precision Psi per piece), the same cost MIR's composite pays for the same
-segments (0.7-0.85 s, MIR section); a float Psi was tried and was not faster on PoCL. Findings that
-changed the code: (1) PoCL builds a kernel variant per work-group size, so letting it pick the local
-size per launch cost ~0.15 s a new batch size (10x slower renders): launches use a fixed local size
-of 64; (2) one big boundary cell looping over thousands of pixels serialized a batch on one core:
-cells are split into work items of 8 rows, and each row tests only the span of the projected
-hull; (3) batches sized by doubling overflowed in 45 of 137 batches: kernel 2 now reports the
-fullest pixel's new and kept counts and the next batch is sized to fit (7 retries);
-(4) NumPy reductions along short rows (`min(axis=1)` of (m, 4), `argsort(axis=1)`) dominated the
-per-metacell preparation: column-wise reductions and a 5-comparator sorting network cut it from
-12.6 to ~5 ms a metacell (x64); (5) kernel 2 sorts only the new segments and merges them with the
-kept ones (5 % at x8). **Depth of the pending lists**: Blunt Fin's boundary-layer cells are long
-and thin, so a cell's front-most vertex is often far in front of where a ray enters it and many
-segments stay pending: the per-pixel capacity grows from 64 to 128 (x1), 256 (x8) and 512 (x64),
-i.e. 32 MB of lists for a 64 x 64 tile at x64. ZSweep's premise of short lists does not hold for
-such grids; no segment is dropped, but the lists and the pool of loaded, unswept cells (27 MB at
-x64) take most of a 64 MB budget. **Out of core**: per-view preparation of a metacell (eye
-coordinates, ownership of the front-most vertex, tile ranges) runs on the prefetch threads; with
-64 MB at x64 the cache holds few metacells besides the lists and the pool, so metacells are read
-5.7 times on average (2,907 reads, 1.6 GB) and the main thread waits 17 s for them; with 256 MB
-they are read 1.3 times and out of core is as fast as in core. Peak RSS out of core: 115 MB (x1),
-168 MB (x8), 214 MB (x64) at `--memory 64M`, against ~105 MB for the interpreter with PoCL loaded:
-at x64 that is about 45 MB over the budget (the grown lists while being re-laid, the upload
-buffers and allocator slack are not all accounted). After this run, `render_ooc` fixes glibc's
-mmap threshold at 1 MiB and its heaps at 2 (`limit_allocator_slack`): x64 at 1024 x 1024 then
-peaked at 184 MB (CPU 59.7 s, same metacell reads), about 15 MB over budget plus baseline. In core
-x64 takes 2.3 GB. The targets against
-VTK are missed: in-core ZSweep is 14x faster than vtkUnstructuredGridVolumeZSweepMapper (26 s here)
-but 3.5x slower than vtkProjectedTetrahedraMapper (0.53 s, approximate: 41.5 dB against our exact
-image); reaching them needs a cheaper exact integral (a Psi table) or fewer pending segments, not
-less host overhead. Not run for time: x8 at 2048 and x64 at 512 and 2048."""
+**Profile and what changed** (Blunt Fin 512 x 512 in core, 6.6 M segments; perf on PoCL's kernel
+objects, variants of the kernel with parts cut out, cProfile of the host). The first version
+(1.1 s) spent 55 % in intersection, 40 % in sort and composite and <10 % on the host, with ~300
+host round trips a frame. In order of gain: (1) **PoCL left OpenCL builtins as calls**: `fmin`,
+`fmax`, `ceil`, `floor`, `dot`, `clamp`, `length` and our own `inline` helpers were out-of-line
+functions (`_cl_fmin` alone was 5 % of kernel 1); `kernels/ugmath.h` has always-inlined versions,
+2x on kernel 1. (2) **Scanline rasterization** (`kernels/raster.h`) instead of a 3D ray test of
+every pixel of a conservative span (2.0 tests per hit): per row the crossings of the 6 edges, taken
+in global vertex order so neighbours compute them bitwise alike (watertight, ties to one side), give
+each face's span; a covered pixel costs one division per entry and exit face, and only pixels within
+ulps of an edge fall back to the ray test (543 of 6.6 M). (3) **The sweep runs on the device**:
+one work-group per tile does its batches itself (intersect, roll back and halve on overflow,
+composite, size the next batch), jobs are taken from a counter longest first, so the host waits once
+per launch and each core owns whole tiles (no two cores write one pixel's list). (4) **CPU
+work-groups of one work item** (`ZS_SERIAL`): no atomics (a locked add per segment was 15 % of the
+kernel), and cells of a batch are appended in sweep order, so the per-pixel insertion sort is nearly
+linear. (5) In core the kernel **gathers cells by index** from the eye vertices (no host packing),
+tile lists come from one expansion and one stable sort, and OpenCL start-up and the kernel build
+overlap reading the input. (6) 32-pixel tiles in core on a CPU (5-10 % over 64). Now, single
+threaded: intersection ~0.10 s, segment integral ~0.08 s, pending lists (append, sort, merge)
+~0.15 s, host setup ~0.05 s; two cores give 1.7x on the kernel. Tried and dropped: k-major list
+layout (25 % slower), batches capped at 512-8192 cells (slower), 96- and 128-pixel tiles.
+**Out of core** a tile is cut into one row strip per core (each strip re-runs the cells' setup), a
+tile's last step composites it in the same launch, and the host prepares the next step (or tile)
+while the device sweeps; PoCL blocks a buffer write queued behind a running kernel (even on a second
+queue), which limits that overlap. At x64 the 64 MB budget holds few metacells beside the pending
+lists, so metacells are re-read (see the MB read column) and the prefetch waits dominate; with 256 MB
+out of core is close to in core. **Depth of the pending lists**: Blunt Fin's boundary-layer cells
+are long and thin, so many segments stay pending: the per-pixel capacity starts at 128 and grows to
+256 (x8) and 512 (x64); no segment is ever dropped. In core x64 takes 2.3 GB (by design `auto`
+picks out of core there)."""
 
 
 def prepare(work: Path, level: str) -> tuple[Path, Path]:

@@ -237,7 +237,7 @@ typedef struct {
 // ctrl: [0] the job counter (zero at launch), then per job 5 ints: code, pos = first cell not
 // swept, done = all opaque, batches, overflow retries.
 // Slot state: (batch size for the next batch, done).
-// Cells: ZS_INDEXED (in core): list[c] is a cell, cellv[list[c]] its 4 vertex ids (ascending)
+// Cells: ZS_INDEXED (in core): list[c] is a cell, cellv[list[c]] its 4 vertex ids (any order)
 // into verts, front[list[c]] its front depth; else (out of core) cell c is packed as
 // verts[4c .. 4c + 3] with front[c], and cellv, list are not read.
 #ifdef ZS_INDEXED
@@ -250,6 +250,11 @@ UG_INLINE void zs_fetch(__global const float4 *verts, __global const int4 *cellv
                         int c, float4 p[4]) {
 #ifdef ZS_INDEXED
     int4 id = cellv[list[c]];
+    // the vertices in increasing global id (the canonical face order): a 5-comparator network
+    int t;
+#define ZS_CSWAP(a, b) if (id.b < id.a) { t = id.a; id.a = id.b; id.b = t; }
+    ZS_CSWAP(x, y) ZS_CSWAP(z, w) ZS_CSWAP(x, z) ZS_CSWAP(y, w) ZS_CSWAP(y, z)
+#undef ZS_CSWAP
     p[0] = verts[id.x]; p[1] = verts[id.y]; p[2] = verts[id.z]; p[3] = verts[id.w];
 #else
     for (int k = 0; k < 4; k++) p[k] = verts[4 * c + k];

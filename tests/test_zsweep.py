@@ -172,13 +172,13 @@ def test_progress_and_tile_independence():
 def test_tile_lists_match_a_loop_over_tiles():
     """Binning by vertex tile numbers and one stable sort give each tile its cells in sweep order."""
     from viewer.render.sweep import cell_tiles, eye_vertices, vertex_pixels
-    from viewer.render.zsweep import bin_cells, cells_by_id, sweep_order, tile_lists
+    from viewer.render.zsweep import bin_cells, sweep_order, tile_lists
 
     mesh = generate.holed_mesh(6)
     for cam, size, tile in ((Camera.reset_to(mesh.bounds).azimuth(30), 50, 8),
                             (Camera.reset_to(mesh.bounds).dolly(3.0), 40, 7)):
         eyev = eye_vertices(cam, mesh.points, mesh.scalar)
-        by_id = cells_by_id(mesh)
+        by_id = mesh.cells.astype(np.int32)
         front, order = sweep_order(eyev, by_id)
         assert np.all(np.diff(front[order]) >= 0)
         ranges = bin_cells(cam, eyev, by_id, tile, size, size + 5)

@@ -280,7 +280,7 @@ class SweepState:
                              self.buffer(f"front{tag}", host[1], ro), host)
 
     def upload_mesh(self, verts: np.ndarray, cellv: np.ndarray, front: np.ndarray) -> None:
-        """Indexed: eye vertices (n, 4), cells' vertex ids (m, 4) ascending, fronts (m,)."""
+        """Indexed: eye vertices (n, 4), cells' vertex ids (m, 4) int32, fronts (m,)."""
         host = (np.ascontiguousarray(verts, np.float32), np.ascontiguousarray(cellv, np.int32),
                 np.ascontiguousarray(front, np.float32))
         ro = self.cl.mem_flags.READ_ONLY
@@ -501,8 +501,8 @@ class TileSweeper:
 def sweep_tiles(runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int, tile: int,
                 memory: int, capacity: int, stats: dict, mesh: tuple[np.ndarray, np.ndarray, np.ndarray],
                 launches, cancel: object = None):
-    """In-core ZSweep of whole tiles. ``mesh`` is (eye vertices (n, 4), cells' vertex ids (m, 4)
-    ascending, cell fronts (m,)); each launch ``(tiles, cells, offsets)`` from the ``launches``
+    """In-core ZSweep of whole tiles. ``mesh`` is (eye vertices (n, 4), cells' vertex ids (m, 4),
+    cell fronts (m,)); each launch ``(tiles, cells, offsets)`` from the ``launches``
     iterator lists tiles (x0, y0, tw, th) and tile k's cells in sweep order at
     ``cells[offsets[k]:offsets[k + 1]]``. Yields ``(x0, y0, image)`` per tile in the given order.
 

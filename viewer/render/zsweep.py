@@ -3,9 +3,9 @@
 The whole indexed mesh is in memory. Per view:
 
 1. every vertex to eye space once (:func:`viewer.render.sweep.eye_points`);
-   every cell's vertex ids sorted ascending (the kernels' canonical order,
-   computed once per mesh); cells ordered by the eye depth of their
-   front-most vertex (one argsort);
+   cells ordered by the eye depth of their front-most vertex (one argsort);
+   the kernel puts each cell's vertex ids in ascending order itself (the
+   canonical face order);
 2. cells binned to screen tiles by their projected bounding box, vectorized:
    one expansion of (cell, tile) pairs and one stable sort by tile give every
    tile's cells in sweep order (:func:`tile_lists`);
@@ -39,7 +39,6 @@ from viewer.model import Camera, TetMesh, TransferFunction
 from viewer.render.sweep import (
     default_tile,
     eye_vertices,
-    sort_rows4,
     sweep_tiles,
     tiles_of,
     vertex_pixels,
@@ -50,25 +49,12 @@ CAPACITY = 128  # pending segments per pixel before a batch is split (grows if o
 LAUNCH_CELLS = 1 << 20  # listed cells per kernel launch (whole row bands; bounds the list and the output)
 
 
-def cells_by_id(mesh: TetMesh) -> np.ndarray:
-    """The mesh's cells with each row's vertex ids ascending (int32), computed once per mesh."""
-    cached = getattr(mesh, "_ug_cells_by_id", None)
-    if cached is not None and cached[0] is mesh.cells:
-        return cached[1]
-    dtype = np.int32 if mesh.n_points < 2**31 else np.int64
-    by_id = np.empty(mesh.cells.shape, dtype)
-    for i in range(0, len(by_id), CHUNK):
-        by_id[i:i + CHUNK] = sort_rows4(mesh.cells[i:i + CHUNK])[0]
-    mesh._ug_cells_by_id = (mesh.cells, by_id)
-    return by_id
-
-
-def sweep_order(eyev: np.ndarray, by_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def sweep_order(eyev: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each cell's front-most vertex depth, and the cells in sweep order (by that depth)."""
     z = np.ascontiguousarray(eyev[:, 2])
-    front = np.empty(len(by_id), np.float32)
-    for i in range(0, len(by_id), CHUNK):
-        c = by_id[i:i + CHUNK]
+    front = np.empty(len(cells), np.float32)
+    for i in range(0, len(cells), CHUNK):
+        c = cells[i:i + CHUNK]
         front[i:i + CHUNK] = np.minimum(np.minimum(z[c[:, 0]], z[c[:, 1]]), np.minimum(z[c[:, 2]], z[c[:, 3]]))
     return front, np.argsort(front, kind="stable").astype(np.int32)
 
@@ -159,16 +145,16 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     out = sink if sink is not None else ArraySink(width, height)
     try:
         eyev = eye_vertices(camera, mesh.points, mesh.scalar)
-        by_id = cells_by_id(mesh)
+        cells4 = mesh.cells if mesh.cells.dtype == np.int32 else mesh.cells.astype(np.int32)
         with ThreadPoolExecutor(1) as pool:  # NumPy releases the GIL: bin while the main thread sorts
-            binned = pool.submit(bin_cells, camera, eyev, by_id, tile, width, height)
-            front, order = sweep_order(eyev, by_id)
+            binned = pool.submit(bin_cells, camera, eyev, cells4, tile, width, height)
+            front, order = sweep_order(eyev, cells4)
             ranges = binned.result()
         ntx, nty = -(-width // tile), -(-height // tile)
         cells, offsets = tile_lists(ranges, order, ntx, nty)
         st["cells_projected"] = len(cells)  # cells x tiles they meet
         st["setup_seconds"] = time.perf_counter() - t_start
-        _sweep_tiles(rt, camera, tf, out, (eyev, by_id, front), cells, offsets, tile, width, height, memory,
+        _sweep_tiles(rt, camera, tf, out, (eyev, cells4, front), cells, offsets, tile, width, height, memory,
                      st, cancel, on_progress)
         out.close()
     except BaseException:
