@@ -2,7 +2,7 @@
 //
 // Inside a cell the scalar is linear along the ray, so a segment is given by
 // (s_front, s_back, length). The transfer function table holds the union of the
-// colour and opacity control points as float8 (s, r, g, b, tau, 0, 0, 0), sorted
+// colour and opacity control points as float8 (s, r, g, b, tau, 1 / (s - s_prev), 0, 0), sorted
 // by s; between two entries c and tau are linear, outside them constant. The
 // segment is split at every table entry it crosses; on each piece, with
 // gf = tau_front * len and gb = tau_back * len,
@@ -111,8 +111,8 @@ UG_INLINE int ug_tf_upper(__global const float8 *tf, int n, float s) {
 UG_INLINE float4 ug_tf_interp(__global const float8 *tf, int n, int k, float s) {
     if (k <= 0) return ug_tf_entry(tf, 0);
     if (k >= n) return ug_tf_entry(tf, n - 1);
-    float s0 = tf[k - 1].s0, s1 = tf[k].s0;
-    return ug_mix(ug_tf_entry(tf, k - 1), ug_tf_entry(tf, k), (s - s0) / (s1 - s0));
+    float8 e = tf[k];  // e.s5 = 1 / (tf[k].s - tf[k-1].s): no division per lookup
+    return ug_mix(ug_tf_entry(tf, k - 1), (float4)(e.s1, e.s2, e.s3, e.s4), (s - tf[k - 1].s0) * e.s5);
 }
 
 // Colour and extinction of the transfer function at s, clamped outside the table.

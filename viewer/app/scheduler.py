@@ -103,8 +103,9 @@ def display_rgba8(image: np.ndarray, background: tuple[float, ...]) -> np.ndarra
     from viewer.render.image import to_rgb8
 
     rgb = to_rgb8(np.asarray(image, np.float32), background)
-    out = np.full(rgb.shape[:2] + (4,), 255, np.uint8)
+    out = np.empty(rgb.shape[:2] + (4,), np.uint8)
     out[..., :3] = rgb
+    out[..., 3] = 255
     return out
 
 

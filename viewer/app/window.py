@@ -10,6 +10,7 @@ drawing; tests drive it frame by frame with synthetic events.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -50,6 +51,11 @@ class ViewerApp:
     def __init__(self, scene: Scene, session: Session, *, visible: bool = True,
                  backend: RenderBackend | None = None, coarse_factor: int = 4, settle: float = 0.12) -> None:
         _no_tqdm_monitor()
+        # Render workers run Python between kernel launches; with the default 5 ms GIL switch
+        # interval a frame could wait several intervals for the GIL (frames over 33 ms while an
+        # out-of-core render streamed). 1 ms keeps the UI thread's waits short.
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, 0.001))
         self.scene = scene
         self.session = session
         self.camera = session.camera
@@ -335,6 +341,7 @@ class ViewerApp:
         if self.closed:
             return
         self.closed = True
+        sys.setswitchinterval(self._switch_interval)
         self.exporter.cancel()
         self.scheduler.close()
         self._prep_pool.shutdown(wait=True, cancel_futures=True)

@@ -197,8 +197,12 @@ class TransferFunction:
         return s, self.rgb(s), self.tau(s)
 
     def table(self) -> np.ndarray:
-        """Breakpoints packed as float32 (k, 8): s, r, g, b, tau, 0, 0, 0 (for OpenCL float8)."""
+        """Breakpoints packed as float32 (k, 8) for OpenCL float8: s, r, g, b, tau, inv, 0, 0 with
+        inv = 1 / (s - s_previous) (0 in the first row), so the kernels interpolate without a division."""
         s, rgb, tau = self.breakpoints()
         t = np.zeros((s.size, 8), dtype=np.float32)
         t[:, 0], t[:, 1:4], t[:, 4] = s, rgb, tau
+        if s.size > 1:
+            gap = np.diff(t[:, 0]).astype(np.float64)
+            t[1:, 5] = np.where(gap > 0, 1.0 / np.where(gap > 0, gap, 1.0), 0.0)
         return t

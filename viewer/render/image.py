@@ -158,8 +158,12 @@ class _FileSink(Sink):
 def to_rgb8(band: np.ndarray, background: Any) -> np.ndarray:
     """Premultiplied RGBA -> 8-bit RGB composited over ``background`` (3 numbers in [0, 1])."""
     bg = np.asarray(background, np.float32).reshape(1, 1, 3)
-    rgb = band[..., :3] + (1.0 - band[..., 3:4]) * bg
-    return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    rgb = (1.0 - band[..., 3:4]) * bg  # one temporary, the rest in place (the window converts every edit)
+    rgb += band[..., :3]
+    np.clip(rgb, 0.0, 1.0, out=rgb)
+    rgb *= 255.0
+    rgb += 0.5
+    return rgb.astype(np.uint8)
 
 
 def to_rgba8(band: np.ndarray) -> np.ndarray:
