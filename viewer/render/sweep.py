@@ -409,8 +409,8 @@ class TileSweeper:
               final: bool = False) -> None:
         """Intersect and composite ``packed`` cells (sorted by ``front``); no later cell starts before ``limit``.
 
-        Returns once the cells are on their way to the device and the previous launch has
-        finished: the caller prepares the next step while this one runs. :attr:`done` reflects
+        Returns once the previous launch has finished and this one is queued: the caller
+        prepares the next step while this one runs. :attr:`done` reflects
         the steps finished so far. ``final``: these are the tile's last cells; the same launch
         composites what is left."""
         t = self.cur
@@ -418,10 +418,12 @@ class TileSweeper:
             return
         check_cancel(cancel)
         tag, self.tag = self.tag, 1 - self.tag
-        self.state.upload(packed, front, tag)
+        # wait first (the wait releases the GIL): on PoCL a write queued behind a running kernel
+        # blocks inside the driver call, with the GIL held, until the kernel ends
         self._settle()
         if t.done:
             return
+        self.state.upload(packed, front, tag)
         jobs = t.jobs.copy()
         jobs["start"], jobs["end"] = 0, len(packed)
         jobs["limit"] = np.float32(min(limit, 3.0e38))
