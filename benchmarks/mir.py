@@ -32,31 +32,21 @@ SETS = {"Blunt Fin": "bluntfinxyz.bin", "Combustion Chamber": "combxyz.bin"}
 TITLE = "MIR (Table 2)"
 
 FINDINGS = """\
-**Profile** (Blunt Fin 512 x 512, 6.6 M segments; cProfile of the Python side, CPU time from
-`getrusage`, kernels timed alone). The render costs about 3.2 s of CPU time in all: projection
-1.7-2.0 s, sort 1.2 s, compositing 0.35-0.45 s. *Projection* is two kernel passes per chunk (count,
-then write at the prefix-sum offsets); testing only each row's span of the projected cell instead
-of its whole box cut the ray tests by 20-30 %. It runs on a worker thread while the main thread
-sorts the runs, so on 2 cores the sort mostly hides behind it (the "sort" column is what is left
-after the last record is projected: the final merge and the entry write). *Sort*: the external
-merge sort of viewer/preprocess/extsort.py with runs of `memory / 2`; about a third is `argsort`
-of the u64 keys (the kernel writes the key into each record, so NumPy computes none), a third the
-gathers of the 20-byte records (3x cheaper since they move rows of a 2-D uint32 view instead of
-doing a structured gather), a third writing and reading runs and the entry (CRC-32 per MiB).
-A distribution sort by screen bands would save the merge pass but needs per-band counts before
-projecting (a second pass over the mesh) and a file a band; with the cheaper gathers it would not
-be much faster, so the one external sort stays. *Compositing* is bound by the exact segment
-integral: about 65 ns of CPU a segment in `ug_segment` (two table look-ups, a linear walk over the
-33 breakpoints of the default transfer function, a double-precision Psi). Walking the records
-alone takes 0.04 s; a one-work-item-per-segment variant was no faster (0.48 vs 0.43 CPU s); a
-binary search instead of the breakpoint walk saved 10-15 % (not adopted: integrate.h is shared);
-single precision saved nothing. Resident records save nothing at 512 x 512 on a CPU device (the
-page cache holds the entry) but 3x at 2048 x 2048, where streaming reads, CRC-checks and copies 2 GB
-per re-composite. **Targets**: missed. Blunt Fin 512 x 512
-takes 3-4.6 s wall here, about 1.6-2.3 s on two idle cores (CPU time / 2); a re-composite about
-0.2 s on two idle cores (0.43 s CPU), twice the 0.1 s target. All timings were taken on a shared
-machine (2 logical CPUs, other jobs running, load average 4 to 7), so wall times are pessimistic
-and noisy by up to 2x; no GPU was lent to this session."""
+**Profile** (Blunt Fin 512 x 512, 6.6 M segments; cProfile of the Python side, perf on PoCL's kernel
+objects, kernels timed alone). *Projection* writes every ray-cell record in one pass (an atomic
+append, batches sized from each cell's projected area) on a worker thread while the main thread
+sorts runs, so on 2 cores most of the sort hides behind it (the "sort" column is what is left after
+the last record: the final merge and the entry write). *Sort*: the external merge sort of
+viewer/preprocess/extsort.py with runs of `memory / 2`; about a third is `argsort` of the u64 keys,
+a third the gathers of the 20-byte records (rows of a 2-D uint32 view), a third writing and reading
+runs and the entry (CRC-32 per MiB). *Compositing* is the exact segment integral. What changed the
+numbers most: PoCL left OpenCL builtins (`fmin`, `fmax`, `ceil`, `dot`, `clamp` ...) as out-of-line
+calls; `kernels/ugmath.h` inlines them (projection and composite both); the transfer-function table
+carries `1 / (s - s_prev)` so a look-up needs no division (re-composite 82 -> 55 ms); resident
+records come with every pixel's first-record offset, so a re-composite does no binary search. A
+re-composite streamed from the cache file reads, CRC-checks and copies the whole entry (126 MB at
+512 x 512); resident records avoid that from the second edit on (the viewer's case). No GPU was lent
+to this session."""
 
 
 def _prepare(name: str, work: Path) -> tuple[Path, Path]:
