@@ -171,8 +171,8 @@ def test_progress_and_tile_independence():
 
 def test_tile_lists_match_a_loop_over_tiles():
     """Binning by vertex tile numbers and one stable sort give each tile its cells in sweep order."""
-    from viewer.render.sweep import cell_tiles, eye_vertices, vertex_pixels
-    from viewer.render.zsweep import bin_cells, sweep_order, tile_lists
+    from viewer.render.sweep import cell_tiles, eye_vertices, tile_lists, vertex_pixels
+    from viewer.render.zsweep import bin_cells, sweep_order
 
     mesh = generate.holed_mesh(6)
     for cam, size, tile in ((Camera.reset_to(mesh.bounds).azimuth(30), 50, 8),

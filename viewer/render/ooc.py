@@ -55,11 +55,12 @@ from viewer.render.sweep import (
     eye_vertices,
     row_min,
     sort_rows4,
+    tile_lists,
     tiles_of,
     vertex_pixels,
 )
 
-PREPARED_BYTES_PER_CELL = 16 + 4 + 8  # cells (local, int32), front, tile ranges (int16)
+PREPARED_BYTES_PER_CELL = 16 + 4 + 8  # cells (local, int32), front, ~2 tile-list entries (int32)
 PREPARED_BYTES_PER_VERTEX = 16          # eye (x, y, z, s)
 CAPACITY = 128
 TAKE, MIN_TAKE = 1 << 16, 2048  # cells packed and handed to the sweeper per step (bounds the copies)
@@ -74,11 +75,13 @@ class Prepared:
     eye: np.ndarray    # (nv, 4) float32 eye-space vertices and scalar
     cells: np.ndarray  # (m, 4) int32 local vertices in increasing global id
     front: np.ndarray  # (m,) float32
-    tiles: np.ndarray  # (m, 4) int16 tx0, tx1, ty0, ty1
+    rect: tuple[int, int, int, int]  # the tiles its cells meet: tx0, ty0, columns, rows
+    by_tile: np.ndarray  # (pairs,) int32: per tile of rect (row-major), its cells in sweep order
+    offsets: np.ndarray  # (columns * rows + 1,) int64 into by_tile
 
     @property
     def nbytes(self) -> int:
-        return self.eye.nbytes + self.cells.nbytes + self.front.nbytes + self.tiles.nbytes
+        return self.eye.nbytes + self.cells.nbytes + self.front.nbytes + self.by_tile.nbytes + self.offsets.nbytes
 
 
 def owned_front_cells(ids: np.ndarray, cells: np.ndarray, n_owned: int, z: np.ndarray) -> np.ndarray:
@@ -109,8 +112,17 @@ def prepare(f: MetacellFile, k: int, camera: Camera, tile: int, width: int, heig
     cells = cells[visible]
     front = row_min(ev[cells, 2])
     order = np.argsort(front, kind="stable")
-    ranges = np.stack([t[visible][order] for t in tiles], axis=1).astype(np.int16)
-    return Prepared(ev, cells[order].astype(np.int32), front[order], ranges)
+    tx0, tx1, ty0, ty1 = (t[visible][order] for t in tiles)
+    if len(order):
+        x0, y0 = int(tx0.min()), int(ty0.min())
+        rect = (x0, y0, int(tx1.max()) - x0 + 1, int(ty1.max()) - y0 + 1)
+    else:
+        rect = (0, 0, 0, 0)
+    # each tile's cells as a slice, so the sweep of a tile only slices (tile_lists' expansion,
+    # on this prefetch thread instead of the main one)
+    by_tile, offsets = tile_lists((tx0 - rect[0], tx1 - rect[0], ty0 - rect[1], ty1 - rect[1]),
+                                  np.arange(len(order), dtype=np.int32), rect[2], rect[3])
+    return Prepared(ev, cells[order].astype(np.int32), front[order], rect, by_tile.astype(np.int32), offsets)
 
 
 def metacell_screen(index: np.ndarray, camera: Camera, tile: int, width: int,
@@ -312,8 +324,11 @@ class Run:
 
 def tile_run(prep: Prepared, tx: int, ty: int) -> Run:
     """The metacell's cells meeting tile (tx, ty), compact (local cells + the metacell's eye vertices)."""
-    t = prep.tiles
-    sel = np.nonzero((t[:, 0] <= tx) & (t[:, 1] >= tx) & (t[:, 2] <= ty) & (t[:, 3] >= ty))[0]
+    x0, y0, w, h = prep.rect
+    if not (0 <= tx - x0 < w and 0 <= ty - y0 < h):
+        return Run(prep.eye, prep.cells[:0], prep.front[:0])
+    t = (ty - y0) * w + (tx - x0)
+    sel = prep.by_tile[prep.offsets[t]:prep.offsets[t + 1]]
     return Run(prep.eye, prep.cells[sel], prep.front[sel])
 
 

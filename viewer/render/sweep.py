@@ -163,6 +163,27 @@ def cell_tiles(vpix: tuple[np.ndarray, ...], cells: np.ndarray, tile: int, width
     return tx0, tx1, ty0, ty1
 
 
+def tile_lists(ranges: tuple[np.ndarray, ...], order: np.ndarray, ntx: int, nty: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Every tile's cells in sweep order, concatenated tile after tile (row-band order), and the
+    offsets (ntx * nty + 1) of each tile's run: one expansion of (cell, tile) pairs and one
+    stable sort by tile, no loop over tiles."""
+    tx0, tx1, ty0, ty1 = (r[order] for r in ranges)
+    wx = np.maximum(tx1 - tx0 + 1, 0)
+    n = wx * np.maximum(ty1 - ty0 + 1, 0)
+    pos = np.repeat(np.arange(len(order), dtype=np.int32), n)  # index into `order`, ascending
+    tid = (ty0 * ntx + tx0)[pos]  # the first tile of each pair's cell ...
+    multi = np.nonzero(n[pos] > 1)[0]  # ... plus, for cells meeting several tiles, the pair's offset
+    if len(multi):
+        k = multi - (np.cumsum(n) - n)[pos[multi]]
+        w = wx[pos[multi]]
+        tid[multi] += (k // w) * ntx + k % w
+    by_tile = np.argsort(tid.astype(np.int16) if ntx * nty < 2**15 else tid, kind="stable")
+    offsets = np.zeros(ntx * nty + 1, np.int64)
+    np.cumsum(np.bincount(tid, minlength=ntx * nty), out=offsets[1:])
+    return order[pos[by_tile]], offsets
+
+
 def tiles_of(width: int, height: int, tile: int):
     """Tiles (x0, y0, tw, th) in row-band order."""
     for y0 in range(0, height, tile):
@@ -323,6 +344,7 @@ class SweepState:
         done = [cl.enqueue_copy(q, ctrl, ctrl_buf, is_blocking=False)]
         if out is not None:
             done.append(cl.enqueue_copy(q, out, out_buf, is_blocking=False))
+        q.flush()  # start it now: queued commands may wait for a flush, and the host goes on meanwhile
         self.stats["kernel_seconds"] += time.perf_counter() - t0
         return done, ctrl, jobs  # the host arrays stay alive until the copies ran
 

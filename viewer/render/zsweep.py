@@ -40,6 +40,7 @@ from viewer.render.sweep import (
     default_tile,
     eye_vertices,
     sweep_tiles,
+    tile_lists,
     tiles_of,
     vertex_pixels,
 )
@@ -90,27 +91,6 @@ def bin_cells(camera: Camera, eyev: np.ndarray, cells: np.ndarray, tile: int, wi
     tx0[empty] = 1
     tx1[empty] = 0
     return tx0, tx1, ty0, ty1
-
-
-def tile_lists(ranges: tuple[np.ndarray, ...], order: np.ndarray, ntx: int, nty: int
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """Every tile's cells in sweep order, concatenated tile after tile (row-band order), and the
-    offsets (ntx * nty + 1) of each tile's run: one expansion of (cell, tile) pairs and one
-    stable sort by tile, no loop over tiles."""
-    tx0, tx1, ty0, ty1 = (r[order] for r in ranges)
-    wx = np.maximum(tx1 - tx0 + 1, 0)
-    n = wx * np.maximum(ty1 - ty0 + 1, 0)
-    pos = np.repeat(np.arange(len(order), dtype=np.int32), n)  # index into `order`, ascending
-    tid = (ty0 * ntx + tx0)[pos]  # the first tile of each pair's cell ...
-    multi = np.nonzero(n[pos] > 1)[0]  # ... plus, for cells meeting several tiles, the pair's offset
-    if len(multi):
-        k = multi - (np.cumsum(n) - n)[pos[multi]]
-        w = wx[pos[multi]]
-        tid[multi] += (k // w) * ntx + k % w
-    by_tile = np.argsort(tid.astype(np.int16) if ntx * nty < 2**15 else tid, kind="stable")
-    offsets = np.zeros(ntx * nty + 1, np.int64)
-    np.cumsum(np.bincount(tid, minlength=ntx * nty), out=offsets[1:])
-    return order[pos[by_tile]], offsets
 
 
 def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: int, height: int, *,
