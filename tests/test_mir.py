@@ -291,3 +291,21 @@ def test_zoomed_in_cells_far_off_screen(parallel, tmp_path):
                  view_angle=0.3, parallel_projection=parallel, parallel_scale=0.02)
     tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
     _check(mesh, cam, tf, 24, 24, tmp_path, min_alpha=0.3)
+
+
+@pytest.mark.parametrize("mesh_name, size", [("holed", 24), ("tet", 200)])
+def test_resident_recomposite_equals_streamed(mesh_name, size, tmp_path):
+    """From the second composite on the records are resident: with a per-pixel offsets table (many
+    records a pixel) or with the binary search (a small mesh in a big image); both equal streaming."""
+    mesh = gen.holed_mesh(6) if mesh_name == "holed" else gen.single_tet()
+    cam = Camera.reset_to(mesh.bounds).azimuth(30).elevation(15)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    tf2 = TransferFunction(color=tf.color, opacity=[[p[0], min(1.0, 2 * p[1])] for p in tf.opacity],
+                           unit_distance=tf.unit_distance)
+    with render_mir(mesh, cam, tf, size, size, cache_dir=tmp_path) as view:
+        streamed = view.composite(tf2)
+        resident = view.composite(tf2)
+        assert view._resident is not None
+        assert (view._first is not None) == (mesh_name == "holed")
+        assert np.array_equal(streamed, resident)
+        assert resident[..., 3].max() > 0.05

@@ -148,15 +148,20 @@ class MirView:
         buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY, self.entry.nbytes)
         step = max(1, (8 << 20) // RECORD.itemsize)
         npx = self.width * self.height
-        counts = np.zeros(npx, np.int64)
+        # the offsets table (8 bytes a pixel) only where it is no bigger than the records themselves:
+        # a small mesh in a huge image keeps the binary search instead
+        counts = np.zeros(npx, np.int64) if 8 * (npx + 1) <= self.entry.nbytes else None
         for s in range(0, self.entry.n_records, step):
             recs = self.entry.read(s, s + step)
-            counts += np.bincount(pixel_of(recs["key"]), minlength=npx)
+            if counts is not None:
+                counts += np.bincount(pixel_of(recs["key"]), minlength=npx)
             cl.enqueue_copy(self.rt.queue, buf, recs, dst_offset=s * RECORD.itemsize)
-        first = np.zeros(npx + 1, np.uint64)
-        np.cumsum(counts, out=first[1:])
-        self._first = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                                hostbuf=first)
+        self._first = None
+        if counts is not None:
+            first = np.zeros(npx + 1, np.uint64)
+            np.cumsum(counts, out=first[1:])
+            self._first = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                                    hostbuf=first)
         self.rt.queue.finish()
         self._resident = buf
 
@@ -185,7 +190,9 @@ class MirView:
         if b > a:
             state = self._buffer("state", st.nbytes)
             cl.enqueue_copy(self.rt.queue, state, st)
-            if self._resident is not None:
+            if self._resident is not None and self._first is None:
+                self._launch(self._resident, self.entry.n_records, r0 * W, npix, tf_buf, ntf, state)
+            elif self._resident is not None:
                 k = self.rt.kernel("mir_composite", "mir_composite_resident")
                 with self.rt.launch_lock:
                     k(self.rt.queue, _global(npix), (LOCAL,), self._resident, self._first, np.uint32(r0 * W),
@@ -247,7 +254,7 @@ class MirView:
         return None
 
     def close(self) -> None:
-        self._resident = None
+        self._resident = self._first = None
         self._bufs.clear()
         self.entry.close()
 
