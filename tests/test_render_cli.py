@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -190,3 +192,15 @@ def test_ugn_needs_mir(demo, tmp_path):
     normalize(demo[1], ugn, progress=False)
     r = _run("render", str(ugn), "--method", "zsweep", "-o", str(tmp_path / "x.png"))
     assert r.returncode == 2 and "--method mir" in r.stderr and r.stderr.count("\n") == 1
+
+
+@pytest.mark.parametrize("method", ["zsweep", "ooc"])
+def test_zsweep_renders_report_progress_in_percent(demo, tmp_path, method):
+    """The window's export reads `NN%|` from the render's stderr: ZSweep counts tiles like MIR rows."""
+    path, _ = demo
+    env = dict(os.environ, UGVIEW_PROGRESS="1")
+    r = subprocess.run([sys.executable, "-m", "viewer.cli", "render", str(path), "--method", method, "--size", "96x96",
+                        "--tile", "16", "--cache", str(tmp_path / "c"), "-o", str(tmp_path / "p.png")],
+                       capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    assert re.search(r"render:\s+\d{1,3}%\|", r.stderr), r.stderr[-500:]

@@ -132,8 +132,40 @@ def render(input_path: str | Path, camera: Camera, tf: TransferFunction, width: 
 
         prewarm(lambda rt: [sweep_kernel(rt, indexed=chosen == "zsweep")])
     stats = stats if stats is not None else {}
+    tile_bar = _TileBar(f"{chosen}: render") if progress and on_progress is None and chosen != "mir" else None
     common = {"memory": memory, "sink": sink, "stats": stats, "cancel": cancel,
-              "on_progress": on_progress, "runtime": runtime}
+              "on_progress": on_progress or tile_bar, "runtime": runtime}
+    try:
+        out = _render_with(chosen, input_path, camera, tf, width, height, cache_dir, tile, progress, common)
+    finally:
+        if tile_bar is not None:
+            tile_bar.close()
+    stats["method"] = chosen
+    return out
+
+
+class _TileBar:
+    """A progress bar over the tiles of a ZSweep render (``on_progress(done, total)``); the window's
+    export reads its percentages from ``ugview render``'s stderr, as for MIR."""
+
+    def __init__(self, desc: str) -> None:
+        self.desc, self.pb = desc, None
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.pb is None:
+            from viewer.preprocess.extsort import maybe_bar
+
+            self.pb = maybe_bar(self.desc, total, unit="tile")
+        self.pb.update(done - self.pb.n)
+
+    def close(self) -> None:
+        if self.pb is not None:
+            self.pb.close()
+
+
+def _render_with(chosen: str, input_path: str | Path, camera: Camera, tf: TransferFunction, width: int,
+                 height: int, cache_dir: str | Path | None, tile: int | None, progress: bool,
+                 common: dict) -> np.ndarray | None:
     if chosen == "mir":
         from viewer.render.mir import render_mir
 
@@ -141,7 +173,7 @@ def render(input_path: str | Path, camera: Camera, tf: TransferFunction, width: 
                           progress=progress, **common)
         image = view.image
         view.close()
-        out = image if sink is None else None
+        out = image if common["sink"] is None else None
     elif chosen == "zsweep":
         from viewer.io import load
         from viewer.render.zsweep import render_zsweep
@@ -150,7 +182,6 @@ def render(input_path: str | Path, camera: Camera, tf: TransferFunction, width: 
     else:
         from viewer.render.ooc import render_ooc
 
-        mc = _metacells_for(Path(input_path), cache_dir, memory, progress)
+        mc = _metacells_for(Path(input_path), cache_dir, common["memory"], progress)
         out = render_ooc(mc, camera, tf, width, height, tile=tile, **common)
-    stats["method"] = chosen
     return out
