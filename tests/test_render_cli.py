@@ -204,3 +204,22 @@ def test_zsweep_renders_report_progress_in_percent(demo, tmp_path, method):
                        capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
     assert re.search(r"render:\s+\d{1,3}%\|", r.stderr), r.stderr[-500:]
+
+
+def test_exit_while_opencl_still_starts_is_clean():
+    """A command that fails while the OpenCL prewarm thread still starts OpenCL or builds a kernel
+    keeps its own exit code and a clean stderr (the thread is joined at exit; as a daemon it was
+    once unwound inside the driver at shutdown: "terminate called without an active exception",
+    exit -6, seen in `test_ooc.py::test_command_line_errors_and_render`)."""
+    code = ("import random, sys, time\n"
+            "from viewer.render.cl import prewarm, _cl\n"
+            "def build(rt):\n"
+            "    src = '__kernel void k(__global float *o) { o[0] = %r; }' % random.random()\n"
+            "    _cl().Program(rt.context, src).build()\n"
+            "    return []\n"
+            "prewarm(build)\n"
+            "time.sleep(float(sys.argv[1]))\n"
+            "sys.exit(2)\n")
+    for delay in ("0", "0.05", "0.15"):  # exit before, while and after OpenCL starts
+        r = subprocess.run([sys.executable, "-c", code, delay], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and "terminate" not in r.stderr, r.stderr[-300:]

@@ -158,6 +158,8 @@ def prewarm(kernels: Callable[[Runtime], list[tuple[str, str, dict | None]]]) ->
         except Exception:  # noqa: BLE001 - the render reports it
             pass
 
-    t = threading.Thread(target=work, name="ugview-cl-prewarm", daemon=True)
+    # not a daemon: the interpreter joins it before shutting down, so a command that fails fast
+    # (a user error found while OpenCL still starts) exits cleanly instead of aborting in the driver
+    t = threading.Thread(target=work, name="ugview-cl-prewarm", daemon=False)
     t.start()
     return t
