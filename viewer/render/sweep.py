@@ -280,7 +280,9 @@ class SweepState:
         self.stats["capacity_growths"] += 1
 
     def buffer(self, name: str, host: np.ndarray, flags: object = None) -> object:
-        """A device buffer ``name`` holding ``host`` (reused while big enough; the copy is not blocking)."""
+        """A device buffer ``name`` holding ``host`` (reused while big enough). The copy is queued
+        without waiting, but PoCL holds it (and the calling thread, GIL included) behind a running
+        kernel, so callers upload while the queue is idle."""
         buf, cap = self._bufs.get(name, (None, 0))
         if host.nbytes > cap or buf is None:
             cap = max(host.nbytes, 2 * cap, 1 << 12)
@@ -293,7 +295,8 @@ class SweepState:
     def upload(self, packed: np.ndarray, front: np.ndarray, tag: int = 0) -> None:
         """Packed cells (m, 16) and their fronts (m,) for launches with this ``tag`` (not indexed).
 
-        Two tags double-buffer: cells for the next launch are copied while the last one runs."""
+        Two tags alternate, so a launch's cells stay on the device until the next step is uploaded
+        (a strip that overflows re-runs the rest of its launch from them)."""
         host = (np.ascontiguousarray(packed, np.float32), np.ascontiguousarray(front, np.float32))
         ro = self.cl.mem_flags.READ_ONLY
         dummy = self.buffer("dummy", np.zeros(4, np.int32), ro)
