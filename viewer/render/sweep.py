@@ -24,9 +24,10 @@ same pixel and the host waits once per launch, not once per batch.
 * :func:`sweep_tiles`: whole tiles, each from reset to its final image
   (in-core ZSweep).
 
-Packed cells are float32 ``(m, 16)``: 4 vertices x (x, y, z, s) in eye space,
-ordered by increasing *global* vertex id (:func:`pack_cells`), so the
-kernel's canonical face order is the same in every cell sharing a face.
+Out of core, packed cells are float32 ``(m, 16)``: 4 vertices x (x, y, z, s) in eye
+space, ordered by increasing *global* vertex id; in core the kernel reads cells by index
+and orders their vertex ids itself. Either way the kernel's canonical face order is the
+same in every cell sharing a face.
 Eye coordinates come from :func:`eye_points`, an element-wise float64
 transform (no BLAS, whose rounding may depend on the array's length): a
 vertex gets bitwise the same eye coordinates whichever array it is in.
@@ -108,16 +109,6 @@ def sort_rows4(keys: np.ndarray, payload: np.ndarray | None = None) -> tuple[np.
         if p is not None:
             p[a], p[b] = np.where(swap, p[b], p[a]), np.where(swap, p[a], p[b])
     return np.stack(k, axis=1), (np.stack(p, axis=1) if p is not None else None)
-
-
-def pack_cells(eyev: np.ndarray, cells_by_id: np.ndarray) -> np.ndarray:
-    """(m, 16) float32 packed cells; ``cells_by_id`` rows sorted by increasing global vertex id."""
-    return eyev[cells_by_id].reshape(-1, 16)
-
-
-def cell_fronts(packed: np.ndarray) -> np.ndarray:
-    """Eye depth of every packed cell's front-most vertex (m,) float32."""
-    return row_min(packed[:, 2::4])
 
 
 def vertex_pixels(camera: Camera, eyev: np.ndarray, width: int, height: int) -> tuple[np.ndarray, ...]:
