@@ -37,6 +37,23 @@
 
 #define UG_T_MIN (1.0f - UG_OPAQUE)
 
+// Pending-list layout. Fixed (default): pixel px owns segments [px K, px K + K) of its slot.
+// ZS_POOLED (CPU drivers out of core, where device memory is process memory): the slot's
+// NPX x K segments are one pool; pixel px owns [base[px], base[px + 1]), laid out in pixel order,
+// each region its pending segments plus the same headroom H. After each batch the regions are
+// re-laid for what each pixel keeps (zs_relayout), so the pool follows the mean depth of the
+// pending lists, not the deepest pixel's (Blunt Fin x64: mean 83, deepest 512).
+#ifdef ZS_POOLED
+#ifndef ZS_SERIAL
+#error "ZS_POOLED re-lays the pool serially: it needs ZS_SERIAL"
+#endif
+#define ZS_LBASE(px) base[px]
+#define ZS_LCAP(px) (base[(px) + 1] - base[px])
+#else
+#define ZS_LBASE(px) ((px) * K)
+#define ZS_LCAP(px) K
+#endif
+
 typedef struct {
     int x0, y0, tw, th;   // tile origin and size in image pixels
     int W, H;             // image size
@@ -83,7 +100,7 @@ UG_INLINE int zs_cover(const zs_view *v, const float4 p[4], float px[4], float p
 
 // Rasterize one packed cell into the job's pending lists.
 UG_INLINE void zs_cell(const float4 p[4], const zs_view *vp, __global const float4 *ray, __global int *count,
-                       __global float4 *seg, int K, volatile __local int *flags) {
+                       __global float4 *seg, int K, __global const int *base, volatile __local int *flags) {
     const zs_view v = *vp;
     float3 e[4], key[4];
     float s[4];
@@ -127,7 +144,7 @@ UG_INLINE void zs_cell(const float4 p[4], const zs_view *vp, __global const floa
             }
             if (!hit) continue;
             int slot = ZS_INC(count[px]);
-            if (slot < K) seg[px * K + slot] = (float4)(zf, zb, sf, sb);
+            if (slot < ZS_LCAP(px)) seg[ZS_LBASE(px) + slot] = (float4)(zf, zb, sf, sb);
             else flags[0] = 1;
         }
     }
@@ -143,8 +160,8 @@ UG_INLINE int zs_less(float4 a, float4 b) {  // by z_front, then z_back (no bran
 // linear in the kept length. When the tail is too short for the new remains, an insertion
 // sort of the remains does it instead.
 UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global float4 *ray, __global int *count,
-                                int before, __global float4 *seg, int K, __global const float8 *tf, int ntf,
-                                volatile __local int *flags) {
+                                int before, __global float4 *seg, int K, __global const int *base,
+                                __global const float8 *tf, int ntf, volatile __local int *flags) {
     const zs_view v = *vp;
     int n = count[px];
     int a = ug_min(before, n);
@@ -153,7 +170,8 @@ UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global floa
     float4 r = ray[px];
     if (r.w < UG_T_MIN) { count[px] = 0; return; }
     if (n == 0) { flags[1] = 1; return; }  // nothing pending: the ray waits as it is
-    __global float4 *list = seg + (size_t)px * K;
+    __global float4 *list = seg + ZS_LBASE(px);
+    const int cap = ZS_LCAP(px);
     for (int c = a + 1; c < n; c++) {
         float4 x = list[c];
         int b = c - 1;
@@ -192,13 +210,13 @@ UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global floa
             // already in order (the usual case: the new segments lie behind the kept ones)
             for (int c = 0; c < na; c++) list[c] = list[i + c];
             for (int c = 0; c < nb; c++) list[na + c] = list[j + c];
-        } else if (nb <= K - n) {
+        } else if (nb <= cap - n) {
             // the new remains to the free tail, the kept ones to the front, then merge backwards
             // into [0, keep): the write position never passes an unread kept segment
-            for (int c = 0; c < nb; c++) list[K - nb + c] = list[j + c];
+            for (int c = 0; c < nb; c++) list[cap - nb + c] = list[j + c];
             for (int c = 0; c < na; c++) list[c] = list[i + c];
-            int ia = na - 1, jb = K - 1, w = keep - 1;
-            while (jb >= K - nb) {
+            int ia = na - 1, jb = cap - 1, w = keep - 1;
+            while (jb >= cap - nb) {
                 if (ia >= 0 && zs_less(list[jb], list[ia])) list[w--] = list[ia--];
                 else list[w--] = list[jb--];
             }
@@ -218,6 +236,36 @@ UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global floa
     ray[px] = (float4)(acc.rgb, acc.T);
     if (acc.T >= UG_T_MIN) flags[1] = 1;
 }
+
+#ifdef ZS_POOLED
+// Re-lay the pool (P segments) for the lists' present lengths, in place: region px becomes
+// [b_px, b_px + count[px] + H) with b the prefix sums and H = (P - sum count) / npx (the
+// headroom of every pixel for the next batch; returned). A region moves down or up. Regions keep
+// pixel order and each list sits at its region's start, so the ones moving down can move in a
+// forward pass (a destination ends before the next region's old start) and then the ones moving
+// up in a backward pass (a destination ends before the next region's new start, already moved).
+// nb: npx ints of scratch. Serial (ZS_SERIAL).
+UG_INLINE int zs_relayout(__global float4 *seg, __global int *base, __global const int *count, __global int *nb,
+                          int npx, int P) {
+    int total = 0;
+    for (int px = 0; px < npx; px++) total += count[px];
+    int H = (P - total) / npx;
+    int b = 0;
+    for (int px = 0; px < npx; px++) {
+        int ob = base[px], n = count[px];
+        nb[px] = b;
+        if (b < ob) for (int c = 0; c < n; c++) seg[b + c] = seg[ob + c];
+        b += n + H;
+    }
+    for (int px = npx - 1; px >= 0; px--) {
+        int ob = base[px], n = count[px], d = nb[px];
+        if (d > ob) for (int c = n - 1; c >= 0; c--) seg[d + c] = seg[ob + c];
+    }
+    for (int px = 0; px < npx; px++) base[px] = nb[px];
+    base[npx] = b;
+    return H;
+}
+#endif
 
 typedef struct {
     int x0, y0, tw, th;   // pixel rectangle
@@ -265,8 +313,8 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
                        __global const float *front,
                        __global const zs_job *jobs, int njobs, volatile __global int *ctrl,
                        zs_view view, int NPX, __global float4 *rays, __global int *counts,
-                       __global int *saved, __global float4 *segs, int K, __global int2 *slots,
-                       __global float4 *out,
+                       __global int *saved, __global float4 *segs, int K, __global int *bases,
+                       __global int2 *slots, __global float4 *out,
                        __global const float8 *tf, int ntf, int first_batch) {
     volatile __local int l_job;
     volatile __local int flags[4];  // overflow, any pixel not opaque, most added, most kept
@@ -286,10 +334,15 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
         __global int *count = counts + (size_t)slot * NPX;
         __global int *save = saved + (size_t)slot * NPX;
         __global float4 *seg = segs + (size_t)slot * NPX * K;
+        __global int *base = bases + (size_t)slot * (NPX + 1);
         if (jb.flags & ZS_RESET) {
             for (int px = lid; px < npx; px += L) { ray[px] = (float4)(0.0f, 0.0f, 0.0f, 1.0f); count[px] = 0; }
             if (lid == 0) slots[slot] = (int2)(first_batch > 0 ? first_batch : ug_max(slots[slot].x, 1), 0);
         }
+#ifdef ZS_POOLED
+        // every launch re-lays the pool: after a reset, and after the host grew it (K doubled)
+        int H = zs_relayout(seg, base, count, save, npx, NPX * K);
+#endif
         barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
         int2 st = slots[slot];
         int batch = st.x, done = st.y, pos = jb.start, code = 0, nbatch = 0, nretry = 0;
@@ -306,7 +359,7 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
             for (int c = c0; c < c1; c++) {
                 float4 p[4];
                 zs_fetch(verts, cellv, list, c, p);
-                zs_cell(p, &v, ray, count, seg, K, flags);
+                zs_cell(p, &v, ray, count, seg, K, base, flags);
             }
             barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
             nbatch++;
@@ -318,14 +371,19 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
                 continue;
             }
             for (int px = lid; px < npx; px += L)
-                zs_composite_px(&v, px, Z, ray, count, save[px], seg, K, tf, ntf, flags);
+                zs_composite_px(&v, px, Z, ray, count, save[px], seg, K, base, tf, ntf, flags);
             barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
             pos += b;
-            int added = flags[2], kept = flags[3];
+            int added = flags[2];
             if (!flags[1]) done = 1;
+#ifdef ZS_POOLED
+            H = zs_relayout(seg, base, count, save, npx, NPX * K);
+            float room = (float)ug_max(H, 1);
+#else
+            float room = (float)ug_max(K - flags[3], 1);
+#endif
             if (added == 0) batch = ug_min(4 * b, ZS_MAX_BATCH);
             else {
-                float room = (float)ug_max(K - kept, 1);
                 batch = (int)ug_clamp(0.75f * room * (float)b / (float)added, 1.0f, (float)ug_min(4 * b, ZS_MAX_BATCH));
             }
         }
@@ -334,7 +392,7 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
             for (int k = lid; k < 4; k += L) flags[k] = 0;
             barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
             for (int px = lid; px < npx; px += L)
-                zs_composite_px(&v, px, jb.limit, ray, count, count[px], seg, K, tf, ntf, flags);
+                zs_composite_px(&v, px, jb.limit, ray, count, count[px], seg, K, base, tf, ntf, flags);
             barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
         }
         if (code == 0 && (jb.flags & ZS_FINAL) && jb.out >= 0) {

@@ -80,7 +80,7 @@ def test_small_budget_rereads_and_stays_correct(ugc_dir):
     big: dict = {}
     small: dict = {}
     a = render_ooc(path, cam, tf, 32, 32, tile=8, memory=8 << 20, stats=big)
-    b = render_ooc(path, cam, tf, 32, 32, tile=8, memory=1 << 20, stats=small)
+    b = render_ooc(path, cam, tf, 32, 32, tile=8, memory=5 << 18, stats=small)
     assert np.abs(a - b).max() < 1e-6
     assert small["metacells_read"] > big["metacells_read"] == big["metacells_total"]
     assert small["max_resident_metacells"] < big["max_resident_metacells"]

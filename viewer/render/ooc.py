@@ -60,12 +60,13 @@ from viewer.render.sweep import (
     vertex_pixels,
 )
 
-PREPARED_BYTES_PER_CELL = 16 + 4 + 8  # cells (local, int32), front, ~2 tile-list entries (int32)
 PREPARED_BYTES_PER_VERTEX = 16          # eye (x, y, z, s)
 CAPACITY = 128
 TAKE, MIN_TAKE = 1 << 16, 2048  # cells packed and handed to the sweeper per step (bounds the copies)
 STEP_BYTES_PER_CELL = 400  # packed (64) x 3 copies, work items (~5 x 16), row temporaries (~128)
 PREPARE_FACTOR = 6  # raw bytes + id gathers and sorts while a metacell is prepared
+HEAP_SLACK = 0.2  # of the budget: freed blocks the C heap keeps, the driver's upload buffers (measured
+#                  13 MB over the accounted bytes at the peak of Blunt Fin x64, 1024 x 1024, 64 MB)
 
 
 @dataclass
@@ -73,10 +74,10 @@ class Prepared:
     """The cells one metacell projects in this view, ordered by front-most vertex depth (compact)."""
 
     eye: np.ndarray    # (nv, 4) float32 eye-space vertices and scalar
-    cells: np.ndarray  # (m, 4) int32 local vertices in increasing global id
+    cells: np.ndarray  # (m, 4) local vertices in increasing global id (uint16 where they fit, else int32)
     front: np.ndarray  # (m,) float32
     rect: tuple[int, int, int, int]  # the tiles its cells meet: tx0, ty0, columns, rows
-    by_tile: np.ndarray  # (pairs,) int32: per tile of rect (row-major), its cells in sweep order
+    by_tile: np.ndarray  # (pairs,) uint16 or int32: per tile of rect (row-major), its cells in sweep order
     offsets: np.ndarray  # (columns * rows + 1,) int64 into by_tile
 
     @property
@@ -84,29 +85,38 @@ class Prepared:
         return self.eye.nbytes + self.cells.nbytes + self.front.nbytes + self.by_tile.nbytes + self.offsets.nbytes
 
 
-def owned_front_cells(ids: np.ndarray, cells: np.ndarray, n_owned: int, z: np.ndarray) -> np.ndarray:
-    """Local cells (vertices sorted by global id) whose front-most vertex this metacell owns.
+def index_dtype(n: int) -> np.dtype:
+    """The smallest index type for indices below ``n``: a tile's pool of cells and the prepared
+    metacells are mostly indices, so uint16 (metacells of up to 65,536 vertices) halves them."""
+    return np.dtype(np.uint16) if n <= 1 << 16 else np.dtype(np.int32)
 
-    Front-most: minimum eye depth ``z``, ties broken by the smaller global id; the
-    (cheap) choice comes first, the vertex sort only for the cells kept.
+
+def owned_front_cells(cells: np.ndarray, owned: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Cells (local ids in increasing global id order) whose front-most vertex ``owned`` marks.
+
+    Front-most: minimum eye depth ``z``, ties broken by the smaller id; the (cheap)
+    choice comes first, the vertex sort only for the cells kept.
     """
-    gid = ids[cells]
     zc = z[cells]
-    best_z, best_gid, best = zc[:, 0].copy(), gid[:, 0].copy(), cells[:, 0].copy()
+    best_z, best = zc[:, 0].copy(), cells[:, 0].copy()
     for c in (1, 2, 3):
-        better = (zc[:, c] < best_z) | ((zc[:, c] == best_z) & (gid[:, c] < best_gid))
+        better = (zc[:, c] < best_z) | ((zc[:, c] == best_z) & (cells[:, c] < best))
         best_z = np.where(better, zc[:, c], best_z)
-        best_gid = np.where(better, gid[:, c], best_gid)
         best = np.where(better, cells[:, c], best)
-    mine = best < n_owned
-    return sort_rows4(gid[mine], cells[mine])[1]
+    return sort_rows4(cells[owned[best]])[0]
 
 
 def prepare(f: MetacellFile, k: int, camera: Camera, tile: int, width: int, height: int) -> Prepared:
     """Read metacell ``k`` and prepare it for this view (runs on a prefetch thread)."""
     mc = f.read(k)
-    ev = eye_vertices(camera, mc.points, mc.scalar)
-    cells = owned_front_cells(mc.ids, mc.cells.astype(np.int64), mc.n_owned, ev[:, 2])
+    # local vertices renumbered in increasing global id: local order is then the global one
+    # (the canonical vertex order and the front-most tie break), in int32 throughout
+    order = np.argsort(mc.ids, kind="stable")
+    rank = np.empty(len(order), np.int32)
+    rank[order] = np.arange(len(order), dtype=np.int32)
+    ev = eye_vertices(camera, mc.points[order], mc.scalar[order])
+    cells = owned_front_cells(rank[mc.cells], order < mc.n_owned, ev[:, 2]).astype(index_dtype(len(ev)))
+    del mc, order, rank
     tiles = cell_tiles(vertex_pixels(camera, ev, width, height), cells, tile, width, height)
     visible = np.nonzero(tiles[0] <= tiles[1])[0]
     cells = cells[visible]
@@ -122,7 +132,8 @@ def prepare(f: MetacellFile, k: int, camera: Camera, tile: int, width: int, heig
     # on this prefetch thread instead of the main one)
     by_tile, offsets = tile_lists((tx0 - rect[0], tx1 - rect[0], ty0 - rect[1], ty1 - rect[1]),
                                   np.arange(len(order), dtype=np.int32), rect[2], rect[3])
-    return Prepared(ev, cells[order].astype(np.int32), front[order], rect, by_tile.astype(np.int32), offsets)
+    return Prepared(ev, cells[order], front[order], rect,
+                    by_tile.astype(index_dtype(len(order))), offsets)
 
 
 def metacell_screen(index: np.ndarray, camera: Camera, tile: int, width: int,
@@ -222,8 +233,11 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
 
 
 def _estimate(index: np.ndarray, k: int) -> int:
-    """Prepared bytes of metacell ``k`` at most (all its cells projected by it)."""
-    return PREPARED_BYTES_PER_VERTEX * int(index["n_vertices"][k]) + PREPARED_BYTES_PER_CELL * int(index["n_cells"][k])
+    """Prepared bytes of metacell ``k`` at most (all its cells projected by it): eye vertices, and
+    per cell its local ids, front and about 2 tile-list entries."""
+    nv, nc = int(index["n_vertices"][k]), int(index["n_cells"][k])
+    per_cell = 4 * index_dtype(nv).itemsize + 4 + 2 * index_dtype(nc).itemsize
+    return PREPARED_BYTES_PER_VERTEX * nv + per_cell * nc
 
 
 def _check_budget(f: MetacellFile, memory: int, tile: int, prefetch: int) -> tuple[int, int]:
@@ -233,8 +247,9 @@ def _check_budget(f: MetacellFile, memory: int, tile: int, prefetch: int) -> tup
     (packed cells, work items and their temporaries, about :data:`STEP_BYTES_PER_CELL`
     a cell), the metacells being prepared on the prefetch threads (raw bytes and
     temporaries, about :data:`PREPARE_FACTOR` times the raw size each) and the
-    prepared metacells kept resident. A budget that cannot hold the largest
-    metacell is a user error.
+    prepared metacells kept resident, less :data:`HEAP_SLACK` of it held back for
+    what the heap and the driver keep beyond the live arrays. A budget that cannot
+    hold the largest metacell is a user error.
     """
     lists = tile * tile * CAPACITY * SEGMENT_BYTES
     if len(f.index) == 0:
@@ -243,9 +258,10 @@ def _check_budget(f: MetacellFile, memory: int, tile: int, prefetch: int) -> tup
     prepared = max(_estimate(f.index, k) for k in range(len(f.index)))
     preparing = max(1, prefetch) * PREPARE_FACTOR * raw
     step = int(np.clip((int(memory) // 8) // STEP_BYTES_PER_CELL, MIN_TAKE, TAKE))
-    budget = int(memory) - lists - preparing - step * STEP_BYTES_PER_CELL
+    slack = int(HEAP_SLACK * int(memory))
+    budget = int(memory) - slack - lists - preparing - step * STEP_BYTES_PER_CELL
     if budget < prepared:
-        need = lists + preparing + MIN_TAKE * STEP_BYTES_PER_CELL + prepared
+        need = int((lists + preparing + MIN_TAKE * STEP_BYTES_PER_CELL + prepared) / (1 - HEAP_SLACK))
         raise UgviewError(f"{f.path}: memory budget {memory / 2**20:.1f} MiB is too small for its largest metacell "
                           f"({raw / 2**20:.1f} MiB on disk; about {need / 2**20:.1f} MiB needed with "
                           f"{prefetch} prefetch threads and --tile {tile}); rebuild the metacells with a smaller "
@@ -318,6 +334,12 @@ class Run:
     pos: int = 0
 
     @property
+    def nbytes(self) -> int:
+        """What the run keeps alive: its cells and fronts, and the metacell's eye vertices (also
+        counted by the cache while the metacell stays there: conservative)."""
+        return self.cells.nbytes + self.front.nbytes + self.eye.nbytes
+
+    @property
     def next_front(self) -> float:
         return float(self.front[self.pos]) if self.pos < len(self.front) else math.inf
 
@@ -334,10 +356,8 @@ def tile_run(prep: Prepared, tx: int, ty: int) -> Run:
 
 def take(runs: list[Run], limit: float, most: int = TAKE) -> tuple[np.ndarray, np.ndarray]:
     """Remove from the runs the cells with front < ``limit`` (at most about ``most``), packed, front-sorted."""
-    heads = [r.front[r.pos:r.pos + most] for r in runs]
-    cand = np.concatenate(heads) if heads else np.zeros(0, np.float32)
-    if len(cand) > most:  # keep the batch bounded: stop at the most-th smallest front
-        limit = min(limit, float(np.partition(cand, most)[most]))
+    # keep the batch bounded: stop at the (most + 1)-th smallest front
+    limit = min(limit, kth_front(runs, most + 1, limit))
     parts, fronts = [], []
     for r in runs:
         end = r.pos + int(np.searchsorted(r.front[r.pos:r.pos + most], limit, side="left"))
@@ -353,9 +373,19 @@ def take(runs: list[Run], limit: float, most: int = TAKE) -> tuple[np.ndarray, n
     return np.concatenate(parts)[order], front[order]
 
 
-def kth_front(runs: list[Run], k: int) -> float:
-    """The k-th smallest front among the runs' unswept cells (inf if there are fewer)."""
-    heads = [r.front[r.pos:r.pos + k] for r in runs]
+def kth_front(runs: list[Run], k: int, below: float = math.inf) -> float:
+    """The k-th smallest front among the runs' unswept cells, if it is at most ``below``; else inf.
+
+    Only fronts up to a bound are gathered: ``below``, or the k-th front of a run that has k
+    left (the k-th of all runs is no later), so the candidates stay near k however many
+    metacells the tile has loaded.
+    """
+    bound = below
+    for r in runs:
+        if len(r.front) - r.pos >= k:
+            bound = min(bound, float(r.front[r.pos + k - 1]))
+    heads = [r.front[r.pos:r.pos + int(np.searchsorted(r.front[r.pos:r.pos + k], bound, side="right"))]
+             for r in runs]
     cand = np.concatenate(heads) if heads else np.zeros(0, np.float32)
     return float(np.partition(cand, k - 1)[k - 1]) if len(cand) >= k else math.inf
 
@@ -380,7 +410,7 @@ def _sweep_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.
             st["projected_cells"] += len(run.front)
             if len(run.front):
                 runs.append(run)
-                st["pool_bytes"] += run.cells.nbytes + run.front.nbytes
+                st["pool_bytes"] += run.nbytes
             i += 1
         if not runs:
             break
@@ -390,7 +420,7 @@ def _sweep_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.
             nf = min(r.next_front for r in runs)
             packed, front = take(runs, float(np.nextafter(np.float32(nf), np.float32(np.inf))), step)
         z = min(limit, min((r.next_front for r in runs), default=math.inf))
-        st["pool_bytes"] = sum(r.cells.nbytes + r.front.nbytes for r in runs)
+        st["pool_bytes"] = sum(r.nbytes for r in runs)
         st["max_pool_bytes"] = max(st.get("max_pool_bytes", 0), st["pool_bytes"])
         sweeper.sweep(packed, front, z, cancel, final=not runs and i >= len(mcs))
     st["pool_bytes"] = 0

@@ -182,12 +182,23 @@ def tiles_of(width: int, height: int, tile: int):
             yield x0, y0, min(tile, width - x0), min(tile, height - y0)
 
 
+def pooled_lists(runtime: object, indexed: bool) -> bool:
+    """Whether the sweep kernel keeps a slot's pending lists as one pool re-laid after each batch
+    (ZS_POOLED) instead of ``capacity`` segments for every pixel: out of core on CPU drivers, where
+    device buffers are process memory and the budget counts them. The pool follows the mean depth
+    of the pending lists, not the deepest pixel's (4x less on Blunt Fin x64)."""
+    return bool(getattr(runtime, "is_cpu", True)) and not indexed
+
+
 def sweep_kernel(runtime: object, indexed: bool) -> tuple[str, str, dict | None]:
     """``(program, kernel, defines)`` of the sweep kernel on this runtime. CPU drivers get
-    ZS_SERIAL: a work-group is one work item sweeping its tile sequentially (no atomics)."""
+    ZS_SERIAL: a work-group is one work item sweeping its tile sequentially (no atomics);
+    ZS_POOLED: see :func:`pooled_lists`."""
     defines = {"ZS_SERIAL": 1} if getattr(runtime, "is_cpu", True) else {}
     if indexed:
         defines["ZS_INDEXED"] = 1
+    if pooled_lists(runtime, indexed):
+        defines["ZS_POOLED"] = 1
     return "zsweep", "zs_sweep", defines or None
 
 
@@ -212,6 +223,7 @@ class SweepState:
         self.serial = bool(getattr(runtime, "is_cpu", True))
         self.local = 1 if self.serial else LOCAL
         self.kernel = runtime.kernel(*sweep_kernel(runtime, indexed))
+        self.pooled = pooled_lists(runtime, indexed)
         self.npx, self.slots, self.memory = int(npx), int(slots), int(memory)
         self.capacity = int(capacity)
         sx, sy = camera.screen_scale(width, height)
@@ -229,6 +241,7 @@ class SweepState:
         self.count = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
         self.saved = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
         self.slot_buf = cl.Buffer(ctx, mf.READ_WRITE, 8 * self.slots)
+        self.base = cl.Buffer(ctx, mf.READ_WRITE, 4 * (self.npx + 1) * self.slots)  # ZS_POOLED regions
         self.seg = self._segments(self.capacity)
         init = np.zeros((self.slots, 2), np.int32)
         init[:, 0] = FIRST_BATCH
@@ -258,14 +271,17 @@ class SweepState:
         """One cell overflowed: double every pixel's capacity, keeping the pending segments.
 
         The lists are re-laid on the device (a rectangular buffer copy), so no
-        host copy of them is ever made.
+        host copy of them is ever made. Pooled, each slot's pool is copied to the
+        start of its doubled one (the regions stay valid; the next launch re-lays them).
         """
         old_k, new_k = self.capacity, 2 * self.capacity
         new = self._segments(new_k)
         row_old, row_new = old_k * SEGMENT_BYTES, new_k * SEGMENT_BYTES
+        rows = self.npx * self.slots
+        if self.pooled:
+            row_old, row_new, rows = row_old * self.npx, row_new * self.npx, self.slots
         self.cl.enqueue_copy(self.q, new, self.seg, src_origin=(0, 0), dst_origin=(0, 0),
-                             region=(row_old, self.npx * self.slots), src_pitches=(row_old,),
-                             dst_pitches=(row_new,))
+                             region=(row_old, rows), src_pitches=(row_old,), dst_pitches=(row_new,))
         self.q.finish()
         self.seg, self.capacity = new, new_k
         self.stats["capacity_growths"] += 1
@@ -333,7 +349,7 @@ class SweepState:
         groups = max(1, min(int(groups), self.slots, n))
         self.kernel(q, (groups * self.local,), (self.local,), verts, cellv, cells, front, jobs_buf,
                     np.int32(n), ctrl_buf, self.view, np.int32(self.npx), self.ray, self.count,
-                    self.saved, self.seg, np.int32(self.capacity), self.slot_buf, out_buf, self.tf_buf,
+                    self.saved, self.seg, np.int32(self.capacity), self.base, self.slot_buf, out_buf, self.tf_buf,
                     self.ntf, np.int32(self.first_batch))
         done = [cl.enqueue_copy(q, ctrl, ctrl_buf, is_blocking=False)]
         if out is not None:
