@@ -162,3 +162,30 @@ def test_deep_layers_overflow_grows_strips_and_never_drops(monkeypatch, ugc_dir)
     ref = render_reference(mesh, cam, tf, 12, 12)
     assert st["capacity_growths"] > 0
     assert np.abs(got - ref).max() < TOL
+
+
+def test_pooled_lists_follow_the_mean_depth_not_the_deepest_pixel(monkeypatch, ugc_dir):
+    """On CPU drivers out of core a strip's pending lists are one pool: a deep stack seen small in
+    a big tile needs no growth there, where per-pixel lists of the same capacity (in core) grow."""
+    import viewer.render.ooc as ooc
+    import viewer.render.zsweep as zs
+    from viewer.render.cl import get_runtime
+    from viewer.render.sweep import pooled_lists
+    from viewer.render.zsweep import render_zsweep
+
+    if not pooled_lists(get_runtime(), indexed=False):
+        pytest.skip("pooled lists are for CPU drivers")
+    monkeypatch.setattr(ooc, "CAPACITY", 32)
+    monkeypatch.setattr(zs, "CAPACITY", 32)
+    mesh = generate.layers(120)
+    cam = Camera.reset_to(mesh.bounds).elevation(12).azimuth(8).dolly(0.3)  # the stack covers few pixels
+    tf = TransferFunction(color=[[0, 1, 0, 0], [1, 0, 0, 1]], opacity=[[0, 0.01], [1, 0.04]], unit_distance=1.0)
+    st_ooc: dict = {}
+    st_in: dict = {}
+    got = render_ooc(metacells_of(mesh, ugc_dir, "layers", per=400), cam, tf, 40, 40, tile=40, stats=st_ooc)
+    inc = render_zsweep(mesh, cam, tf, 40, 40, tile=40, stats=st_in)
+    ref = render_reference(mesh, cam, tf, 40, 40)
+    covered = (ref[..., 3] > 0).mean()
+    assert 0.02 < covered < 0.5
+    assert st_in["capacity_growths"] > 0 and st_ooc["capacity_growths"] == 0
+    assert np.abs(got - ref).max() < TOL and np.abs(inc - ref).max() < TOL
