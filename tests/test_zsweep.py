@@ -194,3 +194,19 @@ def test_tile_lists_match_a_loop_over_tiles():
                 want = order[(tx0 <= tx) & (tx1 >= tx) & (ty0 <= ty) & (ty1 >= ty)]
                 t = ty * ntx + tx
                 assert np.array_equal(cells[offsets[t]:offsets[t + 1]], want)
+
+
+def test_argsort_stable_matches_numpy():
+    """The radix argsort of depths is NumPy's stable argsort: ties in input order, -0.0 == +0.0,
+    negative depths (behind the eye) first."""
+    from viewer.render.sweep import argsort_stable
+
+    rng = np.random.default_rng(3)
+    for n in (10, 5000, 70000):
+        a = (rng.standard_normal(n) * 50).astype(np.float32)
+        a[::5] = a[1]  # many ties
+        a[2::7] = -0.0
+        a[3::11] = 0.0
+        a[4::13] = np.float32(3.0e38)
+        a[6::17] = -np.inf
+        np.testing.assert_array_equal(argsort_stable(a), np.argsort(a, kind="stable"))

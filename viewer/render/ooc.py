@@ -48,6 +48,7 @@ from viewer.model import Camera, TransferFunction
 from viewer.render.prefetch import Prefetcher
 from viewer.render.sweep import (
     SEGMENT_BYTES,
+    argsort_stable,
     TileSweeper,
     cell_tiles,
     check_cancel,
@@ -121,7 +122,7 @@ def prepare(f: MetacellFile, k: int, camera: Camera, tile: int, width: int, heig
     visible = np.nonzero(tiles[0] <= tiles[1])[0]
     cells = cells[visible]
     front = row_min(ev[cells, 2])
-    order = np.argsort(front, kind="stable")
+    order = argsort_stable(front)
     tx0, tx1, ty0, ty1 = (t[visible][order] for t in tiles)
     if len(order):
         x0, y0 = int(tx0.min()), int(ty0.min())
@@ -369,7 +370,7 @@ def take(runs: list[Run], limit: float, most: int = TAKE) -> tuple[np.ndarray, n
     if not parts:
         return np.zeros((0, 16), np.float32), np.zeros(0, np.float32)
     front = np.concatenate(fronts)
-    order = np.argsort(front, kind="stable")
+    order = argsort_stable(front)
     return np.concatenate(parts)[order], front[order]
 
 

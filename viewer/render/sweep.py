@@ -83,6 +83,19 @@ def eye_vertices(camera: Camera, points: np.ndarray, scalar: np.ndarray) -> np.n
     return ev
 
 
+def argsort_stable(a: np.ndarray) -> np.ndarray:
+    """``np.argsort(a, kind="stable")`` of float32 depths (no NaN), 4x faster: the float bits made
+    order-preserving unsigned keys, then two stable passes on their 16-bit halves, which NumPy
+    sorts by radix (a 32-bit key goes to timsort). -0.0 counts as +0.0, as the comparison has it."""
+    a = np.asarray(a, np.float32)
+    if len(a) < 1024:
+        return np.argsort(a, kind="stable")
+    bits = (a + np.float32(0.0)).view(np.uint32)
+    key = bits ^ np.where(bits >> 31, np.uint32(0xFFFFFFFF), np.uint32(0x80000000))
+    low = np.argsort((key & 0xFFFF).astype(np.uint16), kind="stable")
+    return low[np.argsort((key >> 16).astype(np.uint16)[low], kind="stable")]
+
+
 def row_min(a: np.ndarray) -> np.ndarray:
     """Minimum of each row of an (m, k) array, column by column (NumPy reduces short rows slowly)."""
     out = a[:, 0].copy()
@@ -157,18 +170,24 @@ def cell_tiles(vpix: tuple[np.ndarray, ...], cells: np.ndarray, tile: int, width
 def tile_lists(ranges: tuple[np.ndarray, ...], order: np.ndarray, ntx: int, nty: int
                ) -> tuple[np.ndarray, np.ndarray]:
     """Every tile's cells in sweep order, concatenated tile after tile (row-band order), and the
-    offsets (ntx * nty + 1) of each tile's run: one expansion of (cell, tile) pairs and one
-    stable sort by tile, no loop over tiles."""
+    offsets (ntx * nty + 1) of each tile's run: the (cell, tile) pairs from two expansions (cells
+    over their tile rows, then rows over their columns, int32 throughout) and one stable sort by
+    tile, no loop over tiles."""
     tx0, tx1, ty0, ty1 = (r[order] for r in ranges)
-    wx = np.maximum(tx1 - tx0 + 1, 0)
-    n = wx * np.maximum(ty1 - ty0 + 1, 0)
-    pos = np.repeat(np.arange(len(order), dtype=np.int32), n)  # index into `order`, ascending
-    tid = (ty0 * ntx + tx0)[pos]  # the first tile of each pair's cell ...
-    multi = np.nonzero(n[pos] > 1)[0]  # ... plus, for cells meeting several tiles, the pair's offset
-    if len(multi):
-        k = multi - (np.cumsum(n) - n)[pos[multi]]
-        w = wx[pos[multi]]
-        tid[multi] += (k // w) * ntx + k % w
+    wx = np.maximum(tx1 - tx0 + 1, 0).astype(np.int32)
+    wy = np.where(wx > 0, np.maximum(ty1 - ty0 + 1, 0), 0).astype(np.int32)
+
+    def expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For each repeat of item i (counts[i] times): i, and the repeat's rank 0 .. counts[i] - 1."""
+        item = np.repeat(np.arange(len(counts), dtype=np.int32), counts)
+        rank = np.arange(len(item), dtype=np.int32)
+        rank -= (np.cumsum(counts, dtype=np.int32) - counts)[item]
+        return item, rank
+
+    cell_of_row, dy = expand(wy)   # (cell, tile row) pairs
+    row_of_pair, dx = expand(wx[cell_of_row])  # (cell, tile row, tile column) triples
+    pos = cell_of_row[row_of_pair]  # index into `order`, ascending
+    tid = (ty0[pos] + dy[row_of_pair]) * ntx + tx0[pos] + dx
     by_tile = np.argsort(tid.astype(np.int16) if ntx * nty < 2**15 else tid, kind="stable")
     offsets = np.zeros(ntx * nty + 1, np.int64)
     np.cumsum(np.bincount(tid, minlength=ntx * nty), out=offsets[1:])

@@ -37,6 +37,7 @@ import numpy as np
 
 from viewer.model import Camera, TetMesh, TransferFunction
 from viewer.render.sweep import (
+    argsort_stable,
     default_tile,
     eye_vertices,
     sweep_tiles,
@@ -57,7 +58,7 @@ def sweep_order(eyev: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.nda
     for i in range(0, len(cells), CHUNK):
         c = cells[i:i + CHUNK]
         front[i:i + CHUNK] = np.minimum(np.minimum(z[c[:, 0]], z[c[:, 1]]), np.minimum(z[c[:, 2]], z[c[:, 3]]))
-    return front, np.argsort(front, kind="stable").astype(np.int32)
+    return front, argsort_stable(front).astype(np.int32)
 
 
 def bin_cells(camera: Camera, eyev: np.ndarray, cells: np.ndarray, tile: int, width: int,
