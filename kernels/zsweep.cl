@@ -240,16 +240,23 @@ UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global floa
 #ifdef ZS_POOLED
 // Re-lay the pool (P segments) for the lists' present lengths, in place: region px becomes
 // [b_px, b_px + count[px] + H) with b the prefix sums and H = (P - sum count) / npx (the
-// headroom of every pixel for the next batch; returned). A region moves down or up. Regions keep
+// headroom of every pixel for the next batch; returned). Where every region still has at least
+// H / 2 free, nothing moves and the least free room is returned (unless ``force``: after a reset
+// the regions are not laid yet). A region moves down or up. Regions keep
 // pixel order and each list sits at its region's start, so the ones moving down can move in a
 // forward pass (a destination ends before the next region's old start) and then the ones moving
 // up in a backward pass (a destination ends before the next region's new start, already moved).
 // nb: npx ints of scratch. Serial (ZS_SERIAL).
 UG_INLINE int zs_relayout(__global float4 *seg, __global int *base, __global const int *count, __global int *nb,
-                          int npx, int P) {
-    int total = 0;
-    for (int px = 0; px < npx; px++) total += count[px];
+                          int npx, int P, int force) {
+    int total = 0, room = P;
+    for (int px = 0; px < npx; px++) {
+        int n = count[px];
+        total += n;
+        room = ug_min(room, base[px + 1] - base[px] - n);
+    }
     int H = (P - total) / npx;
+    if (!force && 2 * room >= H) return room;  // the regions still fit: nothing moves
     int b = 0;
     for (int px = 0; px < npx; px++) {
         int ob = base[px], n = count[px];
@@ -341,7 +348,7 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
         }
 #ifdef ZS_POOLED
         // every launch re-lays the pool: after a reset, and after the host grew it (K doubled)
-        int H = zs_relayout(seg, base, count, save, npx, NPX * K);
+        int H = zs_relayout(seg, base, count, save, npx, NPX * K, jb.flags & ZS_RESET);
 #endif
         barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
         int2 st = slots[slot];
@@ -377,7 +384,7 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
             int added = flags[2];
             if (!flags[1]) done = 1;
 #ifdef ZS_POOLED
-            H = zs_relayout(seg, base, count, save, npx, NPX * K);
+            H = zs_relayout(seg, base, count, save, npx, NPX * K, 0);
             float room = (float)ug_max(H, 1);
 #else
             float room = (float)ug_max(K - flags[3], 1);
