@@ -50,19 +50,32 @@ work-groups of one work item** (`ZS_SERIAL`): no atomics (a locked add per segme
 kernel), and cells of a batch are appended in sweep order, so the per-pixel insertion sort is nearly
 linear. (5) In core the kernel **gathers cells by index** from the eye vertices (no host packing),
 tile lists come from one expansion and one stable sort, and OpenCL start-up and the kernel build
-overlap reading the input. (6) 32-pixel tiles in core on a CPU (5-10 % over 64). Now, single
-threaded: intersection ~0.10 s, segment integral ~0.08 s, pending lists (append, sort, merge)
-~0.15 s, host setup ~0.05 s; two cores give 1.7x on the kernel. Tried and dropped: k-major list
+overlap reading the input. (6) 32-pixel tiles in core on a CPU (5-10 % over 64; 24-48 are within
+noise). (7) Host setup: depths sorted by a radix argsort (two stable 16-bit passes, 4x NumPy's
+stable float sort) and tile lists from two int32 expansions: 32 -> 20 ms. Now, single threaded:
+intersection ~0.10 s (of which the cells' setup ~0.03 s: 344 k cell-tile pairs), segment
+integral ~0.08 s, pending lists (append, sort, merge) ~0.15 s, host setup ~0.02 s, PNG ~0.01 s;
+two cores give 1.7-1.9x on the kernel. Tried and dropped: k-major list
 layout (25 % slower), batches capped at 512-8192 cells (slower), 96- and 128-pixel tiles.
 **Out of core** a tile is cut into one row strip per core (each strip re-runs the cells' setup), a
 tile's last step composites it in the same launch, and the host prepares the next step (or tile)
 while the device sweeps; PoCL blocks a buffer write queued behind a running kernel (even on a second
-queue), which limits that overlap. At x64 the 64 MB budget holds few metacells beside the pending
-lists, so metacells are re-read (see the MB read column) and the prefetch waits dominate; with 256 MB
-out of core is close to in core. **Depth of the pending lists**: Blunt Fin's boundary-layer cells
-are long and thin, so many segments stay pending: the per-pixel capacity starts at 128 and grows to
-256 (x8) and 512 (x64); no segment is ever dropped. In core x64 takes 2.3 GB (by design `auto`
-picks out of core there)."""
+queue), which limits that overlap. At x64 the 64 MB budget holds few metacells beside a tile's
+pool of loaded cells (up to 1.3 M cells for the densest tile), so metacells are re-read (see the MB
+read column) and the prefetch waits dominate; with 256 MB out of core is close to in core.
+**Depth of the pending lists**: Blunt Fin's boundary-layer cells are long and thin, so many segments
+stay pending. In core (per-pixel lists) the capacity starts at 128 and grows to 256 (x8) and 512
+(x64). Out of core on CPU drivers, where device buffers are process memory, a strip's lists are one
+pool re-laid in place when a pixel's region runs short (`ZS_POOLED`): it follows the mean depth (at
+most 83 segments a pixel over a strip of x64) instead of the deepest pixel's, so x64 keeps 8 MB of
+lists instead of growing to 32 MB. No segment is ever dropped. **Out-of-core memory** (x64 at 1024,
+64 MB): 201 MB peak before this change, now 155-168 MB against a baseline of 108-113 MB (the same
+command on a 16 x 16 image): pooled lists (-24 MB, and no old-plus-new copy at a growth), uint16
+local vertex ids in prepared metacells and in the tile's pool, a metacell prepared in int32 without
+gathering global ids (8.2 -> 3.3 MB of temporaries; the budget had reserved 3.9), and 20 % of the
+budget held back for what the C heap keeps beyond the live arrays (~13 MB at the peak, measured from
+/proc/self/smaps and tracemalloc). The cache gained the room: x64 reads 1.0 GB instead of 1.6 GB and
+takes ~30 s instead of 42 s. In core x64 takes 2.5 GB (by design `auto` picks out of core there)."""
 
 
 def prepare(work: Path, level: str) -> tuple[Path, Path]:
@@ -183,10 +196,13 @@ def main() -> int:
                 continue
             runs = [(m, None) for m in args.methods.split(",")]
             runs += [("ooc", e.split(":")[2]) for e in args.extra_ooc.split(",") if e.startswith(f"{level}:{size}:")]
-            for method, memory in runs:
-                reps = []
-                for _ in range(args.repeats if level == "x1" else 1):
-                    reps.append(render(method, ugm if method == "zsweep" else ugc, size, work, level, memory))
+            # the repeats interleave the methods, so a busy spell of the shared machine hits all of them
+            all_reps: dict[tuple, list] = {r: [] for r in runs}
+            for _ in range(args.repeats if level == "x1" else 1):
+                for method, memory in runs:
+                    all_reps[(method, memory)].append(
+                        render(method, ugm if method == "zsweep" else ugc, size, work, level, memory))
+            for (method, memory), reps in all_reps.items():
                 reps.sort(key=lambda r: r[0]["seconds"])
                 st, peak, png = reps[len(reps) // 2]  # the median run
                 peak = max(r[1] for r in reps)
@@ -214,7 +230,8 @@ def main() -> int:
         f"Machine: {machine()}; wall time of this run {time.time() - t_run:.0f} s; 1-minute load average "
         f"{load0:.1f} at the start and {os.getloadavg()[0]:.1f} at the end (the 2 cores are shared with other "
         "jobs, so wall seconds are pessimistic; CPU s is the steadier measure).",
-        f"Blunt Fin x1 rows are the median of {args.repeats} runs (each a fresh process). VTK's mappers in the "
+        f"Blunt Fin x1 rows are the median of {args.repeats} runs (each a fresh process; the methods' runs "
+        "interleaved). VTK's mappers in the "
         "same run, same camera and transfer function (first `Render()` of a fresh mapper and window, setup "
         f"included; median of {args.repeats}), PSNR of their 8-bit image against ugview's in-core ZSweep PNG:",
         markdown_table(["VTK mapper", "image", "seconds", "PSNR vs ugview (dB)"], peer_rows) if peer_rows

@@ -48,8 +48,8 @@ from viewer.model import Camera, TransferFunction
 from viewer.render.prefetch import Prefetcher
 from viewer.render.sweep import (
     SEGMENT_BYTES,
-    argsort_stable,
     TileSweeper,
+    argsort_stable,
     cell_tiles,
     check_cancel,
     default_tile,

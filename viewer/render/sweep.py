@@ -241,7 +241,12 @@ class SweepState:
         self.cl, self.rt, self.q = cl, runtime, runtime.queue
         self.serial = bool(getattr(runtime, "is_cpu", True))
         self.local = 1 if self.serial else LOCAL
-        self.kernel = runtime.kernel(*sweep_kernel(runtime, indexed))
+        program, name, defines = sweep_kernel(runtime, indexed)
+        runtime.kernel(program, name, defines)  # built once per process (the prewarm thread may be on it)
+        # a kernel object of its own: its arguments stay as this state set them, so a launch sets only
+        # those that changed (pyopencl sets all 21 per call, ~0.1 ms of a 0.15 ms enqueue on PoCL)
+        self.kernel = cl.Kernel(runtime.program(program, defines), name)
+        self._args: list = [None] * 21
         self.pooled = pooled_lists(runtime, indexed)
         self.npx, self.slots, self.memory = int(npx), int(slots), int(memory)
         self.capacity = int(capacity)
@@ -366,10 +371,15 @@ class SweepState:
             self._bufs["out"] = (out_buf, nout * self.npx * 16)
         verts, cellv, cells, front, _ = self._inputs[tag]
         groups = max(1, min(int(groups), self.slots, n))
-        self.kernel(q, (groups * self.local,), (self.local,), verts, cellv, cells, front, jobs_buf,
-                    np.int32(n), ctrl_buf, self.view, np.int32(self.npx), self.ray, self.count,
-                    self.saved, self.seg, np.int32(self.capacity), self.base, self.slot_buf, out_buf, self.tf_buf,
-                    self.ntf, np.int32(self.first_batch))
+        args = (verts, cellv, cells, front, jobs_buf, np.int32(n), ctrl_buf, self.view, np.int32(self.npx),
+                self.ray, self.count, self.saved, self.seg, np.int32(self.capacity), self.base, self.slot_buf,
+                out_buf, self.tf_buf, self.ntf, np.int32(self.first_batch))
+        for i, a in enumerate(args):
+            old = self._args[i]
+            if old is not a and not (isinstance(a, np.integer) and isinstance(old, np.integer) and a == old):
+                self.kernel.set_arg(i, a)
+                self._args[i] = a
+        cl.enqueue_nd_range_kernel(q, self.kernel, (groups * self.local,), (self.local,))
         done = [cl.enqueue_copy(q, ctrl, ctrl_buf, is_blocking=False)]
         if out is not None:
             done.append(cl.enqueue_copy(q, out, out_buf, is_blocking=False))
