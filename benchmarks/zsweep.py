@@ -56,7 +56,9 @@ stable float sort) and tile lists from two int32 expansions: 32 -> 20 ms. Now, s
 intersection ~0.10 s (of which the cells' setup ~0.03 s: 344 k cell-tile pairs), segment
 integral ~0.08 s, pending lists (append, sort, merge) ~0.15 s, host setup ~0.02 s, PNG ~0.01 s;
 two cores give 1.7-1.9x on the kernel. Tried and dropped: k-major list
-layout (25 % slower), batches capped at 512-8192 cells (slower), 96- and 128-pixel tiles.
+layout (25 % slower), batches capped at 512-8192 cells (slower), 96- and 128-pixel tiles, the
+pooled lists in core (no gain measurable), a glibc mmap threshold of 16-256 KiB out of core (up
+to 16 MB less peak, up to 2x slower) and one allocation per prepared metacell (slower, no less peak).
 **Out of core** a tile is cut into one row strip per core (each strip re-runs the cells' setup), a
 tile's last step composites it in the same launch, and the host prepares the next step (or tile)
 while the device sweeps; PoCL blocks a buffer write queued behind a running kernel (even on a second
@@ -69,8 +71,8 @@ stay pending. In core (per-pixel lists) the capacity starts at 128 and grows to 
 pool re-laid in place when a pixel's region runs short (`ZS_POOLED`): it follows the mean depth (at
 most 83 segments a pixel over a strip of x64) instead of the deepest pixel's, so x64 keeps 8 MB of
 lists instead of growing to 32 MB. No segment is ever dropped. **Out-of-core memory** (x64 at 1024,
-64 MB): 201 MB peak before this change, now 155-168 MB against a baseline of 108-113 MB (the same
-command on a 16 x 16 image): pooled lists (-24 MB, and no old-plus-new copy at a growth), uint16
+64 MB): 201 MB peak before this change, now 154-168 MB against a baseline of 108-115 MB (the same
+command on a 16 x 16 image, or on Blunt Fin x1): pooled lists (-24 MB, and no old-plus-new copy at a growth), uint16
 local vertex ids in prepared metacells and in the tile's pool, a metacell prepared in int32 without
 gathering global ids (8.2 -> 3.3 MB of temporaries; the budget had reserved 3.9), and 20 % of the
 budget held back for what the C heap keeps beyond the live arrays (~13 MB at the peak, measured from

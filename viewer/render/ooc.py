@@ -26,8 +26,11 @@ sweep order ahead of need and prepared for the view on those threads (eye
 coordinates, the cells this metacell projects, packed and ordered by front
 depth, their tile ranges). Prepared metacells stay cached while the budget
 allows, so adjacent tiles do not re-read them. Memory: the budget covers the
-resident metacells, the prefetch queue and the tile's pending lists; it does
-not depend on the image size or on the mesh size (only on the metacell size).
+resident metacells, the metacells being prepared, the tile's pool of loaded cells,
+its pending lists (on CPU drivers one pool per strip that follows the mean list
+depth, see :func:`viewer.render.sweep.pooled_lists`) and a share for what the C
+heap keeps (:data:`HEAP_SLACK`); it does not depend on the image size or on the
+mesh size (only on the metacell size and the tile's depth).
 """
 
 from __future__ import annotations
