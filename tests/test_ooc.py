@@ -189,3 +189,18 @@ def test_pooled_lists_follow_the_mean_depth_not_the_deepest_pixel(monkeypatch, u
     assert 0.02 < covered < 0.5
     assert st_in["capacity_growths"] > 0 and st_ooc["capacity_growths"] == 0
     assert np.abs(got - ref).max() < TOL and np.abs(inc - ref).max() < TOL
+
+
+def test_int32_local_ids_give_the_same_image(monkeypatch, ugc_dir):
+    """Prepared metacells hold uint16 local ids where they fit, int32 past 65,536: both agree."""
+    import viewer.render.ooc as ooc
+
+    mesh = generate.demo_mesh(3000)
+    path = metacells_of(mesh, ugc_dir, "demo", per=60)
+    cam = Camera.reset_to(mesh.bounds).azimuth(35).elevation(25)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    small = render_ooc(path, cam, tf, 40, 30, tile=10)
+    assert ooc.index_dtype(1 << 16) == np.uint16 and ooc.index_dtype((1 << 16) + 1) == np.int32
+    monkeypatch.setattr(ooc, "index_dtype", lambda n: np.dtype(np.int32))
+    wide = render_ooc(path, cam, tf, 40, 30, tile=10)
+    np.testing.assert_array_equal(small, wide)
