@@ -40,9 +40,9 @@
 // Pending-list layout. Fixed (default): pixel px owns segments [px K, px K + K) of its slot.
 // ZS_POOLED (CPU drivers out of core, where device memory is process memory): the slot's
 // NPX x K segments are one pool; pixel px owns [base[px], base[px + 1]), laid out in pixel order,
-// each region its pending segments plus the same headroom H. After each batch the regions are
-// re-laid for what each pixel keeps (zs_relayout), so the pool follows the mean depth of the
-// pending lists, not the deepest pixel's (Blunt Fin x64: mean 83, deepest 512).
+// each region its pending segments plus the same headroom H. After a batch, when some region has
+// run short, the regions are re-laid for what each pixel keeps (zs_relayout), so the pool follows
+// the mean depth of the pending lists, not the deepest pixel's (Blunt Fin x64: mean 83, deepest 512).
 #ifdef ZS_POOLED
 #ifndef ZS_SERIAL
 #error "ZS_POOLED re-lays the pool serially: it needs ZS_SERIAL"
@@ -347,7 +347,8 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
             if (lid == 0) slots[slot] = (int2)(first_batch > 0 ? first_batch : ug_max(slots[slot].x, 1), 0);
         }
 #ifdef ZS_POOLED
-        // every launch re-lays the pool: after a reset, and after the host grew it (K doubled)
+        // every launch checks the regions: laid after a reset, re-laid after the host grew the pool
+        // (K doubled: the overflowing pixel's region is full)
         int H = zs_relayout(seg, base, count, save, npx, NPX * K, jb.flags & ZS_RESET);
 #endif
         barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
