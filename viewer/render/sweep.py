@@ -202,8 +202,8 @@ def tiles_of(width: int, height: int, tile: int):
 
 
 def pooled_lists(runtime: object, indexed: bool) -> bool:
-    """Whether the sweep kernel keeps a slot's pending lists as one pool re-laid after each batch
-    (ZS_POOLED) instead of ``capacity`` segments for every pixel: out of core on CPU drivers, where
+    """Whether the sweep kernel keeps a slot's pending lists as one pool, re-laid in place when a
+    pixel's region runs short (ZS_POOLED), instead of ``capacity`` segments for every pixel: out of core on CPU drivers, where
     device buffers are process memory and the budget counts them. The pool follows the mean depth
     of the pending lists, not the deepest pixel's (4x less on Blunt Fin x64)."""
     return bool(getattr(runtime, "is_cpu", True)) and not indexed
@@ -242,11 +242,11 @@ class SweepState:
         self.serial = bool(getattr(runtime, "is_cpu", True))
         self.local = 1 if self.serial else LOCAL
         program, name, defines = sweep_kernel(runtime, indexed)
-        runtime.kernel(program, name, defines)  # built once per process (the prewarm thread may be on it)
-        # a kernel object of its own: its arguments stay as this state set them, so a launch sets only
-        # those that changed (pyopencl sets all 21 per call, ~0.1 ms of a 0.15 ms enqueue on PoCL)
+        # a kernel object of its own (the program is built once per process): its arguments stay as
+        # this state set them, so a launch sets only those that changed (a pyopencl call sets all 20,
+        # ~0.1 ms of a 0.15 ms enqueue on PoCL)
         self.kernel = cl.Kernel(runtime.program(program, defines), name)
-        self._args: list = [None] * 21
+        self._args: list = [None] * self.kernel.get_info(cl.kernel_info.NUM_ARGS)
         self.pooled = pooled_lists(runtime, indexed)
         self.npx, self.slots, self.memory = int(npx), int(slots), int(memory)
         self.capacity = int(capacity)
