@@ -27,12 +27,34 @@
 
 // ZS_SERIAL (CPU drivers): the host launches work-groups of one work item, so a core sweeps its
 // tile as a plain sequential loop: no atomics (a locked add per segment was 15 % of the kernel).
+//
+// What a work-group shares (the gpu variant: L = 64 work items), and what orders it. Every access
+// to shared memory below is one of these; there is no "benign" race.
+//   l_job     written by item 0 between two barriers, read by all after the second;
+//   flags[4]  zeroed by items 0-3 after a barrier, then during a phase only changed by atomics
+//             (ZS_SET, ZS_MAX: atomic_or / atomic_max, never a plain read or write), and read by
+//             all only after the barrier that ends the phase; the next zeroing waits for a barrier
+//             after that read;
+//   count[px] (global, the job's slot) in the intersect phase taken by atomic_inc (ZS_INC: several
+//             items append to one pixel), in the composite phase read and written by the one item
+//             that owns px (px = lid + k L); the phases are separated by barriers;
+//   seg       a pixel's list slot s is written by the item that took s from count[px] alone;
+//             the composite phase touches only the lists of the item's own pixels;
+//   ray, save per pixel, written by the item that owns px in the reset, save and composite loops,
+//             read by every item in the intersect phase (ray[px].w) only after a barrier;
+//   slots[s]  written by item 0 at reset (then a barrier) and at the job's end (after the last
+//             barrier of the job; the next job's first barrier orders it before any read);
+//   ctrl      the job counter by atomic_inc; a job's status words by item 0 alone.
+// Barriers are reached by every item of the group: loop conditions depend only on values every
+// item read after the same barrier (jb, st, flags, batch).
 #ifdef ZS_SERIAL
 #define ZS_INC(x) ((x)++)
 #define ZS_MAX(x, v) ((x) = ug_max((x), (v)))
+#define ZS_SET(x) ((x) = 1)
 #else
 #define ZS_INC(x) atomic_inc(&(x))
 #define ZS_MAX(x, v) atomic_max(&(x), (v))
+#define ZS_SET(x) atomic_or(&(x), 1)
 #endif
 
 #define UG_T_MIN (1.0f - UG_OPAQUE)
@@ -145,7 +167,7 @@ UG_INLINE void zs_cell(const float4 p[4], const zs_view *vp, __global const floa
             if (!hit) continue;
             int slot = ZS_INC(count[px]);
             if (slot < ZS_LCAP(px)) seg[ZS_LBASE(px) + slot] = (float4)(zf, zb, sf, sb);
-            else flags[0] = 1;
+            else ZS_SET(flags[0]);
         }
     }
 }
@@ -166,10 +188,10 @@ UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global floa
     int n = count[px];
     int a = ug_min(before, n);
     // for the host's next batch size: the most segments one pixel got from this batch
-    if (n > a && n - a > flags[2]) ZS_MAX(flags[2], n - a);
+    if (n > a) ZS_MAX(flags[2], n - a);
     float4 r = ray[px];
     if (r.w < UG_T_MIN) { count[px] = 0; return; }
-    if (n == 0) { flags[1] = 1; return; }  // nothing pending: the ray waits as it is
+    if (n == 0) { ZS_SET(flags[1]); return; }  // nothing pending: the ray waits as it is
     __global float4 *list = seg + ZS_LBASE(px);
     const int cap = ZS_LCAP(px);
     for (int c = a + 1; c < n; c++) {
@@ -232,9 +254,9 @@ UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global floa
         }
     }
     count[px] = keep;
-    if (keep > flags[3]) ZS_MAX(flags[3], keep);  // ... and the most kept pending
+    if (keep > 0) ZS_MAX(flags[3], keep);  // ... and the most kept pending
     ray[px] = (float4)(acc.rgb, acc.T);
-    if (acc.T >= UG_T_MIN) flags[1] = 1;
+    if (acc.T >= UG_T_MIN) ZS_SET(flags[1]);
 }
 
 #ifdef ZS_POOLED

@@ -45,7 +45,7 @@ MESHES = {
 
 @pytest.mark.parametrize("parallel", [False, True], ids=["perspective", "parallel"])
 @pytest.mark.parametrize("name", list(MESHES))
-def test_matches_oracle(name, parallel, tmp_path):
+def test_matches_oracle(name, parallel, tmp_path, cl_variant):
     make, az, el = MESHES[name]
     mesh = make()
     tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
@@ -78,7 +78,7 @@ def grid(n: int):
 
 
 @pytest.mark.parametrize("parallel", [False, True], ids=["perspective", "parallel"])
-def test_rays_through_shared_edges_and_vertices(parallel, tmp_path):
+def test_rays_through_shared_edges_and_vertices(parallel, tmp_path, cl_variant):
     mesh = grid(3)
     if parallel:
         # 0.5 world units a pixel, offset a quarter: every other ray runs bitwise along grid lines

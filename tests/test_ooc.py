@@ -38,7 +38,7 @@ def metacells_of(mesh, folder, name, per=12):
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-def test_matches_oracle(case, ugc_dir):
+def test_matches_oracle(case, ugc_dir, cl_variant):
     name, mesh, cam, tf, size = case
     path = metacells_of(mesh, ugc_dir, name.split("-")[0])
     ref = render_reference(mesh, cam, tf, size, size + 3)

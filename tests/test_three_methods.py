@@ -58,3 +58,32 @@ def test_three_methods_agree(dataset, view, tmp_path):
     assert np.abs(zs - oc).max() < TOL
     assert np.abs(zs - mi).max() < TOL
     assert np.abs(oc - mi).max() < TOL
+
+
+SMALL = {"demo": lambda g: g.demo_mesh(3000), "holed": lambda g: g.holed_mesh(6)}
+
+
+@pytest.mark.parametrize("name", sorted(SMALL))
+def test_three_methods_agree_small_meshes(name, cl_variant, tmp_path):
+    """The same agreement on small non-convex meshes with holes, in both kernel variants."""
+    from viewer.preprocess import generate
+    from viewer.preprocess.metacells import build_metacells
+    from viewer.render.mir import render_mir
+    from viewer.render.ooc import render_ooc
+    from viewer.render.zsweep import render_zsweep
+
+    mesh = SMALL[name](generate)
+    ugc = tmp_path / "m.ugc"
+    build_metacells(mesh, ugc, vertices_per_metacell=200, progress=False)
+    for az, el, parallel in VIEWS:
+        cam = Camera.reset_to(mesh.bounds).azimuth(az).elevation(el)
+        cam.parallel_projection = parallel
+        tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+        zs = render_zsweep(mesh, cam, tf, 72, 64, tile=16)
+        oc = render_ooc(ugc, cam, tf, 72, 64, tile=16)
+        view = render_mir(mesh, cam, tf, 72, 64, cache_dir=tmp_path / "cache")
+        mi = view.image
+        view.close()
+        assert zs[..., 3].max() > 0.2
+        assert np.abs(zs - oc).max() < TOL
+        assert np.abs(zs - mi).max() < TOL

@@ -87,7 +87,7 @@ CASES = oracle_cases()
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-def test_matches_oracle(case):
+def test_matches_oracle(case, cl_variant):
     name, mesh, cam, tf, size = case
     ref = render_reference(mesh, cam, tf, size, size + 3)
     st: dict = {}

@@ -3,7 +3,21 @@
 Device choice: ``UGVIEW_CL_DEVICE`` picks a device by ``platform:device``
 index (``"0:1"``) or by a case-insensitive substring of its name
 (``"pthread"``, ``"nvidia"``); otherwise the first GPU, else the first CPU
-device (PoCL from ``pocl-binary-distribution``). Kernel sources live in the
+device (PoCL from ``pocl-binary-distribution``).
+
+Kernel variant: ``UGVIEW_CL_VARIANT=cpu|gpu`` builds and runs that variant of
+every kernel on any device (PoCL included, which is how the GPU variant is
+tested without a GPU); by default a CPU device gets ``cpu`` and any other
+device ``gpu``. The ``cpu`` variant runs work-groups of one work item (a core
+sweeps its tile as a plain loop, no atomics; MIR records are sorted by the
+host's external sort); the ``gpu`` variant runs work-groups of
+:data:`GPU_LOCAL` items sharing local memory through barriers and atomics,
+keeps what it can resident on the device and sorts MIR records there.
+
+Every transfer and launch goes through :meth:`Runtime.write`,
+:meth:`Runtime.read` and :meth:`Runtime.launch`, which count them
+(:class:`DeviceCounters`), so ``--stats`` reports ``launches``,
+``bytes_to_device`` and ``bytes_from_device``. Kernel sources live in the
 ``kernels/`` folder (package ``viewer.kernels``) and share headers by
 ``#include``; each ``(context, program, defines)`` is built once and its
 kernel objects are cached (PyOpenCL warns when ``prg.name`` is fetched
@@ -19,10 +33,15 @@ from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
-from viewer.errors import UgviewError
+import numpy as np
+
+from viewer.errors import UgviewError, deferred_signals
 
 INSTALL_HINT = "no OpenCL platform found: install the CPU driver with 'pip install pocl-binary-distribution'"
+VARIANTS = ("cpu", "gpu")
+GPU_LOCAL = 64  # work-group size of the gpu variant (fixed: drivers build a kernel per local size)
 
 
 def kernels_dir() -> Path:
@@ -52,10 +71,10 @@ def list_devices() -> list[tuple[str, object]]:
     return out
 
 
-def describe_device(dev: object) -> str:
+def describe_device(dev: Any) -> str:
     cl = _cl()
-    kind = cl.device_type.to_string(dev.type)  # type: ignore[attr-defined]
-    return f"{dev.name.strip()} [{kind}, {dev.platform.name.strip()}]"  # type: ignore[attr-defined]
+    kind = cl.device_type.to_string(dev.type)
+    return f"{dev.name.strip()} [{kind}, {dev.platform.name.strip()}]"
 
 
 def choose_device(spec: str | None = None) -> object:
@@ -74,13 +93,51 @@ def choose_device(spec: str | None = None) -> object:
     return gpus[0] if gpus else devices[0][1]
 
 
+def default_variant(dev: Any) -> str:
+    """The kernel variant a device gets without ``UGVIEW_CL_VARIANT``: ``cpu`` on CPU devices."""
+    return "cpu" if dev.type & _cl().device_type.CPU else "gpu"
+
+
+def variant_from_env(value: str | None = None) -> str | None:
+    """``UGVIEW_CL_VARIANT`` checked: ``cpu``, ``gpu``, or None (chosen from the device)."""
+    v = os.environ.get("UGVIEW_CL_VARIANT") if value is None else value
+    v = (v or "").strip().lower()
+    if not v or v == "auto":
+        return None
+    if v not in VARIANTS:
+        raise UgviewError(f"UGVIEW_CL_VARIANT={v!r}: use cpu or gpu (or leave it unset)")
+    return v
+
+
+@dataclass
+class DeviceCounters:
+    """Launches and bytes moved between host and device, since the runtime was made.
+
+    A render takes a :meth:`snapshot` when it starts and reports :meth:`since` it.
+    Increments happen under the GIL (one ``+=`` per call), so threads may share it.
+    """
+
+    launches: int = 0
+    bytes_to_device: int = 0
+    bytes_from_device: int = 0
+
+    def snapshot(self) -> tuple[int, int, int]:
+        return self.launches, self.bytes_to_device, self.bytes_from_device
+
+    def since(self, snap: tuple[int, int, int]) -> dict[str, int]:
+        return {"launches": self.launches - snap[0], "bytes_to_device": self.bytes_to_device - snap[1],
+                "bytes_from_device": self.bytes_from_device - snap[2]}
+
+
 @dataclass
 class Runtime:
     """A context and queue on one device, with its built programs and kernels."""
 
-    device: object
-    context: object
-    queue: object
+    device: Any
+    context: Any
+    queue: Any
+    variant: str = "cpu"  # the kernel variant: see the module docstring
+    counters: DeviceCounters = field(default_factory=DeviceCounters)
     _programs: dict = field(default_factory=dict)
     _kernels: dict = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
@@ -91,7 +148,75 @@ class Runtime:
 
     @property
     def is_cpu(self) -> bool:
-        return bool(self.device.type & _cl().device_type.CPU)  # type: ignore[attr-defined]
+        """The device is a CPU (its memory is process memory). Which kernel variant runs is
+        :attr:`variant`, which ``UGVIEW_CL_VARIANT`` may set against the device's kind."""
+        return bool(self.device.type & _cl().device_type.CPU)
+
+    @property
+    def serial(self) -> bool:
+        """The cpu variant: work-groups of one work item."""
+        return self.variant == "cpu"
+
+    @property
+    def local_size(self) -> int:
+        """Work-group size of the sweep kernels in this variant."""
+        return 1 if self.serial else GPU_LOCAL
+
+    @property
+    def global_mem(self) -> int:
+        return int(self.device.global_mem_size)
+
+    @property
+    def max_alloc(self) -> int:
+        return int(self.device.max_mem_alloc_size)
+
+    # ------------------------------------------------------------ counted device traffic
+    def write(self, buf: Any, host: np.ndarray, is_blocking: bool = False,
+              wait_for: Any = None) -> Any:
+        """Copy ``host`` to the device buffer ``buf`` (counted)."""
+        self.counters.bytes_to_device += int(host.nbytes)
+        return _cl().enqueue_copy(self.queue, buf, host, is_blocking=is_blocking, wait_for=wait_for)
+
+    def read(self, host: np.ndarray, buf: Any, is_blocking: bool = True, wait_for: Any = None) -> Any:
+        """Copy the device buffer ``buf`` into ``host`` (counted)."""
+        self.counters.bytes_from_device += int(host.nbytes)
+        return _cl().enqueue_copy(self.queue, host, buf, is_blocking=is_blocking, wait_for=wait_for)
+
+    def launch(self, kernel: Any, global_size: tuple[int, ...], local_size: tuple[int, ...] | None,
+               *args: Any, wait_for: Any = None) -> Any:
+        """Enqueue ``kernel`` (with ``args`` set first if given; counted)."""
+        self.counters.launches += 1
+        if args:
+            kernel.set_args(*args)
+        return _cl().enqueue_nd_range_kernel(self.queue, kernel, global_size, local_size, wait_for=wait_for)
+
+    def buffer(self, nbytes: int, flags: Any = None, host: np.ndarray | None = None) -> Any:
+        """A device buffer; with ``host`` it is created holding a copy of it (counted). Allocation
+        failures (a GPU's memory full) become :class:`DeviceMemoryError`."""
+        cl = _cl()
+        mf = cl.mem_flags
+        flags = mf.READ_WRITE if flags is None else flags
+        try:
+            if host is not None:
+                self.counters.bytes_to_device += int(host.nbytes)
+                return cl.Buffer(self.context, flags | mf.COPY_HOST_PTR, hostbuf=host)
+            return cl.Buffer(self.context, flags, max(int(nbytes), 1))
+        except (cl.MemoryError, cl.LogicError, cl.RuntimeError) as e:
+            raise DeviceMemoryError(f"could not allocate {int(nbytes) >> 20} MiB on {self.name}: "
+                                    f"{getattr(e, 'what', lambda: e)()}") from None
+
+    def pinned(self, shape: tuple[int, ...] | int, dtype: Any) -> np.ndarray:
+        """A host array for fast transfers: on a GPU, memory the driver allocated
+        (``ALLOC_HOST_PTR``, pinned by most drivers) and mapped; on a CPU device a plain array
+        (its buffers are process memory already)."""
+        if self.is_cpu:
+            return np.empty(shape, dtype)
+        cl = _cl()
+        n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+        buf = cl.Buffer(self.context, cl.mem_flags.READ_WRITE | cl.mem_flags.ALLOC_HOST_PTR, max(n, 1))
+        arr, _ev = cl.enqueue_map_buffer(self.queue, buf, cl.map_flags.READ | cl.map_flags.WRITE, 0,
+                                         shape, dtype, is_blocking=True)
+        return arr  # keeps ``buf`` alive through its base
 
     def program(self, name: str, defines: dict[str, object] | None = None) -> object:
         """Build ``kernels/<name>.cl`` once for these defines."""
@@ -103,7 +228,8 @@ class Runtime:
                 src = (kernels_dir() / f"{name}.cl").read_text()
                 opts = [f"-I{kernels_dir()}"] + [f"-D{k}={v}" for k, v in sorted((defines or {}).items())]
                 try:
-                    prg = cl.Program(self.context, src).build(options=opts)
+                    with deferred_signals():  # an interrupt waits for the build (no stray clang errors)
+                        prg = cl.Program(self.context, src).build(options=opts)
                 except cl.RuntimeError as e:
                     raise RuntimeError(f"OpenCL build of kernels/{name}.cl failed:\n{e}") from None
                 self._programs[key] = prg
@@ -129,21 +255,27 @@ class Runtime:
     launch_lock: threading.RLock = field(default_factory=threading.RLock)
 
 
+class DeviceMemoryError(UgviewError):
+    """The device could not allocate a buffer: the renderer falls back or says what to change."""
+
+
 @cache
-def _runtime_for(spec: str | None) -> Runtime:
+def _runtime_for(spec: str | None, variant: str | None) -> Runtime:
     cl = _cl()
     dev = choose_device(spec)
     ctx = cl.Context([dev])
-    return Runtime(device=dev, context=ctx, queue=cl.CommandQueue(ctx))
+    return Runtime(device=dev, context=ctx, queue=cl.CommandQueue(ctx), variant=variant or default_variant(dev))
 
 
 _runtime_lock = threading.Lock()
 
 
-def get_runtime(spec: str | None = None) -> Runtime:
-    """The process-wide runtime for the chosen device (see module docstring)."""
+def get_runtime(spec: str | None = None, variant: str | None = None) -> Runtime:
+    """The process-wide runtime for the chosen device and kernel variant (see module docstring):
+    ``UGVIEW_CL_DEVICE`` and ``UGVIEW_CL_VARIANT`` unless given."""
+    v = variant_from_env(variant)
     with _runtime_lock:
-        return _runtime_for(spec if spec is not None else os.environ.get("UGVIEW_CL_DEVICE"))
+        return _runtime_for(spec if spec is not None else os.environ.get("UGVIEW_CL_DEVICE"), v)
 
 
 def prewarm(kernels: Callable[[Runtime], list[tuple[str, str, dict | None]]]) -> threading.Thread:
@@ -161,5 +293,6 @@ def prewarm(kernels: Callable[[Runtime], list[tuple[str, str, dict | None]]]) ->
     # not a daemon: the interpreter joins it before shutting down, so a command that fails fast
     # (a user error found while OpenCL still starts) exits cleanly instead of aborting in the driver
     t = threading.Thread(target=work, name="ugview-cl-prewarm", daemon=False)
-    t.start()
+    with deferred_signals():  # the thread (and the driver's threads) never take SIGINT / SIGTERM
+        t.start()
     return t

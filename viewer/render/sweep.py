@@ -60,7 +60,7 @@ def default_tile(runtime: object, in_core: bool = False) -> int:
     and more tiles balance the cores; 5-10 % faster than 64 on Blunt Fin up to 1024 x 1024) and 64
     out of core (per tile the host gathers the cells of every metacell it meets); 128 on a GPU
     (more pixels in flight)."""
-    if not getattr(runtime, "is_cpu", True):
+    if not _serial(runtime):
         return 128
     return 32 if in_core else 64
 
@@ -206,14 +206,19 @@ def pooled_lists(runtime: object, indexed: bool) -> bool:
     pixel's region runs short (ZS_POOLED), instead of ``capacity`` segments for every pixel: out of core on CPU drivers, where
     device buffers are process memory and the budget counts them. The pool follows the mean depth
     of the pending lists, not the deepest pixel's (4x less on Blunt Fin x64)."""
-    return bool(getattr(runtime, "is_cpu", True)) and not indexed
+    return _serial(runtime) and not indexed
+
+
+def _serial(runtime: object) -> bool:
+    """The cpu kernel variant (``UGVIEW_CL_VARIANT``, else from the device): work-groups of one item."""
+    return getattr(runtime, "variant", "cpu") == "cpu"
 
 
 def sweep_kernel(runtime: object, indexed: bool) -> tuple[str, str, dict | None]:
     """``(program, kernel, defines)`` of the sweep kernel on this runtime. CPU drivers get
     ZS_SERIAL: a work-group is one work item sweeping its tile sequentially (no atomics);
     ZS_POOLED: see :func:`pooled_lists`."""
-    defines = {"ZS_SERIAL": 1} if getattr(runtime, "is_cpu", True) else {}
+    defines = {"ZS_SERIAL": 1} if _serial(runtime) else {}
     if indexed:
         defines["ZS_INDEXED"] = 1
     if pooled_lists(runtime, indexed):
@@ -239,7 +244,7 @@ class SweepState:
         import pyopencl as cl
 
         self.cl, self.rt, self.q = cl, runtime, runtime.queue
-        self.serial = bool(getattr(runtime, "is_cpu", True))
+        self.serial = _serial(runtime)
         self.local = 1 if self.serial else LOCAL
         program, name, defines = sweep_kernel(runtime, indexed)
         # a kernel object of its own (the program is built once per process): its arguments stay as
@@ -572,7 +577,7 @@ def sweep_tiles(runtime: object, camera: Camera, tf: TransferFunction, width: in
     Jobs run longest first (longest-processing-time order keeps the cores busy to the end);
     a job that overflows with a single cell is run again from the start after the lists grow.
     """
-    groups = compute_units(runtime) if getattr(runtime, "is_cpu", True) else 4 * compute_units(runtime)
+    groups = compute_units(runtime) if _serial(runtime) else 4 * compute_units(runtime)
     per_slot = tile * tile * capacity * SEGMENT_BYTES
     slots = max(1, min(groups, memory // max(per_slot, 1)))
     state = SweepState(runtime, camera, tf, width, height, tile * tile, slots, memory, capacity, stats,

@@ -1,0 +1,75 @@
+"""Render the kernel-check scenes with every method and save the images (a child process).
+
+``python tests/kernel_check.py OUT_DIR`` renders each scene of :data:`SCENES` with
+in-core ZSweep, out-of-core ZSweep and MIR (projection, sort, composite from the
+cache entry and from resident records) on whatever OpenCL device and kernel
+variant the environment chooses (``UGVIEW_CL_DEVICE``, ``UGVIEW_CL_VARIANT``) and
+writes ``OUT_DIR/<scene>-<method>.npy``. tests/test_kernels_oclgrind.py runs it
+under Oclgrind (a simulated device that reports data races, out-of-bounds
+accesses and barrier divergence) and compares the images with PoCL's; the scenes
+are small because Oclgrind interprets every work item.
+"""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def scenes() -> list[tuple[str, object, object, object, int]]:
+    """(name, mesh, camera, transfer function, size): the demo mesh with its hole, slivers, rays
+    exactly through shared edges and faces; perspective and parallel."""
+    from viewer.model import Camera, TetMesh, TransferFunction
+    from viewer.preprocess import generate
+
+    out = []
+    demo = generate.demo_mesh(480)
+    cam = Camera.reset_to(demo.bounds).azimuth(20).elevation(25)
+    out.append(("demo", demo, cam, TransferFunction.default(demo.scalar_range, demo.bounds), 24))
+    sl = generate.slivers()
+    cam = Camera.reset_to(sl.bounds).azimuth(25).elevation(20)
+    cam.parallel_projection = True
+    tf = TransferFunction.default(sl.scalar_range, sl.bounds)
+    tf.unit_distance = 0.01
+    out.append(("slivers", sl, cam, tf, 16))
+    u = np.arange(4, dtype=np.float64) * 0.5 - 0.5
+    points, cells = generate.hex_grid_tets(np.stack(np.meshgrid(u, u, u, indexing="ij"), -1))
+    grid = TetMesh(points, cells, (points[:, 0] + 0.5 * points[:, 1] + 1.0).astype(np.float32), "s")
+    cam = Camera(position=[0.25, 0.25, 20.0], focal_point=[0.25, 0.25, 1.5], view_up=[0, 1, 0],
+                 parallel_projection=True, parallel_scale=1.2)
+    out.append(("edges", grid, cam, TransferFunction.default(grid.scalar_range, grid.bounds), 12))
+    return out
+
+
+def main(out_dir: str) -> int:
+    from viewer.preprocess.metacells import build_metacells
+    from viewer.render.mir import MirView, render_mir
+    from viewer.render.ooc import render_ooc
+    from viewer.render.zsweep import render_zsweep
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    warnings.simplefilter("ignore")
+    for name, mesh, cam, tf, size in scenes():
+        np.save(out / f"{name}-zsweep.npy", render_zsweep(mesh, cam, tf, size, size, tile=8))
+        ugc = out / f"{name}.ugc"
+        build_metacells(mesh, ugc, vertices_per_metacell=48, progress=False)
+        np.save(out / f"{name}-ooc.npy", render_ooc(ugc, cam, tf, size, size, tile=8))
+        view = render_mir(mesh, cam, tf, size, size, cache_dir=out / "cache", progress=False)
+        np.save(out / f"{name}-mir.npy", view.image)
+        entry = view.path
+        view.close()
+        with MirView(entry, memory=1 << 20, resident_bytes=0) as v:  # banded, from the entry
+            np.save(out / f"{name}-mir-banded.npy", v.composite(tf))
+    print("kernel check: done", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1]))
