@@ -188,9 +188,9 @@ def test_screenshot_export_in_the_background_equals_the_window(app, tmp_path):
 
 def test_bounding_box_overlay_is_drawn_over_the_volume(app):
     plain = settle(app)
-    app.overlays.show_box = True
+    app.model.set_overlays(bounding_box=True)
     boxed = app.view_pixels(app.step(capture=True)).astype(int)
-    app.overlays.show_box = False
+    app.model.set_overlays(bounding_box=False)
     changed = np.abs(boxed - plain).sum(axis=2) > 30
     assert 0.002 < changed.mean() < 0.1             # thin lines, not a fill
     assert app.gl_errors == []
@@ -201,13 +201,14 @@ def test_overlay_edges_behind_the_front_surface_are_hidden(app):
     plain = settle(app)
     ov = app.overlays
     assert ov.has_depth
-    ov.show_box = True
+    app.model.set_overlays(bounding_box=True)
     with_depth = np.abs(app.view_pixels(app.step(capture=True)).astype(int) - plain).sum(axis=2) > 30
     surface, ov._surface = ov._surface, None          # as for a mesh that is not in memory
     try:
         no_depth = np.abs(app.view_pixels(app.step(capture=True)).astype(int) - plain).sum(axis=2) > 30
     finally:
-        ov._surface, ov.show_box = surface, False
+        ov._surface = surface
+        app.model.set_overlays(bounding_box=False)
     assert with_depth.sum() < 0.9 * no_depth.sum()    # the hidden edges are gone
     assert (with_depth & ~no_depth).sum() <= 0.02 * with_depth.sum()  # and nothing new appears
 
@@ -216,7 +217,7 @@ def test_session_saved_from_the_window_reopens_the_same_view(app, tmp_path):
     from viewer.model.session import Session
 
     settle(app)
-    app.camera.azimuth(25).orthogonalize_view_up()
+    app.model.set_camera(app.camera.copy().azimuth(25).orthogonalize_view_up())
     want = settle(app)
     path = tmp_path / "view.json"
     app.to_session().save(path)

@@ -22,6 +22,14 @@ AXIS_VIEWS = {  # name: (direction of projection, view up)
     "+Y": ((0, 1, 0), (0, 0, 1)), "-Y": ((0, -1, 0), (0, 0, 1)),
     "+Z": ((0, 0, 1), (0, 1, 0)), "-Z": ((0, 0, -1), (0, 1, 0)),
 }
+KEYS_HELP = (  # what the window answers to: the window's '?' list, `ugview view --help` and the README
+    ("left-drag", "orbit"),
+    ("right-drag or wheel", "zoom"),
+    ("middle- or shift+left-drag", "pan"),
+    ("R", "reset the camera"),
+    ("?", "show or hide this list"),
+    ("Esc or Q", "quit"),
+)
 DEFAULT_AZIMUTH = 35.0
 DEFAULT_ELEVATION = 25.0
 

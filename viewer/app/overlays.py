@@ -74,8 +74,6 @@ class Overlays:
             pts = np.ascontiguousarray(points, dtype="f4")
             self._wire = self._lines(pts, face_edges(faces))
             self._surface = self._triangles(pts, faces)
-        self.show_box = True
-        self.show_wireframe = False
 
     @property
     def has_depth(self) -> bool:
@@ -90,9 +88,10 @@ class Overlays:
     def _triangles(self, pts: np.ndarray, faces: np.ndarray) -> tuple:
         return self._lines(pts, faces)
 
-    def draw(self, camera: Camera, viewport: tuple[int, int, int, int]) -> None:
-        """Draw the enabled overlays over the image in ``viewport`` (framebuffer pixels)."""
-        if not (self.show_box or (self.show_wireframe and self._wire)):
+    def draw(self, camera: Camera, viewport: tuple[int, int, int, int], *, box: bool = True,
+             wireframe: bool = False) -> None:
+        """Draw the chosen overlays over the image in ``viewport`` (framebuffer pixels)."""
+        if not (box or (wireframe and self._wire)):
             return
         ctx = self.ctx
         ctx.viewport = viewport
@@ -107,9 +106,9 @@ class Overlays:
                 ctx.disable(moderngl.DEPTH_TEST)
             ctx.enable(moderngl.BLEND)
             ctx.blend_func = moderngl.SRC_ALPHA, moderngl.ONE_MINUS_SRC_ALPHA
-            if self.show_wireframe and self._wire is not None:
+            if wireframe and self._wire is not None:
                 self._draw_lines(self._wire, (0.85, 0.85, 0.85, 0.35), bias=2e-4)
-            if self.show_box:
+            if box:
                 self._draw_lines(self._box, (1.0, 0.85, 0.3, 0.9), bias=2e-4)
         finally:
             ctx.disable(moderngl.DEPTH_TEST | moderngl.BLEND | moderngl.CULL_FACE)

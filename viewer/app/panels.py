@@ -7,18 +7,45 @@ panel covers the rendered view.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from imgui_bundle import imgui
 
 from viewer.app.interaction import AXIS_VIEWS
+from viewer.app.state import PANEL_WIDTH, ScreenStatus, ViewerModel
 from viewer.app.tf_editor import TFEditor
 from viewer.errors import UgviewError
 from viewer.model.session import METHODS, Session
 
 if TYPE_CHECKING:
-    from viewer.app.window import ViewerApp
+    from viewer.app.export import Exporter
+    from viewer.app.scene import Scene
+
+
+class PanelHost(Protocol):
+    """What the panels read from the window (:class:`viewer.app.window.ViewerApp` is one); they
+    change what is shown only through ``model``'s actions, never the window's attributes."""
+
+    model: ViewerModel
+    scene: Scene
+    session: Session
+    status: str
+    last_stats: dict
+    exporter: Exporter
+
+    @property
+    def frame_times(self) -> Sequence[float]: ...
+
+    @property
+    def has_context(self) -> bool: ...
+
+    def to_session(self) -> Session: ...
+
+    def screen_status(self) -> ScreenStatus: ...
+
+    def apply_session(self, s: Session) -> None: ...
 
 STAT_LABELS = (  # renderer stats keys worth showing (zsweep, ooc, mir), with their labels
     ("max_resident_metacells", "metacells resident (max)"), ("metacells_read", "metacells read"),
@@ -43,12 +70,10 @@ def _mb(n: float) -> str:
 class Panels:
     """Draws the side panel every frame."""
 
-    def __init__(self, app: ViewerApp) -> None:
-        from viewer.app.window import PANEL_WIDTH
-
+    def __init__(self, app: PanelHost) -> None:
         self.app = app
         self.width = PANEL_WIDTH
-        self.tf_editor = TFEditor(app)
+        self.tf_editor = TFEditor(app.model, app.scene)
         self.session_path = "session.json"
         w, h = app.session.export_size
         self.export_size = [w, h]
@@ -65,6 +90,7 @@ class Panels:
                  | imgui.WindowFlags_.no_title_bar | imgui.WindowFlags_.no_saved_settings)
         imgui.begin("ugview", None, flags)
         self._title()
+        self._screen_status(self.app.screen_status())
         if imgui.collapsing_header("View", imgui.TreeNodeFlags_.default_open):
             self._view()
         if imgui.collapsing_header("Transfer function", imgui.TreeNodeFlags_.default_open):
@@ -87,45 +113,50 @@ class Panels:
         s = self.app.scene
         imgui.text(f"{Path(s.path).name}")
         imgui.text_disabled(f"{s.n_cells:,} cells, {s.n_points:,} vertices, scalar {s.scalar_name}")
+        imgui.text_disabled("press ? for the keys; Esc or Q quits")
         if self.app.status:
             imgui.text_colored(imgui.ImVec4(1, 0.5, 0.4, 1), self.app.status)
 
     # ------------------------------------------------------------ view
     def _view(self) -> None:
-        app = self.app
+        model = self.app.model
+        st = model.state
         for k, name in enumerate(AXIS_VIEWS):
             if k:
                 imgui.same_line()
             if imgui.button(name):
-                app.look_along(name)
+                model.look_along(name)
         imgui.same_line()
         if imgui.button("Reset (R)"):
-            app.reset_camera()
+            model.reset_camera()
         imgui.set_next_item_width(140)
-        idx = METHODS.index(app.method) if app.method in METHODS else 0
+        idx = METHODS.index(st.method) if st.method in METHODS else 0
         changed, idx = imgui.combo("method", idx, list(METHODS))
         if changed:
-            app.method = METHODS[idx]
+            model.set_method(METHODS[idx])
         imgui.same_line()
-        changed, par = imgui.checkbox("parallel", app.camera.parallel_projection)
+        changed, par = imgui.checkbox("parallel", st.camera.parallel_projection)
         if changed:
-            app.camera.parallel_projection = par
-        ov = app.overlays
-        _, ov.show_box = imgui.checkbox("bounding box", ov.show_box)
+            model.set_parallel(par)
+        ov = st.overlays
+        changed, box = imgui.checkbox("bounding box", ov.bounding_box)
+        if changed:
+            model.set_overlays(bounding_box=box)
         imgui.same_line()
-        _, ov.show_wireframe = imgui.checkbox("boundary wireframe", ov.show_wireframe)
-        if not ov.has_depth and (ov.show_box or ov.show_wireframe):
+        changed, wire = imgui.checkbox("boundary wireframe", ov.wireframe)
+        if changed:
+            model.set_overlays(wireframe=wire)
+        if not self.app.has_context and (ov.bounding_box or ov.wireframe):
             imgui.text_disabled("(overlays without depth: boundary not loaded yet)")
 
     # ------------------------------------------------------------ stats
     def _stats(self) -> None:
         app = self.app
         st = app.last_stats
-        sched = app.scheduler
         # the device comes from the renderers' stats: the OpenCL runtime is created on the
         # (lower-priority) render worker, never on the GL thread
         self.device = st.get("device", self.device)
-        imgui.text(f"method: {st.get('method', app.method)}")
+        imgui.text(f"method: {st.get('method', app.model.state.method)}")
         imgui.text_wrapped(f"device: {self.device or '(first render pending)'}")
         secs = float(st.get("seconds", 0.0))
         level = st.get("level", "")
@@ -142,12 +173,33 @@ class Panels:
         ft = list(app.frame_times)[-120:]
         if ft:
             imgui.text(f"UI frame: {1000 * sum(ft) / len(ft):.1f} ms avg, {1000 * max(ft):.1f} ms max")
-        if sched.busy:
-            done, total = sched.progress
-            frac = done / total if total else 0.0
-            imgui.progress_bar(frac, imgui.ImVec2(-1, 0), f"rendering {sched.job[1].level}")
-        if sched.last_error:
-            imgui.text_wrapped(sched.last_error)
+
+    def _screen_status(self, status: ScreenStatus) -> None:
+        """At the top of the panel, so it is in view at any window height: which image is on
+        screen, the exact image's progress, and what the first image waits for."""
+        imgui.text(f"on screen: {status.line()}")
+        if status.showing != "exact" and (status.running == "full" or 0 < status.fraction < 1):
+            imgui.progress_bar(status.fraction, imgui.ImVec2(-1, 0), f"exact {100 * status.fraction:.0f}%")
+        if status.note:
+            imgui.push_style_color(imgui.Col_.text, imgui.ImVec4(1, 0.85, 0.4, 1))
+            imgui.text_wrapped(status.note)
+            imgui.pop_style_color()
+
+    def draw_keys(self, keys: Sequence[tuple[str, str]], view_rect: tuple[int, int, int, int]) -> bool:
+        """The list of keys and mouse gestures over the view (the '?' key); False once closed."""
+        x, y, w, h = view_rect
+        imgui.set_next_window_pos(imgui.ImVec2(x + w / 2, y + h / 2), imgui.Cond_.always, imgui.ImVec2(0.5, 0.5))
+        imgui.set_next_window_bg_alpha(0.85)
+        flags = (imgui.WindowFlags_.always_auto_resize | imgui.WindowFlags_.no_saved_settings
+                 | imgui.WindowFlags_.no_collapse | imgui.WindowFlags_.no_move)
+        opened, still = imgui.begin("Keys (? or Esc closes)", True, flags)
+        if opened:
+            for key, what in keys:
+                imgui.text(key)
+                imgui.same_line(200)
+                imgui.text_disabled(what)
+        imgui.end()
+        return bool(still)
 
     # ------------------------------------------------------------ export
     def _export(self) -> None:

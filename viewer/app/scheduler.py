@@ -37,30 +37,32 @@ FULL = "full"
 
 @dataclass(frozen=True)
 class ViewState:
-    """What an image depends on: camera, transfer function, method and size (values, not objects)."""
+    """What an image depends on: camera, transfer function, method and size.
 
-    camera: str
-    tf: str
+    Camera and transfer function are frozen model values (:mod:`viewer.model.values`),
+    so two states compare (and hash) by value in microseconds, without JSON.
+    """
+
+    camera: Camera
+    tf: TransferFunction
     method: str
     width: int
     height: int
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "camera", self.camera.frozen())
+        object.__setattr__(self, "tf", self.tf.frozen())
+
     @classmethod
     def of(cls, camera: Camera, tf: TransferFunction, method: str, width: int, height: int) -> ViewState:
-        import json
-
-        return cls(json.dumps(camera.to_dict(), sort_keys=True), json.dumps(tf.to_dict(), sort_keys=True),
-                   method, int(width), int(height))
+        return cls(camera, tf, method, int(width), int(height))
 
     def camera_obj(self) -> Camera:
-        import json
-
-        return Camera.from_dict(json.loads(self.camera))
+        """A mutable copy of the camera (renderers may change theirs)."""
+        return self.camera.copy()
 
     def tf_obj(self) -> TransferFunction:
-        import json
-
-        return TransferFunction.from_dict(json.loads(self.tf))
+        return self.tf.copy()
 
     def same_geometry(self, other: ViewState | None) -> bool:
         """True when only the transfer function differs (a re-composite can serve it)."""

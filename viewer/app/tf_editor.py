@@ -3,9 +3,10 @@
 The scalar's histogram (linear or log counts) lies under the opacity curve;
 opacity points are dragged, added by double-click and removed by right-click;
 a colour bar shows the colour map, whose points are edited below it; presets
-come from ``assets/colormaps.json``. Every edit replaces ``app.tf``; the
-scheduler sees a new view state and, with the camera still, re-composites the
-cached MIR intersections (see :mod:`viewer.app.backend`).
+come from ``assets/colormaps.json``. Every edit is the model's ``set_tf``
+action (:mod:`viewer.app.state`); the scheduler sees a new view state and,
+with the camera still, re-composites the cached MIR intersections (see
+:mod:`viewer.app.backend`). It knows the model and the scene, not the window.
 """
 
 from __future__ import annotations
@@ -16,11 +17,12 @@ import numpy as np
 from imgui_bundle import imgui, implot
 
 from viewer.app import tf_edit
+from viewer.app.state import ViewerModel
 from viewer.errors import UgviewError
 from viewer.model.transfer import TransferFunction, load_colormaps
 
 if TYPE_CHECKING:
-    from viewer.app.window import ViewerApp
+    from viewer.app.scene import Scene
 
 PLOT_HEIGHT = 190
 BAR_HEIGHT = 14
@@ -30,8 +32,9 @@ POINT_RADIUS = 6.0
 class TFEditor:
     """State of the editor widgets; :meth:`draw` is called inside the side panel."""
 
-    def __init__(self, app: ViewerApp) -> None:
-        self.app = app
+    def __init__(self, model: ViewerModel, scene: Scene) -> None:
+        self.model = model
+        self.scene = scene
         self.log_histogram = True
         self.selected_color = 0
         self.presets = list(load_colormaps())
@@ -42,9 +45,13 @@ class TFEditor:
         self.plot_rect = (0.0, 0.0, 0.0, 0.0)
         self.edits = 0
 
+    @property
+    def tf(self) -> TransferFunction:
+        return self.model.state.tf
+
     def set_tf(self, tf: TransferFunction) -> None:
-        if tf.to_dict() != self.app.tf.to_dict():
-            self.app.tf = tf
+        if tf != self.model.state.tf:
+            self.model.set_tf(tf)
             self.edits += 1
 
     # -------------------------------------------------------------- panel
@@ -63,7 +70,7 @@ class TFEditor:
             imgui.tree_pop()
 
     def _histogram(self) -> tuple[np.ndarray, np.ndarray] | None:
-        h = self.app.scene.histogram
+        h = self.scene.histogram
         if h is None:
             return None
         counts, edges = h
@@ -72,7 +79,7 @@ class TFEditor:
         return 0.5 * (edges[1:] + edges[:-1]), ys / peak
 
     def _plot(self) -> None:
-        tf = self.app.tf
+        tf = self.tf
         lo, hi = tf_edit.scalar_span(tf)
         flags = implot.Flags_.no_legend | implot.Flags_.no_menus | implot.Flags_.no_box_select
         if not implot.begin_plot("##transfer", imgui.ImVec2(-1, PLOT_HEIGHT), flags):
@@ -119,7 +126,7 @@ class TFEditor:
         y = imgui.get_item_rect_min().y
         if w <= 0:
             return
-        tf = self.app.tf
+        tf = self.tf
         lo, hi = tf_edit.scalar_span(tf)
         pad = (hi - lo) * 0.02
         xs = np.linspace(lo, hi, 65)
@@ -140,13 +147,13 @@ class TFEditor:
             for name in self.presets:
                 if imgui.selectable(name, name == self.preset)[0]:
                     self.preset = name
-                    lo, hi = tf_edit.scalar_span(self.app.tf)
-                    self.set_tf(self.app.tf.with_colormap(name, (lo, hi)))
+                    lo, hi = tf_edit.scalar_span(self.tf)
+                    self.set_tf(self.tf.with_colormap(name, (lo, hi)))
                     self.selected_color = 0
             imgui.end_combo()
 
     def _colour_points(self) -> None:
-        tf = self.app.tf
+        tf = self.tf
         n = len(tf.color)
         self.selected_color = min(self.selected_color, n - 1)
         imgui.set_next_item_width(200)
@@ -170,7 +177,7 @@ class TFEditor:
         self.set_tf(tf)
 
     def _range_and_distance(self) -> None:
-        tf = self.app.tf
+        tf = self.tf
         lo, hi = tf_edit.scalar_span(tf)
         imgui.set_next_item_width(200)
         changed, v = imgui.input_float2("scalar range", [lo, hi], "%.4g",
@@ -179,7 +186,7 @@ class TFEditor:
             tf = tf_edit.rescale(tf, v[0], v[1])
         imgui.same_line()
         if imgui.button("data"):
-            dlo, dhi = self.app.scene.scalar_range
+            dlo, dhi = self.scene.scalar_range
             if dhi > dlo:
                 tf = tf_edit.rescale(tf, dlo, dhi)
         imgui.set_next_item_width(200)
@@ -194,7 +201,7 @@ class TFEditor:
         _, self.path = imgui.input_text("TF file", self.path)
         if imgui.button("save TF"):
             try:
-                self.app.tf.save(self.path)
+                self.tf.save(self.path)
                 self.message = f"saved {self.path}"
             except OSError as e:
                 self.message = f"cannot save: {e.strerror}"

@@ -25,14 +25,18 @@ from viewer.app.backend import RenderBackend
 from viewer.app.export import Exporter
 from viewer.app.gl_image import GLImage
 from viewer.app.imgui_renderer import ImGuiRenderer
-from viewer.app.interaction import CameraController, axis_view, default_camera, zoom
+from viewer.app.interaction import KEYS_HELP, CameraController
 from viewer.app.overlays import Overlays
+from viewer.app.panels import Panels
 from viewer.app.scene import Scene
 from viewer.app.scheduler import COARSE, FULL, Message, Scheduler, ViewState, lower_thread_priority
+from viewer.app.state import PANEL_WIDTH, ScreenStatus, ViewerModel, ViewerState
 from viewer.errors import UgviewError
+from viewer.model.camera import Camera
 from viewer.model.session import Session
+from viewer.model.transfer import TransferFunction
 
-PANEL_WIDTH = 380        # the side panel, in window pixels; the volume gets the rest
+__all__ = ["PANEL_WIDTH", "ViewerApp"]
 UI_BACKGROUND = (0.11, 0.11, 0.12)
 FONT_SIZE = 15.0
 
@@ -58,18 +62,17 @@ class ViewerApp:
         sys.setswitchinterval(min(self._switch_interval, 0.001))
         self.scene = scene
         self.session = session
-        self.camera = session.camera
-        self.tf = session.tf
-        self.method = session.method
+        # what is shown, changed only through the model's actions (panels, input handlers, scripts)
+        self.model = ViewerModel(ViewerState.of(session.camera, session.tf, session.method, session.overlays),
+                                 scene.bounds)
         self.window = _open_window(session.size, visible, f"ugview - {Path(scene.path).name}")
         self.ctx = moderngl.create_context()
         _ = self.ctx.error  # context creation may leave a benign error flag; start clean
         self._init_imgui()
         self.image = GLImage(self.ctx)
         self.overlays = Overlays(self.ctx, scene.bounds)
-        self.overlays.show_box = session.overlays.get("bounding_box", True)
-        self.overlays.show_wireframe = session.overlays.get("wireframe", False)
         self.backend = backend or RenderBackend(scene, memory=session.memory)
+        _prewarm_kernels(self.backend, session.method)
         self.scheduler = Scheduler(self.backend, coarse_factor=coarse_factor, settle=settle)
         self.exporter = Exporter()
         self.controller = CameraController()
@@ -77,13 +80,14 @@ class ViewerApp:
         self.frame_times: deque[float] = deque(maxlen=100_000)
         self.full_geometry: tuple | None = None   # (camera, w, h) the full texture shows
         self.status = ""
+        self.show_help = False
+        self.opened_at = time.perf_counter()
+        self.first_image_s: float | None = None   # seconds from opening to the first image
         self.last_stats: dict = {}
         self.gl_errors: list[str] = []
         self._prep_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ugview-prep",
                                              initializer=lower_thread_priority)
         self._prep: Future | None = self._prep_pool.submit(scene.compute_context)
-        from viewer.app.panels import Panels
-
         self.panels = Panels(self)
         self._install_callbacks()
         self.closed = False
@@ -140,9 +144,28 @@ class ViewerApp:
         vx, vy, vw, vh = self.view_rect
         return vx <= x < vx + vw and vy <= y < vy + vh
 
+    # ------------------------------------------------------------ state (read-only views of the model)
+    @property
+    def state(self) -> ViewerState:
+        return self.model.state
+
+    @property
+    def camera(self) -> Camera:
+        """The current camera, frozen: change it with ``model.set_camera`` / ``orbit`` / ``zoom``."""
+        return self.model.state.camera
+
+    @property
+    def tf(self) -> TransferFunction:
+        return self.model.state.tf
+
+    @property
+    def method(self) -> str:
+        return self.model.state.method
+
     def view_state(self) -> ViewState:
         w, h = self.render_size
-        return ViewState.of(self.camera, self.tf, self.method, w, h)
+        st = self.model.state
+        return ViewState.of(st.camera, st.tf, st.method, w, h)
 
     # ------------------------------------------------------------ events
     def on_mouse_button(self, window: object, button: int, action: int, mods: int) -> None:
@@ -164,14 +187,17 @@ class ViewerApp:
     def on_cursor_pos(self, window: object, x: float, y: float) -> None:
         imgui.get_io().add_mouse_pos_event(x, y)
         self.cursor = (x, y)
-        self.controller.move(self.camera, x, y, self.view_rect[3])
+        if self.controller.mode is not None:
+            cam = self.camera.copy()
+            if self.controller.move(cam, x, y, self.view_rect[3]):
+                self.model.set_camera(cam)
 
     def on_scroll(self, window: object, dx: float, dy: float) -> None:
         io = imgui.get_io()
         io.add_mouse_wheel_event(dx, dy)
         x, y = self.cursor
         if dy and not io.want_capture_mouse and self.in_view(x, y):
-            zoom(self.camera, 1.1 ** dy)
+            self.model.zoom(1.1 ** dy)
 
     def on_key(self, window: object, key: int, scancode: int, action: int, mods: int) -> None:
         io = imgui.get_io()
@@ -181,35 +207,37 @@ class ViewerApp:
         if action == glfw.PRESS and not io.want_capture_keyboard:
             if key == glfw.KEY_R:
                 self.reset_camera()
+            elif key == glfw.KEY_ESCAPE and self.show_help:
+                self.show_help = False
             elif key in (glfw.KEY_ESCAPE, glfw.KEY_Q):
                 glfw.set_window_should_close(self.window, True)
 
     def on_char(self, window: object, codepoint: int) -> None:
-        imgui.get_io().add_input_character(codepoint)
+        io = imgui.get_io()
+        io.add_input_character(codepoint)
+        if chr(codepoint) == "?" and not io.want_capture_keyboard:
+            self.show_help = not self.show_help
 
     # ------------------------------------------------------------ actions
     def reset_camera(self) -> None:
-        self.camera = default_camera(self.scene.bounds)
+        self.model.reset_camera()
 
     def look_along(self, axis: str) -> None:
-        self.camera = axis_view(self.camera, axis, self.scene.bounds)
+        self.model.look_along(axis)
 
     def to_session(self) -> Session:
         """The current view as a session (what ``ugview render --session`` reproduces)."""
-        s = self.session
-        return Session(input=str(Path(self.scene.path).resolve()), camera=self.camera.copy(), tf=self.tf.copy(),
-                       method=self.method, size=self.render_size, export_size=s.export_size,
-                       memory=s.memory, overlays={"bounding_box": self.overlays.show_box,
-                                                  "wireframe": self.overlays.show_wireframe})
+        s, st = self.session, self.model.state
+        return Session(input=str(Path(self.scene.path).resolve()), camera=st.camera.copy(), tf=st.tf.copy(),
+                       method=st.method, size=self.render_size, export_size=s.export_size,
+                       memory=s.memory, overlays=st.overlays.to_dict())
 
     def apply_session(self, s: Session) -> None:
         if s.input is not None and Path(s.input).resolve() != Path(self.scene.path).resolve():
             raise UgviewError(f"session shows {s.input}, this window shows {self.scene.path}; "
                               "open it with 'ugview view --session'")
-        self.camera, self.tf, self.method = s.camera.copy(), s.tf.copy(), s.method
+        self.model.set_state(ViewerState.of(s.camera, s.tf, s.method, s.overlays))
         self.session.export_size = s.export_size
-        self.overlays.show_box = s.overlays.get("bounding_box", True)
-        self.overlays.show_wireframe = s.overlays.get("wireframe", False)
 
     # ------------------------------------------------------------ frames
     def step(self, capture: bool = False) -> np.ndarray | None:
@@ -242,14 +270,17 @@ class ViewerApp:
         self._t_last = now
         imgui.new_frame()
         self.panels.draw()
+        if self.show_help:
+            self.show_help = self.panels.draw_keys(KEYS_HELP, self.view_rect)
         imgui.render()
         self.ctx.screen.use()
         fw, fh = glfw.get_framebuffer_size(self.window)
         self.ctx.viewport = (0, 0, fw, fh)
         self.ctx.clear(*UI_BACKGROUND, depth=1.0)  # depth for the overlays' pre-pass
         vp = self.gl_viewport()
-        self.image.draw(vp, tuple(self.tf.background))
-        self.overlays.draw(self.camera, vp)
+        st = self.model.state
+        self.image.draw(vp, tuple(st.tf.background))
+        self.overlays.draw(st.camera, vp, box=st.overlays.bounding_box, wireframe=st.overlays.wireframe)
         self.ui.render(imgui.get_draw_data())
 
     def read_screen(self) -> np.ndarray:
@@ -278,6 +309,8 @@ class ViewerApp:
                 self._start_full_if_new()
                 self.image.put_tile(0, 0, m.data)
             elif m.kind == "done":
+                if self.first_image_s is None:
+                    self.first_image_s = time.perf_counter() - self.opened_at
                 self.last_stats = dict(m.stats, seconds=m.stats.get("seconds", m.seconds), level=m.level)
             elif m.kind == "failed":
                 self.status = f"render failed: {m.text}"
@@ -306,10 +339,33 @@ class ViewerApp:
             self.status = f"histogram / boundary failed: {fut.exception()}"
             return
         if self.scene.boundary is not None and self.scene.mesh is not None:
-            show = (self.overlays.show_box, self.overlays.show_wireframe)
             self.overlays.release()
             self.overlays = Overlays(self.ctx, self.scene.bounds, self.scene.mesh.points, self.scene.boundary)
-            self.overlays.show_box, self.overlays.show_wireframe = show
+
+    def screen_status(self) -> ScreenStatus:
+        """Which image is on screen and what the worker is doing (the view's status line)."""
+        sched = self.scheduler
+        full = self.full_done
+        job = sched.job
+        running = job[1].level if sched.busy and job else ""
+        done, total = sched.progress
+        fraction = 1.0 if full else (done / total if total and running == FULL else 0.0)
+        if full:
+            showing = "exact"
+        elif self.image.has_coarse:
+            showing = "coarse"
+        else:
+            showing = "nothing yet"
+        note = ""
+        if self.first_image_s is None and not sched.last_error:
+            note = (f"first image: starting OpenCL and building its kernels "
+                    f"(once a session), {time.perf_counter() - self.opened_at:.0f} s")
+        return ScreenStatus(showing=showing, running=running, fraction=fraction, note=note)
+
+    @property
+    def has_context(self) -> bool:
+        """The boundary faces are loaded: overlays are depth-tested against the mesh."""
+        return self.overlays.has_depth
 
     @property
     def full_done(self) -> bool:
@@ -404,3 +460,29 @@ _KEYS = {
     glfw.KEY_LEFT_CONTROL: imgui.Key.mod_ctrl, glfw.KEY_RIGHT_CONTROL: imgui.Key.mod_ctrl,
     glfw.KEY_LEFT_SHIFT: imgui.Key.mod_shift, glfw.KEY_RIGHT_SHIFT: imgui.Key.mod_shift,
 }
+
+
+def _prewarm_kernels(backend: object, method: str) -> None:
+    """Build the OpenCL kernels the first images need on a background thread, as the window opens.
+
+    The first coarse image otherwise waits for PoCL to compile them (seconds on a cold
+    kernel cache); the window says so meanwhile (:meth:`ViewerApp.screen_status`).
+    """
+    resolve = getattr(backend, "resolve", None)
+    if resolve is None:
+        return
+    try:
+        chosen = resolve(method)
+    except Exception:  # noqa: BLE001 - the first render reports it
+        return
+    if chosen == "reference":
+        return
+    from viewer.render.cl import prewarm
+    from viewer.render.sweep import sweep_kernel
+
+    def kernels(rt: object) -> list:
+        first = [] if chosen == "mir" else [sweep_kernel(rt, indexed=chosen == "zsweep")]
+        # transfer-function edits re-composite with MIR: its kernels next
+        return first + [("mir_project", "mir_count", None), ("mir_composite", "mir_composite", None)]
+
+    prewarm(kernels)

@@ -22,6 +22,7 @@ import numpy as np
 
 from viewer.errors import ValidationError
 from viewer.model.jsonfile import load_json
+from viewer.model.values import Value
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -38,8 +39,8 @@ def _rotate(v: np.ndarray, axis: np.ndarray, degrees: float) -> np.ndarray:
     return v * math.cos(a) + np.cross(k, v) * math.sin(a) + k * np.dot(k, v) * (1 - math.cos(a))
 
 
-@dataclass
-class Camera:
+@dataclass(eq=False)  # value equality, frozen() and replace() from Value
+class Camera(Value):
     """VTK-style camera.
 
     Examples

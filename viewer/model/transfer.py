@@ -18,6 +18,7 @@ import numpy as np
 
 from viewer.errors import ValidationError
 from viewer.model.jsonfile import load_json
+from viewer.model.values import Value
 
 
 def _check_points(name: str, pts: object, width: int) -> np.ndarray:
@@ -56,8 +57,8 @@ def _canonical(name: str) -> str:
     return "".join(ch for ch in name.lower() if ch.isalnum())
 
 
-@dataclass
-class TransferFunction:
+@dataclass(eq=False)  # value equality, frozen() and replace() from Value
+class TransferFunction(Value):
     """Piecewise-linear colour and opacity over the scalar.
 
     Examples
@@ -92,8 +93,8 @@ class TransferFunction:
 
     # ----------------------------------------------------------------- JSON
     def to_dict(self) -> dict:
-        return {"color": self.color, "opacity": self.opacity,
-                "unit_distance": self.unit_distance, "background": self.background}
+        return {"color": [list(p) for p in self.color], "opacity": [list(p) for p in self.opacity],
+                "unit_distance": self.unit_distance, "background": list(self.background)}
 
     @classmethod
     def from_dict(cls, d: dict) -> TransferFunction:

@@ -1,0 +1,94 @@
+"""The window's state model: frozen, comparable values changed only through actions; no import circle."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from viewer.app.scheduler import ViewState
+from viewer.app.state import OverlayState, ViewerModel, ViewerState
+from viewer.model.camera import Camera
+from viewer.model.transfer import TransferFunction
+from viewer.model.values import FrozenError
+
+BOUNDS = (0, 1, 0, 2, 0, 1)
+
+
+def _model() -> ViewerModel:
+    from viewer.app.interaction import default_camera
+
+    tf = TransferFunction.default((0.0, 1.0), BOUNDS)
+    return ViewerModel(ViewerState.of(default_camera(BOUNDS), tf, "auto"), BOUNDS)
+
+
+def test_frozen_values_compare_by_value_hash_and_refuse_changes():
+    cam = Camera.reset_to(BOUNDS)
+    f = cam.frozen()
+    assert f == cam and cam == f and hash(f) == hash(cam.copy().frozen())
+    assert f.frozen() is f and not cam.is_frozen
+    with pytest.raises(FrozenError):
+        f.azimuth(10)                      # the VTK operations mutate: refused on a frozen camera
+    with pytest.raises(FrozenError):
+        f.view_angle = 20.0
+    with pytest.raises(TypeError):
+        f.position[0] = 3.0                # its lists are tuples
+    with pytest.raises(TypeError):
+        hash(cam)                          # a mutable camera does not hash
+    turned = f.copy().azimuth(10)          # a mutable copy turns, the frozen one stays
+    assert turned != f and not turned.is_frozen
+    assert f.replace(view_angle=40.0).view_angle == 40.0 and f.view_angle == 30.0
+    tf = TransferFunction().frozen()
+    assert tf == TransferFunction() and tf.to_dict() == TransferFunction().to_dict()
+    assert tf.replace(unit_distance=2.0) != tf and tf.replace(unit_distance=2.0).is_frozen
+    with pytest.raises(FrozenError):
+        tf.opacity = [[0, 0], [1, 0.5]]
+
+
+def test_view_states_compare_without_json():
+    cam, tf = Camera.reset_to(BOUNDS), TransferFunction()
+    a, b = ViewState.of(cam, tf, "auto", 8, 8), ViewState.of(cam.copy(), tf.copy(), "auto", 8, 8)
+    assert a == b and hash(a) == hash(b) and a.camera.is_frozen and a.tf.is_frozen
+    assert a != ViewState.of(cam.copy().azimuth(1), tf, "auto", 8, 8)
+    assert a.same_geometry(ViewState.of(cam, tf.replace(unit_distance=3.0), "auto", 8, 8))
+    cam.azimuth(30)                         # the caller's camera changes later: the state does not
+    assert a == b and a.camera != cam
+
+
+def test_actions_replace_the_state_and_notify():
+    m = _model()
+    seen = []
+    m.listeners.append(lambda old, new: seen.append((old, new)))
+    s0 = m.state
+    m.orbit(20, 0)
+    m.zoom(2.0)
+    assert m.version == 2 and len(seen) == 2 and seen[0][0] is s0
+    assert m.state.camera.distance == pytest.approx(s0.camera.distance / 2)
+    assert m.state.tf is s0.tf                               # untouched parts are the same objects
+    m.set_tf(s0.tf)                                          # no change: no event
+    assert m.version == 2 and m.tf_edits == 0
+    m.set_tf(s0.tf.replace(unit_distance=5.0))
+    assert m.tf_edits == 1
+    m.set_parallel(True)
+    assert m.state.camera.parallel_projection
+    m.set_overlays(wireframe=True)
+    assert m.state.overlays == OverlayState(bounding_box=True, wireframe=True)
+    m.set_method("mir")
+    m.look_along("+X")
+    assert m.state.camera.basis()[2] == pytest.approx([1, 0, 0])
+    m.reset_camera()
+    assert m.state.camera == _model().state.camera
+    with pytest.raises(ValueError):
+        m.set_method("nonsense")
+    with pytest.raises(FrozenError):
+        m.state.camera.dolly(2.0)                            # no change behind the model's back
+
+
+def test_panels_and_editor_do_not_import_the_window():
+    """The circle panels -> window -> tf_editor -> window is gone: the panels know the model."""
+    code = ("import sys, viewer.app.panels, viewer.app.tf_editor, viewer.app.state; "
+            "print('viewer.app.window' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False"
