@@ -207,3 +207,185 @@ def test_q_file_given_as_grid_gets_a_hint(tmp_path):
         warnings.simplefilter("error")
         with pytest.raises(UgviewError, match="Q"):
             load(qf)
+
+
+# ---------------------------------------------------------------- every layout VTK auto-detects
+def _record(payload: bytes, bo: str, records: bool) -> bytes:
+    if not records:
+        return payload
+    mark = np.array([len(payload)], f"{bo}i4").tobytes()
+    return mark + payload + mark
+
+
+def write_layout(folder: Path, blocks: list[tuple[tuple[int, ...], np.ndarray, np.ndarray]], *,
+                 bo: str = ">", records: bool = False, multigrid: bool = False, precision: int = 4,
+                 iblank: list[np.ndarray] | None = None, stem: str = "g",
+                 props: tuple[float, float, float, float] = (0.5, 0.1, 1e6, 2.0)) -> tuple[Path, Path]:
+    """A PLOT3D grid + Q pair, ``blocks`` = [(dims, (n, 3) points, (5, n) q)], in any layout."""
+    real, ints = f"{bo}f{precision}", f"{bo}i4"
+    head = b""
+    if multigrid:
+        head += _record(np.array([len(blocks)], ints).tobytes(), bo, records)
+    head += _record(np.array([b[0] for b in blocks], ints).tobytes(), bo, records)
+    xyz, q = head, head
+    for k, (_, pts, qv) in enumerate(blocks):
+        payload = pts.T.astype(real).tobytes()
+        if iblank is not None:
+            payload += iblank[k].astype(ints).tobytes()
+        xyz += _record(payload, bo, records)
+        q += _record(np.array(props, real).tobytes(), bo, records)
+        q += _record(qv.astype(real).tobytes(), bo, records)
+    xf, qf = folder / f"{stem}xyz.bin", folder / f"{stem}q.bin"
+    xf.write_bytes(xyz)
+    qf.write_bytes(q)
+    return xf, qf
+
+
+def random_block(dims: tuple[int, int, int], seed: int, shift: float = 0.0):
+    rng = np.random.default_rng(seed)
+    n = int(np.prod(dims))
+    pts = box_grid(dims) + rng.random((n, 3)) * 0.2 + [shift, 0, 0]
+    q = np.vstack([1 + rng.random(n), rng.random((3, n)) - 0.5, 3 + rng.random(n)])
+    return dims, pts, q
+
+
+LAYOUTS = [dict(bo=bo, records=rec, multigrid=mg, precision=pr)
+           for bo in (">", "<") for rec in (False, True) for mg in (False, True) for pr in (4, 8)]
+
+
+@pytest.mark.parametrize("layout", LAYOUTS, ids=lambda d: "{bo}{records}{multigrid}{precision}".format(**d)
+                         .replace(">", "big-").replace("<", "little-").replace("True", "R").replace("False", "-"))
+def test_every_layout_is_detected_and_read(tmp_path, layout):
+    blocks = [random_block((3, 4, 2), 1)] + ([random_block((2, 3, 3), 2, shift=5.0)] if layout["multigrid"] else [])
+    xyz, qf = write_layout(tmp_path, blocks, **layout)
+    from viewer.io.plot3d import detect_grid
+
+    found = detect_grid(xyz)
+    assert (found.byteorder, found.records, found.multigrid, found.precision, found.iblank) == \
+        (layout["bo"], layout["records"], layout["multigrid"], layout["precision"], False)
+    mesh = read_plot3d(xyz)
+    want_pts = np.concatenate([b[1] for b in blocks])
+    np.testing.assert_allclose(mesh.points, want_pts, rtol=1e-6)
+    np.testing.assert_allclose(mesh.fields["density"], np.concatenate([b[2][0] for b in blocks]), rtol=1e-6)
+    np.testing.assert_allclose(mesh.fields["stagnation_energy"], np.concatenate([b[2][4] for b in blocks]),
+                               rtol=1e-6)
+    assert mesh.n_cells == sum(5 * (d[0] - 1) * (d[1] - 1) * (d[2] - 1) for d, _, _ in blocks)
+    if layout["multigrid"]:  # blocks share no vertex: every cell lies in one block
+        first = 3 * 4 * 2
+        assert ((mesh.cells < first).all(axis=1) | (mesh.cells >= first).all(axis=1)).all()
+    assert load(xyz).n_cells == mesh.n_cells
+
+
+@pytest.mark.parametrize("records", [False, True])
+def test_iblank_zero_blanks_and_minus_one_is_visible(tmp_path, records):
+    dims = (3, 3, 3)
+    _, pts, q = random_block(dims, 3)
+    n = len(pts)
+    ib = np.ones(n, np.int32)
+    ib[0] = 0          # a corner: only the cells around it go
+    ib[13] = -1        # the centre, an overset fringe point: visible
+    xyz, _ = write_layout(tmp_path, [(dims, pts, q)], iblank=[ib], records=records, bo="<")
+    all_cells = hex_tetrahedra(dims)
+    touching = int(np.isin(all_cells, [0]).any(axis=1).sum())
+    with pytest.warns(UgviewWarning, match=rf"dropped {touching:,} cells with a blanked vertex \(IBLANK 0\) "
+                                           rf"\(of {len(all_cells)}\)"):
+        mesh = read_plot3d(xyz)
+    assert mesh.n_cells == len(all_cells) - touching
+    assert not (mesh.cells == 0).any()
+    assert (mesh.cells == 13).any()
+    ib[:] = -1  # every point a fringe point: nothing is dropped
+    xyz, _ = write_layout(tmp_path, [(dims, pts, q)], iblank=[ib], records=records, bo="<")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert read_plot3d(xyz).n_cells == len(all_cells)
+
+
+def test_oxygen_post_sized_grid_with_iblank_imports(tmp_path):
+    """NASA's Oxygen Post: 38x76x38, whole binary, big-endian, IBLANK (1,755,916 bytes)."""
+    dims = (38, 76, 38)
+    pts = box_grid(dims)
+    n = len(pts)
+    q = np.vstack([np.full(n, 1.0), np.full((3, n), 0.1), np.full(n, 2.5)])
+    xyz, _ = write_layout(tmp_path, [(dims, pts, q)], iblank=[np.ones(n, np.int32)], stem="post")
+    assert xyz.stat().st_size == 1_755_916
+    mesh = load(xyz)
+    assert mesh.n_points == n and mesh.n_cells == 5 * 37 * 75 * 37
+    assert {"density", "pressure", "mach_number", "entropy"} <= set(mesh.fields)
+
+
+def test_2d_grid_is_refused(tmp_path):
+    dims = (4, 3)
+    n = 12
+    pts2 = np.random.default_rng(0).random((n, 2))
+    xyz = tmp_path / "flatxyz.bin"
+    xyz.write_bytes(np.array(dims, ">i4").tobytes() + pts2.T.astype(">f4").tobytes())
+    with pytest.raises(UgviewError, match="2-D PLOT3D grid.*need 3-D grids"):
+        load(xyz)
+
+
+def test_fortran_record_marks_must_agree(tmp_path):
+    xyz, _ = write_layout(tmp_path, [random_block((3, 3, 2), 4)], records=True)
+    raw = bytearray(xyz.read_bytes())
+    raw[20:24] = np.array([7], ">i4").tobytes()  # the first block's leading byte count
+    xyz.write_bytes(bytes(raw))
+    from viewer.io.plot3d import detect_grid
+
+    assert detect_grid(xyz) is None
+
+
+def test_q_time_series_of_one_grid(tmp_path):
+    dims, pts, q = random_block((3, 3, 2), 5)
+    xyz, q0 = write_layout(tmp_path, [(dims, pts, q)], props=(0.5, 0, 1e6, 0.0), stem="s")
+    later = tmp_path / "later.q"
+    later.write_bytes(write_layout(tmp_path, [(dims, pts, q * 2)], props=(0.5, 0, 1e6, 0.25),
+                                   stem="t")[1].read_bytes())
+    mesh = read_plot3d(xyz, q=[q0, later])
+    assert mesh.times == [0.0, 0.25]
+    np.testing.assert_allclose(mesh.step_fields(1)["density"], 2 * q[0], rtol=1e-6)
+    np.testing.assert_allclose(mesh.select("momentum_x", 1).scalar, 2 * q[1], rtol=1e-6)
+
+
+# VTK's names (vtkMultiBlockPLOT3DReader::AddFunction numbers) -> ours.
+VTK_FUNCTIONS = {100: "density", 110: "pressure", 111: "pressure_coefficient", 112: "mach_number",
+                 113: "sound_speed", 120: "temperature", 130: "enthalpy", 144: "kinetic_energy",
+                 153: "velocity_magnitude", 163: "stagnation_energy", 170: "entropy", 184: "swirl",
+                 200: "velocity", 201: "vorticity", 202: "momentum", 210: "pressure_gradient",
+                 211: "vorticity_magnitude", 212: "strain_rate"}
+
+
+@pytest.mark.parametrize("layout", [dict(bo=">", records=False, multigrid=False, precision=4),
+                                    dict(bo="<", records=True, multigrid=True, precision=8)],
+                         ids=["plain", "fortran-multigrid-double"])
+def test_fields_equal_vtk_reader(tmp_path, layout):
+    vtk = pytest.importorskip("vtk")
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    blocks = [random_block((4, 3, 3), 6)] + ([random_block((3, 3, 4), 7, 6.0)] if layout["multigrid"] else [])
+    xyz, qf = write_layout(tmp_path, blocks, **layout)
+    mesh = read_plot3d(xyz)
+    r = vtk.vtkMultiBlockPLOT3DReader()
+    r.SetXYZFileName(str(xyz))
+    r.SetQFileName(str(qf))
+    r.AutoDetectFormatOn()
+    for number in VTK_FUNCTIONS:
+        r.AddFunction(number)
+    r.Update()
+    out = r.GetOutput()
+    assert out.GetNumberOfBlocks() == len(blocks)
+    checked = 0
+    for name in VTK_FUNCTIONS.values():
+        parts = []
+        for b in range(out.GetNumberOfBlocks()):
+            pd = out.GetBlock(b).GetPointData()
+            arrays = {pd.GetArrayName(a): pd.GetArray(a) for a in range(pd.GetNumberOfArrays())}
+            vtk_name = next(k for k in arrays if k.lower().replace(" ", "") == name.replace("_", "")
+                            or (name == "mach_number" and k == "MachNumber"))
+            parts.append(vtk_to_numpy(arrays[vtk_name]).astype(np.float64))
+        want = np.concatenate(parts)
+        cols = [(name, want)] if want.ndim == 1 else [(f"{name}_{ax}", want[:, c]) for c, ax in enumerate("xyz")]
+        for field_name, expect in cols:
+            got = mesh.fields[field_name].astype(np.float64)
+            scale = max(np.abs(expect).max(), 1e-30)
+            assert np.abs(got - expect).max() <= 1e-5 * scale, field_name
+            checked += 1
+    assert checked == 28  # 13 scalars and 5 vectors

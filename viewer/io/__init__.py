@@ -51,7 +51,7 @@ def kind_of(path: str | Path) -> str:
     own = detect_kind(p)
     if own:
         return own
-    if plot3d.read_dims(p) is not None:
+    if plot3d.detect_grid(p) is not None:
         return "plot3d"
     if p.suffix.lower() in (".ugm", ".ugn", ".ugc", ".mir"):
         from viewer.io.container import ContainerReader
@@ -66,7 +66,8 @@ def kind_of(path: str | Path) -> str:
     if claim is not None and ("xyz" in p.name.lower() or p.suffix.lower() in PLOT3D_SUFFIXES):
         (i, j, k), need, size = claim
         raise FormatError(p, f"PLOT3D grid header claims {i}x{j}x{k} points ({need:,} bytes) but the "
-                          f"file has {size:,} bytes (truncated, or not a PLOT3D whole-binary grid)")
+                          f"file has {size:,} bytes, which no PLOT3D layout (IBLANK, double precision, "
+                          "Fortran records, multi-grid) explains: truncated, or not a PLOT3D grid")
     raise UgviewError(f"{p}: unknown file type {p.suffix or '(no extension)'} (not a PLOT3D grid, "
                       "not a ugview file, no meshio reader for it)")
 
@@ -74,6 +75,8 @@ def kind_of(path: str | Path) -> str:
 def _reoriented(mesh: TetMesh, source: str) -> TetMesh:
     """A ``.ugm`` holds a validated mesh; one that is not (written through the API from an
     unchecked mesh) is repaired as an import would be, with the same warnings."""
+    import dataclasses
+
     import numpy as np
 
     from viewer.io.validate import FLAT_TOLERANCE, repair_cells, six_volumes
@@ -84,7 +87,7 @@ def _reoriented(mesh: TetMesh, source: str) -> TetMesh:
         if len(cells) == 0:
             raise UgviewError(f"{source}: no valid cells (all {mesh.n_cells:,} are flat)")
         meta = {k: v for k, v in mesh.meta.items() if k != "content_hash"}  # no longer the file's cells
-        mesh = TetMesh(mesh.points, np.ascontiguousarray(cells), mesh.scalar, mesh.scalar_name, meta)
+        mesh = dataclasses.replace(mesh, cells=np.ascontiguousarray(cells), meta=meta)
     return mesh
 
 

@@ -26,6 +26,7 @@ Unused vertices stay: they cost a little space and keep vertex ids stable.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -140,4 +141,4 @@ def validate(mesh: TetMesh, source: str) -> TetMesh:
     if cells.shape[0] == 0:
         raise ValidationError(f"{source}: no valid cells (all {n_raw:,} are flat or duplicates)")
     meta = dict(mesh.meta, raw_cells=n_raw)
-    return TetMesh(mesh.points, cells, mesh.scalar, mesh.scalar_name, meta)
+    return dataclasses.replace(mesh, cells=cells, meta=meta)  # keeps every field and step
