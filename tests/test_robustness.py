@@ -347,11 +347,12 @@ def test_output_equal_to_the_input_is_refused(work, capsys, monkeypatch, args):
     assert digest(work / "m.ugm") == before
 
 
-def test_import_onto_its_own_input_keeps_a_valid_file(work, capsys, monkeypatch):
-    """Import reads the whole input before it writes, and writes atomically: same path is safe."""
+def test_import_onto_its_own_input_is_refused(work, capsys, monkeypatch):
+    """Every command refuses an output that is one of its inputs, import too (issue 11)."""
     monkeypatch.chdir(work)
-    assert run_main(capsys, "import", "m.ugm", "-o", "m.ugm", "--quiet")[0] == 0
-    assert run_main(capsys, "info", "m.ugm")[0] == 0
+    before = digest(work / "m.ugm")
+    assert_one_line_error(*run_main(capsys, "import", "m.ugm", "-o", "m.ugm", "--quiet"), "overwrite the input")
+    assert digest(work / "m.ugm") == before
 
 
 @pytest.mark.parametrize("args, words", [
@@ -407,14 +408,16 @@ def test_read_only_output_folder(work, capsys):
 
 def test_unwritable_temporary_is_one_line(work, capsys, monkeypatch):
     """Opening the output's temporary fails (as in a read-only folder, which root cannot test)."""
-    real_open = open
+    import tempfile
 
-    def failing_open(file, mode="r", *a, **k):
-        if "w" in mode and ".ugtmp-" in str(file):
-            raise PermissionError(errno.EACCES, "Permission denied", str(file))
-        return real_open(file, mode, *a, **k)
+    real_mkstemp = tempfile.mkstemp
 
-    monkeypatch.setattr("builtins.open", failing_open)
+    def failing_mkstemp(*a, **k):  # every temporary beside an output is made by mkstemp (O_EXCL)
+        if ".ugtmp-" in str(k.get("prefix", "")):
+            raise PermissionError(errno.EACCES, "Permission denied", str(k.get("dir")))
+        return real_mkstemp(*a, **k)
+
+    monkeypatch.setattr(tempfile, "mkstemp", failing_mkstemp)
     for args in (("import", work / "m.ugm", "-o", work / "x.ugm"),
                  ("normalize", work / "m.ugm", "-o", work / "x.ugn")):
         rc, err = run_main(capsys, *args)
@@ -759,7 +762,7 @@ def test_output_folder_that_is_a_file(work, capsys):
 
 
 def test_output_name_too_long(work, capsys):
-    rc, err = run_main(capsys, "normalize", work / "m.ugm", "-o", work / ("a" * 250 + ".ugn"), "--quiet")
+    rc, err = run_main(capsys, "normalize", work / "m.ugm", "-o", work / ("a" * 300 + ".ugn"), "--quiet")
     assert_one_line_error(rc, err, "file name too long")
     assert temporaries(work) == []
 

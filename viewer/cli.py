@@ -8,11 +8,29 @@ Each group of sub-commands lives in ``viewer/commands/<group>.py`` and exposes
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import math
+import os
 import re
+import signal
 import sys
+from typing import Any
 
-from viewer.errors import UgviewError
+from viewer.errors import UgviewError, UgviewWarning
+
+
+
+def _quit_at_once(signum: int, frame: object) -> None:
+    """SIGINT / SIGTERM before any work has started: nothing to clean, leave at once, quietly."""
+    with contextlib.suppress(OSError):
+        os.write(2, b"ugview: interrupted\n")
+    os._exit(130)
+
+
+if os.path.basename(sys.argv[0]).startswith("ugview"):  # the console script: quiet from the first import
+    for _sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(_sig, _quit_at_once)
 
 COMMAND_MODULES = ("mesh", "preprocess", "render", "view")
 
@@ -32,12 +50,47 @@ def parse_bytes(text: str) -> int:
     m = re.fullmatch(r"(-?)(\d+(?:\.\d*)?|\.\d+)(?:E(\d+))?\s*([KMGT]?)(?:I?B)?", t)
     if m is None:
         raise argparse.ArgumentTypeError(f"not a size: {text!r} (use e.g. 64M, 1G)")
-    value = float(m[2]) * 10 ** int(m[3] or 0) * _UNITS[m[4]]
+    from decimal import Decimal
+
+    if len(m[3] or "") > 4:  # 1e99999: no size has that many digits
+        raise argparse.ArgumentTypeError(f"not a usable size: {text!r}")
+    value = Decimal(m[2]) * Decimal(10) ** int(m[3] or 0) * _UNITS[m[4]]
     if m[1] or value < 1:
         raise argparse.ArgumentTypeError(f"must be positive: {text!r} (use e.g. 64M, 1G)")
     if value > 1 << 60:
-        raise argparse.ArgumentTypeError(f"not a usable size: {text!r}")
+        raise argparse.ArgumentTypeError(f"not a usable size: {text!r} (at most 1024P)")
     return int(value)
+
+
+def finite_float(text: str) -> float:
+    """An argparse type: a finite number (``inf``, ``nan`` and ``1e999`` are refused).
+
+    Examples
+    --------
+    >>> finite_float("30"), finite_float("-1.5e2")
+    (30.0, -150.0)
+    """
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number: {text!r}")
+    return value
+
+
+MAX_TILE = 1024  # pixels a side: a tile's pending lists are allocated per pixel, on the device
+
+
+def parse_tile(text: str) -> int:
+    """An argparse type for ``--tile``: a whole number of pixels from 1 to :data:`MAX_TILE`."""
+    try:
+        value = int(text.replace("_", ""))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if not 1 <= value <= MAX_TILE:
+        raise argparse.ArgumentTypeError(f"must be from 1 to {MAX_TILE} pixels: {text!r}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,23 +110,71 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _interrupted() -> int:
+    print("ugview: interrupted", file=sys.stderr)
+    return 130
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def _signals(handler: Any) -> None:
+    """SIGINT and SIGTERM both go to ``handler`` (main thread only; a no-op elsewhere)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(ValueError, OSError):
+            signal.signal(sig, handler)
+
+
+def _warnings_as_lines() -> None:
+    """Every warning a user sees is one ``ugview: warning: ...`` line (NumPy's RuntimeWarnings too)."""
+    import warnings
+
+    from viewer.errors import install_warning_printer
+
+    install_warning_printer(all_categories=True)
+    warnings.simplefilter("default")  # each distinct warning once per place
+    warnings.simplefilter("always", UgviewWarning)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run one ``ugview`` command; the exit status (0, 2 for a user error, 130 when interrupted).
+
+    A SIGINT or SIGTERM while the command's modules load leaves at once with
+    ``ugview: interrupted``; once the command runs, both raise ``KeyboardInterrupt`` so
+    every temporary is removed and the old outputs are kept.
+    """
+    in_process = argv is not None  # tests and scripts: leave their signal handlers alone
+    if not in_process:
+        _signals(_quit_at_once)
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        return _interrupted()
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    if hasattr(args, "quiet"):
-        from viewer.progress import set_quiet
-        set_quiet(bool(args.quiet))
+    if not in_process:
+        _signals(_raise_interrupt)
     try:
+        _warnings_as_lines()
+        if hasattr(args, "quiet"):
+            from viewer.progress import set_quiet
+            set_quiet(bool(args.quiet))
         return int(args.func(args) or 0)
     except UgviewError as e:
         print(f"ugview: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("ugview: interrupted", file=sys.stderr)
-        return 130
+        return _interrupted()
+    except RecursionError:  # a deeply nested input that a parser below did not catch
+        print("ugview: error: an input is nested too deeply to read", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -41,14 +41,21 @@ class UgviewWarning(UserWarning):
     """
 
 
-def install_warning_printer() -> None:
+_ALL_CATEGORIES = False
+
+
+def install_warning_printer(all_categories: bool = False) -> None:
     """Make every :class:`UgviewWarning` print as one ``ugview: warning: ...`` line on stderr.
 
-    Other warnings keep Python's default display. Safe to call more than once.
+    With ``all_categories`` (the command line) every other warning too, NumPy's
+    ``RuntimeWarning`` included, as ``ugview: warning: <message> (<category>)``;
+    otherwise other warnings keep Python's default display. Safe to call more than once.
     """
     import sys
     import warnings
 
+    global _ALL_CATEGORIES
+    _ALL_CATEGORIES = _ALL_CATEGORIES or all_categories
     previous = warnings.showwarning
     if getattr(previous, "_ugview", False):
         return
@@ -56,9 +63,38 @@ def install_warning_printer() -> None:
     def show(message, category, filename, lineno, file=None, line=None):  # type: ignore[no-untyped-def]
         if issubclass(category, UgviewWarning):
             print(f"ugview: warning: {message}", file=file or sys.stderr)
+        elif _ALL_CATEGORIES:
+            text = " ".join(str(message).split())
+            print(f"ugview: warning: {text} ({category.__name__})", file=file or sys.stderr)
         else:
             previous(message, category, filename, lineno, file, line)
 
     show._ugview = True  # type: ignore[attr-defined]
     warnings.showwarning = show
     warnings.simplefilter("always", UgviewWarning)
+
+
+def deferred_signals():  # type: ignore[no-untyped-def]
+    """A context manager holding SIGINT and SIGTERM back from the calling thread while it runs.
+
+    For C code that a signal would break midway without telling Python (an OpenCL kernel
+    build: clang's reads fail with EINTR and it prints ``1 error generated.``): the signal
+    stays pending and is delivered, as a ``KeyboardInterrupt`` in the main thread, when the
+    block ends. A thread started inside the block inherits the mask and never receives them.
+    """
+    import contextlib
+    import signal
+
+    @contextlib.contextmanager
+    def block():  # type: ignore[no-untyped-def]
+        mask = getattr(signal, "pthread_sigmask", None)
+        if mask is None:
+            yield
+            return
+        old = mask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            yield
+        finally:
+            mask(signal.SIG_SETMASK, old)
+
+    return block()

@@ -49,8 +49,9 @@ def cmd_import(args: argparse.Namespace) -> int:
     out = Path(args.output)
     if out.suffix.lower() != ".ugm":
         raise UgviewError(f"{out}: the output of import is an indexed mesh; name it *.ugm")
-    if out.is_dir():
-        raise UgviewError(f"{out}: is a folder; name the output file, e.g. {out / 'mesh.ugm'}")
+    from viewer.io.atomic import check_outputs
+
+    check_outputs([("-o", out)], [args.input, args.q])  # before any work
     try:  # the net under the importers, which raise UgviewError for what they expect
         mesh = load(args.input, scalar=args.scalar, q=args.q)
         write_ugm(out, mesh, source=str(args.input))

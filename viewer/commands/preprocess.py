@@ -164,24 +164,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _output(args: argparse.Namespace, *suffixes: str) -> Path:
+    from viewer.io.atomic import check_outputs
+
     out = Path(args.output)
     if out.suffix.lower() not in suffixes:
         raise UgviewError(f"{out}: name the output *{' or *'.join(suffixes)}")
-    if out.is_dir():
-        raise UgviewError(f"{out}: is a folder; name the output file, e.g. {out / ('out' + suffixes[0])}")
-    if hasattr(args, "mesh") and _same_file(Path(args.mesh), out):
-        raise UgviewError(f"{out}: the output would overwrite the input")
+    # before any work: the folder exists and is writable, and the output is none of the inputs
+    check_outputs([("-o", out)], [getattr(args, "mesh", None), getattr(args, "q", None)])
     if getattr(args, "tmpdir", None) is not None and not Path(args.tmpdir).is_dir():
         raise UgviewError(f"{args.tmpdir}: --tmpdir folder does not exist")
     return out
-
-
-def _same_file(a: Path, b: Path) -> bool:
-    """Same path, or two names of one file (a symbolic or hard link)."""
-    try:
-        return a.resolve() == b.resolve() or (b.exists() and os.path.samefile(a, b))
-    except OSError:
-        return False
 
 
 def _done(args: argparse.Namespace, out: Path, what: str, t0: float) -> None:

@@ -24,8 +24,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from viewer.cli import parse_bytes
-from viewer.errors import UgviewError, ValidationError, install_warning_printer
+from viewer.cli import finite_float, parse_bytes, parse_tile
+from viewer.errors import UgviewError, install_warning_printer
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -37,11 +37,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", default=None, choices=("auto", "mir", "zsweep", "ooc"),
                    help="default: the --session's method, else auto")
     p.add_argument("--camera", metavar="CAM.json", help="camera JSON (VTK semantics)")
-    p.add_argument("--azimuth", type=float, default=0.0, metavar="A", help="degrees, as vtkCamera.Azimuth")
-    p.add_argument("--elevation", type=float, default=0.0, metavar="E", help="degrees, as vtkCamera.Elevation")
+    p.add_argument("--azimuth", type=finite_float, default=0.0, metavar="A", help="degrees, as vtkCamera.Azimuth")
+    p.add_argument("--elevation", type=finite_float, default=0.0, metavar="E", help="degrees, as vtkCamera.Elevation")
     p.add_argument("--tf", metavar="TF.json", help="transfer function JSON")
     p.add_argument("--size", default=None, metavar="WxH", help="image size (default 512x512)")
-    p.add_argument("--tile", type=int, default=None, metavar="N", help="tile size (ZSweep renderers)")
+    p.add_argument("--tile", type=parse_tile, default=None, metavar="N",
+                   help="tile edge in pixels, 1 to 1024 (ZSweep renderers)")
     p.add_argument("--alpha", action="store_true", help="PNG with straight alpha instead of the background")
     p.add_argument("--format", choices=("png", "npy"), default=None, help="default: from the output name")
     p.add_argument("--session", metavar="FILE", help="viewer session JSON (camera, transfer function, size)")
@@ -74,29 +75,27 @@ def _common(p: argparse.ArgumentParser, cache: bool = True) -> None:
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    """``"640x480"`` or ``"512"`` -> (w, h); positive integers only."""
-    m = re.fullmatch(r"\s*(-?\d+)\s*(?:[xX]\s*(-?\d+)\s*)?", str(text))
+    """``"640x480"`` or ``"512"`` -> (w, h); whole numbers from 1 to :data:`MAX_SIDE`."""
+    m = re.fullmatch(r"\s*(-?\d{1,30})\s*(?:[xX]\s*(-?\d{1,30})\s*)?", str(text))
     if not m:
         raise UgviewError(f"--size {text!r}: expected WxH, e.g. 512x512")
     w = int(m.group(1))
     h = int(m.group(2)) if m.group(2) is not None else w
     if w <= 0 or h <= 0:
         raise UgviewError(f"--size {text!r}: width and height must be positive")
+    if w > MAX_SIDE or h > MAX_SIDE:
+        raise UgviewError(f"--size {text!r}: width and height may be at most {MAX_SIDE:,} pixels")
     return w, h
 
 
 def _load_session(path: str | None) -> dict[str, Any]:
+    """The parsed ``--session``: its present keys checked strictly (viewer.model.session)."""
     from viewer.model.jsonfile import load_json
+    from viewer.model.session import parse_render_session
 
     if not path:
         return {}
-
-    def as_object(d: object) -> dict[str, Any]:
-        if not isinstance(d, dict):
-            raise ValidationError("session file must hold a JSON object")
-        return d
-
-    return load_json(path, "session file", as_object)
+    return load_json(path, "session file", parse_render_session)
 
 
 def _camera(args: argparse.Namespace, session: dict[str, Any], bounds: Any) -> Any:
@@ -105,10 +104,7 @@ def _camera(args: argparse.Namespace, session: dict[str, Any], bounds: Any) -> A
     if args.camera:
         cam = Camera.load(args.camera)
     elif "camera" in session:
-        try:
-            cam = Camera.from_dict(session["camera"])
-        except ValidationError as e:
-            raise ValidationError(f"{args.session}: {e}") from None
+        cam = session["camera"].copy()
     else:
         cam = Camera.reset_to(bounds)
     if args.azimuth:
@@ -124,12 +120,8 @@ def _tf(args: argparse.Namespace, session: dict[str, Any], info: dict[str, Any])
 
     if args.tf:
         return TransferFunction.load(args.tf)
-    d = session.get("transfer_function", session.get("tf"))
-    if d is not None:
-        try:
-            return TransferFunction.from_dict(d)
-        except ValidationError as e:
-            raise ValidationError(f"{args.session}: {e}") from None
+    if "transfer_function" in session:
+        return session["transfer_function"]
     return TransferFunction.default(info["scalar_range"], info["bounds"])
 
 
@@ -153,10 +145,10 @@ def _resolve_input(args: argparse.Namespace, memory: int) -> tuple[str, dict[str
 def _write_stats(path: str | None, stats: dict[str, Any]) -> None:
     if not path:
         return
-    from viewer.io.atomic import atomic_output
+    from viewer.io.atomic import atomic_file
 
-    with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(stats, indent=1, default=str) + "\n")
+    with atomic_file(path, "w") as f:
+        f.write(json.dumps(stats, indent=1, default=str) + "\n")
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -178,8 +170,11 @@ def cmd_render(args: argparse.Namespace) -> int:
     if not args.input:
         raise UgviewError("render: give INPUT, or a --session that names its input")
     args.method = args.method or session.get("method", "auto")
-    size = args.size or ("x".join(map(str, session["size"])) if "size" in session else "512x512")
-    w, h = parse_size(size)
+    w, h = parse_size(args.size) if args.size else session.get("size", (512, 512))
+    from viewer.io.atomic import check_outputs
+
+    check_outputs([("-o", args.output), ("--stats", args.stats)],
+                  [args.input, args.camera, args.tf, args.session])
     path, info = _resolve_input(args, args.memory)
     cam = _camera(args, session, info["bounds"])
     tf = _tf(args, session, info)
@@ -215,11 +210,14 @@ def cmd_composite(args: argparse.Namespace) -> int:
     from viewer.render.mir_cache import MirEntry
 
     t0 = time.perf_counter()
+    from viewer.io.atomic import check_outputs
+
+    out = args.output or Path(args.entry).with_suffix(".npy" if args.format == "npy" else ".png").name
+    check_outputs([("-o", out), ("--stats", args.stats)], [args.entry, args.tf])
     tf = TransferFunction.load(args.tf)
     entry = MirEntry(args.entry)
     try:
         entry.check_source()
-        out = args.output or Path(args.entry).with_suffix(".npy" if args.format == "npy" else ".png").name
         sink = open_sink(out, entry.width, entry.height, tf.background, fmt=args.format, alpha=args.alpha)
         view = MirView(entry, memory=args.memory, resident_bytes=0)
         cstats: dict[str, Any] = {}

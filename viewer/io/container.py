@@ -14,7 +14,7 @@ The directory sits at the end so arrays of unknown length can be streamed
 that the trailer's offsets agree with the file size *before* allocating
 anything, that every array lies inside the file and matches its dtype and
 shape, and the CRC-32 of every block they read. Writes go through
-:func:`viewer.io.atomic.atomic_output`.
+:func:`viewer.io.atomic.atomic_file` (an exclusive temporary, renamed into place).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from viewer.errors import FormatError
-from viewer.io.atomic import atomic_output, disk_error
+from viewer.io.atomic import atomic_file, disk_error
 
 PREAMBLE = struct.Struct("<8sII")
 TRAILER = struct.Struct("<8sQQII")
@@ -96,9 +96,8 @@ class ContainerWriter:
         self._f: BinaryIO | None = None
 
     def __enter__(self) -> ContainerWriter:
-        tmp = self._stack.enter_context(atomic_output(self.path))
-        try:  # an unwritable folder fails here: unwind atomic_output so it reports it in one line
-            self._f = self._stack.enter_context(open(tmp, "wb"))
+        self._f = self._stack.enter_context(atomic_file(self.path))  # exclusive temporary, renamed
+        try:
             self._write(PREAMBLE.pack(MAGICS[self.kind], self.version, 0))
         except BaseException:
             if not self._stack.__exit__(*__import__("sys").exc_info()):

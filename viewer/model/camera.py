@@ -13,7 +13,6 @@ direction scaled so that ``dot(d, forward) == 1`` (see :meth:`Camera.rays`).
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,8 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from viewer.errors import ValidationError
-from viewer.model.jsonfile import load_json
+from viewer.model.jsonfile import is_number, load_json, number, save_json, show
 from viewer.model.values import Value
+
+# the largest camera number accepted: what float32 holds (the renderers normalize to the mesh's bounds)
+MAX_COORDINATE = 3.4e38
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -77,20 +79,19 @@ class Camera(Value):
         for key in ("position", "focal_point", "view_up"):
             if key in d:
                 v = d[key]
-                if (not isinstance(v, (list, tuple)) or len(v) != 3
-                        or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)):
-                    raise ValidationError(f"camera '{key}' must be 3 finite numbers")
-                kw[key] = [float(x) for x in v]
+                if not isinstance(v, list) or len(v) != 3 or not all(is_number(x) for x in v):
+                    raise ValidationError(f"camera '{key}' must be 3 finite numbers, not {show(v)}")
+                kw[key] = [number(x, f"camera '{key}'", limit=MAX_COORDINATE) for x in v]
         for key in ("view_angle", "parallel_scale"):
             if key in d:
-                v = d[key]
-                if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                    raise ValidationError(f"camera '{key}' must be a positive number")
-                kw[key] = float(v)
+                kw[key] = number(d[key], f"camera '{key}'", positive=True, limit=MAX_COORDINATE)
         if "view_angle" in kw and not kw["view_angle"] < 180:
             raise ValidationError("camera 'view_angle' must be below 180 degrees")
         if "parallel_projection" in d:
-            kw["parallel_projection"] = bool(d["parallel_projection"])
+            v = d["parallel_projection"]
+            if type(v) is not bool:
+                raise ValidationError(f"camera 'parallel_projection' must be true or false, not {show(v)}")
+            kw["parallel_projection"] = v
         cam = cls(**kw)
         cam.basis()  # raises on a degenerate camera
         return cam
@@ -100,7 +101,7 @@ class Camera(Value):
         return load_json(path, "camera file", cls.from_dict)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        save_json(path, self.to_dict(), "camera file", indent=2)
 
     def copy(self) -> Camera:
         return Camera.from_dict(self.to_dict())

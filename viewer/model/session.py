@@ -7,14 +7,13 @@ offline (``ugview render --session FILE -o out.png``).
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from viewer.errors import ValidationError
 from viewer.model.camera import Camera
-from viewer.model.jsonfile import load_json
+from viewer.model.jsonfile import is_whole, load_json, save_json, show
 from viewer.model.transfer import TransferFunction
 
 METHODS = ("auto", "mir", "zsweep", "ooc")
@@ -25,9 +24,49 @@ KEYS = {"ugview_session", "input", "camera", "transfer_function", "method", "siz
 
 def _size(name: str, v: object) -> tuple[int, int]:
     if (not isinstance(v, (list, tuple)) or len(v) != 2
-            or not all(isinstance(x, int) and not isinstance(x, bool) and 0 < x <= 1 << 17 for x in v)):
-        raise ValidationError(f"session '{name}' must be [width, height], positive integers")
+            or not all(is_whole(x) and 0 < x <= 1 << 17 for x in v)):
+        raise ValidationError(f"session '{name}' must be [width, height], whole numbers from 1 to "
+                              f"{1 << 17}, not {show(v)}")
     return int(v[0]), int(v[1])
+
+
+def parse_render_session(d: object) -> dict:
+    """The session object ``ugview render --session`` reads, every present key checked strictly:
+    ``input`` (a path string), ``camera``, ``transfer_function`` (or ``tf``), ``method``, ``size``.
+
+    Returns a dict with the parsed values (:class:`Camera`, :class:`TransferFunction`,
+    ``(w, h)``) under the keys present; other keys of a viewer session are checked when
+    ``ugview_session`` is there (the whole file must then be a valid session).
+    """
+    if not isinstance(d, dict):
+        raise ValidationError("session file must hold a JSON object")
+    if "ugview_session" in d:
+        s = Session.from_dict(d)
+        out: dict = {"camera": s.camera, "transfer_function": s.tf, "method": s.method, "size": s.size}
+        if s.input is not None:
+            out["input"] = s.input
+        return out
+    unknown = set(d) - KEYS - {"tf"}
+    if unknown:
+        raise ValidationError(f"session JSON has unknown keys: {sorted(unknown)}")
+    out = {}
+    if d.get("input") is not None:
+        if not isinstance(d["input"], str) or not d["input"]:
+            raise ValidationError(f"session 'input' must be a path string, not {show(d['input'])}")
+        out["input"] = d["input"]
+    if "camera" in d:
+        out["camera"] = Camera.from_dict(d["camera"])
+    tf = d.get("transfer_function", d.get("tf"))
+    if tf is not None:
+        out["transfer_function"] = TransferFunction.from_dict(tf)
+    if "method" in d:
+        if not isinstance(d["method"], str) or d["method"] not in METHODS:
+            raise ValidationError(f"session 'method' must be one of {', '.join(METHODS)}, not "
+                                  f"{show(d['method'])}")
+        out["method"] = d["method"]
+    if "size" in d:
+        out["size"] = _size("size", d["size"])
+    return out
 
 
 @dataclass
@@ -84,11 +123,17 @@ class Session:
         overlays = d.get("overlays", {"bounding_box": True, "wireframe": False})
         if not isinstance(overlays, dict) or not all(isinstance(v, bool) for v in overlays.values()):
             raise ValidationError("session 'overlays' must map names to true/false")
+        method = d.get("method", "auto")
+        if not isinstance(method, str) or method not in METHODS:
+            raise ValidationError(f"session 'method' must be one of {', '.join(METHODS)}, not {show(method)}")
+        memory = d.get("memory", 64 << 20)
+        if not is_whole(memory) or memory <= 0:
+            raise ValidationError(f"session 'memory' must be a positive whole number of bytes, not {show(memory)}")
         return cls(input=inp, camera=Camera.from_dict(d["camera"]),
                    tf=TransferFunction.from_dict(d["transfer_function"]),
-                   method=d.get("method", "auto"), size=tuple(d.get("size", (800, 600))),
-                   export_size=tuple(d.get("export_size", (1920, 1080))),
-                   memory=d.get("memory", 64 << 20), overlays=dict(overlays))
+                   method=method, size=_size("size", d.get("size", [800, 600])),
+                   export_size=_size("export_size", d.get("export_size", [1920, 1080])),
+                   memory=memory, overlays=dict(overlays))
 
     @classmethod
     def load(cls, path: str | Path) -> Session:
@@ -100,11 +145,4 @@ class Session:
 
     def save(self, path: str | Path) -> None:
         """Write atomically (temporary beside the target, renamed), so a failure keeps the old file."""
-        target = Path(path)
-        tmp = target.with_name(f".{target.name}.ugtmp-{os.getpid()}")  # the tag viewer.io.atomic cleans
-        try:
-            tmp.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
-            os.replace(tmp, target)
-        except OSError as e:
-            tmp.unlink(missing_ok=True)
-            raise ValidationError(f"{path}: cannot write session ({e.strerror})") from None
+        save_json(path, self.to_dict(), "session", indent=1)

@@ -17,7 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from viewer.errors import ValidationError
-from viewer.model.jsonfile import load_json
+from viewer.model.jsonfile import is_number, load_json, save_json, show
+
+FLOAT32_MAX = 3.4e38
+FLOAT32_TINY = 1.2e-38  # the smallest normal float32
 from viewer.model.values import Value
 
 
@@ -34,10 +37,21 @@ def _check_points(name: str, pts: object, width: int) -> np.ndarray:
         raise ValidationError(f"transfer function '{name}' has NaN or infinite values")
     if np.any(np.diff(arr[:, 0]) <= 0):
         raise ValidationError(f"transfer function '{name}' points must be sorted by strictly increasing scalar")
-    if np.any(arr[:, 1:] < 0) or (name == "color" and np.any(arr[:, 1:] > 1)):
-        raise ValidationError(f"transfer function '{name}' values must be in [0, 1]" if name == "color"
-                              else f"transfer function '{name}' values must be non-negative")
+    if np.any(np.abs(arr[:, 0]) > FLOAT32_MAX):
+        raise ValidationError(f"transfer function '{name}' scalar beyond what float32 holds "
+                              f"(|s| <= {FLOAT32_MAX:g})")
+    if np.any(arr[:, 1:] < 0) or np.any(arr[:, 1:] > 1):
+        raise ValidationError(f"transfer function '{name}' values must be in [0, 1]")
     return arr
+
+
+def _json_points(name: str, pts: object, width: int) -> object:
+    """JSON types only: a list of lists of ``width`` JSON numbers (no strings, no booleans)."""
+    if not isinstance(pts, list) or not pts or not all(
+            isinstance(p, list) and len(p) == width and all(is_number(x) for x in p) for p in pts):
+        raise ValidationError(f"transfer function '{name}' must be a non-empty list of points, each "
+                              f"{width} finite numbers (not NaN, infinity, a string or a boolean)")
+    return pts
 
 
 def load_colormaps() -> dict[str, np.ndarray]:
@@ -82,9 +96,12 @@ class TransferFunction(Value):
     def validate(self) -> None:
         self.color = _check_points("color", self.color, 4).tolist()
         self.opacity = _check_points("opacity", self.opacity, 2).tolist()
-        if not isinstance(self.unit_distance, (int, float)) or not math.isfinite(self.unit_distance) \
-                or self.unit_distance <= 0:
+        ud = self.unit_distance
+        if isinstance(ud, bool) or not isinstance(ud, (int, float)) or not math.isfinite(ud) or ud <= 0:
             raise ValidationError("transfer function 'unit_distance' must be a positive number")
+        if not FLOAT32_TINY <= ud <= FLOAT32_MAX:
+            raise ValidationError(f"transfer function 'unit_distance' {ud:g} is beyond what float32 holds "
+                                  f"({FLOAT32_TINY:g} .. {FLOAT32_MAX:g})")
         self.unit_distance = float(self.unit_distance)
         bg = np.asarray(self.background, dtype=np.float64)
         if bg.shape != (3,) or not np.isfinite(bg).all() or np.any(bg < 0) or np.any(bg > 1):
@@ -106,16 +123,21 @@ class TransferFunction(Value):
         for key in ("color", "opacity"):
             if key not in d:
                 raise ValidationError(f"transfer function JSON needs '{key}'")
-        return cls(color=d["color"], opacity=d["opacity"],
-                   unit_distance=d.get("unit_distance", 1.0),
-                   background=d.get("background", [0.0, 0.0, 0.0]))
+        ud = d.get("unit_distance", 1.0)
+        if not is_number(ud):
+            raise ValidationError(f"transfer function 'unit_distance' must be a number, not {show(ud)}")
+        bg = d.get("background", [0.0, 0.0, 0.0])
+        if not isinstance(bg, list) or len(bg) != 3 or not all(is_number(x) for x in bg):
+            raise ValidationError(f"transfer function 'background' must be 3 numbers in [0, 1], not {show(bg)}")
+        return cls(color=_json_points("color", d["color"], 4), opacity=_json_points("opacity", d["opacity"], 2),
+                   unit_distance=ud, background=bg)
 
     @classmethod
     def load(cls, path: str | Path) -> TransferFunction:
         return load_json(path, "transfer function", cls.from_dict)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        save_json(path, self.to_dict(), "transfer function", indent=1)
 
     def copy(self) -> TransferFunction:
         return TransferFunction.from_dict(self.to_dict())

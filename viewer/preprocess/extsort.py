@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from viewer.errors import UgviewError
-from viewer.io.atomic import TMP_TAG, clean_stale_temporaries, disk_error, write_array
+from viewer.io.atomic import TMP_TAG, clean_stale_temporaries, disk_error, open_exclusive, write_array
 from viewer.progress import bar
 
 KeyFunc = Callable[[np.ndarray], np.ndarray]
@@ -246,7 +246,7 @@ class _RunStore:
         path = self.dir / f"run{self.count:06d}"
         self.count += 1
         try:
-            with open(path, "wb") as f:
+            with open_exclusive(path) as f:  # O_EXCL | O_NOFOLLOW in the private folder
                 write_array(f, recs, self.base, temporary=True)
         except OSError as e:  # open or close failed (the write itself raises UgviewError)
             raise disk_error(self.base, e, temporary=True) from None
@@ -374,7 +374,7 @@ def _merge_to_file(group: list[tuple[Path, int]], store: _RunStore, dtype: np.dt
     store.count += 1
     n = 0
     try:
-        with open(path, "wb") as f:
+        with open_exclusive(path) as f:
             for out in _merge_runs(group, dtype, key, memory, key_bytes):
                 write_array(f, out, store.base, temporary=True)
                 n += len(out)

@@ -34,7 +34,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-from viewer.io.atomic import write_array
+from viewer.io.atomic import open_exclusive, write_array
 from viewer.io.ugc import Metacell, UgcWriter
 from viewer.model.mesh import TetMesh
 from viewer.preprocess.extsort import (
@@ -121,7 +121,7 @@ def _partition(src: MeshSource, plan: _Plan, m: int, vfile: Path) -> int:
     by_z = plan.sort(_assign(by_y, n, s, 2), lambda r: pack_key(r["group"], sortable_f32(r["xyzs"][:, 2])),
                      "sort by z")
     back = plan.sort(_assign(by_z, n, s, 3), lambda r: r["vertex"], "vertex order")
-    with open(vfile, "wb") as f:
+    with open_exclusive(vfile) as f:
         for chunk in back:
             out = np.empty(len(chunk), VFILE)
             out["xyzs"], out["owner"] = chunk["xyzs"], chunk["group"]

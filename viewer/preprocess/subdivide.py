@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from viewer.errors import DiskFullError
-from viewer.io.atomic import TMP_TAG, disk_error, write_array
+from viewer.io.atomic import TMP_TAG, disk_error, open_exclusive, write_array
 from viewer.model.mesh import TetMesh
 from viewer.preprocess.extsort import (
     KeyFunc,
@@ -101,7 +101,7 @@ def _number_edges(edges: Iterator[np.ndarray], src: MeshSource, bud: _Budget, fi
     n = np.uint64(src.n_points)
     gather = SortedGather(src.read_vertices, src.n_points, bud.window)
     last, count = None, 0
-    with open(files["refs"], "wb") as refs, open(files["b"], "wb") as fb, open(files["a"], "wb") as fa:
+    with open_exclusive(files["refs"]) as refs, open_exclusive(files["b"]) as fb, open_exclusive(files["a"]) as fa:
         for chunk in edges:
             key = chunk["key"]
             new = np.empty(len(key), bool)
@@ -136,7 +136,7 @@ def _midpoints(src: MeshSource, bud: _Budget, files: dict[str, Path], n_edges: i
             yield rec
 
     done = 0
-    with open(files["a"], "rb") as fa, open(files["mid"], "wb") as fm:
+    with open(files["a"], "rb") as fa, open_exclusive(files["mid"]) as fm:
         for chunk in bud.sort(values(), lambda r: r["rank"], "midpoints"):
             va = np.fromfile(fa, np.float32, count=4 * len(chunk)).reshape(-1, 4)
             assert chunk["rank"][0] == done and len(va) == len(chunk)

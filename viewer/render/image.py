@@ -7,7 +7,7 @@ on; bands have equal height except the last. Then it calls ``sink.close()``.
 A sink buffers at most one band, so a 16384 x 16384 image never lives in
 memory whole (only :class:`ArraySink` keeps everything, by design).
 
-File sinks write through :func:`viewer.io.atomic.atomic_output`: the file
+File sinks write through :func:`viewer.io.atomic.atomic_file`: the file
 appears only when ``close()`` succeeds; ``abort()`` (or leaving the ``with``
 block by an exception, e.g. :class:`viewer.render.Cancelled`) removes the
 partial file.
@@ -37,7 +37,7 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from viewer.errors import UgviewError
-from viewer.io.atomic import atomic_output, disk_error
+from viewer.io.atomic import atomic_file, disk_error
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 IDAT_BYTES = 1 << 18  # compressed bytes gathered per IDAT chunk
@@ -129,12 +129,7 @@ class _FileSink(Sink):
         super().__init__(width, height)
         self.path = Path(path)
         self._stack = contextlib.ExitStack()
-        tmp = self._stack.enter_context(atomic_output(self.path))
-        try:
-            self._f: BinaryIO = self._stack.enter_context(open(tmp, "wb"))
-        except OSError as e:
-            self._stack.__exit__(None, None, None)
-            raise disk_error(self.path, e) from None
+        self._f: BinaryIO = self._stack.enter_context(atomic_file(self.path))  # exclusive temporary
 
     def _write(self, b: bytes | memoryview) -> None:
         try:
