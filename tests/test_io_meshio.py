@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+import sys
 import tracemalloc
 import warnings
 from pathlib import Path
@@ -281,3 +283,108 @@ def test_split_keeps_cell_order(kind, n):
     cells = np.array([np.random.default_rng(s).permutation(50)[:n] for s in range(40)])
     one_by_one = np.concatenate([split_cells(kind, c[None]) for c in cells])
     np.testing.assert_array_equal(split_cells(kind, cells), one_by_one)
+
+
+# ---------------------------------------------------------------- files meshio refuses
+WEDGE15_POINTS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1],
+                           [.5, 0, 0], [.5, .5, 0], [0, .5, 0], [.5, 0, 1], [.5, .5, 1], [0, .5, 1],
+                           [0, 0, .5], [1, 0, .5], [0, 1, .5]], dtype=np.float64)
+
+
+def _nums(a) -> str:
+    return " ".join(repr(float(x)) if isinstance(x, float | np.floating) else str(x) for x in np.ravel(a))
+
+
+def write_wedge15_vtu(path: Path) -> Path:
+    """A valid ASCII .vtu of one quadratic wedge (VTK type 26) with a point field."""
+    pts = WEDGE15_POINTS
+    path.write_text(f"""<?xml version="1.0"?>
+<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" header_type="UInt64">
+<UnstructuredGrid><Piece NumberOfPoints="15" NumberOfCells="1">
+<PointData><DataArray type="Float64" Name="temp" format="ascii">{_nums(pts[:, 0] + 2 * pts[:, 2])}</DataArray>
+</PointData>
+<Points><DataArray type="Float64" NumberOfComponents="3" format="ascii">{_nums(pts)}</DataArray></Points>
+<Cells><DataArray type="Int64" Name="connectivity" format="ascii">{_nums(np.arange(15))}</DataArray>
+<DataArray type="Int64" Name="offsets" format="ascii">15</DataArray>
+<DataArray type="UInt8" Name="types" format="ascii">26</DataArray></Cells>
+</Piece></UnstructuredGrid></VTKFile>
+""")
+    return path
+
+
+def write_idtype_vtk(path: Path) -> Path:
+    """A valid legacy .vtk (5.1) of one linear wedge whose FIELD arrays are vtkIdType."""
+    pts = WEDGE15_POINTS[:6]
+    path.write_text(f"""# vtk DataFile Version 5.1
+vtk output
+ASCII
+DATASET UNSTRUCTURED_GRID
+FIELD FieldData 1
+gid 1 1 vtkIdType
+7
+POINTS 6 double
+{_nums(pts)}
+CELLS 2 6
+OFFSETS vtktypeint64
+0 6
+CONNECTIVITY vtktypeint64
+0 1 2 3 4 5
+CELL_TYPES 1
+13
+
+POINT_DATA 6
+FIELD FieldData 2
+temp 1 6 double
+{_nums(pts[:, 0] + 2 * pts[:, 2])}
+ids 1 6 vtkIdType
+0 1 2 3 4 5
+""")
+    return path
+
+
+def _without_vtk(monkeypatch):
+    for name in [m for m in sys.modules if m == "vtk" or m.startswith(("vtk.", "vtkmodules"))]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "vtk", None)
+    monkeypatch.setitem(sys.modules, "vtkmodules", None)
+
+
+def test_wedge15_vtu_without_vtk_names_what_is_missing(tmp_path, monkeypatch):
+    _without_vtk(monkeypatch)
+    p = write_wedge15_vtu(tmp_path / "w.vtu")
+    with pytest.raises(FormatError, match=re.escape(
+            "quadratic wedges (wedge15) need the vtk extra: pip install 'ugview[vtk]'")):
+        load(p)
+
+
+def test_idtype_vtk_without_vtk_names_what_is_missing(tmp_path, monkeypatch):
+    _without_vtk(monkeypatch)
+    p = write_idtype_vtk(tmp_path / "ids.vtk")
+    with pytest.raises(FormatError, match=re.escape(
+            "data arrays of type vtkIdType need the vtk extra: pip install 'ugview[vtk]'")):
+        load(p)
+
+
+def test_meshio_failures_fall_back_to_vtk(tmp_path):
+    pytest.importorskip("vtkmodules.vtkIOXML")
+    p = write_wedge15_vtu(tmp_path / "w.vtu")
+    with pytest.warns(UgviewWarning) as got:
+        mesh = load(p)
+    said = " | ".join(str(w.message) for w in got)
+    assert "read with VTK's reader" in said and "quadratic cells (wedge15)" in said
+    assert mesh.n_points == 15 and mesh.n_cells == 3  # the corners' wedge, in 3 tetrahedra
+    np.testing.assert_allclose(mesh.signed_volumes().sum() / 6, 0.5)
+    np.testing.assert_allclose(mesh.fields["temp"], WEDGE15_POINTS[:, 0] + 2 * WEDGE15_POINTS[:, 2])
+    p = write_idtype_vtk(tmp_path / "ids.vtk")
+    with pytest.warns(UgviewWarning, match="vtkIdType.*read with VTK's reader"):
+        mesh = load(p, scalar="temp")
+    assert mesh.n_cells == 3
+    np.testing.assert_allclose(mesh.scalar, WEDGE15_POINTS[:6, 0] + 2 * WEDGE15_POINTS[:6, 2])
+
+
+def test_garbage_vtk_is_still_refused_with_vtk_installed(tmp_path):
+    pytest.importorskip("vtkmodules.vtkIOLegacy")
+    p = tmp_path / "r.vtk"
+    p.write_bytes(b"# vtk DataFile Version 4.2\nx\nASCII\nDATASET UNSTRUCTURED_GRID\nPOINTS 3 float\n0 0")
+    with pytest.raises(FormatError, match="cannot read as .vtk"):
+        load(p)

@@ -18,6 +18,10 @@ Templates are built once per face-diagonal configuration on the VTK reference
 cell and oriented there, so a right-handed cell gives right-handed tetrahedra;
 applying them is a gather per configuration (at most 512 for hexahedra).
 Quadratic cells keep their corner nodes (meshio lists them first).
+
+Where meshio fails on a valid ``.vtk`` or ``.vtu`` (quadratic wedges, ``vtkIdType``
+arrays), VTK's own readers are used when the optional ``vtk`` wheel is installed
+(``pip install 'ugview[vtk]'``); without it the error names what meshio does not read.
 """
 
 from __future__ import annotations
@@ -270,15 +274,121 @@ def check_claims(path: Path) -> None:
                               "can hold (truncated or corrupt)")
 
 
+VTK_EXTRA = "pip install 'ugview[vtk]'"
+VTK_SUFFIXES = (".vtk", ".vtu")
+_KINDS = {"tetra": "tetrahedra", "hexahedron": "hexahedra", "wedge": "wedges", "pyramid": "pyramids"}
+
+
+def _unsupported(e: BaseException) -> str | None:
+    """What a meshio failure says the file uses that meshio does not read, in words, or None."""
+    if not isinstance(e, KeyError) or not e.args:
+        return None
+    key = str(e.args[0])
+    if key in CORNERS and CORNERS[key][0] != key:  # a higher-order cell meshio names but cannot hold
+        kind, corners = CORNERS[key]
+        order = "quadratic" if key in ("tetra10", "pyramid13", "wedge15", "hexahedron20") else "higher-order"
+        return f"{order} {_KINDS[kind]} ({key})"
+    if key.lower() == "vtkidtype":
+        return "data arrays of type vtkIdType"
+    return None
+
+
+def _vtk_modules() -> tuple[object, object, object] | None:
+    """VTK's legacy and XML readers and its NumPy bridge, or None without the ``vtk`` wheel."""
+    try:
+        from vtkmodules import vtkCommonCore, vtkIOLegacy, vtkIOXML  # noqa: F401
+        from vtkmodules.util import numpy_support
+    except ImportError:
+        return None
+    return vtkIOLegacy, vtkIOXML, numpy_support
+
+
+def _read_with_vtk(path: Path) -> object | None:
+    """:func:`_vtk_read`, None where VTK fails in any way (a foreign file it half reads)."""
+    try:
+        return _vtk_read(path)
+    except Exception:  # noqa: BLE001 - VTK's Python wrapping raises anything on a broken file
+        return None
+
+
+def _vtk_read(path: Path) -> object | None:
+    """The file through VTK's own reader, as the meshio-like object the splitter takes (None when
+    VTK cannot read it either). Cell blocks keep VTK's node order, which meshio shares."""
+    from types import SimpleNamespace
+
+    from meshio._vtk_common import vtk_to_meshio_type
+
+    mods = _vtk_modules()
+    if mods is None:
+        return None
+    legacy, xml, ns = mods
+    from vtkmodules.vtkCommonCore import vtkObject
+
+    vtkObject.GlobalWarningDisplayOff()  # VTK prints its errors itself; we say them in one line
+    try:
+        if path.suffix.lower() == ".vtu":
+            reader = xml.vtkXMLUnstructuredGridReader()  # type: ignore[attr-defined]
+        else:
+            reader = legacy.vtkUnstructuredGridReader()  # type: ignore[attr-defined]
+            reader.ReadAllScalarsOn()
+            reader.ReadAllVectorsOn()
+            reader.ReadAllFieldsOn()
+        reader.SetFileName(str(path))
+        reader.Update()
+        if reader.GetErrorCode():
+            return None
+        ug = reader.GetOutput()
+    finally:
+        vtkObject.GlobalWarningDisplayOn()
+    if ug is None or ug.GetNumberOfPoints() == 0 or ug.GetPoints() is None:
+        return None
+    points = ns.vtk_to_numpy(ug.GetPoints().GetData()).astype(np.float64)  # type: ignore[attr-defined]
+    try:
+        type_array = ug.GetCellTypes()  # VTK >= 9.6: the array
+    except TypeError:  # VTK < 9.6: GetCellTypes(vtkCellTypes) fills an object; the array is this
+        type_array = ug.GetCellTypesArray()
+    types = ns.vtk_to_numpy(type_array).astype(np.int64)  # type: ignore[attr-defined]
+    offsets = ns.vtk_to_numpy(ug.GetCells().GetOffsetsArray()).astype(np.int64)  # type: ignore[attr-defined]
+    conn = ns.vtk_to_numpy(ug.GetCells().GetConnectivityArray()).astype(np.int64)  # type: ignore[attr-defined]
+    cells, groups = [], []
+    for t in np.unique(types):
+        idx = np.flatnonzero(types == t)
+        sizes = offsets[idx + 1] - offsets[idx]
+        name = vtk_to_meshio_type.get(int(t), f"VTK cell type {int(t)}")
+        for size in np.unique(sizes):  # polyhedra and the like can vary; volume cells do not
+            sel = idx[sizes == size]
+            data = conn[offsets[sel][:, None] + np.arange(size)[None, :]]
+            cells.append(SimpleNamespace(type=name, data=data))
+            groups.append(sel)
+
+    def arrays(data: object, split: bool) -> dict:
+        out = {}
+        for a in range(data.GetNumberOfArrays()):  # type: ignore[attr-defined]
+            arr = data.GetArray(a)  # type: ignore[attr-defined]
+            if arr is None or not arr.GetName():
+                continue
+            values = ns.vtk_to_numpy(arr)  # type: ignore[attr-defined]
+            out[arr.GetName()] = [values[g] for g in groups] if split else values
+        return out
+
+    return SimpleNamespace(points=points, cells=cells, point_data=arrays(ug.GetPointData(), False),
+                           cell_data=arrays(ug.GetCellData(), True))
+
+
 def _meshio_read(path: Path) -> object:
-    """Call meshio's reader for the extension directly: ``meshio.read`` prints and exits on failure."""
+    """Call meshio's reader for the extension directly: ``meshio.read`` prints and exits on failure.
+
+    Where meshio fails on a ``.vtk`` or ``.vtu`` file, VTK's own reader is tried when the
+    optional ``vtk`` wheel is installed; without it, a feature meshio does not read is named
+    (``quadratic wedges (wedge15) need the vtk extra: pip install 'ugview[vtk]'``).
+    """
     import contextlib
     import io
 
     from meshio._helpers import _filetypes_from_path, reader_map
 
     check_claims(path)
-    problems = []
+    problems, unsupported = [], None
     for filetype in _filetypes_from_path(path):
         said = io.StringIO()  # meshio prints its warnings (rich, to stderr): re-issue them as ours
         try:
@@ -288,6 +398,7 @@ def _meshio_read(path: Path) -> object:
             raise UgviewError(f"{path}: reading {path.suffix} files needs the Python package "
                               f"{e.name!r} (pip install {e.name})") from None
         except Exception as e:  # noqa: BLE001 - meshio raises anything from a foreign file
+            unsupported = unsupported or _unsupported(e)
             text = str(e).strip().splitlines()
             reason = text[0][:160] if text else type(e).__name__
             if not text or isinstance(e, (AssertionError, IndexError, KeyError, UnicodeDecodeError)):
@@ -299,6 +410,18 @@ def _meshio_read(path: Path) -> object:
             warnings.warn(f"{path}: meshio says: {text.removeprefix('Warning: ')}", UgviewWarning,
                           stacklevel=3)
         return mesh
+    if path.suffix.lower() in VTK_SUFFIXES:
+        if _vtk_modules() is not None:
+            mesh = _read_with_vtk(path)
+            if mesh is not None:
+                warnings.warn(f"{path}: meshio cannot read it ({unsupported or problems[0]}); read "
+                              "with VTK's reader", UgviewWarning, stacklevel=3)
+                return mesh
+        elif unsupported:
+            raise FormatError(path, f"{unsupported} need the vtk extra: {VTK_EXTRA}")
+    if unsupported:
+        raise FormatError(path, f"{unsupported} cannot be read (meshio does not read them, nor "
+                          "VTK's reader this file)")
     raise FormatError(path, f"cannot read as {path.suffix or 'mesh'} ({'; '.join(problems)})")
 
 
