@@ -24,22 +24,37 @@ and its per-MiB-block CRC-32 list, which the container already stores: a
 content hash that costs nothing to compute, even for a 6 GB file.
 
 Importable meshes and ``.ugm`` files are normalized once into the cache as
-``<hash>.ugn`` (:func:`prepare_ugn`). Entries beyond ``UGVIEW_CACHE_MAX``
+``<hash>.ugn`` (:func:`prepare_ugn`), and metacells built once as ``<hash>.ugc``
+(:func:`derived_path`), named by the **content** of their source: a ``.ugm``'s
+recorded content hash once every block's CRC has been verified, an importable
+file's SHA-256. Nothing in the cache is trusted by its name: a derived file
+records its source's content hash (``source_content_hash``) and is used only if
+that matches and its blocks verify; a ``.mir`` entry only if its key matches and
+its blocks verify. A mismatch or a corrupt file is a cache miss: the file is
+removed and rebuilt, with one ``ugview: warning:`` line. To keep hits cheap a
+verified file is remembered (in ``verified.json`` in the cache folder) by its
+path, device, inode, size and modification time, and verified again when any
+of them changes; inputs are verified the same way, so a corrupted input is
+never hidden by a cache hit. Entries beyond ``UGVIEW_CACHE_MAX``
 (default 8 GiB) are removed least recently used first (:func:`prune_entries`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import hashlib
 import json
 import os
+import threading
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from viewer.errors import FormatError, UgviewError
+from viewer.errors import FormatError, UgviewError, UgviewWarning
 from viewer.io.container import ContainerReader, ContainerWriter, detect_kind
 from viewer.model import Camera, TetMesh
 
@@ -100,35 +115,195 @@ def _file_hash(path: Path) -> str:
 
 
 def prepare_ugn(source: str | Path | TetMesh, cache_dir: Path, memory: int, progress: bool = True) -> Path:
-    """The ``.ugn`` to render: ``source`` itself, or its normalized copy in the cache (made once)."""
+    """The ``.ugn`` to render: ``source`` itself (verified), or its normalized copy in the cache
+    (made once, checked against the source's content before every use; see :func:`derived_path`)."""
     from viewer.preprocess.normalize import normalize
 
-    if isinstance(source, TetMesh):
-        name, src = _mesh_hash(source), source
-    else:
+    if not isinstance(source, TetMesh):
         path = Path(source)
         if not path.exists():
             raise UgviewError(f"{path}: no such file")
         kind = detect_kind(path)
         if kind == "ugn":
+            source_hash(path, cache_dir)  # every block verified (once per change of the file)
             return path
-        if kind == "ugm":
-            with ContainerReader(path, "ugm") as r:
-                name = r.meta.get("content_hash") or _file_hash(path)
-        elif kind in ("ugc", "mir"):
+        if kind in ("ugc", "mir"):
             raise UgviewError(f"{path}: is a .{kind} file; MIR renders a mesh (.ugm, .ugn or importable)")
-        else:
-            name = _file_hash(path)
-        src = path
-    out = cache_dir / f"{name[:40]}.ugn"
+    return derived_path(source, "ugn", cache_dir,
+                        lambda src, out: normalize(src, out, memory=memory, tmpdir=cache_dir, progress=progress))
+
+
+# ------------------------------------------------------- trust: content hashes, verified files
+MEMO_NAME = "verified.json"
+ANY_VERSION = tuple(range(1, 256))  # verification reads blocks only; the format's reader checks its version
+MEMO_ENTRIES = 1024
+_memo_lock = threading.Lock()
+_process_memo: dict[str, str] = {}
+
+
+def _identity(path: Path) -> str:
+    """What must stay the same for a verified file to count as verified: path, device, inode,
+    size, modification time (ns)."""
+    st = os.stat(path)
+    return f"{os.path.realpath(path)}|{st.st_dev}|{st.st_ino}|{st.st_size}|{st.st_mtime_ns}"
+
+
+def _memo_path(cache_dir: Path) -> Path:
+    return Path(cache_dir) / MEMO_NAME
+
+
+def _memo_load(cache_dir: Path) -> dict[str, str]:
+    try:
+        with open(_memo_path(cache_dir), "rb") as f:
+            d = json.loads(f.read(8 << 20))
+    except (OSError, ValueError, RecursionError):
+        return {}
+    if not isinstance(d, dict):
+        return {}
+    return {k: v for k, v in d.items() if isinstance(k, str) and isinstance(v, str)}
+
+
+def _memo_get(cache_dir: Path, path: Path) -> str | None:
+    try:
+        ident = _identity(path)
+    except OSError:
+        return None
+    with _memo_lock:
+        hit = _process_memo.get(ident)
+    return hit if hit is not None else _memo_load(cache_dir).get(ident)
+
+
+def remember_verified(cache_dir: Path, path: Path, value: str) -> None:
+    """Record that ``path``, as it is now, was verified and holds ``value`` (a content hash)."""
+    from viewer.io.atomic import atomic_file
+
+    try:
+        ident = _identity(path)
+    except OSError:
+        return
+    with _memo_lock:
+        _process_memo[ident] = value
+        d = _memo_load(cache_dir)
+        d.pop(ident, None)
+        d[ident] = value
+        prefix = ident.split("|", 1)[0] + "|"
+        d = {k: v for k, v in d.items() if not k.startswith(prefix) or k == ident}  # older states of it
+        items = list(d.items())[-MEMO_ENTRIES:]
+        with contextlib.suppress(UgviewError, OSError):
+            with atomic_file(_memo_path(cache_dir), "w") as f:
+                f.write(json.dumps(dict(items)))
+
+
+def forget_verified(cache_dir: Path, path: Path) -> None:
+    with contextlib.suppress(OSError), _memo_lock:
+        _process_memo.pop(_identity(path), None)
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            while True:
+                b = f.read(8 << 20)
+                if not b:
+                    break
+                h.update(b)
+    except OSError as e:
+        raise UgviewError(f"{path}: cannot read ({e.strerror})") from None
+    return h.hexdigest()
+
+
+def _verified_hash(path: Path) -> str:
+    """Read all of ``path`` and return its content hash; a corrupt own file raises FormatError."""
+    kind = detect_kind(path)
+    if kind in ("ugm", "ugn", "ugc"):
+        with ContainerReader(path, kind, versions=ANY_VERSION) as r:  # its own reader checks the version
+            r.verify()  # every block's CRC-32
+            if kind == "ugm" and isinstance(r.meta.get("content_hash"), str):
+                return r.meta["content_hash"]
+        if kind == "ugn":
+            return ugn_fingerprint(path)
+    return _sha256_file(path)
+
+
+def source_hash(path: str | Path, cache_dir: Path) -> str:
+    """The content hash of an input, read and verified whole the first time it is seen in this
+    state (path, device, inode, size, mtime), remembered after. A corrupt own file raises."""
+    path = Path(path)
+    hit = _memo_get(cache_dir, path)
+    if hit is not None:
+        return hit
+    value = _verified_hash(path)
+    remember_verified(cache_dir, path, value)
+    return value
+
+
+def _problem_with(out: Path, kind: str, want: str) -> str | None:
+    """Why the derived file ``out`` cannot be used for a source of content hash ``want``, or None."""
+    if _memo_get(out.parent, out) == f"{kind}:{want}":
+        return None
+    try:
+        with ContainerReader(out, kind, versions=ANY_VERSION) as r:
+            got = r.meta.get("source_content_hash")
+            if got != want:
+                return "was made from another mesh"
+            r.verify()
+    except FormatError as e:
+        return f"is damaged ({e.problem})"
+    remember_verified(out.parent, out, f"{kind}:{want}")
+    return None
+
+
+def _warn_rebuild(path: Path, problem: str) -> None:
+    warnings.warn(UgviewWarning(f"cache file {path} {problem}; removed, made again"), stacklevel=3)
+
+
+def derived_lookup(source: str | Path | TetMesh, kind: str, cache_dir: Path,
+                   build: Callable[[str | Path | TetMesh, Path], object]) -> tuple[Path, bool]:
+    """``(path, hit)`` of the file of ``kind`` (``'ugn'``, ``'ugc'``) derived from ``source`` in the cache.
+
+    The name is the source's content hash (:func:`source_hash`; for a mesh in memory, a hash
+    of its arrays). An existing file is used only when it records that hash as its
+    ``source_content_hash`` and every block verifies (once per change of the file); else it
+    is removed and ``build(src, out)`` makes it again, with one warning. ``src`` is what to
+    build from, carrying the hash to record: the ``.ugm`` path itself, or the mesh (an
+    importable file is loaded) with ``meta["content_hash"]`` set.
+    """
+    cache_dir = Path(cache_dir)
+    if isinstance(source, TetMesh):
+        want, path = _mesh_hash(source), None
+    else:
+        path = Path(source)
+        want = source_hash(path, cache_dir)
+    out = cache_dir / f"{want[:40]}.{kind}"
     if out.exists():
-        try:
-            ContainerReader(out, "ugn").close()
-            return out
-        except FormatError:
-            pass  # a damaged cached copy: make it again
-    normalize(src, out, memory=memory, tmpdir=cache_dir, progress=progress)
-    return out
+        problem = _problem_with(out, kind, want)
+        if problem is None:
+            return out, True
+        _warn_rebuild(out, problem)
+        forget_verified(cache_dir, out)
+        with contextlib.suppress(OSError):
+            out.unlink()
+    if path is not None and detect_kind(path) == "ugm":
+        src: str | Path | TetMesh = path  # its recorded content hash is ``want``
+    else:
+        if path is not None:
+            from viewer.io import load
+
+            mesh = load(str(path))
+        else:
+            mesh = source  # type: ignore[assignment]
+        src = copy.copy(mesh)
+        src.meta = {**getattr(mesh, "meta", {}), "content_hash": want}  # type: ignore[union-attr]
+    build(src, out)
+    remember_verified(cache_dir, out, f"{kind}:{want}")
+    return out, False
+
+
+def derived_path(source: str | Path | TetMesh, kind: str, cache_dir: Path,
+                 build: Callable[[str | Path | TetMesh, Path], object]) -> Path:
+    """The path of :func:`derived_lookup`."""
+    return derived_lookup(source, kind, cache_dir, build)[0]
 
 
 # ----------------------------------------------------------------- entries
@@ -181,7 +356,10 @@ class EntryWriter:
             np.cumsum(self._rows, out=offsets[1:].view(np.int64))
             self._w.add_array("row_offsets", offsets)
             self._w.meta["n_records"] = self.n
-        return self._w.__exit__(et, ev, tb)
+        out = self._w.__exit__(et, ev, tb)
+        if et is None:  # written and renamed: its first use need not read it all again
+            remember_verified(self.path.parent, self.path, "mir:" + key_digest(self.key))
+        return out
 
 
 class MirEntry:
@@ -264,15 +442,29 @@ def find_entry(path: Path, key: dict[str, Any]) -> MirEntry | None:
     """The entry at ``path`` if it exists, is sound and has exactly ``key``; else None (rebuild).
 
     A hit is touched, so :func:`prune_entries` keeps recently used entries longest.
+    A corrupt or foreign file under the entry's name is a miss with one warning (the caller
+    removes it and renders again); every block is verified the first time an entry is used in
+    its current state (path, device, inode, size, mtime), remembered after.
     """
     if not path.exists():
         return None
+    want = "mir:" + key_digest(key)
     try:
         entry = MirEntry(path, expect=key)
-    except FormatError:
+    except FormatError as e:
+        _warn_rebuild(path, f"is damaged or foreign ({e.problem})")
         return None
+    if _memo_get(path.parent, path) != want:
+        try:
+            entry._r.verify()
+        except FormatError as e:
+            entry.close()
+            _warn_rebuild(path, f"is damaged ({e.problem})")
+            return None
+        remember_verified(path.parent, path, want)
     with contextlib.suppress(OSError):
         os.utime(path)
+        remember_verified(path.parent, path, want)  # utime changed its mtime
     return entry
 
 
