@@ -31,8 +31,9 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from viewer.errors import FormatError
+from viewer.errors import FormatError, ValidationError
 from viewer.io.atomic import atomic_file, disk_error
+from viewer.model.jsonfile import parse_json_text
 
 PREAMBLE = struct.Struct("<8sII")
 TRAILER = struct.Struct("<8sQQII")
@@ -46,6 +47,10 @@ MAGICS = {
     "mir": b"UGVMIRX\0",  # MIR sorted intersection cache
 }
 KIND_OF_MAGIC = {v: k for k, v in MAGICS.items()}
+# header entries checked in every file (when present): counts, bounds and scalar range
+COMMON_META = {"n_cells": "int", "n_points": "int", "n_metacells": "int", "n_records": "int",
+               "bounds": "bounds", "scalar_range": "range", "content_hash": "str?",
+               "source_content_hash": "str?"}
 
 
 def detect_kind(path: str | Path) -> str | None:
@@ -241,7 +246,7 @@ class ContainerReader:
         if zlib.crc32(text) != crc:
             raise self._fail("directory checksum mismatch (corrupt file)")
         try:
-            d = json.loads(text)
+            d = parse_json_text(text, "directory")
             if not isinstance(d, dict) or not isinstance(d.get("meta"), dict) \
                     or not isinstance(d.get("arrays"), dict):
                 raise ValueError("expected an object with 'meta' and 'arrays' objects")
@@ -252,8 +257,9 @@ class ContainerReader:
                     raise ValueError(f"array {name!r} is not described by an object")
                 a["dtype"] = _descr_dtype(a["dtype"])
                 self._check_array(name, a, off)
-        except (KeyError, TypeError, ValueError, SyntaxError) as e:
-            raise self._fail(f"malformed directory ({e})") from None
+        except (KeyError, TypeError, ValueError, SyntaxError, RecursionError, ValidationError) as e:
+            raise self._fail(f"malformed directory ({str(e)[:120] or type(e).__name__})") from None
+        self.check_meta(COMMON_META)  # what every reader and `info` take from the header
 
     def _check_array(self, name: str, a: dict[str, Any], data_end: int) -> None:
         def whole(key: str) -> int:  # JSON ints only: no floats, strings or booleans
