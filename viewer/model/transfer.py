@@ -146,14 +146,20 @@ class TransferFunction(Value):
     @classmethod
     def default(cls, scalar_range: tuple[float, float], bounds: tuple[float, ...] | None = None,
                 colormap: str = "Cool to Warm") -> TransferFunction:
-        """Cool-to-warm over the scalar range and an opacity ramp from 0 to 1.
+        """Cool-to-warm over the scalar range and an opacity ramp from 0 to 1; a constant scalar
+        sits in the middle of the ramp (opacity 0.5), so every mesh shows.
 
         The unit distance is a tenth of the bounding-box diagonal, so a ray
         through the whole mesh at full opacity sees an optical depth of about 10.
         """
         lo, hi = float(scalar_range[0]), float(scalar_range[1])
-        if not hi > lo:
-            hi = lo + 1.0
+        # A constant (or nearly constant, for float32) scalar gets a range centred on it, so the
+        # ramp gives it opacity 0.5 and the mesh shows (a ramp starting at the value hides it).
+        scale = max(abs(lo), abs(hi))
+        least = (scale if scale > 1e-30 else 1.0) * 1e-5  # float32 tells lo and hi apart
+        if not hi - lo >= least:
+            mid = lo / 2 + hi / 2
+            lo, hi = mid - least, mid + least
         d = 1.0
         if bounds is not None:
             b = np.asarray(bounds, dtype=np.float64)
