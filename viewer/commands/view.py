@@ -58,14 +58,21 @@ def build_session(args: argparse.Namespace, scene: object) -> object:
 
 def cmd_view(args: argparse.Namespace) -> int:
     from viewer.app.scene import open_scene
+    from viewer.commands.render import parse_size
     from viewer.model.session import Session
 
     if args.cells <= 0:
         raise UgviewError("--cells must be positive")
     inp = args.input
     memory = args.memory or 64 << 20
+    if args.size:
+        parse_size(args.size)  # refused before the window opens
     if inp is None and args.session:
         inp = Session.load(args.session).input
+    if args.snapshot:
+        from viewer.io.atomic import check_outputs
+
+        check_outputs([("--snapshot", args.snapshot)], [inp, args.session, args.tf])
     scene = open_scene(inp, memory=memory, demo_cells=args.cells)
     session = build_session(args, scene)
     from viewer.app.window import ViewerApp
