@@ -20,7 +20,7 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 BLUNTFIN = DATA / "bluntfinxyz.bin"
 needs_data = pytest.mark.skipif(not BLUNTFIN.exists(), reason="NASA grids missing")
 KEYS = ["kind", "vertices", "cells", "bounds", "scalar", "scalar_range", "boundary_faces",
-        "boundary_surfaces"]
+        "boundary_surfaces", "fields", "times"]
 
 
 def grid(dims: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:

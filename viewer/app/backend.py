@@ -17,11 +17,14 @@ from typing import Any
 import numpy as np
 
 from viewer.app.scene import Scene
-from viewer.app.scheduler import FULL, QueueSink, RenderRequest, ViewState
+from viewer.app.scheduler import FULL, RenderRequest, ViewState
 from viewer.model.camera import Camera
 from viewer.model.transfer import TransferFunction
+from viewer.render.image import ArraySink, Sink
+from viewer.render.renderers import MirRenderer, RenderRequest as Request, get_renderer, methods
+from viewer.render.stats import RenderStats
 
-METHODS = ("auto", "zsweep", "ooc", "mir")
+METHODS = methods()
 
 
 class RenderBackend:
@@ -46,7 +49,7 @@ class RenderBackend:
         if self.force_method:
             return self.force_method
         from viewer.io.container import detect_kind
-        from viewer.render.dispatch import choose_method
+        from viewer.render.renderers import choose_method
 
         if self._kind is None:
             self._kind = detect_kind(self.scene.path) if Path(self.scene.path).exists() else ""
@@ -59,9 +62,10 @@ class RenderBackend:
             return kept is not None and kept[0] == _geometry(state)
 
     # ------------------------------------------------------------ render
-    def __call__(self, req: RenderRequest, sink: QueueSink | None, cancel: threading.Event,
-                 stats: dict, on_progress: Callable[[int, int], None]) -> np.ndarray | None:
+    def __call__(self, req: RenderRequest, sink: Sink | None, cancel: threading.Event,
+                 stats: RenderStats, on_progress: Callable[[int, int], None]) -> np.ndarray | None:
         cam, tf = req.state.camera_obj(), req.state.tf_obj()
+        stats = RenderStats.of(stats)
         method = self.resolve(req.state.method)
         kw = dict(sink=sink, stats=stats, cancel=cancel, on_progress=on_progress)
         if self.can_recomposite(req.state, req.level):
@@ -82,36 +86,31 @@ class RenderBackend:
                 kw: dict) -> np.ndarray | None:
         self.last_method = method
         t0 = time.perf_counter()
-        kw["stats"]["method"] = method
+        st: RenderStats = kw["stats"]
+        st.method = method
         if method == "reference":
             return self._reference(cam, tf, w, h, kw)
-        if method == "zsweep":
-            from viewer.render.zsweep import render_zsweep
-
-            mesh = self._mesh()
-            out = render_zsweep(mesh, cam, tf, w, h, memory=self.memory, **kw)
-        elif method == "ooc":
-            from viewer.render.ooc import render_ooc
-
-            out = render_ooc(self._metacells(), cam, tf, w, h, memory=self.memory, **kw)
-        elif method == "mir":
-            out = self._mir_render(cam, tf, w, h, kw)
-        else:
-            raise ValueError(f"unknown method {method!r}")
-        kw["stats"].setdefault("seconds", time.perf_counter() - t0)
-        return out
+        if method == "mir":
+            return self._mir_render(cam, tf, w, h, kw)
+        # the registry's renderer, on what this window holds: the loaded mesh, or the metacells
+        source = self._mesh() if method == "zsweep" else self._metacells() if method == "ooc" else self.scene.path
+        request = Request(source, cam, tf, w, h, memory=self.memory, on_progress=kw["on_progress"])
+        sink = kw["sink"] if kw["sink"] is not None else ArraySink(w, h)
+        get_renderer(method).render(request, sink, kw["cancel"], st)
+        if "seconds" not in st:
+            st.seconds = time.perf_counter() - t0
+        return None if kw["sink"] is not None else sink.array
 
     def _mir(self, req: RenderRequest, cam: Camera, tf: TransferFunction, kw: dict) -> np.ndarray | None:
         return self._mir_render(cam, tf, req.width, req.height, kw, keep=(req.level, _geometry(req.state)))
 
     def _mir_render(self, cam: Camera, tf: TransferFunction, w: int, h: int, kw: dict,
                     keep: tuple | None = None) -> np.ndarray | None:
-        from viewer.render.mir import render_mir
-
         self.last_method = "mir"
-        kw["stats"]["method"] = "mir"
+        kw["stats"].method = "mir"
         # the dispatcher's default cache: exports and `ugview render` reuse the same entries
-        view = render_mir(self.scene.path, cam, tf, w, h, memory=self.memory, **kw)
+        request = Request(self.scene.path, cam, tf, w, h, memory=self.memory, on_progress=kw["on_progress"])
+        view = MirRenderer().render_view(request, kw["sink"], kw["cancel"], kw["stats"])
         image = None if kw["sink"] is not None else getattr(view, "image", None)
         if keep is None:
             view.close()
@@ -123,14 +122,14 @@ class RenderBackend:
         _close(old[1] if old else None)
         return image
 
-    def _composite(self, level: str, tf: TransferFunction, sink: QueueSink | None, stats: dict,
+    def _composite(self, level: str, tf: TransferFunction, sink: Sink | None, stats: RenderStats,
                    cancel: threading.Event) -> np.ndarray | None:
         t0 = time.perf_counter()
         view = self.mir_views[level][1]
-        stats["method"] = "mir re-composite"
+        stats.method = "mir re-composite"
         out = view.composite(tf, sink=sink, cancel=cancel, stats=stats)
-        stats["seconds"] = time.perf_counter() - t0
-        stats["segments"] = view.n_records
+        stats.seconds = time.perf_counter() - t0
+        stats.segments = view.n_records
         return out
 
     def _reference(self, cam: Camera, tf: TransferFunction, w: int, h: int, kw: dict) -> np.ndarray | None:
@@ -157,10 +156,10 @@ class RenderBackend:
         return self.scene.mesh
 
     def _metacells(self):  # noqa: ANN202 - Path
-        from viewer.render import dispatch
+        from viewer.render.renderers import metacells_for
 
         if self._metacell_path is None:  # built once into the dispatcher's cache, as `ugview render` does
-            self._metacell_path = dispatch._metacells_for(Path(self.scene.path), None, self.memory, False)
+            self._metacell_path = metacells_for(Path(self.scene.path), None, self.memory, False)
         return self._metacell_path
 
     def close(self) -> None:

@@ -23,13 +23,17 @@ import traceback
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from viewer.model.camera import Camera
 from viewer.model.transfer import TransferFunction
 from viewer.render import Cancelled
+from viewer.render.stats import RenderStats
+
+if TYPE_CHECKING:
+    from viewer.render.image import Sink
 
 COARSE = "coarse"
 FULL = "full"
@@ -129,13 +133,17 @@ def lower_thread_priority(nice: int = WORKER_NICE) -> None:
 
 
 class QueueSink:
-    """A tile sink that posts each tile, ready to upload, to the GL thread's queue."""
+    """A tile sink (:class:`viewer.render.image.Sink`) posting each tile, ready to upload, to the GL
+    thread's queue. After :meth:`abort` (a cancelled or failed render) it posts nothing more."""
 
     def __init__(self, out: queue.Queue, request: RenderRequest, background: tuple[float, ...]) -> None:
         self.out, self.request, self.background = out, request, background
         self.tiles = 0
+        self.aborted = False
 
     def put(self, x0: int, y0: int, tile: np.ndarray) -> None:
+        if self.aborted:
+            return
         self.out.put(Message("tile", self.request.generation, self.request.level, x0, y0,
                              display_rgba8(tile, self.background)))
         self.tiles += 1
@@ -143,9 +151,12 @@ class QueueSink:
     def close(self) -> None:
         pass
 
+    def abort(self) -> None:
+        self.aborted = True
+
 
 # backend(request, sink_or_None, cancel, stats, on_progress) -> array or None
-Backend = Callable[[RenderRequest, "QueueSink | None", threading.Event, dict, Callable], Any]
+Backend = Callable[[RenderRequest, "Sink | None", threading.Event, RenderStats, Callable], Any]
 
 
 class Scheduler:
@@ -215,7 +226,7 @@ class Scheduler:
     # ------------------------------------------------------------ worker
     def _run(self, req: RenderRequest, cancel: threading.Event) -> None:
         t0 = time.perf_counter()
-        stats: dict[str, Any] = {}
+        stats = RenderStats()
         try:
             if cancel.is_set():
                 raise Cancelled()
@@ -232,7 +243,7 @@ class Scheduler:
                 self.messages.put(Message("image", req.generation, req.level,
                                           data=display_rgba8(image, background)))
             self.messages.put(Message("done", req.generation, req.level,
-                                      seconds=time.perf_counter() - t0, stats=stats))
+                                      seconds=time.perf_counter() - t0, stats=stats.as_dict()))
         except Cancelled:
             self.messages.put(Message("cancelled", req.generation, req.level))
         except Exception as e:  # shown in the window; the UI must survive a failed render

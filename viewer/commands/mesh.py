@@ -12,7 +12,7 @@ from typing import Any
 from viewer.errors import UgviewError, install_warning_printer
 
 INFO_KEYS = ("kind", "vertices", "cells", "bounds", "scalar", "scalar_range",
-             "boundary_faces", "boundary_surfaces")
+             "boundary_faces", "boundary_surfaces", "fields", "times")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -54,14 +54,16 @@ def cmd_import(args: argparse.Namespace) -> int:
     check_outputs([("-o", out)], [args.input, args.q])  # before any work
     try:  # the net under the importers, which raise UgviewError for what they expect
         mesh = load(args.input, scalar=args.scalar, q=args.q)
-        write_ugm(out, mesh, source=str(args.input))
+        write_ugm(out, mesh, source=str(args.input))  # every field of every step, a step at a time
     except MemoryError:
         raise UgviewError(f"{args.input}: out of memory while importing (import holds the mesh in "
                           "memory)") from None
     if not args.quiet:
         lo, hi = mesh.scalar_range
+        extra = (f", {len(mesh.fields)} fields" if len(mesh.fields) > 1 else "") + (
+            f", {mesh.n_steps} steps" if mesh.times else "")
         print(f"wrote {out}: {mesh.n_points:,} vertices, {mesh.n_cells:,} cells, "
-              f"scalar {mesh.scalar_name} {lo:.6g} .. {hi:.6g}")
+              f"scalar {mesh.scalar_name} {lo:.6g} .. {hi:.6g}{extra}")
     return 0
 
 
@@ -90,7 +92,7 @@ def _describe_big_ugm(path: str) -> dict[str, Any] | None:
               f"computed above {TOPOLOGY_CELL_LIMIT:,}", file=sys.stderr)
         return {"kind": "ugm", "vertices": r.n_points, "cells": r.n_cells, "bounds": meta.get("bounds"),
                 "scalar": r.scalar_name, "scalar_range": meta.get("scalar_range"),
-                "boundary_faces": None, "boundary_surfaces": None}
+                "boundary_faces": None, "boundary_surfaces": None, "fields": r.fields, "times": r.times}
 
 
 def describe_mesh(path: str, scalar: str | None = None, q: str | None = None) -> dict[str, Any]:
@@ -106,7 +108,8 @@ def describe_mesh(path: str, scalar: str | None = None, q: str | None = None) ->
     return {"kind": mesh.meta.get("kind", "mesh"), "vertices": mesh.n_points, "cells": mesh.n_cells,
             "bounds": [float(x) for x in mesh.bounds], "scalar": mesh.scalar_name,
             "scalar_range": [float(x) for x in mesh.scalar_range],
-            "boundary_faces": n_faces, "boundary_surfaces": n_surfaces}
+            "boundary_faces": n_faces, "boundary_surfaces": n_surfaces,
+            "fields": list(mesh.field_names), "times": list(mesh.times)}
 
 
 def _describe_derived(kind: str, path: str) -> dict[str, Any] | None:

@@ -26,6 +26,7 @@ from typing import Any
 
 from viewer.cli import finite_float, parse_bytes, parse_tile
 from viewer.errors import UgviewError, install_warning_printer
+from viewer.render.stats import RenderStats
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -142,13 +143,13 @@ def _resolve_input(args: argparse.Namespace, memory: int) -> tuple[str, dict[str
     return (str(ugn) if args.method == "mir" else args.input), info
 
 
-def _write_stats(path: str | None, stats: dict[str, Any]) -> None:
+def _write_stats(path: str | None, stats: RenderStats) -> None:
     if not path:
         return
     from viewer.io.atomic import atomic_file
 
     with atomic_file(path, "w") as f:
-        f.write(json.dumps(stats, indent=1, default=str) + "\n")
+        f.write(json.dumps(stats.as_dict(), indent=1, default=str) + "\n")
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -178,7 +179,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     path, info = _resolve_input(args, args.memory)
     cam = _camera(args, session, info["bounds"])
     tf = _tf(args, session, info)
-    stats: dict[str, Any] = {}
+    stats = RenderStats()
     sink = open_sink(args.output, w, h, tf.background, fmt=args.format, alpha=args.alpha)
     try:
         render(path, cam, tf, w, h, method=args.method, memory=args.memory, cache_dir=args.cache,
@@ -186,20 +187,20 @@ def cmd_render(args: argparse.Namespace) -> int:
     except BaseException:
         sink.abort()
         raise
-    stats["seconds_with_setup"] = time.perf_counter() - t0
-    stats["output"] = str(args.output)
+    stats.seconds_with_setup = time.perf_counter() - t0
+    stats.output = str(args.output)
     _write_stats(args.stats, stats)
     _summary(args, stats, w, h)
     return 0
 
 
-def _summary(args: argparse.Namespace, stats: dict[str, Any], w: int, h: int) -> None:
+def _summary(args: argparse.Namespace, stats: RenderStats, w: int, h: int) -> None:
     """One line on what was written; the MIR cache entry is what ``ugview composite`` takes."""
     if args.quiet:
         return
-    line = f"wrote {stats['output']}: {w}x{h}, {stats.get('method', '?')}, {stats.get('seconds', 0.0):.2f} s"
-    if stats.get("cache_entry"):
-        line += f"; cache entry {stats['cache_entry']}"
+    line = f"wrote {stats.output}: {w}x{h}, {stats.method or '?'}, {stats.seconds:.2f} s"
+    if stats.cache_entry:
+        line += f"; cache entry {stats.cache_entry}"
     print(line)
 
 
@@ -220,18 +221,18 @@ def cmd_composite(args: argparse.Namespace) -> int:
         entry.check_source()
         sink = open_sink(out, entry.width, entry.height, tf.background, fmt=args.format, alpha=args.alpha)
         view = MirView(entry, memory=args.memory, resident_bytes=0)
-        cstats: dict[str, Any] = {}
+        cstats = RenderStats()
         view.composite(tf, sink, progress=not args.quiet, stats=cstats)
-        stats = {"method": "mir", "seconds": time.perf_counter() - t0,
-                 "phases": {"project": 0.0, "sort": 0.0, "composite": cstats["composite"]},
-                 "segments": entry.n_records, "peak_rss_mb": peak_rss_mb(),
-                 "disk_bytes": Path(args.entry).stat().st_size, "device": view.rt.name,
-                 "cache_entry": str(Path(args.entry).resolve()), "cache_hit": True,
-                 "width": entry.width, "height": entry.height, "output": str(out)}
+        stats = RenderStats(method="mir", seconds=time.perf_counter() - t0,
+                            phases={"project": 0.0, "sort": 0.0, "composite": cstats.composite},
+                            segments=entry.n_records, peak_rss_mb=peak_rss_mb(),
+                            disk_bytes=Path(args.entry).stat().st_size, device=view.rt.name,
+                            cache_entry=str(Path(args.entry).resolve()), cache_hit=True,
+                            width=entry.width, height=entry.height, output=str(out))
     finally:
         entry.close()
     _write_stats(args.stats, stats)
-    _summary(args, stats, stats["width"], stats["height"])
+    _summary(args, stats, stats.width, stats.height)
     return 0
 
 

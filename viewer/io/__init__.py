@@ -91,15 +91,42 @@ def _reoriented(mesh: TetMesh, source: str) -> TetMesh:
     return mesh
 
 
-def load(path: str | Path, scalar: str | None = None, q: str | Path | None = None) -> TetMesh:
+def _finite_fields(mesh: TetMesh, source: str) -> TetMesh:
+    """Leave out (with a warning) the in-memory fields other than the scalar that are NaN or Inf."""
+    import dataclasses
+    import warnings
+
+    import numpy as np
+
+    from viewer.errors import UgviewWarning
+    from viewer.model.mesh import LazyFields
+
+    if isinstance(mesh.fields, LazyFields):
+        return mesh
+    bad = [n for n, v in mesh.fields.items() if n != mesh.scalar_name and not np.isfinite(v).all()]
+    if not bad:
+        return mesh
+    warnings.warn(f"{source}: field{'s' if len(bad) > 1 else ''} {', '.join(repr(b) for b in bad)} "
+                  "NaN or Inf at some vertices; left out", UgviewWarning, stacklevel=3)
+    keep = {n: v for n, v in mesh.fields.items() if n not in bad}
+    return dataclasses.replace(mesh, fields=keep)
+
+
+def load(path: str | Path, scalar: str | None = None, q: str | Path | list | None = None,
+         step: int | None = None, time: float | None = None, series: list | None = None) -> TetMesh:
     """Read any supported mesh file into a validated :class:`TetMesh`.
 
     Parameters
     ----------
-    path : a ``.ugm`` file, a PLOT3D XYZ grid, or any meshio format with volume cells.
-    scalar : the field to use (PLOT3D: ``density``, ``pressure``, ``velocity_magnitude``,
-        ``momentum_x|y|z``, ``energy``; meshio: a point- or cell-data name).
-    q : the PLOT3D Q file (found by name when None).
+    path : a ``.ugm`` file, a PLOT3D XYZ grid, a ``.pvd`` or XDMF time series, or any
+        meshio format with volume cells.
+    scalar : the field to use as the scalar (PLOT3D: ``density``, ``pressure``, ... see
+        :data:`viewer.io.plot3d.FIELDS`; meshio: a point- or cell-data name; ``.ugm``: one of
+        its fields). Every other field is kept in ``mesh.fields``.
+    q : the PLOT3D Q file (found by name when None), or a list of them (a time series).
+    step, time : the step to give as the scalar (index, or the nearest to a time);
+        default the first. Other steps are read when asked for (``mesh.step_fields``).
+    series : further files of a numbered series after ``path`` (one step each).
 
     Raises
     ------
@@ -114,12 +141,18 @@ def load(path: str | Path, scalar: str | None = None, q: str | Path | None = Non
         raise UgviewError(f"{p}: --q gives the Q file of a PLOT3D grid, but this is a "
                           f"{'.' + kind if kind in ('ugm', *OWN_DERIVED) else p.suffix or kind} file")
     if kind == "ugm":
-        from viewer.io.ugm import read_ugm
+        from viewer.io.ugm import UgmReader
 
-        mesh = read_ugm(p)
-        if scalar is not None and scalar != mesh.scalar_name:
-            raise UgviewError(f"{p}: holds scalar {mesh.scalar_name!r} only; re-import the source "
-                              f"mesh with --scalar {scalar}")
+        with UgmReader(p) as r:
+            if scalar is not None and scalar not in r.fields:
+                if len(r.fields) == 1:
+                    raise UgviewError(f"{p}: holds scalar {r.scalar_name!r} only; re-import the "
+                                      f"source mesh with --scalar {scalar}")
+                raise UgviewError(f"{p}: no field {scalar!r}; it has {', '.join(r.fields)}")
+            if time is not None:
+                step = r.nearest_step(time)
+            r.select(scalar, step)
+            mesh = r.read_mesh()
         check_finite(mesh, str(p))
         return _reoriented(mesh, str(p))
     if kind in OWN_DERIVED:
@@ -129,10 +162,21 @@ def load(path: str | Path, scalar: str | None = None, q: str | Path | None = Non
         from viewer.io.plot3d import read_plot3d
 
         raw = read_plot3d(p, q=q, scalar=scalar)
+    elif kind == "series" or series:
+        from viewer.io.series import read_series
+
+        raw = read_series(p, scalar=scalar, files=series)
     else:
         from viewer.io.meshio_import import read_meshio
 
         raw = read_meshio(p, scalar=scalar)
-    mesh = validate(raw, str(p))
+    if time is not None:
+        step = raw.nearest_step(time)
+    if step is not None and step != raw.step:
+        if not 0 <= step < raw.n_steps:
+            raise UgviewError(f"{p}: no step {step}; it has "
+                              + (f"steps 0..{raw.n_steps - 1}" if raw.times else "one step (0)"))
+        raw = raw.select(step=step)
+    mesh = _finite_fields(validate(raw, str(p)), str(p))
     mesh.meta.setdefault("source", str(p))
     return mesh

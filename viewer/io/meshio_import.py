@@ -425,16 +425,48 @@ def _meshio_read(path: Path) -> object:
     raise FormatError(path, f"cannot read as {path.suffix or 'mesh'} ({'; '.join(problems)})")
 
 
+def all_fields(mesh: object, blocks: list[int], source: str, first: str) -> dict[str, np.ndarray]:
+    """Every point-data array (vectors by their magnitude) and every cell-data array averaged to
+    the vertices (one warning naming them), ``first`` first; a point array wins a name clash."""
+    out: dict[str, np.ndarray] = {}
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always", UgviewWarning)
+        for name in _usable(mesh.point_data):  # type: ignore[attr-defined]
+            out[str(name)] = _magnitude(mesh.point_data[name], name, source)  # type: ignore[attr-defined]
+        averaged = []
+        for name in _usable(mesh.cell_data):  # type: ignore[attr-defined]
+            if str(name) not in out:
+                try:
+                    out[str(name)] = _cell_to_points(mesh, name, blocks, source)
+                except (IndexError, ValueError):  # cell data of other blocks' lengths: not ours
+                    continue
+                averaged.append(str(name))
+    for w in said:  # vector magnitudes; the per-array "averaged" warnings become one
+        if "is cell data" not in str(w.message):
+            warnings.warn(w.message, UgviewWarning, stacklevel=3)
+    if averaged:
+        warnings.warn(f"{source}: {', '.join(repr(a) for a in averaged)} "
+                      f"{'is' if len(averaged) == 1 else 'are'} cell data; averaged to the vertices",
+                      UgviewWarning, stacklevel=3)
+    return {first: out.pop(first), **out} if first in out else out
+
+
 def read_meshio(path: str | Path, scalar: str | None = None) -> TetMesh:
-    """Read any meshio format with volume cells into an (unvalidated) :class:`TetMesh`."""
+    """Read any meshio format with volume cells into an (unvalidated) :class:`TetMesh` holding
+    every point field (cell data averaged to the vertices); ``scalar`` is the default field."""
     path = Path(path)
     source = str(path)
     mesh = _meshio_read(path)
     cells, blocks = _tetrahedra(mesh, source)
-    name, values = choose_scalar(mesh, scalar, blocks, source)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UgviewWarning)  # all_fields says them once
+        name, values = choose_scalar(mesh, scalar, blocks, source)
+    fields = all_fields(mesh, blocks, source, name)
+    fields[name] = values
     points = np.asarray(mesh.points, dtype=np.float64)  # type: ignore[attr-defined]
     if points.ndim != 2 or points.shape[1] not in (2, 3):
         raise FormatError(path, f"points of shape {points.shape}, expected (n, 3)")
     if points.shape[1] == 2:
         raise FormatError(path, "points are 2-D; volume cells need 3-D coordinates")
-    return TetMesh(points, cells, values, name, {"kind": path.suffix.lstrip(".") or "meshio"})
+    return TetMesh(points, cells, values, name, {"kind": path.suffix.lstrip(".") or "meshio"},
+                   fields=fields)

@@ -32,7 +32,7 @@ import contextlib
 import struct
 import zlib
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -43,8 +43,23 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 IDAT_BYTES = 1 << 18  # compressed bytes gathered per IDAT chunk
 
 
-class Sink:
-    """Base sink: checks row-band order and assembles one band before :meth:`write_band`.
+@runtime_checkable
+class Sink(Protocol):
+    """What every renderer writes into: tiles in row-band order, then ``close``; ``abort`` on failure.
+
+    ``abort`` is called when the render stops early (an error, or :class:`viewer.render.Cancelled`)
+    and must leave nothing half-made behind; it may be called after ``close`` or twice.
+    """
+
+    def put(self, x0: int, y0: int, tile: np.ndarray) -> None: ...
+
+    def close(self) -> None: ...
+
+    def abort(self) -> None: ...
+
+
+class BandSink:
+    """Base of the image sinks: checks row-band order and assembles one band before :meth:`write_band`.
 
     Subclasses implement ``write_band(y0, band)`` with ``band`` (bh, w, 4) float32.
     """
@@ -101,7 +116,7 @@ class Sink:
         """Discard the output (nothing half-written is left)."""
         self.closed = True
 
-    def __enter__(self) -> Sink:
+    def __enter__(self) -> BandSink:
         return self
 
     def __exit__(self, et: Any, ev: Any, tb: Any) -> None:
@@ -111,7 +126,7 @@ class Sink:
             self.abort()
 
 
-class ArraySink(Sink):
+class ArraySink(BandSink):
     """Keeps the whole image: ``.array`` is (h, w, 4) float32 premultiplied RGBA."""
 
     def __init__(self, width: int, height: int) -> None:
@@ -122,7 +137,7 @@ class ArraySink(Sink):
         self.array[y0:y0 + band.shape[0]] = band
 
 
-class _FileSink(Sink):
+class _FileSink(BandSink):
     """A sink streaming into one file written atomically."""
 
     def __init__(self, path: str | Path, width: int, height: int) -> None:
@@ -225,7 +240,7 @@ class NpySink(_FileSink):
 
 
 def open_sink(path: str | Path, width: int, height: int, background: Any = (0, 0, 0),
-              fmt: str | None = None, alpha: bool = False) -> Sink:
+              fmt: str | None = None, alpha: bool = False) -> BandSink:
     """A file sink chosen by ``fmt`` ('png' | 'npy') or, if None, by the file suffix (default png)."""
     fmt = (fmt or Path(path).suffix.lstrip(".") or "png").lower()
     if fmt == "png":

@@ -64,6 +64,7 @@ from viewer.errors import UgviewError
 from viewer.model import Camera, TetMesh, TransferFunction
 from viewer.preprocess.extsort import maybe_bar
 from viewer.render.image import ArraySink, Sink
+from viewer.render.stats import RenderStats
 from viewer.render.mir_build import LOCAL, _check_cancel, _cl, _global, build_entry
 from viewer.render.mir_cache import (
     RECORD,
@@ -213,7 +214,7 @@ class MirView:
 
     def composite(self, tf: TransferFunction, sink: Sink | None = None, *, cancel: Any = None,
                   on_progress: Progress = None, progress: bool = False,
-                  stats: dict | None = None) -> np.ndarray | None:
+                  stats: RenderStats | dict | None = None) -> np.ndarray | None:
         """Composite the cached segments with ``tf``; the (h, w, 4) array, or None with a sink.
 
         Thread-safe (calls on one view are serialized). ``on_progress(rows_done, height)``.
@@ -222,7 +223,7 @@ class MirView:
             return self._composite(tf, sink, cancel, on_progress, progress, stats)
 
     def _composite(self, tf: TransferFunction, sink: Sink | None, cancel: Any, on_progress: Progress,
-                   progress: bool, stats: dict | None) -> np.ndarray | None:
+                   progress: bool, stats: RenderStats | dict | None) -> np.ndarray | None:
         cl = _cl()
         t0 = time.perf_counter()
         self._calls += 1
@@ -246,8 +247,9 @@ class MirView:
             out.abort()
             raise
         if stats is not None:
-            stats["composite"] = time.perf_counter() - t0
-            stats["resident"] = self._resident is not None
+            st = RenderStats.of(stats)
+            st.composite = time.perf_counter() - t0
+            st.resident = self._resident is not None
         if sink is None:
             self.image = out.array  # type: ignore[attr-defined]
             return self.image
@@ -272,7 +274,7 @@ def peak_rss_mb() -> float:
 
 def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunction, width: int, height: int,
                *, memory: int = DEFAULT_MEMORY, cache_dir: str | Path | None = None, sink: Sink | None = None,
-               stats: dict | None = None, cancel: Any = None, on_progress: Progress = None,
+               stats: RenderStats | dict | None = None, cancel: Any = None, on_progress: Progress = None,
                runtime: Any = None, progress: bool = False,
                resident_bytes: int = DEFAULT_RESIDENT) -> MirView:
     """Render with MIR; the returned :class:`MirView` re-composites (``.image``: the array when no sink).
@@ -283,7 +285,8 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
     ``on_progress(done, total)`` counts cells while projecting (called from the
     projection worker thread), then rows while compositing. ``stats`` gets
     ``seconds``, ``phases`` {project, sort, composite}, ``segments``, ``peak_rss_mb``,
-    ``disk_bytes``, ``device``, ``cache_entry``, ``cache_hit``.
+    ``disk_bytes``, ``device``, ``cache_entry``, ``cache_hit`` (the entry was there),
+    ``build_seconds`` (normalizing the mesh into the cache, apart from ``seconds``).
     """
     from viewer.render.cl import get_runtime
 
@@ -291,7 +294,10 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
     check_size(width, height)
     rt = runtime or get_runtime()
     cdir = cache_folder(cache_dir)
+    t_prep = time.perf_counter()
     ugn = prepare_ugn(source, cdir, memory, progress=progress)
+    t_prep = time.perf_counter() - t_prep
+    t0 += t_prep  # ``seconds`` is the render; normalizing an input is ``build_seconds``
     key = entry_key(ugn_fingerprint(ugn), camera, width, height)
     path = entry_path(cdir, key)
     phases = {"project": 0.0, "sort": 0.0, "composite": 0.0}
@@ -304,12 +310,14 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
         prune_entries(cdir, keep=path)
         entry = MirEntry(path, expect=key)
     view = MirView(entry, runtime=rt, memory=memory, resident_bytes=resident_bytes)
-    cstats: dict = {}
+    cstats = RenderStats()
     view.composite(tf, sink, cancel=cancel, on_progress=on_progress, progress=progress, stats=cstats)
-    phases["composite"] = cstats["composite"]
+    phases["composite"] = cstats.composite
     if stats is not None:
-        stats.update({"method": "mir", "seconds": time.perf_counter() - t0, "phases": phases,
-                      "segments": view.n_records, "peak_rss_mb": peak_rss_mb(),
-                      "disk_bytes": path.stat().st_size, "device": rt.name, "cache_entry": str(path),
-                      "cache_hit": hit, "width": int(width), "height": int(height), "memory": int(memory)})
+        st = RenderStats.of(stats)
+        st.method, st.seconds, st.phases, st.segments = "mir", time.perf_counter() - t0, phases, view.n_records
+        st.peak_rss_mb, st.disk_bytes, st.device = peak_rss_mb(), path.stat().st_size, rt.name
+        st.cache_entry, st.cache_hit, st.width, st.height = str(path), hit, int(width), int(height)
+        st.memory = int(memory)
+        st.build_seconds += t_prep
     return view

@@ -49,6 +49,7 @@ from viewer.errors import UgviewError
 from viewer.io.ugc import MetacellFile
 from viewer.model import Camera, TransferFunction
 from viewer.render.prefetch import Prefetcher
+from viewer.render.stats import RenderStats
 from viewer.render.sweep import (
     SEGMENT_BYTES,
     TileSweeper,
@@ -187,7 +188,7 @@ _ALLOCATOR_SET: bool | None = None
 
 def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction, width: int, height: int, *,
                tile: int | None = None, memory: int = 64 << 20, prefetch: int = 2, sink: object = None,
-               stats: dict | None = None, cancel: Event | None = None,
+               stats: RenderStats | dict | None = None, cancel: Event | None = None,
                on_progress: Callable[[int, int], None] | None = None,
                runtime: object = None) -> np.ndarray | None:
     """Render a ``.ugc`` metacell file with out-of-core ZSweep (see the module docstring).
@@ -216,11 +217,10 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
     limit_allocator_slack()
     rt = runtime or get_runtime()
     tile = int(tile or default_tile(rt))
-    st = stats if stats is not None else {}
+    st = RenderStats.of(stats)
     with MetacellFile(metacells_path) as f:
-        n_mc = len(f.index)
-        st.update(method="ooc", device=rt.name, cells=int(f.meta.get("n_cells", 0)), tile=tile, width=width,
-                  height=height, metacells_total=n_mc, bytes_read=0)
+        st.method, st.device, st.cells, st.tile = "ooc", rt.name, int(f.meta.get("n_cells", 0)), tile
+        st.width, st.height, st.metacells_total, st.bytes_read = width, height, len(f.index), 0
         budget, step = _check_budget(f, memory, tile, prefetch)
         out = sink if sink is not None else ArraySink(width, height)
         try:
@@ -230,9 +230,9 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
         except BaseException:
             out.abort()
             raise
-    st["seconds"] = time.perf_counter() - t_start
-    st["cpu_seconds"] = time.process_time() - cpu_start  # all threads, the driver's included
-    st["us_per_cell"] = 1e6 * st["seconds"] / max(1, st["cells"])
+    st.seconds = time.perf_counter() - t_start
+    st.cpu_seconds = time.process_time() - cpu_start  # all threads, the driver's included
+    st.us_per_cell = 1e6 * st.seconds / max(1, st.cells)
     return out.array if sink is None else None
 
 

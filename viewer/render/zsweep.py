@@ -36,6 +36,7 @@ from threading import Event
 import numpy as np
 
 from viewer.model import Camera, TetMesh, TransferFunction
+from viewer.render.stats import RenderStats
 from viewer.render.sweep import (
     argsort_stable,
     default_tile,
@@ -96,14 +97,14 @@ def bin_cells(camera: Camera, eyev: np.ndarray, cells: np.ndarray, tile: int, wi
 
 def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: int, height: int, *,
                   tile: int | None = None, memory: int = 64 << 20, sink: object = None,
-                  stats: dict | None = None, cancel: Event | None = None,
+                  stats: RenderStats | dict | None = None, cancel: Event | None = None,
                   on_progress: Callable[[int, int], None] | None = None,
                   runtime: object = None) -> np.ndarray | None:
     """Render ``mesh`` with in-core ZSweep.
 
     Returns the premultiplied RGBA image (height, width, 4) float32 when ``sink``
     is None; otherwise streams tiles into ``sink`` (row-band order), closes it and
-    returns None. ``stats`` receives counts and a time profile.
+    returns None. ``stats`` (a :class:`RenderStats`) receives counts and a time profile.
 
     Examples
     --------
@@ -121,8 +122,9 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     cpu_start = time.process_time()
     rt = runtime or get_runtime()
     tile = int(tile or default_tile(rt, in_core=True))
-    st = stats if stats is not None else {}
-    st.update(method="zsweep", device=rt.name, cells=mesh.n_cells, tile=tile, width=width, height=height)
+    st = RenderStats.of(stats)
+    st.method, st.device, st.cells, st.tile, st.width, st.height = \
+        "zsweep", rt.name, mesh.n_cells, tile, width, height
     out = sink if sink is not None else ArraySink(width, height)
     try:
         eyev = eye_vertices(camera, mesh.points, mesh.scalar)
@@ -133,17 +135,17 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
             ranges = binned.result()
         ntx, nty = -(-width // tile), -(-height // tile)
         cells, offsets = tile_lists(ranges, order, ntx, nty)
-        st["cells_projected"] = len(cells)  # cells x tiles they meet
-        st["setup_seconds"] = time.perf_counter() - t_start
+        st.cells_projected = len(cells)  # cells x tiles they meet
+        st.setup_seconds = time.perf_counter() - t_start
         _sweep_tiles(rt, camera, tf, out, (eyev, cells4, front), cells, offsets, tile, width, height, memory,
                      st, cancel, on_progress)
         out.close()
     except BaseException:
         out.abort()
         raise
-    st["seconds"] = time.perf_counter() - t_start
-    st["cpu_seconds"] = time.process_time() - cpu_start  # all threads, the driver's included
-    st["us_per_cell"] = 1e6 * st["seconds"] / max(1, mesh.n_cells)
+    st.seconds = time.perf_counter() - t_start
+    st.cpu_seconds = time.process_time() - cpu_start  # all threads, the driver's included
+    st.us_per_cell = 1e6 * st.seconds / max(1, mesh.n_cells)
     return out.array if sink is None else None
 
 
@@ -162,7 +164,7 @@ def _launches(cells: np.ndarray, offsets: np.ndarray, tile: int, width: int, hei
 
 def _sweep_tiles(rt: object, camera: Camera, tf: TransferFunction, out: object,
                  mesh: tuple[np.ndarray, np.ndarray, np.ndarray], cells: np.ndarray, offsets: np.ndarray,
-                 tile: int, width: int, height: int, memory: int, st: dict, cancel: Event | None,
+                 tile: int, width: int, height: int, memory: int, st: RenderStats, cancel: Event | None,
                  on_progress: Callable[[int, int], None] | None) -> None:
     total = -(-width // tile) * -(-height // tile)
     done = 0
@@ -173,4 +175,4 @@ def _sweep_tiles(rt: object, camera: Camera, tf: TransferFunction, out: object,
         done += 1
         if on_progress is not None:
             on_progress(done, total)
-    st["tiles"] = total
+    st.tiles = total
