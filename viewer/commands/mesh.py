@@ -19,9 +19,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``import`` and ``info`` sub-commands."""
     p = sub.add_parser("import", help="import a mesh (PLOT3D, .vtk, .vtu, .msh, ...) into a .ugm file",
                        description="Read, validate and write a mesh as ugview's indexed mesh file (.ugm).")
-    p.add_argument("input", metavar="INPUT",
-                   help="PLOT3D XYZ grid, any meshio format with volume cells (.vtk, .vtu, .msh, ...), or a .ugm")
-    p.add_argument("--q", metavar="QFILE", help="PLOT3D Q (solution) file; found by name when omitted")
+    p.add_argument("input", metavar="INPUT", nargs="?",
+                   help="PLOT3D XYZ grid, any meshio format with volume cells (.vtk, .vtu, .msh, ...), "
+                        "a .pvd or XDMF time series, or a .ugm")
+    p.add_argument("--q", metavar="QFILE", help="PLOT3D Q (solution) file; found by name when omitted; "
+                   "a quoted pattern ('flow_*.q') gives a time series, one step a file")
+    p.add_argument("--series", metavar="PATTERN",
+                   help="a numbered file set as a time series ('step_*.vtu', quoted): one step a file, "
+                        "ordered and timed by the last number in the names; replaces INPUT")
     p.add_argument("--scalar", metavar="NAME", help="scalar field (default: density, or the first array)")
     p.add_argument("-o", "--output", metavar="OUT.ugm", required=True, help="the .ugm file to write")
     p.add_argument("--quiet", action="store_true", help="print nothing but warnings and errors")
@@ -52,8 +57,22 @@ def cmd_import(args: argparse.Namespace) -> int:
     from viewer.io.atomic import check_outputs
 
     check_outputs([("-o", out)], [args.input, args.q])  # before any work
+    series, q = None, args.q
+    if args.series is not None:
+        from viewer.io.series import expand_pattern
+
+        if args.input is not None:
+            raise UgviewError("give either INPUT or --series PATTERN, not both")
+        series = expand_pattern(args.series)
+        args.input = str(series[0])
+    elif args.input is None:
+        raise UgviewError("import needs an INPUT file (or --series PATTERN)")
+    if q is not None and any(c in q for c in "*?["):
+        from viewer.io.series import expand_pattern
+
+        q = expand_pattern(q)
     try:  # the net under the importers, which raise UgviewError for what they expect
-        mesh = load(args.input, scalar=args.scalar, q=args.q)
+        mesh = load(args.input, scalar=args.scalar, q=q, series=series)
         write_ugm(out, mesh, source=str(args.input))  # every field of every step, a step at a time
     except MemoryError:
         raise UgviewError(f"{args.input}: out of memory while importing (import holds the mesh in "

@@ -42,7 +42,7 @@ def _has_meshio_extension(path: Path) -> bool:
 
 
 def kind_of(path: str | Path) -> str:
-    """``'ugm' | 'ugn' | 'ugc' | 'mir' | 'plot3d' | 'meshio'`` for a file, or raise UgviewError."""
+    """``'ugm' | 'ugn' | 'ugc' | 'mir' | 'plot3d' | 'series' | 'meshio'`` for a file, or raise UgviewError."""
     from viewer.io import plot3d
     from viewer.io.container import detect_kind
 
@@ -57,6 +57,10 @@ def kind_of(path: str | Path) -> str:
         from viewer.io.container import ContainerReader
 
         ContainerReader(p, p.suffix.lower()[1:]).close()  # raises the precise reason it is not one
+    from viewer.io.series import is_series
+
+    if is_series(p):
+        return "series"
     if _has_meshio_extension(p):
         return "meshio"
     if plot3d.looks_like_q(p) and "xyz" not in p.name.lower():
