@@ -26,8 +26,10 @@ repeatedly because every fetch makes a new kernel).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
@@ -41,6 +43,8 @@ from viewer.errors import UgviewError, deferred_signals
 
 INSTALL_HINT = "no OpenCL platform found: install the CPU driver with 'pip install pocl-binary-distribution'"
 VARIANTS = ("cpu", "gpu")
+RESIDENT_DIGEST_BYTES = 1 << 20  # Runtime.resident: arrays keyed by their bytes up to this size
+RESIDENT_ENTRIES = 8
 GPU_LOCAL = 64  # work-group size of the gpu variant (fixed: drivers build a kernel per local size)
 
 
@@ -120,13 +124,15 @@ class DeviceCounters:
     launches: int = 0
     bytes_to_device: int = 0
     bytes_from_device: int = 0
+    device_bytes_allocated: int = 0  # summed sizes of the buffers created (an upper bound of the peak)
 
-    def snapshot(self) -> tuple[int, int, int]:
-        return self.launches, self.bytes_to_device, self.bytes_from_device
+    def snapshot(self) -> tuple[int, ...]:
+        return self.launches, self.bytes_to_device, self.bytes_from_device, self.device_bytes_allocated
 
-    def since(self, snap: tuple[int, int, int]) -> dict[str, int]:
+    def since(self, snap: tuple[int, ...]) -> dict[str, int]:
         return {"launches": self.launches - snap[0], "bytes_to_device": self.bytes_to_device - snap[1],
-                "bytes_from_device": self.bytes_from_device - snap[2]}
+                "bytes_from_device": self.bytes_from_device - snap[2],
+                "device_bytes_allocated": self.device_bytes_allocated - snap[3]}
 
 
 @dataclass
@@ -140,6 +146,7 @@ class Runtime:
     counters: DeviceCounters = field(default_factory=DeviceCounters)
     _programs: dict = field(default_factory=dict)
     _kernels: dict = field(default_factory=dict)
+    _resident: dict = field(default_factory=dict)  # resident(): key -> (buffer, weakref or None)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
@@ -171,24 +178,29 @@ class Runtime:
         return int(self.device.max_mem_alloc_size)
 
     # ------------------------------------------------------------ counted device traffic
-    def write(self, buf: Any, host: np.ndarray, is_blocking: bool = False,
-              wait_for: Any = None) -> Any:
-        """Copy ``host`` to the device buffer ``buf`` (counted)."""
+    def write(self, buf: Any, host: np.ndarray, is_blocking: bool = True, **kw: Any) -> Any:
+        """Copy ``host`` to the device buffer ``buf`` (counted; ``enqueue_copy``'s keywords)."""
         self.counters.bytes_to_device += int(host.nbytes)
-        return _cl().enqueue_copy(self.queue, buf, host, is_blocking=is_blocking, wait_for=wait_for)
+        return _cl().enqueue_copy(self.queue, buf, host, is_blocking=is_blocking, **kw)
 
-    def read(self, host: np.ndarray, buf: Any, is_blocking: bool = True, wait_for: Any = None) -> Any:
-        """Copy the device buffer ``buf`` into ``host`` (counted)."""
+    def read(self, host: np.ndarray, buf: Any, is_blocking: bool = True, **kw: Any) -> Any:
+        """Copy the device buffer ``buf`` into ``host`` (counted; ``enqueue_copy``'s keywords)."""
         self.counters.bytes_from_device += int(host.nbytes)
-        return _cl().enqueue_copy(self.queue, host, buf, is_blocking=is_blocking, wait_for=wait_for)
+        return _cl().enqueue_copy(self.queue, host, buf, is_blocking=is_blocking, **kw)
 
     def launch(self, kernel: Any, global_size: tuple[int, ...], local_size: tuple[int, ...] | None,
                *args: Any, wait_for: Any = None) -> Any:
         """Enqueue ``kernel`` (with ``args`` set first if given; counted)."""
+        cl = _cl()
         self.counters.launches += 1
         if args:
             kernel.set_args(*args)
-        return _cl().enqueue_nd_range_kernel(self.queue, kernel, global_size, local_size, wait_for=wait_for)
+        try:
+            return cl.enqueue_nd_range_kernel(self.queue, kernel, global_size, local_size, wait_for=wait_for)
+        except cl.Error as e:  # drivers may allocate buffers lazily, at their first use
+            if _out_of_memory(e):
+                raise DeviceMemoryError(f"{self.name} ran out of memory for a kernel launch") from None
+            raise
 
     def buffer(self, nbytes: int, flags: Any = None, host: np.ndarray | None = None) -> Any:
         """A device buffer; with ``host`` it is created holding a copy of it (counted). Allocation
@@ -196,14 +208,51 @@ class Runtime:
         cl = _cl()
         mf = cl.mem_flags
         flags = mf.READ_WRITE if flags is None else flags
+        self.counters.device_bytes_allocated += int(host.nbytes if host is not None else nbytes)
+        size = int(host.nbytes if host is not None else nbytes)
+        if size > self.max_alloc:
+            raise DeviceMemoryError(f"a buffer of {size >> 20} MiB is over the largest {self.name} allocates "
+                                    f"({self.max_alloc >> 20} MiB)")
         try:
             if host is not None:
                 self.counters.bytes_to_device += int(host.nbytes)
                 return cl.Buffer(self.context, flags | mf.COPY_HOST_PTR, hostbuf=host)
             return cl.Buffer(self.context, flags, max(int(nbytes), 1))
-        except (cl.MemoryError, cl.LogicError, cl.RuntimeError) as e:
-            raise DeviceMemoryError(f"could not allocate {int(nbytes) >> 20} MiB on {self.name}: "
-                                    f"{getattr(e, 'what', lambda: e)()}") from None
+        except cl.Error as e:
+            if _out_of_memory(e):
+                raise DeviceMemoryError(f"could not allocate {size >> 20} MiB on {self.name}") from None
+            raise
+
+    def resident(self, name: str, source: np.ndarray, make: Callable[[], np.ndarray] | None = None) -> Any:
+        """A read-only device copy of ``source`` (or of ``make()``, derived from it) kept across
+        renders: the transfer-function table, and in the gpu variant the mesh's cells, so a new
+        camera re-renders without re-uploading what does not depend on it.
+
+        Arrays up to :data:`RESIDENT_DIGEST_BYTES` are keyed by their bytes; larger ones by
+        identity (the mesh's own arrays, which nothing changes in place), and only in the gpu
+        variant: in the cpu variant a device buffer is process memory that the ``--memory`` budget
+        counts, so large arrays are uploaded per render as before. At most
+        :data:`RESIDENT_ENTRIES` copies are kept, least recently used first out."""
+        big = source.nbytes > RESIDENT_DIGEST_BYTES
+        if big and self.serial:
+            host = make() if make is not None else source
+            return self.buffer(host.nbytes, _cl().mem_flags.READ_ONLY, host=np.ascontiguousarray(host))
+        if big:
+            key: tuple = (name, id(source), source.__array_interface__["data"][0], source.nbytes)
+        else:
+            key = (name, hashlib.blake2b(np.ascontiguousarray(source).data, digest_size=16).digest())
+        with self._lock:
+            hit = self._resident.pop(key, None)
+            if hit is not None and (hit[1] is None or hit[1]() is source):
+                self._resident[key] = hit
+                return hit[0]
+        host = np.ascontiguousarray(make() if make is not None else source)
+        buf = self.buffer(host.nbytes, _cl().mem_flags.READ_ONLY, host=host)
+        with self._lock:
+            self._resident[key] = (buf, weakref.ref(source) if big else None)
+            while len(self._resident) > RESIDENT_ENTRIES:
+                self._resident.pop(next(iter(self._resident)))
+        return buf
 
     def pinned(self, shape: tuple[int, ...] | int, dtype: Any) -> np.ndarray:
         """A host array for fast transfers: on a GPU, memory the driver allocated
@@ -255,8 +304,32 @@ class Runtime:
     launch_lock: threading.RLock = field(default_factory=threading.RLock)
 
 
+def note_device(stats: Any, rt: Runtime, since: tuple[int, ...], local_size: int | None = None) -> None:
+    """Write the device, the kernel variant, the work-group size (``local_size``, else the sweep
+    kernels' in this variant) and the launches and bytes moved since the ``rt.counters.snapshot()``
+    ``since`` into ``stats`` (a RenderStats or a dict)."""
+    if stats is None:
+        return
+    stats["cl_device"] = rt.name
+    stats["cl_variant"] = rt.variant
+    stats["cl_local_size"] = rt.local_size if local_size is None else int(local_size)
+    for k, v in rt.counters.since(since).items():
+        stats[k] = v
+
+
 class DeviceMemoryError(UgviewError):
-    """The device could not allocate a buffer: the renderer falls back or says what to change."""
+    """The device could not allocate a buffer: the renderer falls back (fewer tiles in flight,
+    smaller batches) or says what to change (``--method ooc``, a smaller ``--tile``)."""
+
+
+def _out_of_memory(e: Any) -> bool:
+    cl = _cl()
+    codes = {cl.status_code.MEM_OBJECT_ALLOCATION_FAILURE, cl.status_code.OUT_OF_RESOURCES,
+             cl.status_code.OUT_OF_HOST_MEMORY, cl.status_code.INVALID_BUFFER_SIZE}
+    code = getattr(e, "code", None)
+    if code is None and e.args:
+        code = getattr(e.args[0], "code", None)
+    return code in codes or isinstance(e, cl.MemoryError)
 
 
 @cache

@@ -146,7 +146,7 @@ class MirView:
     def _make_resident(self) -> None:
         """Upload the records, and every pixel's first record (so a composite needs no search)."""
         cl = _cl()
-        buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY, self.entry.nbytes)
+        buf = self.rt.buffer(self.entry.nbytes, cl.mem_flags.READ_ONLY)
         step = max(1, (8 << 20) // RECORD.itemsize)
         npx = self.width * self.height
         # the offsets table (8 bytes a pixel) only where it is no bigger than the records themselves:
@@ -156,13 +156,12 @@ class MirView:
             recs = self.entry.read(s, s + step)
             if counts is not None:
                 counts += np.bincount(pixel_of(recs["key"]), minlength=npx)
-            cl.enqueue_copy(self.rt.queue, buf, recs, dst_offset=s * RECORD.itemsize)
+            self.rt.write(buf, recs, dst_offset=s * RECORD.itemsize)
         self._first = None
         if counts is not None:
             first = np.zeros(npx + 1, np.uint64)
             np.cumsum(counts, out=first[1:])
-            self._first = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                                    hostbuf=first)
+            self._first = self.rt.buffer(0, cl.mem_flags.READ_ONLY, host=first)
         self.rt.queue.finish()
         self._resident = buf
 
@@ -170,15 +169,15 @@ class MirView:
                 sbase: int = 0) -> None:
         k = self.rt.kernel("mir_composite", "mir_composite")
         with self.rt.launch_lock:
-            k(self.rt.queue, _global(npix), (LOCAL,), rec_buf, np.uint64(n), np.uint32(pix0), np.int32(npix),
-              np.int32(self.width), np.int32(self.height), self._cam4.view(_cl().cltypes.float4)[0],
-              tf_buf, np.int32(ntf), state, np.int32(sbase))
+            self.rt.launch(k, _global(npix), (LOCAL,), rec_buf, np.uint64(n), np.uint32(pix0), np.int32(npix),
+                           np.int32(self.width), np.int32(self.height), self._cam4.view(_cl().cltypes.float4)[0],
+                           tf_buf, np.int32(ntf), state, np.int32(sbase))
 
     def _buffer(self, name: str, nbytes: int) -> Any:
         """A device buffer kept for reuse (PoCL does not hand freed buffers back promptly)."""
         b = self._bufs.get(name)
         if b is None or b.size < nbytes:
-            b = self._bufs[name] = _cl().Buffer(self.rt.context, _cl().mem_flags.READ_WRITE, max(64, nbytes))
+            b = self._bufs[name] = self.rt.buffer(max(64, nbytes))
         return b
 
     def _band(self, r0: int, r1: int, tf_buf: Any, ntf: int) -> np.ndarray:
@@ -190,25 +189,25 @@ class MirView:
         a, b = int(self.entry.row_offsets[r0]), int(self.entry.row_offsets[r1])
         if b > a:
             state = self._buffer("state", st.nbytes)
-            cl.enqueue_copy(self.rt.queue, state, st)
+            self.rt.write(state, st)
             if self._resident is not None and self._first is None:
                 self._launch(self._resident, self.entry.n_records, r0 * W, npix, tf_buf, ntf, state)
             elif self._resident is not None:
                 k = self.rt.kernel("mir_composite", "mir_composite_resident")
                 with self.rt.launch_lock:
-                    k(self.rt.queue, _global(npix), (LOCAL,), self._resident, self._first, np.uint32(r0 * W),
-                      np.int32(npix), np.int32(self.width), np.int32(self.height),
-                      self._cam4.view(_cl().cltypes.float4)[0], tf_buf, np.int32(ntf), state)
+                    self.rt.launch(k, _global(npix), (LOCAL,), self._resident, self._first, np.uint32(r0 * W),
+                                   np.int32(npix), np.int32(self.width), np.int32(self.height),
+                                   self._cam4.view(_cl().cltypes.float4)[0], tf_buf, np.int32(ntf), state)
             else:
                 piece = max(1024, self.memory // 8 // RECORD.itemsize)
                 rb = self._buffer("records", min(b - a, piece) * RECORD.itemsize)
                 for s in range(a, b, piece):
                     recs = self.entry.read(s, min(b, s + piece))
-                    cl.enqueue_copy(self.rt.queue, rb, recs)
+                    self.rt.write(rb, recs)
                     # only the pixels this piece holds segments of (records are in pixel order)
                     p0, p1 = (int(x) for x in pixel_of(recs["key"][[0, -1]]))
                     self._launch(rb, len(recs), p0, p1 - p0 + 1, tf_buf, ntf, state, p0 - r0 * W)
-            cl.enqueue_copy(self.rt.queue, st, state)
+            self.rt.read(st, state)
         st[:, 3] = 1.0 - st[:, 3]
         return st.reshape(r1 - r0, W, 4)
 
@@ -224,13 +223,15 @@ class MirView:
 
     def _composite(self, tf: TransferFunction, sink: Sink | None, cancel: Any, on_progress: Progress,
                    progress: bool, stats: RenderStats | dict | None) -> np.ndarray | None:
-        cl = _cl()
+        from viewer.render.cl import note_device
+
         t0 = time.perf_counter()
+        snap = self.rt.counters.snapshot()
         self._calls += 1
         if self._resident is None and self._calls >= 2 and self._fits_device():
             self._make_resident()
-        table = tf.table()
-        tf_buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=table)
+        table = np.ascontiguousarray(tf.table())
+        tf_buf = self.rt.resident("tf", table)
         out = sink if sink is not None else ArraySink(self.width, self.height)
         rows = self._band_rows()
         try:
@@ -250,6 +251,7 @@ class MirView:
             st = RenderStats.of(stats)
             st.composite = time.perf_counter() - t0
             st.resident = self._resident is not None
+            note_device(st, self.rt, snap, LOCAL)
         if sink is None:
             self.image = out.array  # type: ignore[attr-defined]
             return self.image
@@ -288,11 +290,12 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
     ``disk_bytes``, ``device``, ``cache_entry``, ``cache_hit`` (the entry was there),
     ``build_seconds`` (normalizing the mesh into the cache, apart from ``seconds``).
     """
-    from viewer.render.cl import get_runtime
+    from viewer.render.cl import get_runtime, note_device
 
     t0 = time.perf_counter()
     check_size(width, height)
     rt = runtime or get_runtime()
+    snap = rt.counters.snapshot()
     cdir = cache_folder(cache_dir)
     t_prep = time.perf_counter()
     ugn = prepare_ugn(source, cdir, memory, progress=progress)
@@ -320,4 +323,5 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
         st.cache_entry, st.cache_hit, st.width, st.height = str(path), hit, int(width), int(height)
         st.memory = int(memory)
         st.build_seconds += t_prep
+        note_device(st, rt, snap, LOCAL)
     return view

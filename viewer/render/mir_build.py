@@ -88,14 +88,13 @@ class Projector:
     def __init__(self, runtime: Any, camera: Camera, width: int, height: int, batch_records: int) -> None:
         cl = _cl()
         self.rt, self.W, self.H = runtime, int(width), int(height)
-        self.cam = cl.Buffer(runtime.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                             hostbuf=projection_params(camera, width, height))
+        self.cam = runtime.buffer(0, cl.mem_flags.READ_ONLY, host=projection_params(camera, width, height))
         self.cap = max(self.W, int(batch_records))
         self.count_k = runtime.kernel("mir_project", "mir_count")
         self.area_k = runtime.kernel("mir_project", "mir_area")
         self.append_k = runtime.kernel("mir_project", "mir_append")
-        self.out = cl.Buffer(runtime.context, cl.mem_flags.WRITE_ONLY, self.cap * RECORD.itemsize)
-        self.counter = cl.Buffer(runtime.context, cl.mem_flags.READ_WRITE, 4)
+        self.out = runtime.buffer(self.cap * RECORD.itemsize, cl.mem_flags.WRITE_ONLY)
+        self.counter = runtime.buffer(4)
         self._bufs: dict[str, Any] = {}
         self.records = 0  # records projected so far ...
         self.expected = 0.0  # ... and their cells' summed hull areas
@@ -105,15 +104,14 @@ class Projector:
 
     def buffer(self, name: str, nbytes: int) -> Any:
         """A device buffer kept for reuse: PoCL does not hand freed buffers back to the OS promptly."""
-        cl = _cl()
         b = self._bufs.get(name)
         if b is None or b.size < nbytes:
-            b = self._bufs[name] = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, max(nbytes, 64))
+            b = self._bufs[name] = self.rt.buffer(max(nbytes, 64))
         return b
 
     def upload(self, name: str, host: np.ndarray) -> Any:
         b = self.buffer(name, host.nbytes)
-        _cl().enqueue_copy(self.rt.queue, b, np.ascontiguousarray(host))
+        self.rt.write(b, np.ascontiguousarray(host))
         return b
 
     def _args(self, first: int, n: int, rows: tuple[int, int]) -> list[Any]:
@@ -122,36 +120,33 @@ class Projector:
 
     def count(self, cells_buf: Any, first: int, n: int, counts_buf: Any, rows: tuple[int, int]) -> np.ndarray:
         """Records of each of cells ``first .. first + n`` within ``rows`` (mir_count)."""
-        cl = _cl()
         with self.rt.launch_lock:
-            self.count_k(self.rt.queue, _global(n), (LOCAL,), cells_buf, *self._args(first, n, rows), counts_buf)
+            self.rt.launch(self.count_k, _global(n), (LOCAL,), cells_buf, *self._args(first, n, rows), counts_buf)
             counts = np.empty(n, np.uint32)
-            cl.enqueue_copy(self.rt.queue, counts, counts_buf, src_offset=4 * first)
+            self.rt.read(counts, counts_buf, src_offset=4 * first)
         return counts
 
     def _append(self, cells_buf: Any, first: int, n: int, rows: tuple[int, int]) -> tuple[np.ndarray, int]:
         """One mir_append launch: its records (the first ``cap`` of them) and its true record count."""
-        cl = _cl()
         total = np.zeros(1, np.uint32)
         with self.rt.launch_lock:
-            cl.enqueue_copy(self.rt.queue, self.counter, total)
-            self.append_k(self.rt.queue, _global(n), (LOCAL,), cells_buf, *self._args(first, n, rows),
-                          self.out, np.uint32(self.cap), self.counter)
-            cl.enqueue_copy(self.rt.queue, total, self.counter)
+            self.rt.write(self.counter, total)
+            self.rt.launch(self.append_k, _global(n), (LOCAL,), cells_buf, *self._args(first, n, rows),
+                           self.out, np.uint32(self.cap), self.counter)
+            self.rt.read(total, self.counter)
             recs = np.empty(min(int(total[0]), self.cap), RECORD)
             if len(recs):
-                cl.enqueue_copy(self.rt.queue, recs, self.out)
+                self.rt.read(recs, self.out)
         return recs, int(total[0])
 
     def areas(self, cells_buf: Any, k: int) -> np.ndarray:
         """Expected records of each of the chunk's ``k`` cells (mir_area; negative: a loose upper bound)."""
-        cl = _cl()
         buf = self.buffer("areas", 4 * k)
         out = np.empty(k, np.float32)
         with self.rt.launch_lock:
-            self.area_k(self.rt.queue, _global(k), (LOCAL,), cells_buf, np.int32(0), np.int32(k), self.cam,
-                        np.int32(self.W), np.int32(self.H), buf)
-            cl.enqueue_copy(self.rt.queue, out, buf)
+            self.rt.launch(self.area_k, _global(k), (LOCAL,), cells_buf, np.int32(0), np.int32(k), self.cam,
+                           np.int32(self.W), np.int32(self.H), buf)
+            self.rt.read(out, buf)
         return out
 
     def project(self, cells: np.ndarray) -> Iterator[np.ndarray]:

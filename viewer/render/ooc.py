@@ -209,13 +209,14 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
     >>> img.shape, bool(img[..., 3].max() > 0.1)
     ((24, 24, 4), True)
     """
-    from viewer.render.cl import get_runtime
+    from viewer.render.cl import get_runtime, note_device
     from viewer.render.image import ArraySink
 
     t_start = time.perf_counter()
     cpu_start = time.process_time()
     limit_allocator_slack()
     rt = runtime or get_runtime()
+    snap = rt.counters.snapshot()
     tile = int(tile or default_tile(rt))
     st = RenderStats.of(stats)
     with MetacellFile(metacells_path) as f:
@@ -233,6 +234,7 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
     st.seconds = time.perf_counter() - t_start
     st.cpu_seconds = time.process_time() - cpu_start  # all threads, the driver's included
     st.us_per_cell = 1e6 * st.seconds / max(1, st.cells)
+    note_device(st, rt, snap)
     return out.array if sink is None else None
 
 

@@ -260,21 +260,19 @@ class SweepState:
         self.view["W"], self.view["H"] = width, height
         self.view["sx"], self.view["sy"] = sx, sy
         self.view["parallel"] = int(bool(camera.parallel_projection))
-        mf = cl.mem_flags
-        ctx = runtime.context
         table = np.ascontiguousarray(tf.table())
         self.ntf = np.int32(len(table))
-        self.tf_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=table)
+        self.tf_buf = runtime.resident("tf", table)
         n = self.npx * self.slots
-        self.ray = cl.Buffer(ctx, mf.READ_WRITE, 16 * n)
-        self.count = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
-        self.saved = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
-        self.slot_buf = cl.Buffer(ctx, mf.READ_WRITE, 8 * self.slots)
-        self.base = cl.Buffer(ctx, mf.READ_WRITE, 4 * (self.npx + 1) * self.slots)  # ZS_POOLED regions
+        self.ray = runtime.buffer(16 * n)
+        self.count = runtime.buffer(4 * n)
+        self.saved = runtime.buffer(4 * n)
+        self.slot_buf = runtime.buffer(8 * self.slots)
+        self.base = runtime.buffer(4 * (self.npx + 1) * self.slots)  # ZS_POOLED regions
         self.seg = self._segments(self.capacity)
         init = np.zeros((self.slots, 2), np.int32)
         init[:, 0] = FIRST_BATCH
-        cl.enqueue_copy(self.q, self.slot_buf, init, is_blocking=True)
+        runtime.write(self.slot_buf, init, is_blocking=True)
         self.first_batch = FIRST_BATCH  # a reset job starts from it; 0: from the slot's last batch size
         self._bufs: dict[str, tuple[object, int]] = {}
         self._inputs: dict[int, tuple] = {}
@@ -294,7 +292,7 @@ class SweepState:
             raise UgviewError(f"pending segment lists need {need >> 20} MiB for a depth complexity of "
                               f"{capacity} at this tile size, over the memory budget of "
                               f"{self.memory >> 20} MiB; use a smaller --tile or a larger --memory")
-        return self.cl.Buffer(self.rt.context, self.cl.mem_flags.READ_WRITE, need)
+        return self.rt.buffer(need)
 
     def grow(self) -> None:
         """One cell overflowed: double every pixel's capacity, keeping the pending segments.
@@ -322,10 +320,10 @@ class SweepState:
         buf, cap = self._bufs.get(name, (None, 0))
         if host.nbytes > cap or buf is None:
             cap = max(host.nbytes, 2 * cap, 1 << 12)
-            buf = self.cl.Buffer(self.rt.context, flags or self.cl.mem_flags.READ_WRITE, cap)
+            buf = self.rt.buffer(cap, flags or self.cl.mem_flags.READ_WRITE)
             self._bufs[name] = (buf, cap)
         if host.nbytes:
-            self.cl.enqueue_copy(self.q, buf, host, is_blocking=False)
+            self.rt.write(buf, host, is_blocking=False)
         return buf
 
     def upload(self, packed: np.ndarray, front: np.ndarray, tag: int = 0) -> None:
@@ -339,13 +337,16 @@ class SweepState:
         self._inputs[tag] = (self.buffer(f"verts{tag}", host[0], ro), dummy, dummy,
                              self.buffer(f"front{tag}", host[1], ro), host)
 
-    def upload_mesh(self, verts: np.ndarray, cellv: np.ndarray, front: np.ndarray) -> None:
-        """Indexed: eye vertices (n, 4), cells' vertex ids (m, 4) int32, fronts (m,)."""
+    def upload_mesh(self, verts: np.ndarray, cellv: np.ndarray, front: np.ndarray,
+                    source: np.ndarray | None = None) -> None:
+        """Indexed: eye vertices (n, 4), cells' vertex ids (m, 4) int32, fronts (m,). The cells stay
+        resident on the device across renders (:meth:`Runtime.resident`, keyed by ``source``, the
+        mesh's own cell array that ``cellv`` was converted from)."""
         host = (np.ascontiguousarray(verts, np.float32), np.ascontiguousarray(cellv, np.int32),
                 np.ascontiguousarray(front, np.float32))
         ro = self.cl.mem_flags.READ_ONLY
-        self._mesh = (self.buffer("verts", host[0], ro), self.buffer("cellv", host[1], ro),
-                      self.buffer("front", host[2], ro), host)
+        cellv_buf = self.rt.resident("cellv", cellv if source is None else source, lambda: host[1])
+        self._mesh = (self.buffer("verts", host[0], ro), cellv_buf, self.buffer("front", host[2], ro), host)
 
     def upload_list(self, cells: np.ndarray, tag: int = 0) -> None:
         """Indexed: the cells of the next launches' jobs (job ranges index this list)."""
@@ -372,7 +373,7 @@ class SweepState:
         nout = 1 if out is None else len(out)
         out_buf, cap = self._bufs.get("out", (None, 0))
         if out_buf is None or cap < nout * self.npx * 16:
-            out_buf = self.cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, nout * self.npx * 16)
+            out_buf = self.rt.buffer(nout * self.npx * 16, cl.mem_flags.WRITE_ONLY)
             self._bufs["out"] = (out_buf, nout * self.npx * 16)
         verts, cellv, cells, front, _ = self._inputs[tag]
         groups = max(1, min(int(groups), self.slots, n))
@@ -384,10 +385,10 @@ class SweepState:
             if old is not a and not (isinstance(a, np.integer) and isinstance(old, np.integer) and a == old):
                 self.kernel.set_arg(i, a)
                 self._args[i] = a
-        cl.enqueue_nd_range_kernel(q, self.kernel, (groups * self.local,), (self.local,))
-        done = [cl.enqueue_copy(q, ctrl, ctrl_buf, is_blocking=False)]
+        self.rt.launch(self.kernel, (groups * self.local,), (self.local,))
+        done = [self.rt.read(ctrl, ctrl_buf, is_blocking=False)]
         if out is not None:
-            done.append(cl.enqueue_copy(q, out, out_buf, is_blocking=False))
+            done.append(self.rt.read(out, out_buf, is_blocking=False))
         q.flush()  # start it now: queued commands may wait for a flush, and the host goes on meanwhile
         self.stats["kernel_seconds"] += time.perf_counter() - t0
         return done, ctrl, jobs  # the host arrays stay alive until the copies ran
@@ -567,23 +568,34 @@ class TileSweeper:
 
 
 def sweep_tiles(runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int, tile: int,
-                memory: int, capacity: int, stats: dict, mesh: tuple[np.ndarray, np.ndarray, np.ndarray],
+                memory: int, capacity: int, stats: dict, mesh: tuple[np.ndarray, ...],
                 launches, cancel: object = None):
     """In-core ZSweep of whole tiles. ``mesh`` is (eye vertices (n, 4), cells' vertex ids (m, 4),
-    cell fronts (m,)); each launch ``(tiles, cells, offsets)`` from the ``launches``
+    cell fronts (m,)[, the mesh's own cell array, which keys the device copy]); each launch ``(tiles, cells, offsets)`` from the ``launches``
     iterator lists tiles (x0, y0, tw, th) and tile k's cells in sweep order at
     ``cells[offsets[k]:offsets[k + 1]]``. Yields ``(x0, y0, image)`` per tile in the given order.
 
     Jobs run longest first (longest-processing-time order keeps the cores busy to the end);
     a job that overflows with a single cell is run again from the start after the lists grow.
     """
+    from viewer.render.cl import DeviceMemoryError
+
     groups = compute_units(runtime) if _serial(runtime) else 4 * compute_units(runtime)
     per_slot = tile * tile * capacity * SEGMENT_BYTES
     slots = max(1, min(groups, memory // max(per_slot, 1)))
-    state = SweepState(runtime, camera, tf, width, height, tile * tile, slots, memory, capacity, stats,
-                       indexed=True)
+    while True:  # a device whose memory is full runs fewer tiles at once, down to one
+        try:
+            state = SweepState(runtime, camera, tf, width, height, tile * tile, slots, memory, capacity, stats,
+                               indexed=True)
+            state.upload_mesh(*mesh)
+            break
+        except DeviceMemoryError as e:
+            if slots == 1:
+                raise DeviceMemoryError(f"the mesh does not fit the memory of {runtime.name} for in-core "
+                                        f"ZSweep ({e}); use --method ooc (metacells streamed) or a "
+                                        f"smaller --tile") from None
+            slots = max(1, slots // 2)
     state.first_batch = 0  # a group's next tile starts from the batch size its last one ended with
-    state.upload_mesh(*mesh)
     for tiles, cells, offsets in launches:
         check_cancel(cancel)
         n = len(tiles)

@@ -115,12 +115,13 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     >>> img.shape, bool(img[16, 16, 3] > 0.1), float(img[0, 0, 3])
     ((32, 32, 4), True, 0.0)
     """
-    from viewer.render.cl import get_runtime
+    from viewer.render.cl import get_runtime, note_device
     from viewer.render.image import ArraySink
 
     t_start = time.perf_counter()
     cpu_start = time.process_time()
     rt = runtime or get_runtime()
+    snap = rt.counters.snapshot()
     tile = int(tile or default_tile(rt, in_core=True))
     st = RenderStats.of(stats)
     st.method, st.device, st.cells, st.tile, st.width, st.height = \
@@ -137,7 +138,7 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
         cells, offsets = tile_lists(ranges, order, ntx, nty)
         st.cells_projected = len(cells)  # cells x tiles they meet
         st.setup_seconds = time.perf_counter() - t_start
-        _sweep_tiles(rt, camera, tf, out, (eyev, cells4, front), cells, offsets, tile, width, height, memory,
+        _sweep_tiles(rt, camera, tf, out, (eyev, cells4, front, mesh.cells), cells, offsets, tile, width, height, memory,
                      st, cancel, on_progress)
         out.close()
     except BaseException:
@@ -146,6 +147,7 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     st.seconds = time.perf_counter() - t_start
     st.cpu_seconds = time.process_time() - cpu_start  # all threads, the driver's included
     st.us_per_cell = 1e6 * st.seconds / max(1, mesh.n_cells)
+    note_device(st, rt, snap)
     return out.array if sink is None else None
 
 
@@ -163,7 +165,7 @@ def _launches(cells: np.ndarray, offsets: np.ndarray, tile: int, width: int, hei
 
 
 def _sweep_tiles(rt: object, camera: Camera, tf: TransferFunction, out: object,
-                 mesh: tuple[np.ndarray, np.ndarray, np.ndarray], cells: np.ndarray, offsets: np.ndarray,
+                 mesh: tuple[np.ndarray, ...], cells: np.ndarray, offsets: np.ndarray,
                  tile: int, width: int, height: int, memory: int, st: RenderStats, cancel: Event | None,
                  on_progress: Callable[[int, int], None] | None) -> None:
     total = -(-width // tile) * -(-height // tile)
