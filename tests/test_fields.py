@@ -153,3 +153,70 @@ def test_plot3d_import_keeps_q_and_derived_fields(tmp_path, capsys):
     direct = load(BLUNTFIN)
     again = read_ugm(tmp_path / "bf.ugm", field="mach_number")
     np.testing.assert_array_equal(again.scalar, direct.fields["mach_number"])
+
+
+# ---------------------------------------------------------------- render --field / --step / --time
+@pytest.fixture(scope="module")
+def stepped_ugm(tmp_path_factory):
+    from viewer.preprocess.generate import demo_mesh
+
+    d = tmp_path_factory.mktemp("stepped")
+    base = demo_mesh(3000)
+    p = base.points.astype(np.float64)
+
+    def of(s: int) -> dict[str, np.ndarray]:
+        return {"a": base.scalar + 0.1 * s, "b": np.sin(3 * p[:, 0] + s) * np.cos(2 * p[:, 1]) + 0.2 * s}
+
+    first = of(0)
+    mesh = TetMesh(base.points, base.cells, first["a"], "a", fields=first, times=[0.0, 0.5, 1.0],
+                   step_fields_of=of)
+    write_ugm(d / "multi.ugm", mesh)
+    refs = {}
+    for field, step in (("a", 0), ("b", 2)):
+        values = of(step)[field]
+        refs[field, step] = d / f"ref-{field}{step}.ugm"
+        write_ugm(refs[field, step], TetMesh(base.points, base.cells, values, field))
+    return d / "multi.ugm", refs
+
+
+def _render(tmp_path, path, method, *extra, cache="cache"):
+    from viewer.render.image import read_png
+
+    out = tmp_path / f"{method}-{abs(hash((str(path), extra))) % 10**8}.png"
+    rc = main(["render", str(path), "--method", method, "--size", "48x40", "--azimuth", "25", "--quiet",
+               "--cache", str(tmp_path / cache), "-o", str(out), *extra])
+    assert rc == 0
+    return read_png(out).astype(int)
+
+
+@pytest.mark.parametrize("method", ["mir", "zsweep", "ooc"])
+def test_render_field_and_step_equal_the_one_field_mesh(tmp_path, stepped_ugm, method):
+    pytest.importorskip("pyopencl")
+    multi, refs = stepped_ugm
+    default = _render(tmp_path, multi, method)
+    assert np.abs(default - _render(tmp_path, refs["a", 0], method, cache="ref")).max() <= 1
+    chosen = _render(tmp_path, multi, method, "--field", "b", "--step", "2")
+    want = _render(tmp_path, refs["b", 2], method, cache="ref")
+    assert np.abs(chosen - want).max() <= 1
+    assert np.abs(chosen - default).max() > 10  # not the default's cached files
+    nearest = _render(tmp_path, multi, method, "--field", "b", "--time", "0.9")
+    assert np.array_equal(nearest, chosen)
+
+
+def test_selection_needs_a_ugm_and_known_names(tmp_path, stepped_ugm, capsys):
+    multi, refs = stepped_ugm
+    vtu = tmp_path / "m.vtu"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        meshio.Mesh(*block()[:1], [("tetra", block()[1])], point_data={"s": block()[0][:, 0]}).write(vtu)
+    for path, extra, words in ((vtu, ["--field", "s"], "import it into a .ugm first"),
+                               (multi, ["--field", "zz"], "no field 'zz'; it has a, b"),
+                               (multi, ["--step", "3"], "no step 3")):
+        rc = main(["render", str(path), "--quiet", "--cache", str(tmp_path / "c"), "-o",
+                   str(tmp_path / "x.png"), *extra])
+        assert rc == 2 and words in capsys.readouterr().err
+    assert main(["info", str(multi), "--json", "--field", "b", "--time", "0.6"]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    with UgmReader(multi) as r:
+        assert rec["scalar"] == "b" and rec["scalar_range"] == pytest.approx(list(r.value_range("b", 1)))
+    assert rec["times"] == [0.0, 0.5, 1.0] and rec["fields"] == ["a", "b"]

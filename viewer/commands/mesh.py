@@ -39,7 +39,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", metavar="FILE", help="any file `ugview import` reads, or a .ugm, .ugn, .ugc file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--q", metavar="QFILE", help="PLOT3D Q (solution) file")
-    p.add_argument("--scalar", metavar="NAME", help="scalar field to report")
+    p.add_argument("--scalar", "--field", dest="scalar", metavar="NAME", help="field to report")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--step", type=int, metavar="I", help="time step to report, by index (default 0)")
+    g.add_argument("--time", type=float, metavar="T", help="time step nearest time T")
     p.set_defaults(func=cmd_info)
 
 
@@ -114,21 +117,22 @@ def _describe_big_ugm(path: str) -> dict[str, Any] | None:
                 "boundary_faces": None, "boundary_surfaces": None, "fields": r.fields, "times": r.times}
 
 
-def describe_mesh(path: str, scalar: str | None = None, q: str | None = None) -> dict[str, Any]:
-    """The ``info`` record of any importable mesh or ``.ugm`` file."""
+def describe_mesh(path: str, scalar: str | None = None, q: str | None = None, step: int | None = None,
+                  time: float | None = None) -> dict[str, Any]:
+    """The ``info`` record of any importable mesh or ``.ugm`` file (its scalar: ``scalar`` at ``step``)."""
     from viewer.io import kind_of, load
 
-    if kind_of(path) == "ugm" and scalar is None:
+    if kind_of(path) == "ugm" and scalar is None and step is None and time is None:
         record = _describe_big_ugm(path)
         if record is not None:
             return record
-    mesh = load(path, scalar=scalar, q=q)
+    mesh = load(path, scalar=scalar, q=q, step=step, time=time)
     n_faces, n_surfaces = _topology(mesh.cells)
     return {"kind": mesh.meta.get("kind", "mesh"), "vertices": mesh.n_points, "cells": mesh.n_cells,
             "bounds": [float(x) for x in mesh.bounds], "scalar": mesh.scalar_name,
             "scalar_range": [float(x) for x in mesh.scalar_range],
             "boundary_faces": n_faces, "boundary_surfaces": n_surfaces,
-            "fields": list(mesh.field_names), "times": list(mesh.times)}
+            "fields": list(mesh.fields), "times": list(mesh.times)}
 
 
 def _describe_derived(kind: str, path: str) -> dict[str, Any] | None:
@@ -184,5 +188,6 @@ def cmd_info(args: argparse.Namespace) -> int:
             raise UgviewError(f"{args.file}: is a .{kind} file; info does not describe those yet")
         print_record(record, args.json)
         return 0
-    print_record(describe_mesh(args.file, scalar=args.scalar, q=args.q), args.json)
+    print_record(describe_mesh(args.file, scalar=args.scalar, q=args.q, step=args.step, time=args.time),
+                 args.json)
     return 0

@@ -343,3 +343,50 @@ def read_ugm(path: str | Path, field: str | None = None, step: int | None = None
     (default: the default field at step 0); other fields and steps are read lazily."""
     with UgmReader(path, field, step) as r:
         return r.read_mesh()
+
+
+def selection_file(path: str | Path, field: str | None, step: int | None, time: float | None,
+                   folder: str | Path) -> Path:
+    """``path`` itself for its default field at step 0, else a one-field ``.ugm`` of ``field`` at
+    ``step`` (or the step nearest ``time``) in ``folder``, made once (streamed, atomic) and named
+    by the selection's content hash, so every file derived from it (normalized cells,
+    metacells, MIR entries) is keyed by the field and step too.
+    """
+    with UgmReader(path) as r:
+        if time is not None:
+            step = r.nearest_step(time)
+        r.select(field, step)
+        if (r._k, r.step) == (0, 0):
+            return Path(path)
+        digest = r.meta["content_hash"]
+        out = Path(folder) / f"{digest[:40]}.ugm"
+        if out.is_file():
+            try:
+                with UgmReader(out) as done:
+                    if done.meta.get("selection_of") == digest and done.n_points == r.n_points:
+                        return out
+            except FormatError:
+                pass
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        h = hashlib.sha256()
+        with ContainerWriter(out, "ugm", 1) as w:
+            for name, rows, read in (("points", r.n_points, r.read_points),
+                                     ("scalar", r.n_points, r.read_scalar),
+                                     ("cells", r.n_cells, r.read_cells)):
+                first = read(0, min(rows, 1))
+                w.begin_array(name, first.dtype if name != "cells" else np.dtype("<i8"), first.shape[1:])
+                for i in range(0, rows, CHUNK_ROWS):
+                    chunk = np.ascontiguousarray(read(i, min(rows, i + CHUNK_ROWS)))
+                    if name == "cells":
+                        chunk = chunk.astype("<i8", copy=False)
+                    h.update(memoryview(chunk.reshape(-1).view(np.uint8)))
+                    w.append(chunk)
+                w.end_array()
+            w.meta.update({"scalar_name": r.scalar_name, "bounds": r.meta.get("bounds"),
+                           "scalar_range": list(r.value_range()), "n_points": r.n_points,
+                           "n_cells": r.n_cells, "fields": [r.scalar_name], "times": [],
+                           "source": f"{path} field {r.scalar_name} step {r.step}",
+                           "selection_of": digest, "step": r.step,
+                           "time": r.times[r.step] if r.times else None,
+                           "content_hash": h.hexdigest()})
+    return out
