@@ -153,6 +153,13 @@ def _write_stats(path: str | None, stats: RenderStats) -> None:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
+    from viewer.render.mpi import world
+
+    comm = world()  # one of several MPI ranks (mpiexec): docs/distributed.md
+    if comm is not None:
+        from viewer.commands.mpi_render import cmd_render_parallel
+
+        return cmd_render_parallel(args, comm)
     from viewer.render.dispatch import render
     from viewer.render.image import open_sink
 

@@ -1,0 +1,238 @@
+"""Distributed ZSweep (viewer/render/mpi.py): ``mpiexec -n 2`` and ``-n 3`` give the single-process
+image within 1/255 (in core and out of core, small meshes and Blunt Fin), ``--stats`` lists every
+rank, and a failing or killed rank ends the job with nothing left behind.
+
+Skipped where mpi4py or mpiexec is missing (``pip install -e '.[mpi]'``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from viewer.render import mpi as M
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+BIN = Path(sys.executable).parent
+MPIEXEC = shutil.which("mpiexec", path=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}")
+TOL = 1 / 255
+SIZE = "128x128"
+
+needs_mpi = pytest.mark.skipif(MPIEXEC is None or __import__("importlib").util.find_spec("mpi4py") is None,
+                               reason="mpi4py or mpiexec missing (pip install -e '.[mpi]')")
+
+
+def ugview() -> list[str]:
+    exe = BIN / "ugview"
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "viewer.cli"]
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    for v in M.THREAD_VARS + ("UGVIEW_MPI",):
+        env.pop(v, None)
+    return env
+
+
+def mpirun(n: int, args: list[str], timeout: float = 120, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([MPIEXEC, "-n", str(n), *ugview(), "render", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, env=_env(), **kw)
+
+
+# ----------------------------------------------------------------- no MPI
+def test_plain_run_does_not_import_mpi4py():
+    code = ("import os, sys\n"
+            "for v in ('PMI_SIZE', 'PMI_RANK', 'PMIX_RANK', 'OMPI_COMM_WORLD_SIZE', 'MPI_LOCALNRANKS'):\n"
+            "    os.environ.pop(v, None)\n"
+            "from viewer.render.mpi import world\n"
+            "print(world(), 'mpi4py' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.split() == ["None", "False"], out.stderr
+
+
+def test_chunks_are_consecutive_and_many():
+    for n_tiles, ntx, ranks in [(1024, 32, 2), (16, 4, 3), (7, 7, 2), (1, 1, 4)]:
+        chunks = M.chunks_of(n_tiles, ntx, ranks)
+        assert [a for a, _ in chunks] == [0] + [b for _, b in chunks[:-1]] and chunks[-1][1] == n_tiles
+        assert all(b - a <= min(M.MAX_CHUNK, ntx) for a, b in chunks)
+        assert len(chunks) >= min(n_tiles, M.CHUNKS_PER_RANK * ranks)
+
+
+def test_threads_and_devices_per_local_rank():
+    env: dict[str, str] = {}
+    M.configure_env(0, 3, env)
+    cores = len(os.sched_getaffinity(0))
+    assert env["POCL_CPU_MAX_CU_COUNT"] == env["POCL_MAX_PTHREAD_COUNT"] == str(max(1, cores // 3))
+    env = {"POCL_MAX_PTHREAD_COUNT": "7", "UGVIEW_CL_DEVICE": "0:0, 0:1"}
+    M.configure_env(3, 4, env)
+    assert env == {"POCL_MAX_PTHREAD_COUNT": "7", "UGVIEW_CL_DEVICE": "0:1"}
+
+
+def test_mir_is_refused_under_mpi():
+    from viewer.errors import UgviewError
+
+    with pytest.raises(UgviewError, match="mir does not run under MPI"):
+        M.check_method("mir")
+
+
+# ------------------------------------------------------------------ inputs
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    import warnings
+
+    from viewer.io import load
+    from viewer.io.ugm import write_ugm
+    from viewer.preprocess import generate
+    from viewer.preprocess.metacells import build_metacells
+
+    d = tmp_path_factory.mktemp("mpi")
+    out = {}
+    for name, mesh in (("demo", generate.demo_mesh(3000)), ("holed", generate.holed_mesh(6))):
+        write_ugm(d / f"{name}.ugm", mesh)
+        build_metacells(mesh, d / f"{name}.ugc", vertices_per_metacell=200, progress=False)
+        out[name] = d
+    xyz, q = DATA / "bluntfinxyz.bin", DATA / "bluntfinq.bin"
+    if xyz.exists() and q.exists():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            mesh = load(xyz, q=q)
+        write_ugm(d / "bluntfin.ugm", mesh)
+        build_metacells(mesh, d / "bluntfin.ugc", progress=False)
+        out["bluntfin"] = d
+    return out
+
+
+def reference(path: Path, method: str, tile: int, size: int = 128) -> np.ndarray:
+    """The single-process image, as ``ugview render`` frames it (header bounds, default TF)."""
+    from viewer.io import load
+    from viewer.model import Camera, TransferFunction
+    from viewer.render.dispatch import input_summary
+    from viewer.render.ooc import render_ooc
+    from viewer.render.zsweep import render_zsweep
+
+    info = input_summary(path)
+    cam = Camera.reset_to(info["bounds"])
+    tf = TransferFunction.default(info["scalar_range"], info["bounds"])
+    if method == "zsweep":
+        return render_zsweep(load(path), cam, tf, size, size, tile=tile)
+    return render_ooc(path, cam, tf, size, size, tile=tile)
+
+
+CASES = [("demo", "zsweep", 2, 16), ("demo", "ooc", 3, 16), ("holed", "zsweep", 3, 16), ("holed", "ooc", 2, 16),
+         ("bluntfin", "zsweep", 3, 16), ("bluntfin", "ooc", 2, 32)]
+
+
+@needs_mpi
+@pytest.mark.parametrize("name,method,n,tile", CASES, ids=[f"{a}-{b}-n{c}" for a, b, c, _ in CASES])
+def test_ranks_give_the_single_process_image(inputs, name, method, n, tile, tmp_path):
+    if name not in inputs:
+        pytest.skip(f"NASA grid not found in {DATA}")
+    src = inputs[name] / f"{name}.{'ugm' if method == 'zsweep' else 'ugc'}"
+    out, stats = tmp_path / "out.npy", tmp_path / "stats.json"
+    r = mpirun(n, [src, "--method", method, "--size", SIZE, "--tile", tile, "-o", out, "--stats", stats,
+                   "--quiet"])
+    assert r.returncode == 0, r.stderr
+    img = np.load(out)
+    ref = reference(src, method, tile)
+    assert ref[..., 3].max() > 0.2
+    assert np.abs(img - ref).max() < TOL
+    st = json.loads(stats.read_text())
+    assert st["method"] == method and st["mpi"]["size"] == n
+    ranks = st["ranks"]
+    assert [e["rank"] for e in ranks] == list(range(n))
+    for e in ranks:
+        assert set(e) >= {"rank", "host", "seconds", "busy_seconds", "tiles", "cells_read", "bytes_read",
+                          "peak_rss_mb"}
+        assert 0 <= e["busy_seconds"] <= e["seconds"] <= st["seconds"] + 1e-6 and e["peak_rss_mb"] > 0
+        assert e["bytes_read"] > 0 and e["cells_read"] > 0
+    assert sum(e["tiles"] for e in ranks) == st["tiles"] == (-(-128 // tile)) ** 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npy", "stats.json"]
+
+
+# ------------------------------------------------------------------ faults
+def _one_error_line(stderr: str) -> str:
+    lines = [ln for ln in stderr.splitlines() if ln.startswith("ugview: error:")]
+    assert len(lines) == 1, stderr
+    assert "Traceback" not in stderr, stderr
+    return lines[0]
+
+
+@needs_mpi
+def test_error_on_one_rank_ends_every_rank(inputs, tmp_path):
+    """MPMD: rank 1 alone is given a missing input (set-up phase), then, in a second job, a memory
+    budget too small for its metacells (raised inside the render, while rank 0 renders)."""
+    d = inputs["demo"]
+    out = tmp_path / "out.png"
+    common = ["--size", SIZE, "--tile", "16", "-o", out, "--quiet"]
+    for bad, said in (([d / "nowhere.ugm", "--method", "zsweep"], "rank 1 on "),
+                      ([d / "demo.ugc", "--method", "ooc", "--memory", "2K"], "memory budget")):
+        good = [d / ("demo.ugm" if "zsweep" in bad else "demo.ugc"), "--method", bad[2]]
+        cmd = [MPIEXEC, "-n", "1", *ugview(), "render", *map(str, good + common), ":",
+               "-n", "1", *ugview(), "render", *map(str, bad + common)]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=_env())
+        assert r.returncode == 2, (r.returncode, r.stderr)
+        assert said in _one_error_line(r.stderr)
+        assert list(tmp_path.iterdir()) == []
+
+
+@needs_mpi
+def test_bad_argument_is_one_line(inputs, tmp_path):
+    r = mpirun(3, [inputs["demo"] / "demo.ugm", "--size", "0x5", "-o", tmp_path / "o.png"])
+    assert r.returncode == 2 and "--size" in _one_error_line(r.stderr)
+    r = mpirun(2, [inputs["demo"] / "demo.ugm", "--method", "mir", "-o", tmp_path / "o.png", "--quiet"])
+    assert r.returncode == 2 and "does not run under MPI" in _one_error_line(r.stderr)
+    assert list(tmp_path.iterdir()) == []
+
+
+def _rank_pids(root: int) -> dict[int, int]:
+    """PMI_RANK -> pid of the processes under ``root``."""
+    import psutil
+
+    out = {}
+    for p in psutil.Process(root).children(recursive=True):
+        try:
+            if "render" not in p.cmdline():  # rank 0's watcher has its environment too
+                continue
+            env = Path(f"/proc/{p.pid}/environ").read_bytes().split(b"\0")
+        except (OSError, psutil.Error):
+            continue
+        for kv in env:
+            if kv.startswith(b"PMI_RANK="):
+                out[int(kv[9:])] = p.pid
+    return out
+
+
+@needs_mpi
+@pytest.mark.parametrize("victim", [1, 0])
+def test_killed_rank_ends_the_job_and_leaves_nothing(inputs, tmp_path, victim):
+    pytest.importorskip("psutil")
+    name = "bluntfin" if "bluntfin" in inputs else "demo"
+    out = tmp_path / "out.png"
+    proc = subprocess.Popen([MPIEXEC, "-n", "2", *ugview(), "render", str(inputs[name] / f"{name}.ugm"),
+                             "--method", "zsweep", "--size", "1024x1024", "--tile", "8", "-o", str(out),
+                             "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env())
+    t0 = time.monotonic()
+    try:
+        while not any(".ugtmp-" in p.name for p in tmp_path.iterdir()):  # the render has begun
+            assert proc.poll() is None and time.monotonic() - t0 < 60, proc.communicate()
+            time.sleep(0.02)
+        pids = _rank_pids(proc.pid)
+        os.kill(pids[victim], signal.SIGKILL)
+        rc = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+    assert rc != 0
+    deadline = time.monotonic() + 10  # the watcher removes rank 0's temporary once rank 0 is gone
+    while list(tmp_path.iterdir()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert list(tmp_path.iterdir()) == []

@@ -1,0 +1,129 @@
+"""``ugview render`` on several MPI ranks (``mpiexec -n N ugview render ...``; docs/distributed.md).
+
+Every rank runs the same command line. The set-up of ``cmd_render`` runs on each
+rank in phases whose errors are agreed (:func:`viewer.render.mpi.phase`): one
+rank's missing input or bad argument ends every rank with exit 2, and rank 0
+prints the one ``ugview: error:`` line. Whatever is built into the cache (a
+normalized mesh, metacells) is built by rank 0 first; the others then find it
+there. Rank 0 alone opens the outputs, streams the image and writes ``--stats``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from viewer.errors import UgviewError, install_warning_printer
+
+
+def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
+    from viewer.commands import render as R
+    from viewer.render import mpi as M
+
+    t0 = time.perf_counter()
+    install_warning_printer()
+    rank = comm.Get_rank()
+    M.hosts(comm)
+    if rank != 0:
+        args.quiet = True  # one progress bar and one summary: rank 0's
+        from viewer.progress import set_quiet
+
+        set_quiet(True)
+
+    def setup() -> tuple[dict, int, int]:
+        session = R._load_session(args.session)
+        if not args.input and session.get("input"):
+            args.input = str(Path(args.session).resolve().parent / session["input"])
+        if not args.input:
+            raise UgviewError("render: give INPUT, or a --session that names its input")
+        args.method = args.method or session.get("method", "auto")
+        w, h = R.parse_size(args.size) if args.size else session.get("size", (512, 512))
+        from viewer.render.mir import check_size
+
+        check_size(w, h)
+        if rank == 0:
+            from viewer.io.atomic import check_outputs
+
+            check_outputs([("-o", args.output), ("--stats", args.stats)],
+                          [args.input, args.camera, args.tf, args.session])
+        return session, w, h
+
+    session, w, h = M.phase(comm, setup)
+
+    def in_turn(fn: Any) -> Any:
+        """``fn`` on rank 0 first (it may fill the cache), then on the others."""
+        first = M.phase(comm, fn if rank == 0 else lambda: None)
+        rest = M.phase(comm, fn if rank != 0 else lambda: None)
+        return first if rank == 0 else rest
+
+    path, info = in_turn(lambda: R._resolve_input(args, args.memory))
+
+    def choose() -> tuple[Any, Any, str]:
+        from viewer.render.renderers import choose_method
+
+        cam = R._camera(args, session, info["bounds"])
+        tf = R._tf(args, session, info)
+        chosen = choose_method(args.method, info["kind"], info["cells"], info["points"], args.memory)
+        M.check_method(chosen)
+        return cam, tf, chosen
+
+    cam, tf, chosen = M.phase(comm, choose)
+    from viewer.render.stats import RenderStats
+
+    stats = RenderStats()
+    if chosen == "ooc":
+        from viewer.render.renderers import metacells_for
+
+        source = in_turn(lambda: metacells_for(path, args.cache, args.memory, not args.quiet, stats))
+        nbytes = 0
+    else:
+        from viewer.io import load
+
+        source = M.phase(comm, lambda: load(path))
+        nbytes = os.path.getsize(path)
+
+    sink = watcher = None
+
+    def open_outputs() -> None:
+        nonlocal sink, watcher
+        if rank == 0:
+            from viewer.render.image import open_sink
+
+            folders = [Path(p).resolve().parent for p in (args.output, args.stats) if p]
+            watcher = M.watch_temporaries(folders)
+            sink = open_sink(args.output, w, h, tf.background, fmt=args.format, alpha=args.alpha)
+
+    try:
+        M.phase(comm, open_outputs)
+        bar = None
+        if rank == 0 and not args.quiet:
+            from viewer.render.renderers import _TileBar
+
+            bar = _TileBar(f"{chosen} on {comm.Get_size()} ranks: render")
+        try:
+            M.render_parallel(comm, chosen, source, cam, tf, w, h, memory=args.memory, tile=args.tile,
+                              sink=sink, stats=stats, on_progress=bar, input_bytes=nbytes)
+        finally:
+            if bar is not None:
+                bar.close()
+
+        def close_outputs() -> None:
+            if rank == 0:
+                sink.close()
+                stats.seconds_with_setup = time.perf_counter() - t0
+                stats.output = str(args.output)
+                R._write_stats(args.stats, stats)
+
+        M.phase(comm, close_outputs)
+    except BaseException:
+        if sink is not None:
+            sink.abort()
+        raise
+    finally:
+        M.stop_watching(watcher)
+    if rank == 0:
+        R._summary(args, stats, w, h)
+    return 0

@@ -1,0 +1,753 @@
+"""Distributed ZSweep over MPI (mpi4py): image-space tiles farmed out to the ranks.
+
+As the parallel ZSweep of Farias & Silva, the image is cut into screen tiles,
+many more than ranks, and the ranks take them dynamically:
+
+* **tiles in chunks**: the tiles in row-band order are cut into chunks of up to
+  :data:`MAX_CHUNK` consecutive tiles (neighbours along a band), at least
+  :data:`CHUNKS_PER_RANK` chunks a rank; a rank sweeps a whole chunk before it
+  takes the next, so its consecutive tiles reuse its resident metacells
+  (out of core) and one kernel launch covers a chunk (in core);
+* **rank 0 dispatches** the chunks (first come, first served) and also renders:
+  it answers the other ranks' requests between its own launches and tiles; every
+  other rank keeps :data:`REQUESTS_AHEAD` requests in flight so its next chunk is
+  there before it needs it;
+* **finished tiles go to rank 0**, which puts them into the sink in row-band
+  order. Only the bands ahead of the first incomplete one are buffered, and no
+  chunk is handed out beyond :func:`window_bands` bands ahead of it, so what rank
+  0 buffers is bounded (at most an eighth of ``--memory``) and no image is ever
+  whole in memory where the sink streams;
+* every rank reads its input itself: the whole mesh in core (ZSweep), or the
+  metacells its tiles need from the same ``.ugc`` (out-of-core ZSweep), on a
+  shared file system.
+
+MIR does not run under MPI yet: :func:`check_method` says so as a
+:class:`~viewer.errors.UgviewError`.
+
+Errors are agreed collectively (:func:`agree`) at each phase boundary: set-up
+(arguments, inputs, outputs), the render, and rank 0's closing of the outputs.
+An error on any rank ends every rank with exit status 2 and one ``ugview:
+error:`` line, from rank 0. All waiting is a non-blocking test and a short sleep
+(:func:`wait`), so idle ranks do not spin on shared cores. A rank killed outright
+ends the job through ``mpiexec``; rank 0 starts a watcher process
+(:func:`watch_temporaries`) that removes its temporaries if it dies that way.
+
+:func:`world` decides whether MPI is in use: only where a launcher's variables
+are in the environment (``PMI_SIZE``, ``OMPI_COMM_WORLD_SIZE``, ``PMIX_RANK``...)
+is ``mpi4py`` imported, so a plain run never pays MPI's start-up; with one rank
+nothing changes. On MPI, each rank's CPU driver gets ``cores / ranks on this
+host`` threads unless ``POCL_CPU_MAX_CU_COUNT`` (PoCL 4+) or
+``POCL_MAX_PTHREAD_COUNT`` (PoCL 3) is set, and ``UGVIEW_CL_DEVICE`` may list
+one device per local rank, comma separated.
+
+Examples
+--------
+>>> chunks_of(10, 4, ranks=2)
+[(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 6), (6, 7), (7, 8), (8, 9), (9, 10)]
+>>> [c for c in chunks_of(64, 8, ranks=2)][:2]
+[(0, 4), (4, 8)]
+>>> launched_size({"PMI_SIZE": "4"}), launched_size({}), launched_size({"PMIX_RANK": "0"})
+(4, 1, None)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import sys
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from viewer.errors import UgviewError
+from viewer.render.stats import RenderStats
+
+MAX_CHUNK = 16        # tiles in a chunk at most
+CHUNKS_PER_RANK = 8   # chunks a rank at least (dynamic balance near the end of the image)
+REQUESTS_AHEAD = 2    # requests a worker keeps in flight
+TAG_REQ, TAG_WORK, TAG_TILE, TAG_ERR, TAG_DONE = 11, 12, 13, 14, 15
+# variables a launcher sets: the job's size where known, else only that it is an MPI launch
+SIZE_VARS = ("PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MV2_COMM_WORLD_SIZE")
+LAUNCH_VARS = ("PMIX_RANK", "PMI_RANK", "OMPI_COMM_WORLD_RANK", "MPI_LOCALNRANKS")
+THREAD_VARS = ("POCL_CPU_MAX_CU_COUNT", "POCL_MAX_PTHREAD_COUNT")
+MIR_MESSAGE = ("--method mir does not run under MPI yet; render it in one process, or use --method zsweep "
+               "or --method ooc under mpiexec (docs/distributed.md)")
+
+
+# ------------------------------------------------------------------- start
+def launched_size(env: Any = None) -> int | None:
+    """The job size the launcher's variables give: 1 for no launcher, None for a launch of unknown size."""
+    env = os.environ if env is None else env
+    for v in SIZE_VARS:
+        if env.get(v, "").strip().isdigit():
+            return int(env[v])
+    return None if any(v in env for v in LAUNCH_VARS) else 1
+
+
+def world(configure: bool = True) -> Any:
+    """``MPI.COMM_WORLD`` when this process is one of several MPI ranks, else None.
+
+    ``mpi4py`` is imported only under a launcher (:func:`launched_size`); ``UGVIEW_MPI=0``
+    turns MPI off. ``configure``: set this rank's OpenCL threads or device (:func:`configure_local`)
+    before OpenCL starts.
+    """
+    if os.environ.get("UGVIEW_MPI", "") == "0":
+        return None
+    n = launched_size()
+    if n == 1:
+        return None
+    try:
+        from mpi4py import MPI
+    except ImportError:
+        if n is None:
+            return None
+        raise UgviewError(f"started by an MPI launcher with {n} ranks, but mpi4py is not installed "
+                          f"(pip install 'ugview[mpi]'); or set UGVIEW_MPI=0 to run each copy alone") from None
+    comm = MPI.COMM_WORLD
+    if comm.Get_size() <= 1:
+        return None
+    if configure:
+        configure_local(comm)
+    return comm
+
+
+def local_ranks(comm: Any) -> tuple[int, int]:
+    """(this rank's number on its host, ranks on its host)."""
+    from mpi4py import MPI
+
+    local = comm.Split_type(MPI.COMM_TYPE_SHARED)
+    try:
+        return local.Get_rank(), local.Get_size()
+    finally:
+        local.Free()
+
+
+def configure_local(comm: Any, env: Any = None) -> dict[str, str]:
+    """Before OpenCL starts: ``cores / local ranks`` CPU-driver threads, and the local rank's entry of
+    a comma-separated ``UGVIEW_CL_DEVICE``. Returns what it set."""
+    env = os.environ if env is None else env
+    lr, ln = local_ranks(comm)
+    return configure_env(lr, ln, env)
+
+
+def configure_env(local_rank: int, local_size: int, env: Any) -> dict[str, str]:
+    """The settings of :func:`configure_local` for a rank of a host (tests call it directly).
+
+    >>> e = {"UGVIEW_CL_DEVICE": "0:0,0:1"}
+    >>> sorted(configure_env(1, 2, e).items())[-1], e["UGVIEW_CL_DEVICE"]
+    (('UGVIEW_CL_DEVICE', '0:1'), '0:1')
+    """
+    done: dict[str, str] = {}
+    if not any(v in env for v in THREAD_VARS):
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            cores = os.cpu_count() or 1
+        n = str(max(1, cores // max(1, local_size)))
+        for v in THREAD_VARS:
+            env[v] = done[v] = n
+    dev = env.get("UGVIEW_CL_DEVICE", "")
+    if "," in dev:
+        parts = [p.strip() for p in dev.split(",") if p.strip()]
+        if parts:
+            env["UGVIEW_CL_DEVICE"] = done["UGVIEW_CL_DEVICE"] = parts[local_rank % len(parts)]
+    return done
+
+
+def check_method(method: str) -> None:
+    """MIR is not distributed yet: a user error under MPI."""
+    if method == "mir":
+        raise UgviewError(MIR_MESSAGE)
+
+
+# ------------------------------------------------------------------ waiting
+def wait(req: Any, poll: Callable[[], None] | None = None) -> Any:
+    """Wait for a request by testing and sleeping (MPICH's blocking waits spin a core)."""
+    delay = 1e-4
+    while True:
+        done, value = req.test()
+        if done:
+            return value
+        if poll is not None:
+            poll()
+        time.sleep(delay)
+        delay = min(delay * 2, 5e-3)
+
+
+def _iallreduce_max(comm: Any, value: int) -> int:
+    from mpi4py import MPI
+
+    send, recv = np.array([value], np.int64), np.zeros(1, np.int64)
+    req = comm.Iallreduce(send, recv, op=MPI.MAX)
+    delay = 1e-4
+    while not req.Test():
+        time.sleep(delay)
+        delay = min(delay * 2, 5e-3)
+    return int(recv[0])
+
+
+def barrier(comm: Any) -> None:
+    req = comm.Ibarrier()
+    delay = 1e-4
+    while not req.Test():
+        time.sleep(delay)
+        delay = min(delay * 2, 5e-3)
+
+
+def describe(e: BaseException) -> str:
+    """One line for an exception; a bug's traceback goes to this rank's stderr as well."""
+    if isinstance(e, UgviewError):
+        return str(e)
+    if isinstance(e, OSError):
+        return f"{e.filename + ': ' if getattr(e, 'filename', None) else ''}{e.strerror or e}"
+    traceback.print_exception(type(e), e, e.__traceback__, file=sys.stderr)
+    return f"internal error: {type(e).__name__}: {e}"
+
+
+def agree(comm: Any, error: BaseException | str | None) -> str | None:
+    """Collective: None when no rank had an error, else the first failing rank's message (on every rank)."""
+    msg = None if error is None else (error if isinstance(error, str) else describe(error))
+    if not _iallreduce_max(comm, 0 if msg is None else 1):
+        return None
+    msgs = comm.allgather(msg)
+    for r, m in enumerate(msgs):
+        if m is not None:
+            return m if r == 0 else f"rank {r} on {comm_host(comm, r)}: {m}"
+    return "an error on another rank"
+
+
+_HOSTS: list[str] | None = None
+
+
+def comm_host(comm: Any, r: int) -> str:
+    return _HOSTS[r] if _HOSTS and r < len(_HOSTS) else "?"
+
+
+def phase(comm: Any, fn: Callable[[], Any]) -> Any:
+    """Run ``fn`` on every rank, then agree: its result, or a UgviewError (rank 0) / exit 2 (others)."""
+    result, error = None, None
+    try:
+        result = fn()
+    except Exception as e:  # noqa: BLE001 - every rank must reach the agreement
+        error = e
+    raise_agreed(comm, agree(comm, error))
+    return result
+
+
+class RankFailed(SystemExit):
+    """Ends a rank other than 0 after an agreed error: exit status 2, nothing printed (rank 0 prints it)."""
+
+    def __init__(self) -> None:
+        super().__init__(2)
+
+
+def raise_agreed(comm: Any, msg: str | None) -> None:
+    if msg is None:
+        return
+    if comm.Get_rank() == 0:
+        raise UgviewError(msg)
+    raise RankFailed()
+
+
+def hosts(comm: Any) -> list[str]:
+    global _HOSTS
+    _HOSTS = comm.allgather(socket.gethostname())
+    return _HOSTS
+
+
+# -------------------------------------------------------------------- tiles
+def chunks_of(n_tiles: int, ntx: int, ranks: int) -> list[tuple[int, int]]:
+    """Consecutive tile ranges ``[a, b)`` in row-band order: at least :data:`CHUNKS_PER_RANK` a rank,
+    at most :data:`MAX_CHUNK` tiles and never more than a band."""
+    size = max(1, min(MAX_CHUNK, ntx, n_tiles // max(1, CHUNKS_PER_RANK * ranks)))
+    return [(a, min(a + size, n_tiles)) for a in range(0, n_tiles, size)]
+
+
+def window_bands(width: int, tile: int, n_bands: int, memory: int) -> int:
+    """Bands rank 0 may buffer ahead of the first incomplete one: an eighth of ``memory``, at least 2."""
+    band = tile * width * 16
+    return int(max(2, min(n_bands, (memory // 8) // max(1, band))))
+
+
+class Master:
+    """Rank 0's side of the farm: hands out chunks, gathers tiles, streams complete bands to ``sink``."""
+
+    def __init__(self, comm: Any, tiles: list[tuple[int, int, int, int]], ntx: int, sink: Any,
+                 memory: int, on_progress: Callable[[int, int], None] | None = None) -> None:
+        self.comm, self.tiles, self.ntx, self.sink = comm, tiles, ntx, sink
+        self.n_bands = -(-len(tiles) // ntx)
+        self.chunks = chunks_of(len(tiles), ntx, comm.Get_size())
+        self.window = window_bands(sink.width if hasattr(sink, "width") else tiles[-1][0] + tiles[-1][2],
+                                   tiles[0][3], self.n_bands, memory)
+        self.next = 0
+        self.stopped = False
+        self.waiting: deque[int] = deque()
+        self.live = set(range(1, comm.Get_size()))
+        self.band_have = [0] * self.n_bands
+        self.buf: dict[int, dict[int, np.ndarray]] = {}
+        self.emitted = 0
+        self.done_tiles = 0
+        self.max_buffered = 0
+        self.on_progress = on_progress
+        self.sink_error: BaseException | None = None
+
+    # --------------------------------------------------------- dispatch
+    def _band_of(self, t: int) -> int:
+        return t // self.ntx
+
+    def take(self) -> tuple[int, int] | None | bool:
+        """The next chunk, None when none is left (or after an error), False when the window is full."""
+        if self.stopped or self.next >= len(self.chunks):
+            return None
+        a, b = self.chunks[self.next]
+        if self._band_of(b - 1) >= self.emitted + self.window:
+            return False
+        self.next += 1
+        return a, b
+
+    def _answer_waiting(self) -> None:
+        while self.waiting:
+            c = self.take()
+            if c is False:
+                return
+            r = self.waiting.popleft()
+            self.comm.send(c, dest=r, tag=TAG_WORK)
+
+    def service(self) -> None:
+        """Handle every message that has arrived (requests, tiles, errors, ends); never blocks long."""
+        from mpi4py import MPI
+
+        status = MPI.Status()
+        while self.comm.Iprobe(source=MPI.ANY_SOURCE, tag=MPI.ANY_TAG, status=status):
+            src, tag = status.Get_source(), status.Get_tag()
+            msg = self.comm.recv(source=src, tag=tag)
+            if tag == TAG_REQ:
+                self.waiting.append(src)
+            elif tag == TAG_TILE:
+                self.put(*msg)
+            elif tag == TAG_ERR:
+                self.stop()
+            elif tag == TAG_DONE:
+                self.live.discard(src)
+        self._answer_waiting()
+
+    def stop(self) -> None:
+        """After an error anywhere: no more chunks; every request is answered with None."""
+        self.stopped = True
+
+    # --------------------------------------------------------- gathering
+    def put(self, t: int, img: np.ndarray) -> None:
+        if self.stopped:
+            return
+        band = self._band_of(t)
+        self.buf.setdefault(band, {})[t] = img
+        self.band_have[band] += 1
+        self.max_buffered = max(self.max_buffered, sum(len(v) for v in self.buf.values()))
+        while self.emitted < self.n_bands:
+            need = min(self.ntx, len(self.tiles) - self.emitted * self.ntx)
+            if self.band_have[self.emitted] < need:
+                break
+            for k, im in sorted(self.buf.pop(self.emitted).items()):
+                x0, y0 = self.tiles[k][:2]
+                try:
+                    self.sink.put(x0, y0, im)
+                except BaseException as e:  # a full disk: agreed at the end of the render
+                    self.sink_error = self.sink_error or e
+                    self.stop()
+                    return
+                self.done_tiles += 1
+                if self.on_progress is not None:
+                    self.on_progress(self.done_tiles, len(self.tiles))
+            self.emitted += 1
+
+    # ------------------------------------------------------------ rank 0
+    def chunks_for_self(self, flush: Callable[[], None], waited: list[float]) -> Iterator[tuple[int, int]]:
+        """Rank 0's own chunks; while the window is full it delivers its pending tiles and serves."""
+        while True:
+            self.service()
+            c = self.take()
+            if c is None:
+                return
+            if c is False:
+                t0 = time.perf_counter()
+                flush()
+                delay = 1e-4
+                while c is False:
+                    self.service()
+                    c = self.take()
+                    time.sleep(delay)
+                    delay = min(delay * 2, 2e-3)
+                waited[0] += time.perf_counter() - t0
+                if c is None:
+                    return
+            yield c
+
+    def finish(self) -> None:
+        """Serve until every other rank has ended (and, without an error, every band is out)."""
+        delay = 1e-4
+        while self.live or (not self.stopped and self.emitted < self.n_bands):
+            self.service()
+            if self.stopped:
+                while self.waiting:
+                    self.comm.send(None, dest=self.waiting.popleft(), tag=TAG_WORK)
+            time.sleep(delay)
+            delay = min(delay * 2, 2e-3)
+
+
+class Worker:
+    """A rank other than 0: asks for chunks ahead, sends its finished tiles to rank 0."""
+
+    def __init__(self, comm: Any) -> None:
+        self.comm = comm
+        self.replies: deque[Any] = deque()
+        self.sends: list[Any] = []
+        self.ended = False
+
+    def _ask(self) -> None:
+        while not self.ended and len(self.replies) < REQUESTS_AHEAD:
+            self.comm.send(0, dest=0, tag=TAG_REQ)
+            self.replies.append(self.comm.irecv(source=0, tag=TAG_WORK))
+
+    def chunks(self, flush: Callable[[], None], waited: list[float]) -> Iterator[tuple[int, int]]:
+        while True:
+            self._ask()
+            if not self.replies:
+                return
+            req = self.replies[0]
+            done, c = req.test()
+            if not done:
+                t0 = time.perf_counter()
+                flush()  # the tiles still on the device may be what rank 0's window waits for
+                c = wait(req, self._reap)
+                waited[0] += time.perf_counter() - t0
+            self.replies.popleft()
+            if c is None:
+                self.ended = True
+                self.drain()
+                return
+            yield c
+
+    def deliver(self, t: int, img: np.ndarray) -> None:
+        self.sends.append(self.comm.isend((t, np.ascontiguousarray(img)), dest=0, tag=TAG_TILE))
+        self._reap()
+
+    def _reap(self) -> None:
+        self.sends = [s for s in self.sends if not s.test()[0]]
+
+    def drain(self) -> None:
+        """Wait for the replies still due and the tiles still being sent."""
+        self.ended = True
+        while self.replies:
+            wait(self.replies.popleft())
+        for s in self.sends:
+            wait(s)
+        self.sends = []
+
+    def fail(self) -> None:
+        self.comm.send(None, dest=0, tag=TAG_ERR)
+
+    def end(self) -> None:
+        self.comm.send(None, dest=0, tag=TAG_DONE)
+
+
+# ----------------------------------------------------------- rank renderers
+class _Source:
+    """What a rank's renderer sees: its chunks (lazily), where its tiles go, the time it waited."""
+
+    def __init__(self, comm: Any, master: Master | None, tiles: list, ntx: int) -> None:
+        self.comm, self.master, self.tiles, self.ntx = comm, master, tiles, ntx
+        self.worker = None if master is not None else Worker(comm)
+        self.index = {(x0, y0): k for k, (x0, y0, _, _) in enumerate(tiles)}
+        self.waited = [0.0]
+        self.count = 0
+
+    def chunks(self, flush: Callable[[], None] = lambda: None) -> Iterator[tuple[int, int]]:
+        if self.master is not None:
+            return self.master.chunks_for_self(flush, self.waited)
+        return self.worker.chunks(flush, self.waited)
+
+    def deliver(self, x0: int, y0: int, img: np.ndarray) -> None:
+        t = self.index[(x0, y0)]
+        self.count += 1
+        if self.master is not None:
+            self.master.put(t, np.array(img, np.float32))
+            self.master.service()
+        else:
+            self.worker.deliver(t, img)
+
+    def poll(self) -> None:
+        if self.master is not None:
+            self.master.service()
+
+
+def _zsweep_rank(mesh: Any, camera: Any, tf: Any, width: int, height: int, tile: int, memory: int,
+                 src: _Source, st: RenderStats, cancel: Any, rt: Any) -> None:
+    """In-core ZSweep of the chunks this rank gets (the set-up of render_zsweep, then one launch a chunk)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from viewer.render import zsweep as Z
+    from viewer.render.sweep import eye_vertices, sweep_tiles, tile_lists
+
+    eyev = eye_vertices(camera, mesh.points, mesh.scalar)
+    cells4 = mesh.cells if mesh.cells.dtype == np.int32 else mesh.cells.astype(np.int32)
+    with ThreadPoolExecutor(1) as pool:
+        binned = pool.submit(Z.bin_cells, camera, eyev, cells4, tile, width, height)
+        front, order = Z.sweep_order(eyev, cells4)
+        ranges = binned.result()
+    ntx, nty = -(-width // tile), -(-height // tile)
+    cells, offsets = tile_lists(ranges, order, ntx, nty)
+    tiles = src.tiles
+    listed = [0]
+
+    def launches() -> Iterator[tuple]:
+        for a, b in src.chunks():
+            lo, hi = int(offsets[a]), int(offsets[b])
+            listed[0] += hi - lo
+            yield tiles[a:b], cells[lo:hi], offsets[a:b + 1] - lo
+
+    for x0, y0, img in sweep_tiles(rt, camera, tf, width, height, tile, memory, Z.CAPACITY, st,
+                                   (eyev, cells4, front, mesh.cells), launches(), cancel):
+        src.deliver(x0, y0, img)
+    st.cells_projected = listed[0]
+
+
+def _ooc_rank(path: Path, camera: Any, tf: Any, width: int, height: int, tile: int, memory: int,
+              src: _Source, st: RenderStats, cancel: Any, rt: Any, prefetch: int = 2) -> None:
+    """Out-of-core ZSweep of this rank's chunks, with render_ooc's pieces; the prefetcher's need
+    sequence grows by each chunk's metacells as the chunk arrives."""
+    import threading
+
+    from viewer.io.ugc import MetacellFile
+    from viewer.render import ooc as O
+    from viewer.render.prefetch import Prefetcher
+    from viewer.render.sweep import TileSweeper, check_cancel
+
+    O.limit_allocator_slack()
+    with MetacellFile(path) as f:
+        st.cells, st.metacells_total, st.bytes_read = int(f.meta.get("n_cells", 0)), len(f.index), 0
+        budget, step = O._check_budget(f, memory, tile, prefetch)
+        near, _, mtiles = O.metacell_screen(f.index, camera, tile, width, height)
+        lists = O._tile_lists(near, mtiles, tile, width, height)
+        lock = threading.Lock()
+        st["cells_read"] = 0
+
+        def load(k: int) -> tuple[Any, int]:
+            prep = O.prepare(f, k, camera, tile, width, height)
+            with lock:
+                st["bytes_read"] += int(f.index["nbytes"][k])
+                st["cells_read"] += int(f.index["n_cells"][k])
+            return prep, prep.nbytes
+
+        sweeper = TileSweeper(rt, camera, tf, width, height, tile, memory, capacity=O.CAPACITY, stats=st)
+        base_lists = sweeper.lists_bytes
+
+        def external() -> int:
+            return st["pool_bytes"] + sweeper.lists_bytes - base_lists
+
+        st["pool_bytes"] = 0
+        st["projected_cells"] = 0
+        pf = Prefetcher(load, lambda k: O._estimate(f.index, k), [], budget, prefetch, st, external)
+
+        def flush() -> None:
+            for x0, y0, img in sweeper.flush():
+                src.deliver(x0, y0, img)
+
+        try:
+            for a, b in src.chunks(flush):
+                with pf.lock:  # this chunk's need sequence, in sweep order
+                    pf.seq.extend(int(k) for t in range(a, b) for k in lists[t])
+                for t in range(a, b):
+                    check_cancel(cancel)
+                    src.poll()
+                    x0, y0, tw, th = src.tiles[t]
+                    sweeper.begin(x0, y0, tw, th)
+                    O._sweep_tile(sweeper, pf, lists[t], near, (x0 // tile, y0 // tile), step, st, cancel)
+                    sweeper.finish()
+                    pf.release_all()
+                    for tx0, ty0, img in sweeper.completed():
+                        src.deliver(tx0, ty0, img)
+            flush()
+        finally:
+            pf.close()
+
+
+def peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+SUMMED = ("bytes_read", "metacells_read", "batches", "overflow_retries", "capacity_growths", "tiles_early_out",
+          "cells_projected", "projected_cells", "prefetch_hits", "launches", "bytes_to_device",
+          "bytes_from_device")
+
+
+def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, width: int, height: int, *,
+                    memory: int = 64 << 20, tile: int | None = None, sink: Any = None,
+                    stats: RenderStats | dict | None = None, cancel: Any = None,
+                    on_progress: Callable[[int, int], None] | None = None, runtime: Any = None,
+                    input_bytes: int = 0) -> RenderStats:
+    """Collective: render with ``method`` ('zsweep' or 'ooc') over the ranks of ``comm``.
+
+    ``source``: the mesh (a :class:`~viewer.model.TetMesh`, read by each rank) for zsweep, the
+    ``.ugc`` path for ooc. ``sink``: rank 0's (the other ranks' is ignored); rank 0 closes it, or
+    aborts it on any rank's error. Every rank returns its :class:`RenderStats`; rank 0's has the
+    job's totals and ``ranks``, one entry per rank. Errors are agreed: a UgviewError on rank 0,
+    :class:`RankFailed` elsewhere.
+    """
+    from viewer.render.cl import get_runtime, note_device
+    from viewer.render.sweep import default_tile, tiles_of
+
+    check_method(method)
+    rank, size = comm.Get_rank(), comm.Get_size()
+    if _HOSTS is None or len(_HOSTS) != size:
+        hosts(comm)
+    st = RenderStats.of(stats)
+    t_start = time.perf_counter()
+    cpu0 = time.process_time()
+    master = None
+
+    def setup() -> Any:
+        nonlocal master
+        rt = runtime or get_runtime()
+        own_tile = int(tile or default_tile(rt, in_core=method == "zsweep"))
+        return rt, own_tile
+
+    rt, own_tile = phase(comm, setup)
+    the_tile = comm.bcast(own_tile, root=0)  # every rank cuts the same tiles
+    snap = rt.counters.snapshot() if hasattr(rt, "counters") else None
+    tiles = list(tiles_of(width, height, the_tile))
+    ntx = -(-width // the_tile)
+    if rank == 0:
+        master = Master(comm, tiles, ntx, sink, memory, on_progress)
+    src = _Source(comm, master, tiles, ntx)
+    budget = memory  # rank 0's bands wait within its --memory too
+    if master is not None:
+        budget = max(memory // 2, memory - master.window * the_tile * width * 16)
+    barrier(comm)
+    t_render = time.perf_counter()
+    error: BaseException | None = None
+    try:
+        if method == "zsweep":
+            _zsweep_rank(source, camera, tf, width, height, the_tile, budget, src, st, cancel, rt)
+            st.cells = source.n_cells
+            st["cells_read"] = source.n_cells
+            st.bytes_read = int(input_bytes)
+        else:
+            _ooc_rank(Path(source), camera, tf, width, height, the_tile, budget, src, st, cancel, rt)
+    except Exception as e:  # noqa: BLE001 - agreed below, so no rank waits for a dead one
+        error = e
+    if rank == 0:
+        if error is not None:
+            master.stop()
+        try:
+            master.finish()
+        except BaseException as e:  # noqa: BLE001 - agreed below
+            error = error or e
+        error = error or master.sink_error
+    else:
+        w = src.worker
+        if error is not None:
+            w.fail()
+        with contextlib.suppress(Exception):
+            w.drain()
+        w.end()
+    seconds = time.perf_counter() - t_render
+    entry = {"rank": rank, "host": socket.gethostname(), "seconds": round(seconds, 4),
+             "busy_seconds": round(max(0.0, seconds - src.waited[0]), 4), "tiles": src.count,
+             "cells_read": int(st.get("cells_read", 0)), "bytes_read": int(st.bytes_read),
+             "peak_rss_mb": round(peak_rss_mb(), 1)}
+    counters = {k: st.get(k, 0) for k in SUMMED}
+    msg = agree(comm, error)
+    gathered = comm.gather((entry, counters), root=0)
+    if msg is not None:
+        if rank == 0 and sink is not None:
+            sink.abort()
+        raise_agreed(comm, msg)
+    if snap is not None:
+        note_device(st, rt, snap)
+    st.method, st.width, st.height, st.tile, st.tiles = method, width, height, the_tile, len(tiles)
+    if rank == 0:
+        ranks = [g[0] for g in gathered]
+        for k in SUMMED:
+            total = sum(g[1].get(k, 0) or 0 for g in gathered)
+            if total:
+                st[k] = total
+        busy = [r["busy_seconds"] for r in ranks]
+        st["ranks"] = ranks
+        st["mpi"] = {"size": size, "chunks": len(master.chunks), "chunk_tiles": master.chunks[0][1]
+                     - master.chunks[0][0], "window_bands": master.window,
+                     "max_buffered_tiles": master.max_buffered,
+                     "load_imbalance": round(max(busy) / max(1e-9, sum(busy) / len(busy)) - 1.0, 4)}
+        st["cells_read"] = sum(r["cells_read"] for r in ranks)
+    st.seconds = time.perf_counter() - t_start
+    st.cpu_seconds = time.process_time() - cpu0
+    st.us_per_cell = 1e6 * st.seconds / max(1, st.cells)
+    return st
+
+
+# --------------------------------------------------------- killed outright
+WATCHER = r"""
+import os, sys, time
+sys.stdin.buffer.read()            # returns when the rank ends, however it ends
+pid, tag = int(sys.argv[1]), sys.argv[2] + sys.argv[1] + "."
+for _ in range(600):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        break
+    except OSError:
+        pass
+    time.sleep(0.05)
+else:
+    sys.exit(0)
+for d in sys.argv[3:]:
+    try:
+        names = os.listdir(d)
+    except OSError:
+        continue
+    for n in names:
+        if tag in n:
+            try:
+                os.unlink(os.path.join(d, n))
+            except OSError:
+                pass
+"""
+
+
+def watch_temporaries(folders: list[str | Path]) -> Any:
+    """Start a watcher that removes this process's temporaries in ``folders`` once it has died
+    (``mpiexec`` ends the other ranks with SIGKILL when one dies: no clean-up of their own runs).
+    Returns the watcher; :func:`stop_watching` ends it after a normal exit."""
+    import subprocess
+
+    from viewer.io.atomic import TMP_TAG
+
+    dirs = sorted({str(Path(f).resolve()) for f in folders})
+    try:
+        return subprocess.Popen([sys.executable, "-c", WATCHER, str(os.getpid()), TMP_TAG, *dirs],
+                                stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                start_new_session=True, close_fds=True)
+    except OSError:
+        return None
+
+
+def stop_watching(proc: Any) -> None:
+    if proc is None:
+        return
+    with contextlib.suppress(Exception):
+        proc.kill()
+        proc.wait(5)
+    with contextlib.suppress(Exception):
+        proc.stdin.close()
+
+
+__all__ = ["MIR_MESSAGE", "Master", "RankFailed", "Worker", "agree", "check_method", "chunks_of", "configure_env",
+           "configure_local", "launched_size", "phase", "render_parallel", "watch_temporaries", "window_bands",
+           "world"]
