@@ -1,17 +1,26 @@
-"""Viewer benchmarks: UI frame time while Blunt Fin x8 renders out of core; TF-edit re-composite time.
+"""The window measured as a user feels it: events injected into a real window, pixels read back.
 
-1. **Frame time.** The window opens Blunt Fin x8 (1.5 M cells, over the 64 MB
-   budget, so ``auto`` renders it with out-of-core ZSweep, metacells streamed
-   by the prefetch threads). A scripted user orbits for a while (coarse images
-   follow) and then lets go (full-resolution tiles stream in). Every frame's
-   time is recorded, swap included; the issue asks for under 33 ms.
-2. **Re-composite.** Blunt Fin at 512 x 512: MIR projects and sorts once, then
-   each transfer-function edit re-composites the cached intersections
-   (``MirView.composite``) plus the window's conversion to display bytes; the
-   issue asks for at most 100 ms an edit.
+Opens ``ugview view`` 's window (GLFW + moderngl under Xvfb, Mesa llvmpipe) on
+Blunt Fin at the default size (880 x 720 view + 380 px panel = 1260 x 720) and
+injects, through the same callbacks GLFW calls:
 
-``python benchmarks/window.py`` (needs an X display or Xvfb); writes the
-"Viewer" section of benchmarks/results.md. ``--quick`` uses a shorter script.
+- **camera drag**: left button down in the view, the cursor moving 4 px a frame;
+- **wheel zoom**: one wheel step at a time;
+- **TF drag**: the top opacity point dragged down 8 px a frame in the editor;
+- **double-click add**: two clicks on the opacity plot (ImGui's double-click);
+- **colour-map change**: the preset the combo sets (the editor's action, no combo clicks).
+
+After each event the window is stepped frame by frame, every frame read back
+(``glReadPixels``); the *latency* of an event is the time from the event to
+the end of the first frame whose view pixels differ from those before it
+(a coarse image, a preview or the exact one: whatever reached the screen);
+*to exact* is the time from the end of the gesture to the exact full image on
+screen. UI frame times are those of the frames during the gesture (poll,
+worker results, ImGui, draw, swap; the read-back is not counted).
+
+``python benchmarks/window.py [--quick] [--x8 PATH] [--x64 PATH]``; writes the
+"Window, end to end" section of benchmarks/results.md. Blunt Fin x8 / x64 are
+made with ``ugview generate subdivide`` (into /tmp, not the repository).
 """
 
 from __future__ import annotations
@@ -19,7 +28,6 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import statistics
 import subprocess
 import sys
 import time
@@ -43,26 +51,10 @@ def _common():  # noqa: ANN202 - benchmarks/common.py, loaded by path
 
 
 _c = _common()
-DATA, WORK, machine, markdown_table = _c.DATA, _c.WORK, _c.machine, _c.markdown_table
-ugview_cmd, write_section = _c.ugview_cmd, _c.write_section
-
+DATA, machine, markdown_table, ugview_cmd, write_section = (_c.DATA, _c.machine, _c.markdown_table,
+                                                             _c.ugview_cmd, _c.write_section)
 MEMORY = 64 << 20
-
-
-def ensure_inputs() -> tuple[Path, Path]:
-    """Blunt Fin and Blunt Fin x8 as .ugm in benchmarks/_work/viewer (made once; a folder of its own,
-    so other benchmarks rebuilding their inputs do not pull files from under this one)."""
-    work = WORK / "viewer"
-    work.mkdir(parents=True, exist_ok=True)
-    bf, bf8 = work / "bluntfin.ugm", work / "bluntfin8.ugm"
-    if not bf.exists():
-        if not (DATA / "bluntfinxyz.bin").exists():
-            sys.exit(f"benchmarks/window.py: {DATA} has no Blunt Fin data")
-        subprocess.run(ugview_cmd("import", DATA / "bluntfinxyz.bin", "--q", DATA / "bluntfinq.bin",
-                                  "-o", bf, "--quiet"), check=True)
-    if not bf8.exists():
-        subprocess.run(ugview_cmd("generate", "subdivide", bf, "--levels", "1", "-o", bf8, "--quiet"), check=True)
-    return bf, bf8
+SIZE = (880, 720)
 
 
 def ensure_display() -> subprocess.Popen | None:
@@ -73,7 +65,7 @@ def ensure_display() -> subprocess.Popen | None:
     if xvfb is None:
         sys.exit("benchmarks/window.py: no DISPLAY and no Xvfb")
     r, w = os.pipe()
-    proc = subprocess.Popen([xvfb, "-displayfd", str(w), "-screen", "0", "1280x1024x24", "-nolisten", "tcp"],
+    proc = subprocess.Popen([xvfb, "-displayfd", str(w), "-screen", "0", "1400x900x24", "-nolisten", "tcp"],
                             pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     os.close(w)
     with os.fdopen(r) as f:
@@ -81,13 +73,94 @@ def ensure_display() -> subprocess.Popen | None:
     return proc
 
 
-def frame_stats(ms: np.ndarray) -> list:
-    return [len(ms), float(np.median(ms)), float(np.percentile(ms, 95)), float(np.percentile(ms, 99)),
-            float(ms.max()), float((ms > 33.0).mean() * 100)]
+def ensure_bluntfin(work: Path) -> Path:
+    bf = work / "bluntfin.ugm"
+    if not bf.exists():
+        subprocess.run(ugview_cmd("import", DATA / "bluntfinxyz.bin", "--q", DATA / "bluntfinq.bin",
+                                  "-o", bf, "--quiet"), check=True)
+    return bf
 
 
-def bench_frames(path: Path, size: tuple[int, int], orbit_s: float, timeout: float) -> dict:
-    """Frame times of an idle window, of a drag (coarse renders) and of a full out-of-core render."""
+class Probe:
+    """Steps a window, reads every frame back and times events to changed pixels."""
+
+    def __init__(self, app) -> None:  # noqa: ANN001 - ViewerApp
+        self.app = app
+        self.frames: list[float] = []
+
+    def frame(self) -> np.ndarray:
+        t0 = time.perf_counter()
+        shot = self.app.step(capture=True)
+        self.frames.append(self.app.frame_times[-1])
+        _ = t0
+        return self.app.view_pixels(shot)
+
+    def settle(self, timeout: float = 600.0) -> tuple[np.ndarray, float]:
+        """Frames until the exact image is on screen; (pixels, seconds)."""
+        t0 = time.perf_counter()
+        view = self.frame()
+        while not self.app.full_done:
+            if time.perf_counter() - t0 > timeout:
+                raise TimeoutError("window: no exact image")
+            view = self.frame()
+        return self.frame(), time.perf_counter() - t0
+
+    def until_changed(self, before: np.ndarray, t_event: float, timeout: float = 30.0) -> tuple[np.ndarray, float]:
+        """Frames until the view differs from ``before``; (pixels, seconds since ``t_event``)."""
+        while True:
+            view = self.frame()
+            now = time.perf_counter()
+            if not np.array_equal(view, before):
+                return view, now - t_event
+            if now - t_event > timeout:
+                return view, float("nan")
+
+
+def gesture_drag(p: Probe, start: tuple[float, float], step: tuple[float, float], moves: int,
+                 button: int, on_view: bool = True) -> dict:
+    """Press, ``moves`` cursor moves (one a frame after the last change showed), release."""
+    import glfw
+
+    app = p.app
+    before, _ = p.settle()
+    app.on_cursor_pos(None, *start)
+    p.frame()
+    p.frame()
+    app.on_mouse_button(None, button, glfw.PRESS, 0)
+    before = p.frame()
+    p.frames.clear()
+    lat = []
+    x, y = start
+    for _ in range(moves):
+        x, y = x + step[0], y + step[1]
+        t = time.perf_counter()
+        app.on_cursor_pos(None, x, y)
+        before, dt = p.until_changed(before, t, timeout=10.0)
+        lat.append(dt)
+    ui = list(p.frames)
+    t = time.perf_counter()
+    app.on_mouse_button(None, button, glfw.RELEASE, 0)
+    _, exact = p.settle()
+    return {"latency": lat, "ui": ui, "exact": exact, "since_release": time.perf_counter() - t}
+
+
+def gesture_repeat(p: Probe, act, n: int) -> dict:  # noqa: ANN001 - act() injects one event
+    """``n`` single events, each after the exact image of the one before."""
+    lat, exact, ui = [], [], []
+    for k in range(n):
+        before, _ = p.settle()
+        p.frames.clear()
+        t = time.perf_counter()
+        act(k)
+        _, dt = p.until_changed(before, t)
+        lat.append(dt)
+        _, _ = p.settle()
+        exact.append(time.perf_counter() - t)
+        ui += p.frames
+    return {"latency": lat, "ui": ui, "exact": float(np.median(exact))}
+
+
+def bench(path: Path, quick: bool, label: str) -> tuple[list[list], str]:
     import glfw
 
     from viewer.app.interaction import default_camera
@@ -96,127 +169,121 @@ def bench_frames(path: Path, size: tuple[int, int], orbit_s: float, timeout: flo
     from viewer.model.session import Session
     from viewer.model.transfer import TransferFunction
 
+    t_open = time.perf_counter()
     scene = open_scene(str(path), memory=MEMORY)
-    s = Session(input=str(path), camera=default_camera(scene.bounds), size=size, memory=MEMORY,
-                tf=TransferFunction.default(scene.scalar_range, scene.bounds))
+    s = Session(input=str(path), camera=default_camera(scene.bounds), size=SIZE, memory=MEMORY,
+                tf=TransferFunction.default(scene.scalar_range, scene.bounds),
+                overlays={"bounding_box": False, "wireframe": False})   # pixels: the volume's alone
     app = ViewerApp(scene, s, visible=True)
+    p = Probe(app)
+    rows = []
     try:
-        t0 = time.perf_counter()
-        app.run_until(lambda: app.full_done, timeout=timeout)   # metacells built, first full image
-        first = time.perf_counter() - t0
-        app.frame_times.clear()
-        for _ in range(60):
-            app.step()
-        idle = np.array(app.frame_times) * 1000
+        _, first = p.settle()
+        first = time.perf_counter() - t_open
         x0, y0, w, h = app.view_rect
-        app.on_cursor_pos(None, x0 + w / 2, y0 + h / 2)
-        app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.PRESS, 0)
-        app.frame_times.clear()
-        t_end, k = time.perf_counter() + orbit_s, 0
-        while time.perf_counter() < t_end:                      # a user dragging: 3 px a frame
-            k += 1
-            app.on_cursor_pos(None, x0 + w / 2 + 3 * k, y0 + h / 2)
+        n = 6 if quick else 20
+        r = gesture_drag(p, (x0 + w / 2, y0 + h / 2), (4, 0), n, glfw.MOUSE_BUTTON_LEFT)
+        rows.append(["camera drag", r])
+
+        def wheel(k: int) -> None:
+            app.on_cursor_pos(None, x0 + w / 2, y0 + h / 2)
+            app.on_scroll(None, 0, 1 if k % 2 == 0 else -1)
+
+        rows.append(["wheel zoom", gesture_repeat(p, wheel, 3 if quick else 6)])
+        ed = app.panels.tf_editor
+        px, py, pw, ph = ed.plot_rect
+        app.on_cursor_pos(None, px + pw / 2, py + ph / 2)      # the pointer reaches the editor first
+        for _ in range(3):
+            p.frame()
+        p.settle()
+        t_prep = time.perf_counter()
+        from viewer.app.scheduler import COARSE, FULL
+
+        be = app.backend
+        while not (be.can_recomposite(app.view_state(), FULL) and be.can_recomposite(app.view_state(), COARSE)
+                   and not app.scheduler.busy):                 # the MIR views built ahead (on hover)
+            p.frame()
+        prep = time.perf_counter() - t_prep
+        proj0 = app.backend.projections
+        tx, ty = ed.point_pixels[-1]
+        r = gesture_drag(p, (tx, ty), (0, 8), n, glfw.MOUSE_BUTTON_LEFT, on_view=False)
+        rows.append(["TF drag", r])
+
+        def dclick(k: int) -> None:
+            x = px + pw * (0.3 + 0.1 * k)
+            y = py + ph * 0.5
+            app.on_cursor_pos(None, x, y)
             app.step()
-        drag = np.array(app.frame_times) * 1000
-        app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.RELEASE, 0)
-        app.frame_times.clear()
-        t1 = time.perf_counter()
-        app.run_until(lambda: app.full_done, timeout=timeout)   # the full render streams in
-        full_s = time.perf_counter() - t1
-        full = np.array(app.frame_times) * 1000
-        st = dict(app.last_stats)
+            for _ in range(2):
+                app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.PRESS, 0)
+                app.step()
+                app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.RELEASE, 0)
+                app.step()
+
+        rows.append(["double-click add", gesture_repeat(p, dclick, 3 if quick else 5)])
+        names = [nm for nm in ed.presets if nm != ed.preset] + [ed.preset]
+
+        def cmap(k: int) -> None:
+            from viewer.app import tf_edit
+
+            lo, hi = tf_edit.scalar_span(app.tf)
+            ed.set_tf(app.tf.with_colormap(names[k % len(names)], (lo, hi)))
+
+        rows.append(["colour-map change", gesture_repeat(p, cmap, 3 if quick else 5)])
+        reproj = app.backend.projections - proj0
     finally:
         app.close()
-    return {"idle": idle, "drag": drag, "full": full, "full_s": full_s, "first_s": first, "stats": st,
-            "cells": scene.n_cells}
-
-
-def bench_recomposite(path: Path, edits: int) -> dict:
-    """ms per TF edit: MirView.composite at 512 x 512 and the conversion to display bytes."""
-    from viewer.app import tf_edit
-    from viewer.app.interaction import default_camera
-    from viewer.app.scene import open_scene
-    from viewer.app.scheduler import display_rgba8
-    from viewer.model.transfer import TransferFunction
-    from viewer.render.mir import render_mir
-
-    scene = open_scene(str(path), memory=MEMORY)
-    cam = default_camera(scene.bounds)
-    tf = TransferFunction.default(scene.scalar_range, scene.bounds)
-    t = time.perf_counter()
-    mst: dict = {}
-    view = render_mir(path, cam, tf, 512, 512, memory=MEMORY, stats=mst)
-    build = time.perf_counter() - t
-    comp, conv = [], []
-    try:
-        for k in range(edits):  # drag the upper opacity end point down, step by step
-            tf = tf_edit.move_opacity_point(tf, len(tf.opacity) - 1, 0, 1.0 - 0.6 * (k + 1) / edits)
-            t = time.perf_counter()
-            img = view.composite(tf)
-            comp.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            display_rgba8(img, tf.background)
-            conv.append(time.perf_counter() - t)
-    finally:
-        n = view.n_records
-        view.close()
-    # while a point is being dragged the window shows quarter-resolution composites first
-    small = render_mir(path, cam, tf, 128, 128, memory=MEMORY)
-    coarse = []
-    try:
-        for k in range(edits):
-            tf = tf_edit.move_opacity_point(tf, len(tf.opacity) - 1, 0, 0.4 + 0.6 * (k + 1) / edits)
-            t = time.perf_counter()
-            display_rgba8(small.composite(tf), tf.background)
-            coarse.append(time.perf_counter() - t)
-    finally:
-        small.close()
-    return {"coarse_ms": 1000 * np.array(coarse), "build_s": build, "composite_ms": 1000 * np.array(comp), "convert_ms": 1000 * np.array(conv),
-            "records": n, "cache_hit": bool(mst.get("cache_hit"))}
+    out = []
+    for name, r in rows:
+        lat = np.array(r["latency"]) * 1000
+        ui = np.array(r["ui"]) * 1000
+        out.append([label, name, len(lat), float(np.nanmedian(lat)), float(np.nanpercentile(lat, 95)),
+                    float(np.median(ui)), float(np.percentile(ui, 95)), float(ui.max()), r["exact"]])
+    note = (f"{label}: first exact image {first:.1f} s after opening; MIR views built ahead on hovering the "
+            f"TF editor {prep:.1f} s; projections during the TF edits: {reproj}.")
+    return out, note
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="a shorter drag and fewer edits")
-    ap.add_argument("--size", default="512x512")
+    ap.add_argument("--quick", action="store_true", help="fewer events a gesture")
+    ap.add_argument("--x8", type=Path, help="Blunt Fin x8 .ugm (ugview generate subdivide --levels 1)")
+    ap.add_argument("--x64", type=Path, help="Blunt Fin x64 .ugm (--levels 2)")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/ugview-bench-window"))
+    ap.add_argument("--no-write", action="store_true", help="print, do not write results.md")
     args = ap.parse_args()
-    size = tuple(int(v) for v in args.size.split("x"))
-    os.environ.setdefault("XDG_CACHE_HOME", str(WORK / "viewer" / "cache"))
-    bf, bf8 = ensure_inputs()
+    args.work.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("UGVIEW_CACHE", str(args.work / "cache"))
+    os.environ.setdefault("XDG_CACHE_HOME", str(args.work / "cache"))
+    inputs = [("Blunt Fin", ensure_bluntfin(args.work))]
+    inputs += [(lab, p) for lab, p in (("x8", args.x8), ("x64", args.x64)) if p]
     xvfb = ensure_display()
+    rows: list[list] = []
+    notes: list[str] = []
     try:
-        fr = bench_frames(bf8, size, orbit_s=3.0 if args.quick else 8.0, timeout=900)
+        for label, path in inputs:
+            r, note = bench(path, args.quick, label)
+            rows += r
+            notes.append(note)
     finally:
         if xvfb is not None:
             xvfb.terminate()
             xvfb.wait()
-    rc = bench_recomposite(bf, edits=5 if args.quick else 15)
     load = os.getloadavg()[0]
-    st = fr["stats"]
-    head = ["phase", "frames", "median ms", "p95 ms", "p99 ms", "max ms", "% over 33 ms"]
-    rows = [[name, *frame_stats(fr[key])] for name, key in
-            (("idle window", "idle"), ("dragging (coarse renders)", "drag"), ("full render streaming", "full"))]
-    body = [f"### UI frame time, Blunt Fin x8 ({fr['cells']:,} cells) out of core, {size[0]}x{size[1]} view", "",
-            markdown_table(head, rows), "",
-            f"Full render after the drag: {fr['full_s']:.1f} s with `{st.get('method')}` "
-            f"(metacells read {st.get('metacells_read', 'n/a')}, resident max "
-            f"{st.get('max_resident_metacells', 'n/a')}, {st.get('bytes_read', 0) / 2**20:.1f} MB read); "
-            f"first image incl. building the metacells: {fr['first_s']:.1f} s. A frame is poll + worker "
-            "results + ImGui + draw + swap (Mesa llvmpipe under Xvfb).", "",
-            "### Transfer-function edit, Blunt Fin 512x512 (MIR re-composite of cached intersections)", "",
-            markdown_table(["step", "median ms", "max ms"], [
-                ["MirView.composite", statistics.median(rc["composite_ms"]), float(rc["composite_ms"].max())],
-                ["to display bytes", statistics.median(rc["convert_ms"]), float(rc["convert_ms"].max())],
-                ["while dragging: 128x128 composite + bytes", statistics.median(rc["coarse_ms"]),
-                 float(rc["coarse_ms"].max())]]), "",
-            f"{rc['records']:,} cached segments; "
-            + (f"read from the MIR cache of an earlier run in {rc['build_s']:.1f} s." if rc["cache_hit"] else
-               f"projecting and sorting them once took {rc['build_s']:.1f} s."),
-            "", f"Machine: {machine()}; 1-minute load average at the end {load:.1f} (the 2 cores are shared). "
-            f"`python benchmarks/window.py{' --quick' if args.quick else ''}`"]
-    text = "\n".join(body)
+    head = ["mesh", "gesture", "events", "latency median ms", "latency p95 ms", "UI frame median ms",
+            "UI frame p95 ms", "UI frame max ms", "to exact s"]
+    text = "\n".join([
+        f"Window {SIZE[0] + 380}x{SIZE[1]} ({SIZE[0]}x{SIZE[1]} view) under Xvfb (Mesa llvmpipe), events injected "
+        "through the GLFW callbacks, every frame read back; latency = event to the first changed view pixels "
+        "(coarse, preview or exact), *to exact* = end of the gesture to the exact image (median for single "
+        "events). UI frames exclude the read-back.", "",
+        markdown_table(head, rows), "", " ".join(notes), "",
+        f"Machine: {machine()}; 1-minute load average at the end {load:.1f}: the 2 cores are shared with other "
+        f"agents' builds and tests, so absolute times are noisy. "
+        f"`python benchmarks/window.py{' --quick' if args.quick else ''}`"])
     print(text)
-    write_section("Viewer", text)
+    if not args.no_write:
+        write_section("Window, end to end", text)
     return 0
 
 

@@ -40,3 +40,10 @@ def test_view_without_a_display_is_one_line_and_status_2(tmp_path):
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("ugview: error:")]
     assert len(lines) == 1 and "display" in lines[0]
     assert "Traceback" not in r.stderr
+
+
+def test_view_help_lists_the_keys_and_how_to_quit(tmp_path):
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path), UGVIEW_CACHE=str(tmp_path))
+    r = _run(["view", "--help"], env)
+    assert r.returncode == 0
+    assert "Esc or Q" in r.stdout and "quit" in r.stdout and "?" in r.stdout

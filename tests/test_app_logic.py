@@ -215,3 +215,48 @@ def test_a_transfer_function_change_alone_does_not_cancel_the_full_render(tiny_s
     finally:
         gate.set()
         sched.close()
+
+
+def test_tf_edits_hold_full_work_while_dragging_and_cancel_stale_recomposites(tiny_scene):
+    """With a re-compositable view: a held drag gets coarse jobs only; a new TF stops a stale full composite."""
+    from viewer.app.scheduler import COARSE, FULL, Scheduler, ViewState
+
+    gate = threading.Event()
+    levels = []
+
+    class Backend:
+        def can_recomposite(self, state, level=FULL):
+            return True
+
+        def __call__(self, req, sink, cancel, stats, on_progress):
+            levels.append(req.level)
+            if sink is not None:
+                gate.wait(5)
+                return None
+            return np.zeros((req.height, req.width, 4), np.float32)
+
+    cam = default_camera(tiny_scene.bounds)
+    tf = TransferFunction.default(tiny_scene.scalar_range, tiny_scene.bounds)
+    sched = Scheduler(Backend(), settle=0.0)
+    try:
+        a = ViewState.of(cam, tf, "auto", 8, 8)
+        sched.set_view(a)
+        _wait(sched, lambda: sched.job is not None and sched.job[1].level == FULL)
+        running = sched.job[2]
+        sched.set_view(ViewState.of(cam, tf_edit.set_unit_distance(tf, 3.0), "auto", 8, 8))
+        assert running.is_set()                        # a stale re-composite is stopped at once
+        gate.set()
+        sched.hold_full = True                          # a widget is being dragged
+        b = ViewState.of(cam, tf_edit.set_unit_distance(tf, 4.0), "auto", 8, 8)
+        sched.set_view(b)
+        _wait(sched, lambda: sched.shown_coarse == b)
+        n = len(levels)
+        time.sleep(0.1)
+        sched.drain()
+        sched.tick()
+        assert levels[-1] == COARSE and sched.shown_full != b and len(levels) == n
+        sched.hold_full = False                         # mouse-up: the full image follows
+        _wait(sched, lambda: sched.shown_full == b)
+    finally:
+        gate.set()
+        sched.close()

@@ -155,6 +155,29 @@ def test_dragging_an_opacity_point_recomposites_the_cached_mir_view(app):
     assert ("coarse", "mir re-composite") in seen and seen[-1] == ("full", "mir re-composite")
 
 
+def test_edits_with_a_still_camera_never_reproject(app):
+    """Pointer on the TF editor: the MIR views are built ahead once; every edit after is a composite."""
+    from viewer.app import tf_edit
+    from viewer.app.scheduler import COARSE, FULL
+
+    settle(app)
+    editor = app.panels.tf_editor
+    x, y, w, h = editor.plot_rect
+    app.on_cursor_pos(None, x + w / 2, y + h / 2)       # hover the plot
+    be = app.backend
+    app.run_until(lambda: be.can_recomposite(app.view_state(), FULL)
+                  and be.can_recomposite(app.view_state(), COARSE) and not app.scheduler.busy, timeout=90)
+    before = be.projections
+    for k in range(4):
+        editor.set_tf(tf_edit.move_opacity_point(app.tf, len(app.tf.opacity) - 1, 0, 0.3 + 0.15 * k))
+        for _ in range(3):
+            app.step()                                   # a coarse composite follows
+        shot = settle(app)
+        assert app.last_stats["method"] == "mir re-composite"
+        assert np.abs(shot - offline(app)).max() <= 1
+    assert be.projections == before
+
+
 def test_resizing_the_window_renders_at_the_new_size(app):
     import glfw
 
@@ -227,6 +250,32 @@ def test_session_saved_from_the_window_reopens_the_same_view(app, tmp_path):
     assert np.abs(settle(app) - want).mean() > 1
     app.apply_session(saved)
     assert np.abs(settle(app) - want).max() <= 1
+
+
+def test_question_mark_shows_the_keys_and_esc_hides_them(app):
+    import glfw
+
+    plain = settle(app)
+    x0, y0, w, h = app.view_rect
+    app.on_cursor_pos(None, x0 + w / 2, y0 + h / 2)
+    app.on_char(None, ord("?"))
+    assert app.show_help
+    shown = app.view_pixels(app.run_until(lambda: True, capture=True)).astype(int)
+    assert (np.abs(shown - plain).sum(axis=2) > 30).mean() > 0.05   # the list is drawn over the view
+    app.on_key(None, glfw.KEY_ESCAPE, 0, glfw.PRESS, 0)             # Esc closes the list, not the window
+    assert not app.show_help and not glfw.window_should_close(app.window)
+    assert np.abs(settle(app) - plain).max() <= 1
+
+
+def test_the_panel_says_which_image_is_on_screen(app):
+    settle(app)
+    st = app.screen_status()
+    assert st.showing == "exact" and st.line() == "exact image" and st.note == ""
+    assert app.first_image_s is not None
+    app.model.orbit(30, 0)
+    app.step()
+    st = app.screen_status()
+    assert st.showing != "exact"
 
 
 def test_close_stops_every_thread(app):

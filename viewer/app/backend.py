@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from viewer.app.scene import Scene
-from viewer.app.scheduler import FULL, RenderRequest, ViewState
+from viewer.app.scheduler import FULL, PREPARE, RenderRequest, ViewState
 from viewer.model.camera import Camera
 from viewer.model.transfer import TransferFunction
 from viewer.render.image import ArraySink, Sink
@@ -42,6 +42,7 @@ class RenderBackend:
         self._kind: str | None = None
         self._metacell_path: Path | None = None
         self._lock = threading.Lock()
+        self.projections = 0   # renders that projected the mesh (not re-composites): tests count them
 
     # ------------------------------------------------------------ policy
     def resolve(self, method: str) -> str:
@@ -61,6 +62,21 @@ class RenderBackend:
             kept = self.mir_views.get(level)
             return kept is not None and kept[0] == _geometry(state)
 
+    def needs_prepare(self, state: ViewState, level: str) -> bool:
+        """Whether a MIR view of this camera at ``level`` should be built ahead (the camera rests,
+        a transfer-function edit would otherwise wait for a projection)."""
+        return (self.tf_edits_use_mir and self.resolve(state.method) != "reference"
+                and not self.can_recomposite(state, level))
+
+    def _prepare(self, req: RenderRequest, cam: Camera, tf: TransferFunction, kw: dict) -> None:
+        level = req.level[len(PREPARE):]
+        if self.needs_prepare(req.state, level):
+            self._mir_render(cam, tf, req.width, req.height, dict(kw, sink=None),
+                             keep=(level, _geometry(req.state)))
+            # a second composite puts the records on the device: the first edit is then as fast as the rest
+            self.mir_views[level][1].composite(tf, cancel=kw["cancel"])
+        return None
+
     # ------------------------------------------------------------ render
     def __call__(self, req: RenderRequest, sink: Sink | None, cancel: threading.Event,
                  stats: RenderStats, on_progress: Callable[[int, int], None]) -> np.ndarray | None:
@@ -68,6 +84,8 @@ class RenderBackend:
         stats = RenderStats.of(stats)
         method = self.resolve(req.state.method)
         kw = dict(sink=sink, stats=stats, cancel=cancel, on_progress=on_progress)
+        if req.level.startswith(PREPARE):
+            return self._prepare(req, cam, tf, kw)
         if self.can_recomposite(req.state, req.level):
             return self._composite(req.level, tf, sink, stats, cancel)
         use_mir = self.tf_edits_use_mir and method != "reference"
@@ -85,6 +103,7 @@ class RenderBackend:
     def _render(self, method: str, cam: Camera, tf: TransferFunction, w: int, h: int,
                 kw: dict) -> np.ndarray | None:
         self.last_method = method
+        self.projections += 1
         t0 = time.perf_counter()
         st: RenderStats = kw["stats"]
         st.method = method
@@ -107,6 +126,7 @@ class RenderBackend:
     def _mir_render(self, cam: Camera, tf: TransferFunction, w: int, h: int, kw: dict,
                     keep: tuple | None = None) -> np.ndarray | None:
         self.last_method = "mir"
+        self.projections += 1
         kw["stats"].method = "mir"
         # the dispatcher's default cache: exports and `ugview render` reuse the same entries
         request = Request(self.scene.path, cam, tf, w, h, memory=self.memory, on_progress=kw["on_progress"])

@@ -37,6 +37,8 @@ if TYPE_CHECKING:
 
 COARSE = "coarse"
 FULL = "full"
+PREPARE = "prepare-"   # + level: build what a transfer-function edit re-composites, no image
+TF_SETTLE = 0.03       # a transfer-function edit is still after this (its full image is a re-composite)
 
 
 @dataclass(frozen=True)
@@ -180,6 +182,9 @@ class Scheduler:
         self.progress = (0, 0)                   # tiles done / expected for the running full job
         self.last_done: Message | None = None
         self.last_error = ""
+        self.prepare_levels: tuple[str, ...] = ()   # what to build ahead at rest: the window sets it
+        self.hold_full = False   # the window holds full renders while a widget is dragged (coarse follow)
+        self.prepared: set[tuple] = set()
         self.closed = False
 
     # ----------------------------------------------------------- requests
@@ -190,10 +195,17 @@ class Scheduler:
         self.target = state
         self.changed_at = time.perf_counter()
         job = self.job
-        if job and job[1].level == FULL and not job[0].done() and not state.same_geometry(job[1].state):
-            # stale full work: stop it now. A transfer-function change alone does not stop it:
-            # its geometry (e.g. the MIR intersections being sorted) is what the next edit reuses.
-            job[2].set()
+        if job and job[1].level != COARSE and not job[0].done():
+            if not state.same_geometry(job[1].state):
+                # stale full work: stop it now. A transfer-function change alone does not stop it:
+                # its geometry (e.g. the MIR intersections being sorted) is what the next edit reuses.
+                job[2].set()
+            elif job[1].level == FULL and self._recomposites(job[1].state, FULL):
+                job[2].set()  # a stale re-composite: redoing it for the new TF costs one composite
+
+    def _recomposites(self, state: ViewState, level: str) -> bool:
+        fn = getattr(self.backend, "can_recomposite", None)
+        return bool(fn and fn(state, level))
 
     @property
     def busy(self) -> bool:
@@ -204,17 +216,35 @@ class Scheduler:
         if self.closed or self.target is None or self.busy:
             return
         t = self.target
-        still = time.perf_counter() - self.changed_at >= self.settle
+        settle = self.settle
+        if (t.same_geometry(self.shown_full) or t.same_geometry(self.shown_coarse)) \
+                and self._recomposites(t, FULL):
+            settle = min(settle, TF_SETTLE)   # a TF edit: the full image is one composite away
+        still = time.perf_counter() - self.changed_at >= settle and not self.hold_full
         if self.shown_full == t:
+            self._prepare(t)
             return
         if still:
             self._submit(t, FULL)
         elif self.shown_coarse != t:
             self._submit(t, COARSE)
 
+    def _prepare(self, t: ViewState) -> None:
+        """The exact image is on screen and the worker idle: build ahead what an edit of the
+        transfer function re-composites (the backend says what; ``prepare_levels`` which)."""
+        needs = getattr(self.backend, "needs_prepare", None)
+        if needs is None:
+            return
+        for level in self.prepare_levels:
+            key = (level, t.camera, t.method, t.width, t.height)
+            if key not in self.prepared and needs(t, level):
+                self.prepared.add(key)
+                self._submit(t, PREPARE + level)
+                return
+
     def _submit(self, state: ViewState, level: str) -> None:
         self.generation += 1
-        f = 1 if level == FULL else self.coarse_factor
+        f = 1 if level.endswith(FULL) else self.coarse_factor
         w, h = max(1, state.width // f), max(1, state.height // f)
         req = RenderRequest(self.generation, state, level, w, h)
         cancel = threading.Event()
@@ -269,6 +299,10 @@ class Scheduler:
             if self.job[2].is_set() and m.kind in ("tile", "image"):
                 continue  # cancelled: tiles still in flight belong to a camera no longer shown
             req = self.job[1]
+            if m.level.startswith(PREPARE):
+                if m.kind == "failed":
+                    self.last_error = m.text
+                continue
             if m.kind == "done":
                 self.last_done = m
                 self.last_error = ""

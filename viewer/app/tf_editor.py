@@ -44,6 +44,7 @@ class TFEditor:
         self.point_pixels: list[tuple[float, float]] = []  # opacity points on screen (tests drive drags)
         self.plot_rect = (0.0, 0.0, 0.0, 0.0)
         self.edits = 0
+        self.hovered = False   # the pointer was over the plot in the last frame
 
     @property
     def tf(self) -> TransferFunction:
@@ -95,6 +96,7 @@ class TFEditor:
         pts = np.asarray(tf.opacity, dtype=np.float64)
         implot.plot_line("opacity", np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]))
         self._drag_points(tf, pts)
+        self.hovered = bool(implot.is_plot_hovered())
         pos, size = implot.get_plot_pos(), implot.get_plot_size()
         self.plot_rect = (pos.x, pos.y, size.x, size.y)
         implot.end_plot()

@@ -78,7 +78,7 @@ class ViewerApp:
         self.controller = CameraController()
         self.cursor = (-1.0, -1.0)  # last cursor position seen (window pixels); events carry none
         self.frame_times: deque[float] = deque(maxlen=100_000)
-        self.full_geometry: tuple | None = None   # (camera, w, h) the full texture shows
+        self.full_state: ViewState | None = None   # the view (camera, TF, size) the full texture shows
         self.status = ""
         self.show_help = False
         self.opened_at = time.perf_counter()
@@ -89,6 +89,7 @@ class ViewerApp:
                                              initializer=lower_thread_priority)
         self._prep: Future | None = self._prep_pool.submit(scene.compute_context)
         self.panels = Panels(self)
+        self.model.listeners.append(self._on_state_change)
         self._install_callbacks()
         self.closed = False
 
@@ -218,6 +219,10 @@ class ViewerApp:
         if chr(codepoint) == "?" and not io.want_capture_keyboard:
             self.show_help = not self.show_help
 
+    def _on_state_change(self, old: ViewerState, new: ViewerState) -> None:
+        if new.camera != old.camera or new.method != old.method:
+            self.scheduler.prepare_levels = ()   # MIR views ahead again only near an edit
+
     # ------------------------------------------------------------ actions
     def reset_camera(self) -> None:
         self.model.reset_camera()
@@ -249,6 +254,10 @@ class ViewerApp:
         self.exporter.poll()
         self.image.resize(*self.render_size)
         self.scheduler.set_view(self.view_state())
+        if self.panels.tf_editor.hovered and not self.scheduler.prepare_levels:
+            # the pointer is on the TF editor: an edit is near, have its MIR views ready (built
+            # ahead only then: at every camera rest they would delay the next camera move)
+            self.scheduler.prepare_levels = (COARSE, FULL)
         self.scheduler.tick()
         self._draw_ui_frame()
         shot = self.read_screen() if capture else None
@@ -270,6 +279,9 @@ class ViewerApp:
         self._t_last = now
         imgui.new_frame()
         self.panels.draw()
+        # a widget being dragged (an opacity point, a slider): coarse images follow, the full one
+        # waits for the mouse-up (a full composite cannot be interrupted half-way)
+        self.scheduler.hold_full = imgui.is_any_item_active() and imgui.is_mouse_down(0)
         if self.show_help:
             self.show_help = self.panels.draw_keys(KEYS_HELP, self.view_rect)
         imgui.render()
@@ -308,28 +320,28 @@ class ViewerApp:
             elif m.kind == "image" and m.level == FULL:
                 self._start_full_if_new()
                 self.image.put_tile(0, 0, m.data)
-            elif m.kind == "done":
+            elif m.kind == "done" and m.level in (COARSE, FULL):
                 if self.first_image_s is None:
                     self.first_image_s = time.perf_counter() - self.opened_at
                 self.last_stats = dict(m.stats, seconds=m.stats.get("seconds", m.seconds), level=m.level)
             elif m.kind == "failed":
                 self.status = f"render failed: {m.text}"
 
-    def _geometry(self) -> tuple:
-        st = self.scheduler.job[1].state if self.scheduler.job else self.view_state()
-        return (st.camera, st.width, st.height)
+    def _job_state(self) -> ViewState:
+        return self.scheduler.job[1].state if self.scheduler.job else self.view_state()
 
     def _start_full_if_new(self) -> None:
-        g = self._geometry()
-        if g != self.full_geometry:   # another camera: old full tiles would be wrong here
+        st = self._job_state()
+        if st != self.full_state:   # another camera or TF: old full tiles would be wrong here
             self.image.clear_full()
-            self.full_geometry = g
+            self.full_state = st
 
     def _show_coarse(self, img: np.ndarray) -> None:
         self.image.set_coarse(img)
-        if self._geometry() != self.full_geometry:
+        if self._job_state() != self.full_state:
+            # a coarse image of a newer view (camera or TF edit): it shows, not the stale full one
             self.image.clear_full()
-            self.full_geometry = None
+            self.full_state = None
 
     def _poll_prep(self) -> None:
         if self._prep is None or not self._prep.done():

@@ -19,7 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("view", help="open the interactive viewer (the demo mesh when no INPUT)",
                        description="Orbit, zoom and pan a volume-rendered mesh; edit the transfer function; "
                                    "export screenshots. Left-drag orbits, right-drag or wheel zooms, "
-                                   "middle- or shift-drag pans, R resets.")
+                                   "middle- or shift-drag pans, R resets.",
+                       epilog=keys_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", metavar="INPUT", nargs="?", help="any mesh ugview imports (default: the demo mesh)")
     p.add_argument("--session", metavar="FILE", help="open a saved session (input, camera, TF, method, sizes)")
     p.add_argument("--method", choices=("auto", "mir", "zsweep", "ooc"), help="renderer (default auto)")
@@ -30,6 +31,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--snapshot", metavar="PNG", help="save the window when the full image is shown, then quit")
     p.add_argument("--timeout", type=float, default=120.0, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_view)
+
+
+def keys_epilog() -> str:
+    """The window's keys and gestures (the same list the window shows on '?')."""
+    from viewer.app.interaction import KEYS_HELP
+
+    return "keys and mouse in the window:\n" + "\n".join(f"  {k:<28} {v}" for k, v in KEYS_HELP)
 
 
 def build_session(args: argparse.Namespace, scene: object) -> object:
