@@ -47,6 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--alpha", action="store_true", help="PNG with straight alpha instead of the background")
     p.add_argument("--format", choices=("png", "npy"), default=None, help="default: from the output name")
     p.add_argument("--session", metavar="FILE", help="viewer session JSON (camera, transfer function, size)")
+    add_selection(p)
     _common(p)
     p.add_argument("-o", "--output", required=True, metavar="OUT.png")
     p.set_defaults(func=cmd_render)
@@ -65,6 +66,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("devices", help="list the OpenCL devices; '*' marks the one ugview uses",
                        description="OpenCL devices as platform:device; UGVIEW_CL_DEVICE picks another.")
     p.set_defaults(func=cmd_devices)
+
+
+def add_selection(p: argparse.ArgumentParser) -> None:
+    """``--field NAME`` and ``--step I`` | ``--time T``: which field and step of a .ugm."""
+    p.add_argument("--field", metavar="NAME", help="field of a .ugm to render (default: its default field)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--step", type=int, metavar="I", help="time step of a .ugm, by index (default 0)")
+    g.add_argument("--time", type=finite_float, metavar="T", help="time step of a .ugm nearest time T")
 
 
 def _common(p: argparse.ArgumentParser, cache: bool = True) -> None:
@@ -183,6 +192,9 @@ def cmd_render(args: argparse.Namespace) -> int:
 
     check_outputs([("-o", args.output), ("--stats", args.stats)],
                   [args.input, args.camera, args.tf, args.session])
+    from viewer.render.dispatch import select_input
+
+    args.input = select_input(args.input, args.field, args.step, args.time, args.cache)
     path, info = _resolve_input(args, args.memory)
     cam = _camera(args, session, info["bounds"])
     tf = _tf(args, session, info)

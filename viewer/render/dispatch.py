@@ -46,13 +46,32 @@ def input_summary(path: str | Path) -> dict[str, Any]:
         raise UgviewError(f"{p}: no such file")
     kind = detect_kind(p)
     if kind in ("ugm", "ugn", "ugc"):
-        with ContainerReader(p, kind) as r:
+        with ContainerReader(p, kind, versions=(1, 2) if kind == "ugm" else (1,)) as r:  # .ugm 2: fields, steps
             m = r.meta
             return {"kind": kind, "cells": m.get("n_cells"), "points": m.get("n_points"),
                     "bounds": m.get("bounds"), "scalar_range": m.get("scalar_range")}
     if kind == "mir":
         raise UgviewError(f"{p}: is a MIR cache entry; re-composite it with 'ugview composite'")
     return {"kind": kind, "cells": None, "points": None, "bounds": None, "scalar_range": None}
+
+
+def select_input(path: str | Path, field: str | None, step: int | None, time: float | None,
+                 cache_dir: str | Path | None) -> str:
+    """The file to render for ``--field`` / ``--step`` / ``--time``: ``path`` for its default
+    field at step 0, else a one-field ``.ugm`` of the selection in the cache folder, named by
+    the selection's hash (so normalized cells, metacells and MIR entries made from it are
+    keyed by field and step). Only a ``.ugm`` holds several fields and steps."""
+    if field is None and step is None and time is None:
+        return str(path)
+    kind = detect_kind(Path(path))
+    if kind != "ugm":
+        what = f"a .{kind} file holds one field at one step" if kind else "import it into a .ugm first"
+        raise UgviewError(f"{path}: --field, --step and --time choose among a .ugm's fields and steps "
+                          f"({what})")
+    from viewer.io.ugm import selection_file
+    from viewer.render.mir_cache import cache_folder
+
+    return str(selection_file(path, field, step, time, cache_folder(cache_dir)))
 
 
 def render(input_path: str | Path, camera: Camera, tf: TransferFunction, width: int, height: int, *,
