@@ -2,23 +2,58 @@
 
 Import name ``viewer``; distribution ``ugview``. The layers point one way:
 ``app -> render -> preprocess / io -> model``.
+
+The Python API (``docs/api.md``): :func:`viewer.render` (the image ``ugview render``
+writes, as a NumPy array), :func:`viewer.load`, :func:`viewer.view` (the window),
+:class:`viewer.Camera`, :class:`viewer.TransferFunction`, :class:`viewer.TetMesh`.
+They are imported on first use: ``import viewer`` itself loads no NumPy and no GUI module.
+
+``viewer.render`` is also the renderers' package (``viewer.render.zsweep``, ...):
+calling it calls :func:`viewer.api.render`.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import sys
+import types
+from typing import Any
+
+import importlib
+
+importlib.import_module("viewer.render")
 
 __version__ = "0.1.0"
 
-if TYPE_CHECKING:
-    from viewer.model import TetMesh
+_LAZY = {"Camera": "viewer.model", "TransferFunction": "viewer.model", "TetMesh": "viewer.model",
+         "load": "viewer.api", "view": "viewer.api"}
 
 
-def load(path: str, scalar: str | None = None, q: str | None = None) -> TetMesh:
-    """Read any supported mesh file (PLOT3D, meshio formats, ``.ugm``) into a validated :class:`TetMesh`.
+class _CallableRenderPackage(types.ModuleType):
+    """``viewer.render`` stays the package its modules live in, and ``viewer.render(mesh, ...)``
+    renders (:func:`viewer.api.render`)."""
 
-    ``q`` names a PLOT3D solution file when it is not found by name beside the grid.
-    """
-    from viewer.io import load as _load
+    def __call__(self, mesh: Any, **kw: Any) -> Any:
+        from viewer.api import render as api_render
 
-    return _load(path, scalar=scalar, q=q)
+        return api_render(mesh, **kw)
+
+
+sys.modules["viewer.render"].__class__ = _CallableRenderPackage
+render = sys.modules["viewer.render"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'viewer' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_LAZY])
+
+
+__all__ = ["Camera", "TetMesh", "TransferFunction", "__version__", "load", "render", "view"]

@@ -137,19 +137,9 @@ def _tf(args: argparse.Namespace, session: dict[str, Any], info: dict[str, Any])
 
 def _resolve_input(args: argparse.Namespace, memory: int) -> tuple[str, dict[str, Any]]:
     """The path to render and its bounds / scalar range (importables are normalized into the cache)."""
-    from viewer.render.dispatch import input_summary
+    from viewer.render.dispatch import resolve_input
 
-    info = input_summary(args.input)
-    if info["bounds"] is not None:
-        return args.input, info
-    from viewer.render.mir_cache import cache_folder, prepare_ugn
-
-    ugn = prepare_ugn(args.input, cache_folder(args.cache), memory, progress=not args.quiet)
-    u = input_summary(ugn)
-    # points: an estimate (about 5 tetrahedra a vertex in hexahedral grids), for the auto choice
-    info.update(bounds=u["bounds"], scalar_range=u["scalar_range"], cells=u["cells"],
-                points=u["cells"] // 5 + 4)
-    return (str(ugn) if args.method == "mir" else args.input), info
+    return resolve_input(args.input, args.method, args.cache, memory, progress=not args.quiet)
 
 
 def _write_stats(path: str | None, stats: RenderStats) -> None:

@@ -470,3 +470,18 @@ def read_meshio(path: str | Path, scalar: str | None = None) -> TetMesh:
         raise FormatError(path, "points are 2-D; volume cells need 3-D coordinates")
     return TetMesh(points, cells, values, name, {"kind": path.suffix.lstrip(".") or "meshio"},
                    fields=fields)
+
+
+def from_meshio(mesh: object, scalar: str | None = None, source: str = "meshio.Mesh") -> TetMesh:
+    """A ``meshio.Mesh`` in memory into an (unvalidated) :class:`TetMesh`, as :func:`read_meshio`
+    reads a file: volume cells split into tetrahedra, every point field kept."""
+    cells, blocks = _tetrahedra(mesh, source)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UgviewWarning)  # all_fields says them once
+        name, values = choose_scalar(mesh, scalar, blocks, source)
+    fields = all_fields(mesh, blocks, source, name)
+    fields[name] = values
+    points = np.asarray(mesh.points, dtype=np.float64)  # type: ignore[attr-defined]
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise UgviewError(f"{source}: points of shape {points.shape}, expected (n, 3)")
+    return TetMesh(points, cells, values, name, {"kind": "meshio"}, fields=fields)

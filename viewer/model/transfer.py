@@ -168,6 +168,20 @@ class TransferFunction(Value):
         tf = cls(opacity=[[lo, 0.0], [hi, 1.0]], unit_distance=d)
         return tf.with_colormap(colormap, (lo, hi))
 
+    @classmethod
+    def from_preset(cls, name: str, scalar_range: tuple[float, float] = (0.0, 1.0),
+                    bounds: tuple[float, ...] | None = None) -> TransferFunction:
+        """The default opacity ramp over ``scalar_range`` with the colours of a ParaView preset
+        (``assets/colormaps.json``: :func:`load_colormaps` lists them; case and spaces ignored).
+
+        Examples
+        --------
+        >>> tf = TransferFunction.from_preset("viridis", (0.0, 2.0))
+        >>> [round(float(c), 3) for c in tf.color[0]]
+        [0.0, 0.267, 0.005, 0.329]
+        """
+        return cls.default(scalar_range, bounds, colormap=name)
+
     def with_colormap(self, name_or_points: str | np.ndarray,
                       scalar_range: tuple[float, float] | None = None) -> TransferFunction:
         """A copy with its colour points replaced by a preset (or ParaView RGBPoints), rescaled to the range."""

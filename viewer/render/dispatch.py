@@ -55,6 +55,26 @@ def input_summary(path: str | Path) -> dict[str, Any]:
     return {"kind": kind, "cells": None, "points": None, "bounds": None, "scalar_range": None}
 
 
+def resolve_input(path: str | Path, method: str, cache_dir: str | Path | None, memory: int,
+                  progress: bool) -> tuple[str, dict[str, Any]]:
+    """The path to render and its :func:`input_summary`, with bounds and scalar range for any input.
+
+    An importable mesh's header says neither: it is normalized into the cache (once) and
+    the summary comes from the ``.ugn``, which ``method="mir"`` then renders directly.
+    """
+    info = input_summary(path)
+    if info["bounds"] is not None:
+        return str(path), info
+    from viewer.render.mir_cache import cache_folder, prepare_ugn
+
+    ugn = prepare_ugn(path, cache_folder(cache_dir), memory, progress=progress)
+    u = input_summary(ugn)
+    # points: an estimate (about 5 tetrahedra a vertex in hexahedral grids), for the auto choice
+    info.update(bounds=u["bounds"], scalar_range=u["scalar_range"], cells=u["cells"],
+                points=u["cells"] // 5 + 4)
+    return (str(ugn) if method == "mir" else str(path)), info
+
+
 def select_input(path: str | Path, field: str | None, step: int | None, time: float | None,
                  cache_dir: str | Path | None) -> str:
     """The file to render for ``--field`` / ``--step`` / ``--time``: ``path`` for its default
