@@ -236,3 +236,35 @@ def test_killed_rank_ends_the_job_and_leaves_nothing(inputs, tmp_path, victim):
     while list(tmp_path.iterdir()) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert list(tmp_path.iterdir()) == []
+
+
+API_SCRIPT = """
+import sys, numpy as np
+from mpi4py import MPI
+from viewer.errors import UgviewError
+from viewer.model import Camera, TransferFunction
+from viewer.render.mpi import render_array
+comm = MPI.COMM_WORLD
+view = lambda b, r: (Camera.reset_to(b), TransferFunction.default(r, b))
+img = render_array(comm, sys.argv[1], view, 128, 128, method="zsweep", tile=16)
+assert (img is None) == (comm.Get_rank() != 0)
+if img is not None:
+    np.save(sys.argv[2], img)
+try:  # rank 1 alone lacks its input: every rank raises the same error
+    render_array(comm, sys.argv[1] + ".missing" if comm.Get_rank() == 1 else sys.argv[1], view, 64, 64)
+except UgviewError as e:
+    print("error", comm.Get_rank(), e, flush=True)
+"""
+
+
+@needs_mpi
+def test_python_api_is_collective(inputs, tmp_path):
+    script = tmp_path / "api.py"
+    script.write_text(API_SCRIPT)
+    src = inputs["demo"] / "demo.ugm"
+    r = subprocess.run([MPIEXEC, "-n", "2", sys.executable, str(script), str(src), str(tmp_path / "a.npy")],
+                       capture_output=True, text=True, timeout=120, env=_env())
+    assert r.returncode == 0, r.stderr
+    assert np.abs(np.load(tmp_path / "a.npy") - reference(src, "zsweep", 16)).max() < TOL
+    errors = sorted(ln for ln in r.stdout.splitlines() if ln.startswith("error"))
+    assert [ln.split()[1] for ln in errors] == ["0", "1"] and all("rank 1 on" in ln for ln in errors)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,12 @@ def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
 
         set_quiet(True)
 
+    def in_turn(fn: Any) -> Any:
+        """``fn`` on rank 0 first (it may fill the cache), then on the others."""
+        first = M.phase(comm, fn if rank == 0 else lambda: None)
+        rest = M.phase(comm, fn if rank != 0 else lambda: None)
+        return first if rank == 0 else rest
+
     def setup() -> tuple[dict, int, int]:
         session = R._load_session(args.session)
         if not args.input and session.get("input"):
@@ -52,12 +59,11 @@ def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
         return session, w, h
 
     session, w, h = M.phase(comm, setup)
+    from viewer.render import dispatch
 
-    def in_turn(fn: Any) -> Any:
-        """``fn`` on rank 0 first (it may fill the cache), then on the others."""
-        first = M.phase(comm, fn if rank == 0 else lambda: None)
-        rest = M.phase(comm, fn if rank != 0 else lambda: None)
-        return first if rank == 0 else rest
+    select = getattr(dispatch, "select_input", None)  # --field / --step / --time of a .ugm
+    if select is not None and any(getattr(args, k, None) is not None for k in ("field", "step", "time")):
+        args.input = in_turn(lambda: select(args.input, args.field, args.step, args.time, args.cache))
 
     path, info = in_turn(lambda: R._resolve_input(args, args.memory))
 
@@ -126,4 +132,5 @@ def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
         M.stop_watching(watcher)
     if rank == 0:
         R._summary(args, stats, w, h)
+        sys.stdout.flush()  # before MPI finalizes at exit
     return 0

@@ -229,14 +229,15 @@ def comm_host(comm: Any, r: int) -> str:
     return _HOSTS[r] if _HOSTS and r < len(_HOSTS) else "?"
 
 
-def phase(comm: Any, fn: Callable[[], Any]) -> Any:
-    """Run ``fn`` on every rank, then agree: its result, or a UgviewError (rank 0) / exit 2 (others)."""
+def phase(comm: Any, fn: Callable[[], Any], everywhere: bool = False) -> Any:
+    """Run ``fn`` on every rank, then agree: its result, or a UgviewError (rank 0; every rank with
+    ``everywhere``, as the Python API wants) / :class:`RankFailed` (the others)."""
     result, error = None, None
     try:
         result = fn()
     except Exception as e:  # noqa: BLE001 - every rank must reach the agreement
         error = e
-    raise_agreed(comm, agree(comm, error))
+    raise_agreed(comm, agree(comm, error), everywhere)
     return result
 
 
@@ -247,10 +248,10 @@ class RankFailed(SystemExit):
         super().__init__(2)
 
 
-def raise_agreed(comm: Any, msg: str | None) -> None:
+def raise_agreed(comm: Any, msg: str | None, everywhere: bool = False) -> None:
     if msg is None:
         return
-    if comm.Get_rank() == 0:
+    if everywhere or comm.Get_rank() == 0:
         raise UgviewError(msg)
     raise RankFailed()
 
@@ -592,7 +593,7 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
                     memory: int = 64 << 20, tile: int | None = None, sink: Any = None,
                     stats: RenderStats | dict | None = None, cancel: Any = None,
                     on_progress: Callable[[int, int], None] | None = None, runtime: Any = None,
-                    input_bytes: int = 0) -> RenderStats:
+                    input_bytes: int = 0, everywhere: bool = False) -> RenderStats:
     """Collective: render with ``method`` ('zsweep' or 'ooc') over the ranks of ``comm``.
 
     ``source``: the mesh (a :class:`~viewer.model.TetMesh`, read by each rank) for zsweep, the
@@ -619,7 +620,7 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
         own_tile = int(tile or default_tile(rt, in_core=method == "zsweep"))
         return rt, own_tile
 
-    rt, own_tile = phase(comm, setup)
+    rt, own_tile = phase(comm, setup, everywhere)
     the_tile = comm.bcast(own_tile, root=0)  # every rank cuts the same tiles
     snap = rt.counters.snapshot() if hasattr(rt, "counters") else None
     tiles = list(tiles_of(width, height, the_tile))
@@ -669,7 +670,7 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
     if msg is not None:
         if rank == 0 and sink is not None:
             sink.abort()
-        raise_agreed(comm, msg)
+        raise_agreed(comm, msg, everywhere)
     if snap is not None:
         note_device(st, rt, snap)
     st.method, st.width, st.height, st.tile, st.tiles = method, width, height, the_tile, len(tiles)
@@ -690,6 +691,65 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
     st.cpu_seconds = time.process_time() - cpu0
     st.us_per_cell = 1e6 * st.seconds / max(1, st.cells)
     return st
+
+
+def render_array(comm: Any, source: Any, view: Callable[[Any, Any], tuple[Any, Any]], width: int, height: int, *,
+                 method: str = "auto", memory: int = 64 << 20, cache_dir: Any = None, tile: int | None = None,
+                 progress: bool = False, stats: RenderStats | dict | None = None) -> np.ndarray | None:
+    """Collective, for the Python API (``viewer.render(..., comm=MPI.COMM_WORLD)``): the (h, w, 4)
+    float32 premultiplied RGBA image on rank 0, None on the others.
+
+    ``source``: a path or a :class:`~viewer.model.TetMesh` (each rank's own). ``view(bounds,
+    scalar_range) -> (camera, tf)``. Whatever goes into the cache is built by rank 0 first. An
+    error on any rank is a :class:`~viewer.errors.UgviewError` on every rank.
+    """
+    from viewer.model import TetMesh
+    from viewer.render.image import ArraySink
+    from viewer.render.renderers import choose_method, metacells_for
+
+    rank = comm.Get_rank()
+    hosts(comm)
+
+    def in_turn(fn: Callable[[], Any]) -> Any:
+        first = phase(comm, fn if rank == 0 else lambda: None, True)
+        rest = phase(comm, fn if rank != 0 else lambda: None, True)
+        return first if rank == 0 else rest
+
+    def resolve() -> tuple[Any, dict]:
+        if isinstance(source, TetMesh):
+            return source, {"kind": "tetmesh", "cells": source.n_cells, "points": source.n_points,
+                            "bounds": source.bounds, "scalar_range": source.scalar_range}
+        from viewer.render.dispatch import resolve_input
+
+        return resolve_input(source, method, cache_dir, memory, progress and rank == 0)
+
+    path, info = in_turn(resolve)
+
+    def choose() -> tuple[Any, Any, str]:
+        cam, tf = view(info["bounds"], info["scalar_range"])
+        chosen = choose_method(method, info["kind"], info["cells"], info["points"], memory)
+        check_method(chosen)
+        return cam, tf, chosen
+
+    cam, tf, chosen = phase(comm, choose, True)
+    st = RenderStats.of(stats)
+    nbytes = 0
+    if chosen == "ooc":
+        src = in_turn(lambda: metacells_for(path, cache_dir, memory, progress and rank == 0, st))
+    elif isinstance(path, TetMesh):
+        src = path
+    else:
+        from viewer.io import load
+
+        src = phase(comm, lambda: load(path), True)
+        nbytes = os.path.getsize(path)
+    sink = ArraySink(width, height) if rank == 0 else None
+    render_parallel(comm, chosen, src, cam, tf, width, height, memory=memory, tile=tile, sink=sink, stats=st,
+                    input_bytes=nbytes, everywhere=True)
+    if rank != 0:
+        return None
+    sink.close()
+    return sink.array
 
 
 # --------------------------------------------------------- killed outright
@@ -749,5 +809,5 @@ def stop_watching(proc: Any) -> None:
 
 
 __all__ = ["MIR_MESSAGE", "Master", "RankFailed", "Worker", "agree", "check_method", "chunks_of", "configure_env",
-           "configure_local", "launched_size", "phase", "render_parallel", "watch_temporaries", "window_bands",
+           "configure_local", "launched_size", "phase", "render_array", "render_parallel", "watch_temporaries", "window_bands",
            "world"]
