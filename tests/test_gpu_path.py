@@ -129,3 +129,49 @@ def test_gpu_benchmark_runs_end_to_end_ci_sized(tmp_path):
     assert "All pass" in text and "kernel variant **gpu**" in text
     for method in ("| zsweep", "| ooc", "| mir ", "| mir re-composite"):
         assert method in text
+
+
+def test_device_radix_sort_is_the_host_order_ties_included():
+    from viewer.render.mir_build import canonical_ties
+    from viewer.render.mir_cache import RECORD
+    from viewer.render.mir_sort import DeviceRecords
+
+    rt = clmod.get_runtime(variant="gpu")
+    rng = np.random.default_rng(7)
+    n = 40_000
+    r = np.zeros(n, RECORD)
+    pix = rng.integers(0, 3000, n).astype(np.uint64)
+    z = rng.integers(0, 2**32, n).astype(np.uint64)
+    pix[::5], z[::5] = 11, 4242  # a long run of equal keys, payloads in no order
+    r["key"] = (pix << np.uint64(32)) | z
+    r["zb"], r["sf"], r["sb"] = rng.random(n), rng.random(n), rng.random(n)
+    dev = DeviceRecords(rt, n + 100)
+    assert dev.append(r[:12345]) and dev.append(r[12345:])
+    dev.sort(3000)
+    want = np.concatenate(list(canonical_ties([r[np.argsort(r["key"], kind="stable")]])))
+    assert np.array_equal(dev.read(0, n), want)
+    assert not dev.append(r[:200])  # over its capacity: refused, nothing added
+
+
+@pytest.mark.parametrize("headroom", [1.3, 0.2], ids=["fits", "outgrows-the-estimate"])
+def test_mir_sorted_on_the_device_writes_the_host_entry(headroom, tmp_path, monkeypatch):
+    from viewer.render import mir_sort
+    from viewer.render.mir import render_mir
+    from viewer.render.mir_cache import MirEntry
+
+    monkeypatch.setattr(mir_sort, "HEADROOM", headroom)
+    m = demo_mesh(4000)
+    cam = Camera.reset_to(m.bounds).azimuth(30).elevation(20)
+    tf = TransferFunction.default(m.scalar_range, m.bounds)
+    out = {}
+    for variant in ("cpu", "gpu"):
+        st: dict = {}
+        view = render_mir(m, cam, tf, 80, 64, cache_dir=tmp_path / variant, stats=st, progress=False,
+                          runtime=clmod.get_runtime(variant=variant))
+        with MirEntry(view.path) as e:
+            out[variant] = (view.image.copy(), e.read(0, e.n_records), st["mir_sort"])
+        view.close()
+    assert out["cpu"][2] == "host"
+    assert out["gpu"][2] == ("device" if headroom > 1 else "host")
+    assert np.array_equal(out["cpu"][1], out["gpu"][1])  # the same entry, bit for bit
+    assert np.array_equal(out["cpu"][0], out["gpu"][0])

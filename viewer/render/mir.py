@@ -165,6 +165,12 @@ class MirView:
         self.rt.queue.finish()
         self._resident = buf
 
+    def adopt(self, records: Any, first: Any = None) -> None:
+        """Composite from ``records``, this entry's records already sorted on the device (the device
+        sort of :mod:`viewer.render.mir_sort`), with ``first`` the per-pixel first-record table or
+        None: nothing is uploaded again."""
+        self._resident, self._first = records, first
+
     def _launch(self, rec_buf: Any, n: int, pix0: int, npix: int, tf_buf: Any, ntf: int, state: Any,
                 sbase: int = 0) -> None:
         k = self.rt.kernel("mir_composite", "mir_composite")
@@ -306,13 +312,16 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
     phases = {"project": 0.0, "sort": 0.0, "composite": 0.0}
     entry = find_entry(path, key)
     hit = entry is not None
+    keep: dict[str, Any] = {}  # the device sort's buffer, which the view composites from
     if entry is None:
         with contextlib.suppress(OSError):
             path.unlink()  # a stale or damaged entry under this name is rebuilt
-        phases.update(build_entry(ugn, key, path, camera, rt, memory, cancel, progress, on_progress))
+        phases.update(build_entry(ugn, key, path, camera, rt, memory, cancel, progress, on_progress, keep))
         prune_entries(cdir, keep=path)
         entry = MirEntry(path, expect=key)
     view = MirView(entry, runtime=rt, memory=memory, resident_bytes=resident_bytes)
+    if "resident" in keep:
+        view.adopt(*keep["resident"])
     cstats = RenderStats()
     view.composite(tf, sink, cancel=cancel, on_progress=on_progress, progress=progress, stats=cstats)
     phases["composite"] = cstats.composite
@@ -323,5 +332,7 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
         st.cache_entry, st.cache_hit, st.width, st.height = str(path), hit, int(width), int(height)
         st.memory = int(memory)
         st.build_seconds += t_prep
+        if "sort" in keep:
+            st["mir_sort"] = keep["sort"]  # where the records were sorted: "device" or "host"
         note_device(st, rt, snap, LOCAL)
     return view

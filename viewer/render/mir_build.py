@@ -13,6 +13,7 @@ the entry.
 
 from __future__ import annotations
 
+import itertools
 import queue
 import shutil
 import threading
@@ -28,7 +29,7 @@ from viewer.io.ugn import UgnReader
 from viewer.model import Camera
 from viewer.preprocess.extsort import external_sort, maybe_bar
 from viewer.render import Cancelled
-from viewer.render.mir_cache import RECORD, EntryWriter
+from viewer.render.mir_cache import RECORD, EntryWriter, pixel_of
 
 PREFETCH = 2  # projected batches queued ahead of the sort
 Progress = Callable[[int, int], None] | None
@@ -237,11 +238,20 @@ def check_disk(folder: Path, records: int) -> int:
 
 
 def build_entry(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, runtime: Any, memory: int,
-                cancel: Any = None, progress: bool = True, on_progress: Progress = None) -> dict[str, float]:
-    """Project and sort into the cache entry ``path``; returns ``{"project": s, "sort": s}``."""
+                cancel: Any = None, progress: bool = True, on_progress: Progress = None,
+                keep: dict[str, Any] | None = None) -> dict[str, float]:
+    """Project and sort into the cache entry ``path``; returns ``{"project": s, "sort": s}``.
+
+    In the gpu variant, when the records fit the device, they are sorted there
+    (:mod:`viewer.render.mir_sort`) and ``keep["resident"]`` receives the sorted device buffer
+    (and the per-pixel first-record table, or None) for the view to composite from.
+    """
+    from viewer.render import mir_sort
+
     t0 = time.perf_counter()
     W, H = key["width"], key["height"]
     chunk_cells = max(256, min(1 << 16, memory // 16 // 64))  # 4 MB of cells at 64M: few launches
+    out_records = max(1024, memory // 16 // RECORD.itemsize)
     with UgnReader(ugn) as r:
         proj = Projector(runtime, camera, W, H, memory // 16 // RECORD.itemsize)
         expected = estimate_records(r, proj)
@@ -263,15 +273,46 @@ def build_entry(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, runt
                         on_progress(done, r.n_cells)
             projected_at[0] = time.perf_counter()
 
-        # projection runs on a worker thread (its kernels release the GIL) while this thread
-        # sorts the runs (NumPy's argsort and take release it too): both cores stay busy
-        ordered = external_sort(in_background(batches(), PREFETCH), _sort_key, max(1 << 20, memory // 2),
-                                tmpdir=path.parent, progress="mir: sort" if progress else None,
-                                out_records=max(1024, memory // 16 // RECORD.itemsize))
-        with EntryWriter(path, key, meta) as w:
-            for piece in canonical_ties(ordered):
-                _check_cancel(cancel)
-                w.append(piece)
+        dev = None
+        if mir_sort.wanted(runtime, expected):
+            dev = mir_sort.DeviceRecords.for_expected(runtime, expected)
+            source: Iterator[np.ndarray] = batches()
+            for batch in source:
+                if not dev.append(batch):  # more records than the estimate: the host sorts
+                    source = itertools.chain(dev.pieces(out_records), [batch], source)
+                    dev = None
+                    break
+        if dev is not None:
+            dev.sort(W * H)
+            npx = W * H
+            counts = np.zeros(npx, np.int64) if 8 * (npx + 1) <= dev.n * RECORD.itemsize else None
+            with EntryWriter(path, key, meta) as w:
+                for piece in dev.pieces(out_records):
+                    _check_cancel(cancel)
+                    w.append(piece)
+                    if counts is not None:
+                        counts += np.bincount(pixel_of(piece["key"]), minlength=npx)
+            if keep is not None:
+                first = None
+                if counts is not None:
+                    table = np.zeros(npx + 1, np.uint64)
+                    np.cumsum(counts, out=table[1:])
+                    first = runtime.buffer(0, host=table)
+                keep["resident"] = (dev.buf, first)
+                keep["sort"] = "device"
+        else:
+            if not mir_sort.wanted(runtime, expected):
+                # projection runs on a worker thread (its kernels release the GIL) while this thread
+                # sorts the runs (NumPy's argsort and take release it too): both cores stay busy
+                source = in_background(batches(), PREFETCH)
+            ordered = external_sort(source, _sort_key, max(1 << 20, memory // 2), tmpdir=path.parent,
+                                    progress="mir: sort" if progress else None, out_records=out_records)
+            with EntryWriter(path, key, meta) as w:
+                for piece in canonical_ties(ordered):
+                    _check_cancel(cancel)
+                    w.append(piece)
+            if keep is not None:
+                keep["sort"] = "host"
     end = time.perf_counter()
     return {"project": projected_at[0] - t0, "sort": end - projected_at[0]}
 
