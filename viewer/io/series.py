@@ -200,7 +200,7 @@ def read_xdmf_series(path: Path, scalar: str | None = None) -> TetMesh:
     fields = all_fields(mesh0, blocks, source, name)
     fields[name] = values
     names = list(fields)
-    times = [t0] + [float(quiet(reader.read_data, s)[0]) for s in range(1, n_steps)]  # type: ignore[attr-defined,index]
+    times = [t0] + [_xdmf_time(reader, s, path) for s in range(1, n_steps)]
     if len(set(times)) != len(times):
         raise FormatError(path, "two steps have the same time")
     order = sorted(range(n_steps), key=lambda s: times[s])
@@ -223,6 +223,17 @@ def read_xdmf_series(path: Path, scalar: str | None = None) -> TetMesh:
     return TetMesh(pts, tets, first[name], name, {"kind": "xdmf"}, fields=first,
                    times=[times[s] for s in order] if n_steps > 1 else [],
                    step_fields_of=step_fields_of if n_steps > 1 else None)
+
+
+def _xdmf_time(reader: object, step: int, path: Path) -> float:
+    """A step's ``<Time Value=...>`` from the collection, without reading its data."""
+    for c in list(reader.collection[step]):  # type: ignore[attr-defined]
+        if c.tag == "Time":
+            try:
+                return float(c.attrib["Value"])
+            except (KeyError, ValueError):
+                break
+    raise FormatError(path, f"step {step} has no <Time Value=...> number")
 
 
 def read_series(path: str | Path, scalar: str | None = None, files: list | None = None) -> TetMesh:
