@@ -13,8 +13,8 @@ import pytest
 from viewer.errors import UgviewError
 from viewer.model import Camera, TransferFunction
 from viewer.render.renderers import (
-    RenderRequest,
     Renderer,
+    RenderRequest,
     choose_method,
     get_renderer,
     methods,
@@ -148,7 +148,8 @@ def test_stats_json_of_a_zsweep_render_has_the_former_keys(small, tmp_path):
 
 # -------------------------------------------------------------------- sinks
 def test_every_sink_is_a_sink(tmp_path):
-    from viewer.app.scheduler import QueueSink, RenderRequest as Job, ViewState
+    from viewer.app.scheduler import QueueSink, ViewState
+    from viewer.app.scheduler import RenderRequest as Job
     from viewer.render.image import ArraySink, NpySink, PngSink, Sink
 
     cam, tf = Camera.reset_to((0, 1, 0, 1, 0, 1)), TransferFunction.default((0, 1))
@@ -219,3 +220,49 @@ def test_cancelling_a_render_in_the_window_is_a_clean_cancel(method, small, tmp_
         gate.set()
         sched.close()
         backend.close()
+
+
+# ------------------------------------------------- the command line around the cache
+def test_print_entry_composite_last_and_the_cache_command(small, tmp_path, capsys):
+    from viewer.cli import main
+    from viewer.io.ugm import write_ugm
+    from viewer.render.image import read_png
+
+    p = tmp_path / "m.ugm"
+    write_ugm(p, small)
+    c = str(tmp_path / "c")
+    tf2 = TransferFunction.default(small.scalar_range, small.bounds).with_colormap("Viridis")
+    tf2.save(tmp_path / "tf2.json")
+    common = [str(p), "--method", "mir", "--size", "32x24", "--cache", c]
+    assert main(["render", *common, "--print-entry", "-o", str(tmp_path / "a.png")]) == 0
+    entry = capsys.readouterr().out.strip()
+    assert entry.endswith(".mir") and (tmp_path / "c" / entry.split("/")[-1]).exists() and "\n" not in entry
+    assert main(["render", *common, "--azimuth", "40", "-o", str(tmp_path / "b.png")]) == 0
+    out = capsys.readouterr().out
+    assert "cache miss" in out and entry not in out
+    assert main(["render", *common, "-o", str(tmp_path / "a2.png")]) == 0  # the first view again: a hit
+    assert "cache hit" in capsys.readouterr().out
+    # --last is the entry used last (the hit above), not the one made last
+    assert main(["composite", "--last", "--cache", c, "--tf", str(tmp_path / "tf2.json"), "--quiet",
+                 "-o", str(tmp_path / "last.png")]) == 0
+    assert main(["composite", entry, "--tf", str(tmp_path / "tf2.json"), "--quiet",
+                 "-o", str(tmp_path / "named.png")]) == 0
+    assert np.array_equal(read_png(tmp_path / "last.png"), read_png(tmp_path / "named.png"))
+    for argv in (["composite", "--tf", str(tmp_path / "tf2.json"), "-o", str(tmp_path / "x.png")],
+                 ["composite", entry, "--last", "--tf", str(tmp_path / "tf2.json"), "-o", str(tmp_path / "x.png")],
+                 ["composite", "--last", "--cache", str(tmp_path / "empty"), "--tf", str(tmp_path / "tf2.json"),
+                  "-o", str(tmp_path / "x.png")],
+                 ["render", str(p), "--method", "zsweep", "--print-entry", "-o", str(tmp_path / "x.png")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("ugview: error: ") and err.count("\n") == 1
+    assert not (tmp_path / "x.png").exists()
+
+    (tmp_path / "c" / "notes.txt").write_text("not ugview's")
+    assert main(["cache", "--cache", c]) == 0
+    listing = capsys.readouterr().out
+    assert listing.count("MIR entry") == 2 and "normalized cells" in listing and "UGVIEW_CACHE_MAX" in listing
+    assert "notes.txt" not in listing
+    assert main(["cache", "--cache", c, "--clear"]) == 0
+    assert "removed 3 files" in capsys.readouterr().out
+    assert sorted(f.name for f in (tmp_path / "c").iterdir()) == ["notes.txt"]

@@ -14,11 +14,10 @@ calling it calls :func:`viewer.api.render`.
 
 from __future__ import annotations
 
+import importlib
 import sys
 import types
 from typing import Any
-
-import importlib
 
 importlib.import_module("viewer.render")
 

@@ -21,7 +21,8 @@ from viewer.app.scheduler import FULL, PREPARE, RenderRequest, ViewState
 from viewer.model.camera import Camera
 from viewer.model.transfer import TransferFunction
 from viewer.render.image import ArraySink, Sink
-from viewer.render.renderers import MirRenderer, RenderRequest as Request, get_renderer, methods
+from viewer.render.renderers import MirRenderer, get_renderer, methods
+from viewer.render.renderers import RenderRequest as Request
 from viewer.render.stats import RenderStats
 
 METHODS = methods()

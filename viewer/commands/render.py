@@ -49,17 +49,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--session", metavar="FILE", help="viewer session JSON (camera, transfer function, size)")
     add_selection(p)
     _common(p)
+    p.add_argument("--print-entry", action="store_true",
+                   help="print only the MIR cache entry's path (what 'ugview composite' takes); needs --method mir")
     p.add_argument("-o", "--output", required=True, metavar="OUT.png")
     p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("composite", help="re-composite a MIR cache entry with a new transfer function",
                        description="Composite the sorted intersections of a cached MIR view again, "
                                    "without projecting or sorting.")
-    p.add_argument("entry", metavar="ENTRY", help="a .mir cache entry (see 'cache_entry' in --stats)")
+    p.add_argument("entry", metavar="ENTRY", nargs="?",
+                   help="a .mir cache entry (printed by 'ugview render --method mir', 'cache_entry' in --stats)")
+    p.add_argument("--last", action="store_true",
+                   help="the cache entry rendered last (newest in the cache folder) instead of ENTRY")
     p.add_argument("--tf", required=True, metavar="TF.json", help="the new transfer function JSON")
     p.add_argument("--alpha", action="store_true", help="PNG with straight alpha instead of the background")
     p.add_argument("--format", choices=("png", "npy"), default=None, help="default: from the output name")
-    _common(p, cache=False)
+    _common(p)
     p.add_argument("-o", "--output", metavar="OUT.png", help="default: ENTRY's name with .png, here")
     p.set_defaults(func=cmd_composite)
 
@@ -177,6 +182,8 @@ def cmd_render(args: argparse.Namespace) -> int:
     if not args.input:
         raise UgviewError("render: give INPUT, or a --session that names its input")
     args.method = args.method or session.get("method", "auto")
+    if args.print_entry and args.method != "mir":
+        raise UgviewError("--print-entry prints the MIR cache entry: use it with --method mir")
     w, h = parse_size(args.size) if args.size else session.get("size", (512, 512))
     from viewer.io.atomic import check_outputs
 
@@ -199,6 +206,9 @@ def cmd_render(args: argparse.Namespace) -> int:
     stats.seconds_with_setup = time.perf_counter() - t0
     stats.output = str(args.output)
     _write_stats(args.stats, stats)
+    if args.print_entry:
+        print(stats.cache_entry)
+        return 0
     _summary(args, stats, w, h)
     return 0
 
@@ -208,9 +218,27 @@ def _summary(args: argparse.Namespace, stats: RenderStats, w: int, h: int) -> No
     if args.quiet:
         return
     line = f"wrote {stats.output}: {w}x{h}, {stats.method or '?'}, {stats.seconds:.2f} s"
+    if stats.cache_hit is not None:  # whether the derived file it needed (MIR entry, metacells) was cached
+        line += "; cache hit" if stats.cache_hit else "; cache miss"
     if stats.cache_entry:
         line += f"; cache entry {stats.cache_entry}"
     print(line)
+
+
+def last_entry(cache_dir: str | Path | None) -> Path:
+    """The newest ``.mir`` entry of the cache folder (every render that uses one touches it)."""
+    from viewer.render.mir_cache import cache_folder
+
+    folder = cache_folder(cache_dir)
+    entries = []
+    for p in folder.glob("*.mir"):
+        try:
+            entries.append((p.stat().st_mtime_ns, p))
+        except OSError:
+            continue
+    if not entries:
+        raise UgviewError(f"{folder}: no MIR cache entry yet; render with --method mir first")
+    return max(entries)[1]
 
 
 def cmd_composite(args: argparse.Namespace) -> int:
@@ -222,6 +250,10 @@ def cmd_composite(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     from viewer.io.atomic import check_outputs
 
+    if args.last == bool(args.entry):
+        raise UgviewError("composite: give ENTRY or --last (the entry rendered last)")
+    if args.last:
+        args.entry = str(last_entry(args.cache))
     out = args.output or Path(args.entry).with_suffix(".npy" if args.format == "npy" else ".png").name
     check_outputs([("-o", out), ("--stats", args.stats)], [args.entry, args.tf])
     tf = TransferFunction.load(args.tf)
