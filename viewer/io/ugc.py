@@ -86,6 +86,12 @@ class UgcWriter:
         self._meta = meta
         self._rows: list[tuple] = []
         self._offset = 0
+        self._preview: Any = None
+
+    def add_preview(self, grid: Any) -> None:
+        """The optional GPU preview (a :class:`viewer.preprocess.resample.PreviewGrid`): array ``"preview"``
+        uint16 (nz, ny, nx), meta ``preview_bounds`` (its corner points) and ``preview_range``."""
+        self._preview = grid
 
     def __enter__(self) -> UgcWriter:
         self._w.__enter__()
@@ -106,7 +112,27 @@ class UgcWriter:
             self._w.end_array()
             self._w.add_array("index", np.array(self._rows, dtype=INDEX_DTYPE))
             self._w.meta.update(self._meta, n_metacells=len(self._rows))
+            if self._preview is not None:   # 2 bytes a point: 0 outside, 1..65535 the scalar over its range
+                g = self._preview
+                lo, hi = g.scalar_range()
+                q = 1 + np.rint((g.values - lo) / ((hi - lo) or 1.0) * 65534).clip(0, 65534)
+                self._w.add_array("preview", np.where(g.inside > 0, q, 0).astype(np.uint16))
+                self._w.meta.update(preview_bounds=[float(v) for v in g.bounds], preview_range=[lo, hi])
         return self._w.__exit__(et, ev, tb)
+
+
+def read_preview(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[float]] | None:
+    """The ``.ugc``'s preview grid ``(values, inside, bounds)``, or None when the file has none."""
+    with ContainerReader(Path(path), KIND, versions=(VERSION,)) as r:
+        if "preview" not in r.arrays:
+            return None
+        r.check_meta({"preview_bounds": "bounds", "preview_range": "range"})
+        q, bounds, rng = r.read("preview"), r.meta.get("preview_bounds"), r.meta.get("preview_range")
+    if q.ndim != 3 or q.dtype != np.uint16 or bounds is None or rng is None:
+        raise FormatError(Path(path), "preview array or its header entries are wrong (corrupt file)")
+    inside = (q > 0).astype(np.uint8)
+    values = (rng[0] + (q.astype(np.float32) - 1) * np.float32((rng[1] - rng[0]) / 65534)) * inside
+    return values.astype(np.float32), inside, bounds
 
 
 class MetacellFile:

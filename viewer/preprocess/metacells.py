@@ -274,11 +274,16 @@ def _write(src: MeshSource, plan: _Plan, fetch: Fetch, out_path: Path, m: int, s
             "vertices_per_metacell": m, "slabs": s, "source_content_hash": src.content_hash}
     lo, hi = np.full(4, np.inf), np.full(4, -np.inf)
     count = 0
+    from viewer.preprocess.resample import Resampler, preview_max_dim, source_bounds
+
+    box = source_bounds(src, plan.chunk)   # the window's GPU preview, resampled from the metacells
+    preview = Resampler(box, preview_max_dim(t, box, 3 * plan.sort_mem))
     with UgcWriter(out_path, meta) as w, maybe_bar("metacells: write" if plan.progress else None,
                                                    s ** 3, unit="metacell") as pb:
         for rec in _metacell_groups(grouped, t):
             mc = _encode_metacell(rec, t)
             w.add(mc)
+            preview.add(mc.points, mc.scalar, mc.cells)
             own = rec["xyzs"][rec["owner"] == rec["key"][0] // np.uint64(4 * (t + 1))]
             lo, hi = np.minimum(lo, own.min(axis=0)), np.maximum(hi, own.max(axis=0))
             count += 1
@@ -286,6 +291,8 @@ def _write(src: MeshSource, plan: _Plan, fetch: Fetch, out_path: Path, m: int, s
         empty = count == 0
         meta["bounds"] = [0.0] * 6 if empty else [float(v) for k in range(3) for v in (lo[k], hi[k])]
         meta["scalar_range"] = [0.0, 0.0] if empty else [float(lo[3]), float(hi[3])]
+        if not empty:
+            w.add_preview(preview.result())
     return count
 
 
