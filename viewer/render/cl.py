@@ -147,6 +147,7 @@ class Runtime:
     _programs: dict = field(default_factory=dict)
     _kernels: dict = field(default_factory=dict)
     _resident: dict = field(default_factory=dict)  # resident(): key -> (buffer, weakref or None)
+    _copy_queue: Any = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
@@ -178,10 +179,21 @@ class Runtime:
         return int(self.device.max_mem_alloc_size)
 
     # ------------------------------------------------------------ counted device traffic
-    def write(self, buf: Any, host: np.ndarray, is_blocking: bool = True, **kw: Any) -> Any:
-        """Copy ``host`` to the device buffer ``buf`` (counted; ``enqueue_copy``'s keywords)."""
+    def write(self, buf: Any, host: np.ndarray, is_blocking: bool = True, queue: Any = None, **kw: Any) -> Any:
+        """Copy ``host`` to the device buffer ``buf`` (counted; ``enqueue_copy``'s keywords), on
+        ``queue`` (default: the runtime's queue)."""
         self.counters.bytes_to_device += int(host.nbytes)
-        return _cl().enqueue_copy(self.queue, buf, host, is_blocking=is_blocking, **kw)
+        return _cl().enqueue_copy(queue or self.queue, buf, host, is_blocking=is_blocking, **kw)
+
+    @property
+    def copy_queue(self) -> Any:
+        """A second queue for uploads, so a copy can run beside a kernel (the gpu variant): a
+        launch that needs the copy waits for its event."""
+        with self._lock:
+            q = self._copy_queue
+            if q is None:
+                q = self._copy_queue = _cl().CommandQueue(self.context, self.device)
+            return q
 
     def read(self, host: np.ndarray, buf: Any, is_blocking: bool = True, **kw: Any) -> Any:
         """Copy the device buffer ``buf`` into ``host`` (counted; ``enqueue_copy``'s keywords)."""

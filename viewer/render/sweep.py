@@ -275,6 +275,10 @@ class SweepState:
         runtime.write(self.slot_buf, init, is_blocking=True)
         self.first_batch = FIRST_BATCH  # a reset job starts from it; 0: from the slot's last batch size
         self._bufs: dict[str, tuple[object, int]] = {}
+        # gpu variant: uploads from pinned staging on the copy queue (events the next launch waits for)
+        self.overlap = not self.serial
+        self._staging: dict[str, tuple[np.ndarray, object]] = {}
+        self._copies: list = []
         self._inputs: dict[int, tuple] = {}
         self.stats = stats
         for key in ("batches", "overflow_retries", "capacity_growths", "tiles_early_out"):
@@ -322,9 +326,27 @@ class SweepState:
             cap = max(host.nbytes, 2 * cap, 1 << 12)
             buf = self.rt.buffer(cap, flags or self.cl.mem_flags.READ_WRITE)
             self._bufs[name] = (buf, cap)
-        if host.nbytes:
+        if host.nbytes and self.overlap:
+            self._copies.append(self._stage(name, host, buf))
+        elif host.nbytes:
             self.rt.write(buf, host, is_blocking=False)
         return buf
+
+    def _stage(self, name: str, host: np.ndarray, buf: object) -> object:
+        """The gpu variant's upload: ``host`` copied into a pinned staging array of this name
+        (:meth:`Runtime.pinned`; reused once its last copy has run) and from there to ``buf`` on
+        the copy queue, so the transfer is a DMA that runs beside the host's work; the next launch
+        waits for its event."""
+        arr, ev = self._staging.get(name, (None, None))
+        if arr is None or arr.nbytes < host.nbytes:
+            arr, ev = self.rt.pinned(max(host.nbytes, 2 * (arr.nbytes if arr is not None else 0)), np.uint8), None
+        if ev is not None:
+            ev.wait()
+        view = arr[:host.nbytes]
+        view[...] = np.ascontiguousarray(host).reshape(-1).view(np.uint8)
+        ev = self.rt.write(buf, view, is_blocking=False, queue=self.rt.copy_queue)
+        self._staging[name] = (arr, ev)
+        return ev
 
     def upload(self, packed: np.ndarray, front: np.ndarray, tag: int = 0) -> None:
         """Packed cells (m, 16) and their fronts (m,) for launches with this ``tag`` (not indexed).
@@ -385,7 +407,10 @@ class SweepState:
             if old is not a and not (isinstance(a, np.integer) and isinstance(old, np.integer) and a == old):
                 self.kernel.set_arg(i, a)
                 self._args[i] = a
-        self.rt.launch(self.kernel, (groups * self.local,), (self.local,))
+        copies, self._copies = self._copies, []
+        if copies:
+            self.rt.copy_queue.flush()
+        self.rt.launch(self.kernel, (groups * self.local,), (self.local,), wait_for=copies or None)
         done = [self.rt.read(ctrl, ctrl_buf, is_blocking=False)]
         if out is not None:
             done.append(self.rt.read(out, out_buf, is_blocking=False))
