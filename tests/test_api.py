@@ -162,3 +162,33 @@ def test_field_of_a_multi_field_file_as_the_command_line(demo, tmp_path):
     assert np.array_equal(viewer.render(path, field="height", size=(32, 24), method="zsweep"), cli)
     assert np.array_equal(viewer.render(two, field="height", size=(32, 24), method="zsweep"), cli)
     assert not np.array_equal(viewer.render(two, size=(32, 24), method="zsweep"), cli)
+
+
+def test_view_opens_the_window_on_a_mesh(demo, tmp_path, monkeypatch):
+    """The wiring of viewer.view (the window itself is tested with a display in test_app_window)."""
+    import viewer.app.window as window
+
+    monkeypatch.setenv("UGVIEW_CACHE", str(tmp_path / "cache"))
+    opened = []
+
+    class FakeApp:
+        def __init__(self, scene, session, *, visible=True):
+            opened.append((scene, session, visible))
+
+        def run(self):
+            opened.append("ran")
+
+        def close(self):
+            opened.append("closed")
+
+    monkeypatch.setattr(window, "ViewerApp", FakeApp)
+    path, mesh = demo
+    tf = viewer.TransferFunction.from_preset("Viridis", mesh.scalar_range)
+    viewer.view(mesh, tf=tf, method="mir", size=(320, 200))
+    scene, session, visible = opened[0]
+    assert opened[1:] == ["ran", "closed"] and visible
+    assert scene.n_cells == mesh.n_cells and Path(scene.path).exists() and Path(scene.path).suffix == ".ugm"
+    assert session.method == "mir" and session.size == (320, 200) and session.tf == tf
+    opened.clear()
+    viewer.view(path)
+    assert opened[0][0].path == path and opened[0][1].input == str(path)
