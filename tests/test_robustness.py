@@ -726,15 +726,14 @@ def test_help_mentions_what_the_commands_do_with_memory_and_temporaries():
 @pytest.mark.slow
 def test_readme_tour_lines_run_as_written(tmp_path):
     """Every Tour line of the README, from a checkout beside ../shared, as a new user types it
-    (comments stripped; `view` needs a window and `composite` a pasted cache entry: the
-    viewer's and the renderers' tests cover those)."""
+    (comments stripped; `view` needs a window: the viewer's tests cover it)."""
     if not (DATA / "bluntfinxyz.bin").exists():
         pytest.skip("NASA data not found in ../shared/data")
     root = Path(__file__).resolve().parents[1]
     readme = (root / "README.md").read_text()
     tour = readme.split("## Tour", 1)[1].split("```")[1]
     lines = [ln.split("#", 1)[0].split() for ln in tour.strip().splitlines()]
-    lines = [ln for ln in lines if ln and ln[1] not in ("view", "composite")]
+    lines = [ln for ln in lines if ln and ln[1] != "view"]
     assert len(lines) >= 9
     repo = tmp_path / "checkout"
     repo.mkdir()
@@ -746,7 +745,8 @@ def test_readme_tour_lines_run_as_written(tmp_path):
         assert r.returncode == 0, (line, r.stderr)
     info = subprocess.run([*UGVIEW, "info", "bluntfin8.ugm", "--json"], cwd=repo, capture_output=True, text=True)
     assert json.loads(info.stdout)["cells"] == 8 * 187_318
-    assert all((repo / f).stat().st_size > 1000 for f in ("bluntfin.png", "bluntfin-mir.png", "bluntfin-ooc.png"))
+    assert all((repo / f).stat().st_size > 1000
+               for f in ("bluntfin.png", "bluntfin-mir.png", "shock.png", "bluntfin-ooc.png"))
 
 
 # ---------------------------------------------------------------- odds and ends a user meets
