@@ -289,7 +289,7 @@ def _tile_lists(near: np.ndarray, tiles: tuple[np.ndarray, ...], tile: int, widt
 
 
 def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, height: int, tile: int,
-            memory: int, plan: tuple[int, int], prefetch: int, out: object, st: dict, cancel: Event | None,
+            memory: int, plan: tuple[int, int], prefetch: int, out: object, st: RenderStats, cancel: Event | None,
             on_progress: Callable[[int, int], None] | None, rt: object) -> None:
     near, _, mtiles = metacell_screen(f.index, camera, tile, width, height)
     lists = _tile_lists(near, mtiles, tile, width, height)
@@ -299,19 +299,19 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
     def load(k: int) -> tuple[Prepared, int]:  # on a prefetch thread
         prep = prepare(f, k, camera, tile, width, height)
         with lock:
-            st["bytes_read"] += int(f.index["nbytes"][k])
+            st.bytes_read += int(f.index["nbytes"][k])
         return prep, prep.nbytes
 
     sweeper = TileSweeper(rt, camera, tf, width, height, tile, memory, capacity=CAPACITY, stats=st)
     base_lists = sweeper.lists_bytes
 
     def external() -> int:  # held outside the cache: the tile's unswept cells and grown pending lists
-        return st["pool_bytes"] + sweeper.lists_bytes - base_lists
+        return st.pool_bytes + sweeper.lists_bytes - base_lists
 
-    st["pool_bytes"] = 0
+    st.pool_bytes = 0
     pf = Prefetcher(load, lambda k: _estimate(f.index, k), np.concatenate(lists + [np.zeros(0, int)]).tolist(),
                     plan[0], prefetch, st, external)
-    st["projected_cells"] = 0
+    st.projected_cells = 0
     try:
         done = 0
         for t, (x0, y0, tw, th) in enumerate(tiles_of(width, height, tile)):
@@ -327,7 +327,7 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
                     on_progress(done, len(lists))
     finally:
         pf.close()
-    st["tiles"] = len(lists)
+    st.tiles = len(lists)
 
 
 @dataclass
@@ -397,7 +397,7 @@ def kth_front(runs: list[Run], k: int, below: float = math.inf) -> float:
 
 
 def _sweep_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.ndarray,
-                txy: tuple[int, int], step: int, st: dict, cancel: Event | None) -> None:
+                txy: tuple[int, int], step: int, st: RenderStats, cancel: Event | None) -> None:
     """Sweep one tile over its metacells (ordered by nearest corner ``near``).
 
     A step hands the sweeper up to ``step`` cells. Before it, every metacell whose
@@ -413,10 +413,10 @@ def _sweep_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.
             k = int(mcs[i])
             run = tile_run(pf.get(k), *txy)
             pf.release(k)  # the run holds what this tile needs of k; the cache may evict it
-            st["projected_cells"] += len(run.front)
+            st.projected_cells += len(run.front)
             if len(run.front):
                 runs.append(run)
-                st["pool_bytes"] += run.nbytes
+                st.pool_bytes += run.nbytes
             i += 1
         if not runs:
             break
@@ -426,7 +426,7 @@ def _sweep_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.
             nf = min(r.next_front for r in runs)
             packed, front = take(runs, float(np.nextafter(np.float32(nf), np.float32(np.inf))), step)
         z = min(limit, min((r.next_front for r in runs), default=math.inf))
-        st["pool_bytes"] = sum(r.nbytes for r in runs)
-        st["max_pool_bytes"] = max(st.get("max_pool_bytes", 0), st["pool_bytes"])
+        st.pool_bytes = sum(r.nbytes for r in runs)
+        st.max_pool_bytes = max(st.max_pool_bytes, st.pool_bytes)
         sweeper.sweep(packed, front, z, cancel, final=not runs and i >= len(mcs))
-    st["pool_bytes"] = 0
+    st.pool_bytes = 0

@@ -23,6 +23,8 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
+from viewer.render.stats import RenderStats
+
 
 class Prefetcher:
     """Budgeted read-ahead over a known need sequence.
@@ -36,7 +38,7 @@ class Prefetcher:
     workers : prefetch threads (0: read synchronously when needed).
     external : ``external() -> bytes`` the renderer holds outside the cache (its pool
         of unswept cells, grown pending lists); the cache shrinks to make room.
-    stats : dict updated with ``metacells_read``, ``bytes_read`` (by ``load``'s caller),
+    stats : :class:`RenderStats` (or a dict) updated with ``metacells_read``, ``bytes_read`` (by ``load``'s caller),
         ``prefetch_hits``, ``prefetch_waits_seconds``, ``max_resident_metacells``.
 
     Examples
@@ -48,7 +50,7 @@ class Prefetcher:
     """
 
     def __init__(self, load: Callable[[int], tuple[Any, int]], estimate: Callable[[int], int],
-                 sequence: Sequence[int], budget: int, workers: int, stats: dict,
+                 sequence: Sequence[int], budget: int, workers: int, stats: RenderStats | dict,
                  external: Callable[[], int] | None = None) -> None:
         self.load, self.estimate = load, estimate
         self.external = external or (lambda: 0)
@@ -60,10 +62,9 @@ class Prefetcher:
         self.inflight: dict[int, tuple[Future, int]] = {}
         self.pinned: set[int] = set()
         self.lock = threading.Lock()
-        self.stats = stats
-        for key in ("metacells_read", "prefetch_hits", "max_resident_metacells"):
-            stats.setdefault(key, 0)
-        stats.setdefault("prefetch_waits_seconds", 0.0)
+        self.stats = st = RenderStats.of(stats)
+        for key in ("metacells_read", "prefetch_hits", "max_resident_metacells", "prefetch_waits_seconds"):
+            st.setdefault(key, getattr(st, key))  # reported (in --stats) even when they stay 0
 
     # ------------------------------------------------------------ sweep side
     def get(self, k: int) -> Any:
@@ -73,7 +74,7 @@ class Prefetcher:
             if k in self.cache:
                 self.cache.move_to_end(k)
                 self.pinned.add(k)
-                self.stats["prefetch_hits"] += 1
+                self.stats.prefetch_hits += 1
                 value = self.cache[k][0]
                 self._schedule()
                 return value
@@ -81,10 +82,10 @@ class Prefetcher:
         if fut is None:
             fut = self._submit_now(k)
         elif fut.done():
-            self.stats["prefetch_hits"] += 1
+            self.stats.prefetch_hits += 1
         t0 = time.perf_counter()
         value, nbytes = fut.result()
-        self.stats["prefetch_waits_seconds"] += time.perf_counter() - t0
+        self.stats.prefetch_waits_seconds += time.perf_counter() - t0
         with self.lock:
             self.cache[k] = (value, nbytes)
             self.pinned.add(k)
@@ -116,7 +117,7 @@ class Prefetcher:
         self.cursor += 1
 
     def _submit_now(self, k: int) -> Future:
-        self.stats["metacells_read"] += 1
+        self.stats.metacells_read += 1
         if self.pool is None:
             fut: Future = Future()
             fut.set_result(self.load(k))
@@ -141,7 +142,7 @@ class Prefetcher:
                 continue
             over -= self.cache.pop(k)[1]
         count = len(self.cache) + len(self.inflight)
-        self.stats["max_resident_metacells"] = max(self.stats["max_resident_metacells"], count)
+        self.stats.max_resident_metacells = max(self.stats.max_resident_metacells, count)
 
     def _schedule(self) -> None:
         """Start reads for the next needed metacells while the budget and the thread count allow."""
@@ -160,7 +161,7 @@ class Prefetcher:
                 self._evict()
                 if self._resident() + est > self.budget:
                     break
-            self.stats["metacells_read"] += 1
+            self.stats.metacells_read += 1
             self.inflight[k] = (self.pool.submit(self.load, k), est)
         count = len(self.cache) + len(self.inflight)
-        self.stats["max_resident_metacells"] = max(self.stats["max_resident_metacells"], count)
+        self.stats.max_resident_metacells = max(self.stats.max_resident_metacells, count)

@@ -77,6 +77,7 @@ class RenderStats:
     cache_entry: str | None = None   # the .mir file ``ugview composite`` re-composites
     composite: float = 0.0           # seconds of the last composite (MirView.composite)
     resident: bool | None = None     # the records were resident on the device
+    mir_sort: str = ""               # where the records were sorted: 'device' or 'host'
     # ---- derived files and the cache (MIR entries, metacells, normalized meshes)
     cache_hit: bool | None = None    # the derived file this render needed was already there
     build_seconds: float = 0.0       # time building derived files, apart from ``seconds``
@@ -87,6 +88,10 @@ class RenderStats:
     launches: int = 0
     bytes_to_device: int = 0
     bytes_from_device: int = 0
+    # ---- MPI (viewer/render/mpi.py)
+    ranks: int = 0
+    cells_read: int = 0              # cells this rank read
+    mpi: dict[str, Any] | None = None  # the distribution: size, chunks, ...
     # ---- the command line
     seconds_with_setup: float = 0.0  # ``ugview render``: from start to written file
     output: str | None = None        # the file written

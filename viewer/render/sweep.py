@@ -41,6 +41,7 @@ import numpy as np
 
 from viewer.errors import UgviewError
 from viewer.model import Camera, TransferFunction
+from viewer.render.stats import RenderStats
 
 SEGMENT_BYTES = 16
 FIRST_BATCH = 256
@@ -240,7 +241,8 @@ class SweepState:
     """
 
     def __init__(self, runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int,
-                 npx: int, slots: int, memory: int, capacity: int, stats: dict, indexed: bool = False) -> None:
+                 npx: int, slots: int, memory: int, capacity: int, stats: RenderStats | dict,
+                 indexed: bool = False) -> None:
         import pyopencl as cl
 
         self.cl, self.rt, self.q = cl, runtime, runtime.queue
@@ -280,10 +282,9 @@ class SweepState:
         self._staging: dict[str, tuple[np.ndarray, object]] = {}
         self._copies: list = []
         self._inputs: dict[int, tuple] = {}
-        self.stats = stats
-        for key in ("batches", "overflow_retries", "capacity_growths", "tiles_early_out"):
-            stats.setdefault(key, 0)
-        stats.setdefault("kernel_seconds", 0.0)
+        self.stats = st = RenderStats.of(stats)
+        for key in ("batches", "overflow_retries", "capacity_growths", "tiles_early_out", "kernel_seconds"):
+            st.setdefault(key, getattr(st, key))  # reported (in --stats) even when they stay 0
 
     @property
     def lists_bytes(self) -> int:
@@ -315,7 +316,7 @@ class SweepState:
                              region=(row_old, rows), src_pitches=(row_old,), dst_pitches=(row_new,))
         self.q.finish()
         self.seg, self.capacity = new, new_k
-        self.stats["capacity_growths"] += 1
+        self.stats.capacity_growths += 1
 
     def buffer(self, name: str, host: np.ndarray, flags: object = None) -> object:
         """A device buffer ``name`` holding ``host`` (reused while big enough). The copy is queued
@@ -415,7 +416,7 @@ class SweepState:
         if out is not None:
             done.append(self.rt.read(out, out_buf, is_blocking=False))
         q.flush()  # start it now: queued commands may wait for a flush, and the host goes on meanwhile
-        self.stats["kernel_seconds"] += time.perf_counter() - t0
+        self.stats.kernel_seconds += time.perf_counter() - t0
         return done, ctrl, jobs  # the host arrays stay alive until the copies ran
 
     def wait(self, handle: tuple) -> np.ndarray:
@@ -423,9 +424,9 @@ class SweepState:
         events, ctrl, _ = handle
         self.cl.wait_for_events(events)
         status = ctrl[4:].reshape(-1, 5)
-        self.stats["batches"] += int(status[:, 3].sum())
-        self.stats["overflow_retries"] += int(status[:, 4].sum())
-        self.stats["kernel_seconds"] += time.perf_counter() - t0  # the host waiting on the device
+        self.stats.batches += int(status[:, 3].sum())
+        self.stats.overflow_retries += int(status[:, 4].sum())
+        self.stats.kernel_seconds += time.perf_counter() - t0  # the host waiting on the device
         return status
 
 
@@ -462,11 +463,11 @@ class TileSweeper:
     """
 
     def __init__(self, runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int,
-                 tile: int, memory: int, capacity: int = 64, stats: dict | None = None) -> None:
+                 tile: int, memory: int, capacity: int = 64, stats: RenderStats | dict | None = None) -> None:
         self.tile = int(tile)
         self.strips = max(1, min(compute_units(runtime), self.tile))
         self.strip_rows = -(-self.tile // self.strips)
-        self.stats = stats if stats is not None else {}
+        self.stats = RenderStats.of(stats)
         self.state = SweepState(runtime, camera, tf, width, height, self.tile * self.strip_rows, self.strips,
                                 memory, capacity, self.stats)
         self.cur: _Tile | None = None
@@ -553,7 +554,7 @@ class TileSweeper:
                     status = self.state.run(jobs, len(jobs), tag=tag)
             if t.strip_done.all() and not t.done:
                 t.done = True
-                self.stats["tiles_early_out"] += 1
+                self.stats.tiles_early_out += 1
         # every queued tile but one still in flight is complete now
         while self.queue and (self.pending is None or self.pending[3] is not self.queue[0]):
             t = self.queue.pop(0)
@@ -593,7 +594,7 @@ class TileSweeper:
 
 
 def sweep_tiles(runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int, tile: int,
-                memory: int, capacity: int, stats: dict, mesh: tuple[np.ndarray, ...],
+                memory: int, capacity: int, stats: RenderStats | dict, mesh: tuple[np.ndarray, ...],
                 launches, cancel: object = None):
     """In-core ZSweep of whole tiles. ``mesh`` is (eye vertices (n, 4), cells' vertex ids (m, 4),
     cell fronts (m,)[, the mesh's own cell array, which keys the device copy]); each launch ``(tiles, cells, offsets)`` from the ``launches``
@@ -636,7 +637,7 @@ def sweep_tiles(runtime: object, camera: Camera, tf: TransferFunction, width: in
         while len(todo):
             status = state.run(todo, slots, out)
             grow = status[:, 0] == GROW
-            stats["tiles_early_out"] += int(status[~grow, 2].sum())
+            state.stats.tiles_early_out += int(status[~grow, 2].sum())
             todo = todo[grow]
             if len(todo):
                 state.grow()
