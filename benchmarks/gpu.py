@@ -145,19 +145,19 @@ class Bench:
 
                 if method == "zsweep":
                     render_zsweep(mesh, cam(0), tf, size, size, runtime=rt)  # warm: build, resident mesh
-                    s, st = _median_time(lambda i, st: render_zsweep(mesh, cam(i + 1), tf, size, size,
+                    s, st = _median_time(lambda i, st, size=size: render_zsweep(mesh, cam(i + 1), tf, size, size,
                                                                      runtime=rt, stats=st, memory=1 << 30),
                                          self.repeats)
                     self.row(label, "zsweep", size, mesh.n_cells, s, st)
                 elif method == "ooc":
                     render_ooc(ugc, cam(0), tf, size, size, runtime=rt)
-                    s, st = _median_time(lambda i, st: render_ooc(ugc, cam(i + 1), tf, size, size, runtime=rt,
+                    s, st = _median_time(lambda i, st, size=size: render_ooc(ugc, cam(i + 1), tf, size, size, runtime=rt,
                                                                   stats=st, memory=256 << 20), self.repeats)
                     self.row(label, "ooc", size, mesh.n_cells, s, st)
                 else:
-                    entries = []
+                    entries: list = []
 
-                    def full(i: int, st: dict) -> None:
+                    def full(i: int, st: dict, size: int = size, entries: list = entries) -> None:
                         v = render_mir(mesh, cam(i + 1), tf, size, size, runtime=rt, stats=st, progress=False,
                                        cache_dir=self.work / f"mir-{label}-{size}-{i}", memory=1 << 30)
                         entries.append(v.path)
@@ -171,7 +171,7 @@ class Bench:
                         for k, t in enumerate(tfs):
                             t.unit_distance *= 1.0 + 0.1 * k
 
-                        def recomp(i: int, st: dict) -> None:
+                        def recomp(i: int, st: dict, view: MirView = view, tfs: list = tfs) -> None:
                             view.composite(tfs[i % len(tfs)], stats=st)
 
                         s, st = _median_time(recomp, self.repeats)
@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     from viewer.preprocess.generate import demo_mesh
     from viewer.preprocess.metacells import build_metacells
     from viewer.preprocess.subdivide import subdivide
-    from viewer.render.cl import choose_device, describe_device, get_runtime, list_devices
+    from viewer.render.cl import describe_device, get_runtime, list_devices
 
     devices = subprocess.run([sys.executable, "-m", "viewer.cli", "devices"], capture_output=True, text=True,
                              env={**os.environ, **({"UGVIEW_CL_DEVICE": args.device} if args.device else {})})
@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     pocl = get_runtime(pocl_spec, "cpu") if pocl_spec else None
     print(f"device: {gpu.name}, {gpu.variant} kernels; reference: {pocl.name if pocl else 'none'}", flush=True)
 
-    lines = [f"# GPU results\n", f"Written by `python benchmarks/gpu.py{' --quick' if args.quick else ''}` "
+    lines = ["# GPU results\n", f"Written by `python benchmarks/gpu.py{' --quick' if args.quick else ''}` "
              f"on {time.strftime('%Y-%m-%d %H:%M')}: {describe_device(gpu.device)}, kernel variant "
              f"**{gpu.variant}** (work-groups of {gpu.local_size}); host {machine()}.\n",
              "## Devices\n", "```", (devices.stdout + devices.stderr).strip(), "```\n"]

@@ -98,11 +98,11 @@ class Probe:
     def settle(self, timeout: float = 600.0) -> tuple[np.ndarray, float]:
         """Frames until the exact image is on screen; (pixels, seconds)."""
         t0 = time.perf_counter()
-        view = self.frame()
+        self.frame()
         while not self.app.full_done:
             if time.perf_counter() - t0 > timeout:
                 raise TimeoutError("window: no exact image")
-            view = self.frame()
+            self.frame()
         return self.frame(), time.perf_counter() - t0
 
     def until_changed(self, before: np.ndarray, t_event: float, timeout: float = 30.0) -> tuple[np.ndarray, float]:

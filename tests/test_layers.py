@@ -1,4 +1,4 @@
-"""The architecture: arrows point one way, app -> render -> preprocess/io -> model (DESIGN.md section 5)."""
+"""The architecture: arrows point one way, app -> render -> preprocess -> io -> model (DESIGN.md section 5)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1] / "viewer"
-RANK = {"model": 0, "io": 1, "preprocess": 1, "render": 2, "app": 3}
+RANK = {"model": 0, "io": 1, "preprocess": 2, "render": 3, "app": 4}
 GUI = ("moderngl", "glfw", "imgui_bundle", "OpenGL")
 
 
@@ -33,7 +33,7 @@ def test_layer_imports_point_down(path: Path):
     for name in _imports(path):
         parts = name.split(".")
         if parts[0] == "viewer" and len(parts) > 1 and parts[1] in RANK:
-            assert RANK[parts[1]] <= RANK[layer] or (layer, parts[1]) in {("io", "preprocess"), ("preprocess", "io")}, \
+            assert RANK[parts[1]] <= RANK[layer], \
                 f"{path.name} ({layer}) imports {name}: layers point one way"
         if layer != "app":
             assert parts[0] not in GUI, f"{path.name} ({layer}) imports GUI module {name}"

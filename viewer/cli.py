@@ -20,7 +20,6 @@ from typing import Any
 from viewer.errors import UgviewError, UgviewWarning
 
 
-
 def _quit_at_once(signum: int, frame: object) -> None:
     """SIGINT / SIGTERM before any work has started: nothing to clean, leave at once, quietly."""
     with contextlib.suppress(OSError):

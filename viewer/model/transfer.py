@@ -18,10 +18,10 @@ import numpy as np
 
 from viewer.errors import ValidationError
 from viewer.model.jsonfile import is_number, load_json, save_json, show
+from viewer.model.values import Value
 
 FLOAT32_MAX = 3.4e38
 FLOAT32_TINY = 1.2e-38  # the smallest normal float32
-from viewer.model.values import Value
 
 
 def _check_points(name: str, pts: object, width: int) -> np.ndarray:

@@ -34,7 +34,13 @@ from typing import Any
 import numpy as np
 
 from viewer.errors import UgviewError
-from viewer.io.atomic import TMP_TAG, clean_stale_temporaries, disk_error, open_exclusive, write_array
+from viewer.io.atomic import (
+    TMP_TAG,
+    clean_stale_temporaries,
+    disk_error,
+    open_exclusive,
+    write_array,
+)
 from viewer.progress import bar
 
 KeyFunc = Callable[[np.ndarray], np.ndarray]

@@ -64,7 +64,6 @@ from viewer.errors import UgviewError
 from viewer.model import Camera, TetMesh, TransferFunction
 from viewer.preprocess.extsort import maybe_bar
 from viewer.render.image import ArraySink, Sink
-from viewer.render.stats import RenderStats
 from viewer.render.mir_build import LOCAL, _check_cancel, _cl, _global, build_entry
 from viewer.render.mir_cache import (
     RECORD,
@@ -78,6 +77,7 @@ from viewer.render.mir_cache import (
     prune_entries,
     ugn_fingerprint,
 )
+from viewer.render.stats import RenderStats
 
 DEFAULT_MEMORY = 64 << 20
 DEFAULT_RESIDENT = 512 << 20
@@ -187,7 +187,6 @@ class MirView:
         return b
 
     def _band(self, r0: int, r1: int, tf_buf: Any, ntf: int) -> np.ndarray:
-        cl = _cl()
         W = self.width
         npix = (r1 - r0) * W
         st = np.zeros((npix, 4), np.float32)
