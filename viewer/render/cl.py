@@ -30,16 +30,19 @@ import hashlib
 import os
 import threading
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from viewer.errors import UgviewError, deferred_signals
+
+if TYPE_CHECKING:  # pyopencl's types; the module itself is imported lazily (_cl)
+    import pyopencl as cl_t
 
 INSTALL_HINT = "no OpenCL platform found: install the CPU driver with 'pip install pocl-binary-distribution'"
 VARIANTS = ("cpu", "gpu")
@@ -58,14 +61,14 @@ def _cl():  # imported lazily so `ugview info` etc. never need OpenCL
     return cl
 
 
-def list_devices() -> list[tuple[str, object]]:
+def list_devices() -> list[tuple[str, cl_t.Device]]:
     """``[("p:d", device), ...]`` for every device of every platform."""
     cl = _cl()
     try:
         platforms = cl.get_platforms()
     except cl.Error:
         return []
-    out = []
+    out: list[tuple[str, cl_t.Device]] = []
     for pi, p in enumerate(platforms):
         try:
             devs = p.get_devices()
@@ -81,7 +84,7 @@ def describe_device(dev: Any) -> str:
     return f"{dev.name.strip()} [{kind}, {dev.platform.name.strip()}]"
 
 
-def choose_device(spec: str | None = None) -> object:
+def choose_device(spec: str | None = None) -> cl_t.Device:
     cl = _cl()
     devices = list_devices()
     if not devices:
@@ -89,11 +92,11 @@ def choose_device(spec: str | None = None) -> object:
     spec = spec if spec is not None else os.environ.get("UGVIEW_CL_DEVICE")
     if spec:
         for key, d in devices:
-            if spec == key or spec.lower() in d.name.lower() or spec.lower() in d.platform.name.lower():  # type: ignore[attr-defined]
+            if spec == key or spec.lower() in d.name.lower() or spec.lower() in d.platform.name.lower():
                 return d
         raise UgviewError(f"UGVIEW_CL_DEVICE={spec!r} matches no OpenCL device; "
                           f"'ugview devices' lists them")
-    gpus = [d for _, d in devices if d.type & cl.device_type.GPU]  # type: ignore[attr-defined]
+    gpus = [d for _, d in devices if d.type & cl.device_type.GPU]
     return gpus[0] if gpus else devices[0][1]
 
 
@@ -139,15 +142,15 @@ class DeviceCounters:
 class Runtime:
     """A context and queue on one device, with its built programs and kernels."""
 
-    device: Any
-    context: Any
-    queue: Any
+    device: cl_t.Device
+    context: cl_t.Context
+    queue: cl_t.CommandQueue
     variant: str = "cpu"  # the kernel variant: see the module docstring
     counters: DeviceCounters = field(default_factory=DeviceCounters)
     _programs: dict = field(default_factory=dict)
     _kernels: dict = field(default_factory=dict)
     _resident: dict = field(default_factory=dict)  # resident(): key -> (buffer, weakref or None)
-    _copy_queue: Any = None
+    _copy_queue: cl_t.CommandQueue | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
@@ -179,14 +182,15 @@ class Runtime:
         return int(self.device.max_mem_alloc_size)
 
     # ------------------------------------------------------------ counted device traffic
-    def write(self, buf: Any, host: np.ndarray, is_blocking: bool = True, queue: Any = None, **kw: Any) -> Any:
+    def write(self, buf: cl_t.Buffer, host: np.ndarray, is_blocking: bool = True,
+              queue: cl_t.CommandQueue | None = None, **kw: Any) -> cl_t.Event:
         """Copy ``host`` to the device buffer ``buf`` (counted; ``enqueue_copy``'s keywords), on
         ``queue`` (default: the runtime's queue)."""
         self.counters.bytes_to_device += int(host.nbytes)
         return _cl().enqueue_copy(queue or self.queue, buf, host, is_blocking=is_blocking, **kw)
 
     @property
-    def copy_queue(self) -> Any:
+    def copy_queue(self) -> cl_t.CommandQueue:
         """A second queue for uploads, so a copy can run beside a kernel (the gpu variant): a
         launch that needs the copy waits for its event."""
         with self._lock:
@@ -195,13 +199,13 @@ class Runtime:
                 q = self._copy_queue = _cl().CommandQueue(self.context, self.device)
             return q
 
-    def read(self, host: np.ndarray, buf: Any, is_blocking: bool = True, **kw: Any) -> Any:
+    def read(self, host: np.ndarray, buf: cl_t.Buffer, is_blocking: bool = True, **kw: Any) -> cl_t.Event:
         """Copy the device buffer ``buf`` into ``host`` (counted; ``enqueue_copy``'s keywords)."""
         self.counters.bytes_from_device += int(host.nbytes)
         return _cl().enqueue_copy(self.queue, host, buf, is_blocking=is_blocking, **kw)
 
-    def launch(self, kernel: Any, global_size: tuple[int, ...], local_size: tuple[int, ...] | None,
-               *args: Any, wait_for: Any = None) -> Any:
+    def launch(self, kernel: cl_t.Kernel, global_size: tuple[int, ...], local_size: tuple[int, ...] | None,
+               *args: Any, wait_for: Sequence[cl_t.Event] | None = None) -> cl_t.Event:
         """Enqueue ``kernel`` (with ``args`` set first if given; counted)."""
         cl = _cl()
         self.counters.launches += 1
@@ -214,7 +218,7 @@ class Runtime:
                 raise DeviceMemoryError(f"{self.name} ran out of memory for a kernel launch") from None
             raise
 
-    def buffer(self, nbytes: int, flags: Any = None, host: np.ndarray | None = None) -> Any:
+    def buffer(self, nbytes: int, flags: Any = None, host: np.ndarray | None = None) -> cl_t.Buffer:
         """A device buffer; with ``host`` it is created holding a copy of it (counted). Allocation
         failures (a GPU's memory full) become :class:`DeviceMemoryError`."""
         cl = _cl()
@@ -235,7 +239,7 @@ class Runtime:
                 raise DeviceMemoryError(f"could not allocate {size >> 20} MiB on {self.name}") from None
             raise
 
-    def resident(self, name: str, source: np.ndarray, make: Callable[[], np.ndarray] | None = None) -> Any:
+    def resident(self, name: str, source: np.ndarray, make: Callable[[], np.ndarray] | None = None) -> cl_t.Buffer:
         """A read-only device copy of ``source`` (or of ``make()``, derived from it) kept across
         renders: the transfer-function table, and in the gpu variant the mesh's cells, so a new
         camera re-renders without re-uploading what does not depend on it.
@@ -279,7 +283,7 @@ class Runtime:
                                          shape, dtype, is_blocking=True)
         return arr  # keeps ``buf`` alive through its base
 
-    def program(self, name: str, defines: dict[str, object] | None = None) -> object:
+    def program(self, name: str, defines: dict[str, object] | None = None) -> cl_t.Program:
         """Build ``kernels/<name>.cl`` once for these defines."""
         cl = _cl()
         key = (name, tuple(sorted((defines or {}).items())))
@@ -296,7 +300,7 @@ class Runtime:
                 self._programs[key] = prg
             return prg
 
-    def kernel(self, program: str, kernel: str, defines: dict[str, object] | None = None) -> object:
+    def kernel(self, program: str, kernel: str, defines: dict[str, object] | None = None) -> cl_t.Kernel:
         """The cached kernel object ``kernel`` of ``kernels/<program>.cl``.
 
         Kernel objects hold their arguments, so callers on different threads
