@@ -36,12 +36,20 @@ vertex gets bitwise the same eye coordinates whichever array it is in.
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from viewer.errors import UgviewError
 from viewer.model import Camera, TransferFunction
 from viewer.render.stats import RenderStats
+
+if TYPE_CHECKING:
+    from threading import Event
+
+    import pyopencl as cl_t
+
+    from viewer.render.cl import Runtime
 
 SEGMENT_BYTES = 16
 FIRST_BATCH = 256
@@ -56,7 +64,7 @@ JOB_DTYPE = np.dtype([("x0", "<i4"), ("y0", "<i4"), ("tw", "<i4"), ("th", "<i4")
                       ("pad0", "<i4"), ("pad1", "<i4")])
 
 
-def default_tile(runtime: object, in_core: bool = False) -> int:
+def default_tile(runtime: Runtime, in_core: bool = False) -> int:
     """Tile edge in pixels: on a CPU device 32 in core (a core's pending lists stay in its L2 cache,
     and more tiles balance the cores; 5-10 % faster than 64 on Blunt Fin up to 1024 x 1024) and 64
     out of core (per tile the host gathers the cells of every metacell it meets); 128 on a GPU
@@ -202,7 +210,7 @@ def tiles_of(width: int, height: int, tile: int):
             yield x0, y0, min(tile, width - x0), min(tile, height - y0)
 
 
-def pooled_lists(runtime: object, indexed: bool) -> bool:
+def pooled_lists(runtime: Runtime, indexed: bool) -> bool:
     """Whether the sweep kernel keeps a slot's pending lists as one pool, re-laid in place when a
     pixel's region runs short (ZS_POOLED), instead of ``capacity`` segments for every pixel: out of core on CPU drivers, where
     device buffers are process memory and the budget counts them. The pool follows the mean depth
@@ -210,12 +218,12 @@ def pooled_lists(runtime: object, indexed: bool) -> bool:
     return _serial(runtime) and not indexed
 
 
-def _serial(runtime: object) -> bool:
+def _serial(runtime: Runtime) -> bool:
     """The cpu kernel variant (``UGVIEW_CL_VARIANT``, else from the device): work-groups of one item."""
     return getattr(runtime, "variant", "cpu") == "cpu"
 
 
-def sweep_kernel(runtime: object, indexed: bool) -> tuple[str, str, dict | None]:
+def sweep_kernel(runtime: Runtime, indexed: bool) -> tuple[str, str, dict | None]:
     """``(program, kernel, defines)`` of the sweep kernel on this runtime. CPU drivers get
     ZS_SERIAL: a work-group is one work item sweeping its tile sequentially (no atomics);
     ZS_POOLED: see :func:`pooled_lists`."""
@@ -227,7 +235,7 @@ def sweep_kernel(runtime: object, indexed: bool) -> tuple[str, str, dict | None]
     return "zsweep", "zs_sweep", defines or None
 
 
-def compute_units(runtime: object) -> int:
+def compute_units(runtime: Runtime) -> int:
     return max(1, int(getattr(runtime.device, "max_compute_units", 1) or 1))
 
 
@@ -240,7 +248,7 @@ class SweepState:
     it is a :class:`~viewer.errors.UgviewError` asking for a smaller ``--tile``.
     """
 
-    def __init__(self, runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int,
+    def __init__(self, runtime: Runtime, camera: Camera, tf: TransferFunction, width: int, height: int,
                  npx: int, slots: int, memory: int, capacity: int, stats: RenderStats | dict,
                  indexed: bool = False) -> None:
         import pyopencl as cl
@@ -253,7 +261,7 @@ class SweepState:
         # this state set them, so a launch sets only those that changed (a pyopencl call sets all 20,
         # ~0.1 ms of a 0.15 ms enqueue on PoCL)
         self.kernel = cl.Kernel(runtime.program(program, defines), name)
-        self._args: list = [None] * self.kernel.get_info(cl.kernel_info.NUM_ARGS)
+        self._args: list = [None] * cast(int, self.kernel.get_info(cl.kernel_info.NUM_ARGS))
         self.pooled = pooled_lists(runtime, indexed)
         self.npx, self.slots, self.memory = int(npx), int(slots), int(memory)
         self.capacity = int(capacity)
@@ -276,10 +284,10 @@ class SweepState:
         init[:, 0] = FIRST_BATCH
         runtime.write(self.slot_buf, init, is_blocking=True)
         self.first_batch = FIRST_BATCH  # a reset job starts from it; 0: from the slot's last batch size
-        self._bufs: dict[str, tuple[object, int]] = {}
+        self._bufs: dict[str, tuple[cl_t.Buffer, int]] = {}
         # gpu variant: uploads from pinned staging on the copy queue (events the next launch waits for)
         self.overlap = not self.serial
-        self._staging: dict[str, tuple[np.ndarray, object]] = {}
+        self._staging: dict[str, tuple[np.ndarray, cl_t.Event | None]] = {}
         self._copies: list = []
         self._inputs: dict[int, tuple] = {}
         self.stats = st = RenderStats.of(stats)
@@ -291,7 +299,7 @@ class SweepState:
         """Device bytes of the pending segment lists now."""
         return self.npx * self.slots * self.capacity * SEGMENT_BYTES
 
-    def _segments(self, capacity: int) -> object:
+    def _segments(self, capacity: int) -> cl_t.Buffer:
         need = self.npx * self.slots * capacity * SEGMENT_BYTES
         if need > self.memory:
             raise UgviewError(f"pending segment lists need {need >> 20} MiB for a depth complexity of "
@@ -318,7 +326,7 @@ class SweepState:
         self.seg, self.capacity = new, new_k
         self.stats.capacity_growths += 1
 
-    def buffer(self, name: str, host: np.ndarray, flags: object = None) -> object:
+    def buffer(self, name: str, host: np.ndarray, flags: Any = None) -> cl_t.Buffer:
         """A device buffer ``name`` holding ``host`` (reused while big enough). The copy is queued
         without waiting, but PoCL holds it (and the calling thread, GIL included) behind a running
         kernel, so callers upload while the queue is idle."""
@@ -333,7 +341,7 @@ class SweepState:
             self.rt.write(buf, host, is_blocking=False)
         return buf
 
-    def _stage(self, name: str, host: np.ndarray, buf: object) -> object:
+    def _stage(self, name: str, host: np.ndarray, buf: cl_t.Buffer) -> cl_t.Event:
         """The gpu variant's upload: ``host`` copied into a pinned staging array of this name
         (:meth:`Runtime.pinned`; reused once its last copy has run) and from there to ``buf`` on
         the copy queue, so the transfer is a DMA that runs beside the host's work; the next launch
@@ -430,7 +438,7 @@ class SweepState:
         return status
 
 
-def check_cancel(cancel: object) -> None:
+def check_cancel(cancel: Event | None) -> None:
     """Raise :class:`viewer.render.Cancelled` if the ``cancel`` event is set."""
     if cancel is not None and cancel.is_set():
         from viewer.render import Cancelled
@@ -462,7 +470,7 @@ class TileSweeper:
     slot, so every core sweeps its strip of the same cells.
     """
 
-    def __init__(self, runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int,
+    def __init__(self, runtime: Runtime, camera: Camera, tf: TransferFunction, width: int, height: int,
                  tile: int, memory: int, capacity: int = 64, stats: RenderStats | dict | None = None) -> None:
         self.tile = int(tile)
         self.strips = max(1, min(compute_units(runtime), self.tile))
@@ -498,7 +506,7 @@ class TileSweeper:
                 jobs.append((x0, y0 + r0, tw, min(self.strip_rows, th - r0), 0, 0, k, RESET, 0.0, -1, 0, 0))
         self.cur = _Tile((x0, y0, tw, th), np.array(jobs, JOB_DTYPE), self.strips)
 
-    def sweep(self, packed: np.ndarray, front: np.ndarray, limit: float, cancel: object = None,
+    def sweep(self, packed: np.ndarray, front: np.ndarray, limit: float, cancel: Event | None = None,
               final: bool = False) -> None:
         """Intersect and composite ``packed`` cells (sorted by ``front``); no later cell starts before ``limit``.
 
@@ -560,6 +568,7 @@ class TileSweeper:
             t = self.queue.pop(0)
             x0, y0, tw, th = t.rect
             img = np.empty((th, tw, 4), np.float32)
+            assert t.final_out is not None  # a queued tile's final step ran (finish)
             for k, job in enumerate(t.jobs):
                 r0, rows = int(job["y0"]) - y0, int(job["th"])
                 img[r0:r0 + rows] = t.final_out[k, :rows * tw].reshape(rows, tw, 4)
@@ -568,6 +577,7 @@ class TileSweeper:
     def finish(self) -> None:
         """The current tile has no more cells: queue its final composite (if no final step did)."""
         t, self.cur = self.cur, None
+        assert t is not None, "finish() without a current tile"
         if t.final_out is None:  # no final step ran (no cells, or the tile went opaque first)
             self._settle()  # its strips' state must be final before the composite is queued
             jobs = t.jobs.copy()
@@ -593,9 +603,9 @@ class TileSweeper:
         return self.completed()
 
 
-def sweep_tiles(runtime: object, camera: Camera, tf: TransferFunction, width: int, height: int, tile: int,
+def sweep_tiles(runtime: Runtime, camera: Camera, tf: TransferFunction, width: int, height: int, tile: int,
                 memory: int, capacity: int, stats: RenderStats | dict, mesh: tuple[np.ndarray, ...],
-                launches, cancel: object = None):
+                launches, cancel: Event | None = None):
     """In-core ZSweep of whole tiles. ``mesh`` is (eye vertices (n, 4), cells' vertex ids (m, 4),
     cell fronts (m,)[, the mesh's own cell array, which keys the device copy]); each launch ``(tiles, cells, offsets)`` from the ``launches``
     iterator lists tiles (x0, y0, tw, th) and tile k's cells in sweep order at
