@@ -42,6 +42,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from threading import Event
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -50,6 +51,10 @@ from viewer.io.ugc import MetacellFile
 from viewer.model import Camera, TransferFunction
 from viewer.render.prefetch import Prefetcher
 from viewer.render.stats import RenderStats
+
+if TYPE_CHECKING:
+    from viewer.render.cl import Runtime
+    from viewer.render.image import Sink
 from viewer.render.sweep import (
     SEGMENT_BYTES,
     TileSweeper,
@@ -142,7 +147,7 @@ def prepare(f: MetacellFile, k: int, camera: Camera, tile: int, width: int, heig
 
 
 def metacell_screen(index: np.ndarray, camera: Camera, tile: int, width: int,
-                    height: int) -> tuple[np.ndarray, ...]:
+                    height: int) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
     """Per metacell: nearest and farthest corner depths, and the tile ranges of its projected box."""
     lo, hi = index["bbox_min"].astype(np.float64), index["bbox_max"].astype(np.float64)
     corners = np.stack([np.where(np.array(b, bool), hi, lo) for b in np.ndindex(2, 2, 2)], axis=1)
@@ -187,10 +192,10 @@ _ALLOCATOR_SET: bool | None = None
 
 
 def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction, width: int, height: int, *,
-               tile: int | None = None, memory: int = 64 << 20, prefetch: int = 2, sink: object = None,
+               tile: int | None = None, memory: int = 64 << 20, prefetch: int = 2, sink: Sink | None = None,
                stats: RenderStats | dict | None = None, cancel: Event | None = None,
                on_progress: Callable[[int, int], None] | None = None,
-               runtime: object = None) -> np.ndarray | None:
+               runtime: Runtime | None = None) -> np.ndarray | None:
     """Render a ``.ugc`` metacell file with out-of-core ZSweep (see the module docstring).
 
     Returns the premultiplied RGBA image (height, width, 4) float32 when ``sink``
@@ -223,7 +228,7 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
         st.method, st.device, st.cells, st.tile = "ooc", rt.name, int(f.meta.get("n_cells", 0)), tile
         st.width, st.height, st.metacells_total, st.bytes_read = width, height, len(f.index), 0
         budget, step = _check_budget(f, memory, tile, prefetch)
-        out = sink if sink is not None else ArraySink(width, height)
+        out: Sink = sink if sink is not None else ArraySink(width, height)
         try:
             _render(f, camera, tf, width, height, tile, memory, (budget, step), prefetch, out, st, cancel,
                     on_progress, rt)
@@ -235,7 +240,7 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
     st.cpu_seconds = time.process_time() - cpu_start  # all threads, the driver's included
     st.us_per_cell = 1e6 * st.seconds / max(1, st.cells)
     note_device(st, rt, snap)
-    return out.array if sink is None else None
+    return out.array if sink is None and isinstance(out, ArraySink) else None
 
 
 def _estimate(index: np.ndarray, k: int) -> int:
@@ -289,8 +294,8 @@ def _tile_lists(near: np.ndarray, tiles: tuple[np.ndarray, ...], tile: int, widt
 
 
 def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, height: int, tile: int,
-            memory: int, plan: tuple[int, int], prefetch: int, out: object, st: RenderStats, cancel: Event | None,
-            on_progress: Callable[[int, int], None] | None, rt: object) -> None:
+            memory: int, plan: tuple[int, int], prefetch: int, out: Sink, st: RenderStats, cancel: Event | None,
+            on_progress: Callable[[int, int], None] | None, rt: Runtime) -> None:
     near, _, mtiles = metacell_screen(f.index, camera, tile, width, height)
     lists = _tile_lists(near, mtiles, tile, width, height)
 
