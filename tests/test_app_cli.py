@@ -47,3 +47,24 @@ def test_view_help_lists_the_keys_and_how_to_quit(tmp_path):
     r = _run(["view", "--help"], env)
     assert r.returncode == 0
     assert "Esc or Q" in r.stdout and "quit" in r.stdout and "?" in r.stdout
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("kind", ["ugc", "ugn"])
+def test_view_opens_metacells_and_normalized_files_directly(tmp_path, x_display, kind):
+    """A mesh whose .ugm was never kept can still be explored from its .ugc (out of core) or .ugn (MIR)."""
+    from viewer.render.image import read_png
+
+    env = dict(os.environ, DISPLAY=x_display, XDG_CACHE_HOME=str(tmp_path), UGVIEW_CACHE=str(tmp_path))
+    ugm, out = tmp_path / "demo.ugm", tmp_path / f"demo.{kind}"
+    assert _run(["generate", "demo", "--cells", "2000", "-o", str(ugm), "--quiet"], env).returncode == 0
+    r = _run(["metacells" if kind == "ugc" else "normalize", str(ugm), "-o", str(out), "--quiet"], env)
+    assert r.returncode == 0, r.stderr
+    ugm.unlink()                                                    # the mesh is gone: only the derived file
+    png = tmp_path / "window.png"
+    r = _run(["view", str(out), "--size", "120x420", "--snapshot", str(png)], env)
+    assert r.returncode == 0, r.stderr
+    from viewer.app.window import PANEL_WIDTH
+
+    view = read_png(png)[:, PANEL_WIDTH:].astype(int)
+    assert (view.sum(axis=2) > 6).mean() > 0.1

@@ -83,8 +83,10 @@ class GLImage:
         self.coarse.write(np.ascontiguousarray(image, dtype=np.uint8).tobytes())
         self.has_coarse = True
 
-    def draw(self, viewport: tuple[int, int, int, int], background: tuple[float, float, float]) -> None:
-        """Draw into ``viewport`` (x, y from the bottom, w, h in framebuffer pixels)."""
+    def draw(self, viewport: tuple[int, int, int, int], background: tuple[float, float, float],
+             under: moderngl.Texture | None = None) -> None:
+        """Draw into ``viewport`` (x, y from the bottom, w, h in framebuffer pixels); ``under`` replaces
+        the coarse image where full tiles are missing (the GPU preview while the camera moves)."""
         if self.full is None:
             return
         if self.complete:
@@ -93,11 +95,11 @@ class GLImage:
         self.ctx.viewport = viewport
         self.ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST)
         self.full.use(0)
-        (self.coarse or self.full).use(1)
+        (under or self.coarse or self.full).use(1)
         self.program["full"].value = 0
         self.program["coarse"].value = 1
         self.program["background"].value = tuple(float(c) for c in background)
-        self.program["use_coarse"].value = 1.0 if self.has_coarse else 0.0
+        self.program["use_coarse"].value = 1.0 if (self.has_coarse or under is not None) else 0.0
         self.vao.render(moderngl.TRIANGLE_STRIP)
 
     def _blit(self, viewport: tuple[int, int, int, int]) -> None:

@@ -147,7 +147,8 @@ class Panels:
         if changed:
             model.set_overlays(wireframe=wire)
         if not self.app.has_context and (ov.bounding_box or ov.wireframe):
-            imgui.text_disabled("(overlays without depth: boundary not loaded yet)")
+            imgui.text_disabled("(overlays without depth: boundary not loaded yet)" if self.app.scene.in_core
+                                else "(overlays without depth: the mesh is not in memory)")
 
     # ------------------------------------------------------------ stats
     def _stats(self) -> None:

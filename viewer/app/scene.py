@@ -49,6 +49,8 @@ class Scene:
     histogram: tuple[np.ndarray, np.ndarray] | None = None   # (counts, edges)
     boundary: np.ndarray | None = None                       # (f, 3) faces, when the mesh is in memory
     info: dict = field(default_factory=dict)
+    kind: str = "ugm"                                        # ugm (or an imported mesh), ugc or ugn
+    preview: tuple[np.ndarray, np.ndarray, tuple] | None = None  # (values, inside, bounds): the GPU preview
 
     @classmethod
     def from_mesh(cls, mesh: TetMesh, path: Path) -> Scene:
@@ -60,12 +62,29 @@ class Scene:
         return self.mesh is not None
 
     def compute_context(self) -> None:
-        """Histogram and boundary faces (slow on big meshes: call off the UI thread)."""
+        """Preview grid, histogram and boundary faces (slow on big meshes: call off the UI thread)."""
+        self.preview = preview_grid(self)
         self.histogram = scalar_histogram(self)
         if self.mesh is not None:
             from viewer.model.topology import boundary_faces
 
             self.boundary = boundary_faces(self.mesh.cells)
+
+
+def preview_grid(scene: Scene) -> tuple[np.ndarray, np.ndarray, tuple] | None:
+    """The regular grid the GPU preview ray-marches: stored in a ``.ugc``, resampled from a mesh
+    (in memory, or streamed from a ``.ugm``); a ``.ugn`` (MIR's face records) has none."""
+    from viewer.preprocess import resample
+
+    if scene.kind == "ugc":
+        from viewer.io.ugc import read_preview
+
+        got = read_preview(scene.path)
+        return None if got is None else (got[0], got[1], tuple(got[2]))
+    if scene.kind == "ugn":
+        return None
+    g = resample.resample_mesh(scene.mesh) if scene.mesh is not None else resample.resample_ugm(scene.path)
+    return g.values, g.inside, g.bounds
 
 
 def scalar_histogram(scene: Scene, bins: int = HIST_BINS) -> tuple[np.ndarray, np.ndarray]:
@@ -74,6 +93,11 @@ def scalar_histogram(scene: Scene, bins: int = HIST_BINS) -> tuple[np.ndarray, n
     edges = np.linspace(lo, hi if hi > lo else lo + 1, bins + 1)
     if scene.mesh is not None:
         return np.histogram(scene.mesh.scalar, edges)[0].astype(np.float64), edges
+    if scene.kind in ("ugc", "ugn"):   # no vertex array to stream: the preview grid's values, if any
+        if scene.preview is None:
+            return np.zeros(bins), edges
+        values, inside, _ = scene.preview
+        return np.histogram(values[inside > 0], edges)[0].astype(np.float64), edges
     from viewer.io.ugm import UgmReader
 
     counts = np.zeros(bins)
@@ -90,7 +114,24 @@ def open_scene(input_path: str | None, memory: int = 64 << 20, demo_cells: int =
     p = Path(input_path)
     from viewer.io import kind_of, load
 
-    if kind_of(p) == "ugm":
+    kind = kind_of(p)
+    if kind == "ugc":   # metacells: rendered out of core, the mesh is never loaded
+        from viewer.io.ugc import MetacellFile
+
+        with MetacellFile(p) as f:
+            m = f.meta
+        return Scene(path=p, bounds=tuple(m["bounds"]), scalar_range=tuple(m["scalar_range"]),
+                     n_points=int(m["n_vertices"]), n_cells=int(m["n_cells"]),
+                     scalar_name=m.get("scalar_name", "scalar"), kind="ugc")
+    if kind == "ugn":   # MIR's normalized faces: rendered with MIR
+        from viewer.io.ugn import UgnReader
+
+        with UgnReader(p) as r:
+            m = r.meta
+        return Scene(path=p, bounds=tuple(m["bounds"]), scalar_range=tuple(m["scalar_range"]),
+                     n_points=int(m.get("n_points", 0) or 0), n_cells=int(r.n_cells),
+                     scalar_name=m.get("scalar_name", "scalar"), kind="ugn")
+    if kind == "ugm":
         from viewer.io.ugm import UgmReader
 
         with UgmReader(p) as r:

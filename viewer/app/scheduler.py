@@ -184,6 +184,7 @@ class Scheduler:
         self.last_error = ""
         self.prepare_levels: tuple[str, ...] = ()   # what to build ahead at rest: the window sets it
         self.hold_full = False   # the window holds full renders while a widget is dragged (coarse follow)
+        self.coarse_motion = True   # coarse renders follow the camera (False: the window's GPU preview does)
         self.prepared: set[tuple] = set()
         self.closed = False
 
@@ -226,7 +227,7 @@ class Scheduler:
             return
         if still:
             self._submit(t, FULL)
-        elif self.shown_coarse != t:
+        elif self.shown_coarse != t and (self.coarse_motion or self._recomposites(t, COARSE)):
             self._submit(t, COARSE)
 
     def _prepare(self, t: ViewState) -> None:

@@ -28,6 +28,7 @@ from viewer.app.imgui_renderer import ImGuiRenderer
 from viewer.app.interaction import KEYS_HELP, CameraController
 from viewer.app.overlays import Overlays
 from viewer.app.panels import Panels
+from viewer.app.preview import GLPreview
 from viewer.app.scene import Scene
 from viewer.app.scheduler import COARSE, FULL, Message, Scheduler, ViewState, lower_thread_priority
 from viewer.app.state import PANEL_WIDTH, ScreenStatus, ViewerModel, ViewerState
@@ -71,7 +72,9 @@ class ViewerApp:
         self._init_imgui()
         self.image = GLImage(self.ctx)
         self.overlays = Overlays(self.ctx, scene.bounds)
-        self.backend = backend or RenderBackend(scene, memory=session.memory)
+        # TF edits re-composite MIR views; MIR does not read metacells, so a .ugc re-renders instead
+        self.backend = backend or RenderBackend(scene, memory=session.memory,
+                                                tf_edits_use_mir=getattr(scene, "kind", "ugm") != "ugc")
         _prewarm_kernels(self.backend, session.method)
         self.scheduler = Scheduler(self.backend, coarse_factor=coarse_factor, settle=settle)
         self.exporter = Exporter()
@@ -80,6 +83,9 @@ class ViewerApp:
         self.frame_times: deque[float] = deque(maxlen=100_000)
         self.full_state: ViewState | None = None   # the view (camera, TF, size) the full texture shows
         self.status = ""
+        self.preview: GLPreview | None = None     # the GPU preview (once the grid is loaded)
+        self.showing_preview = False
+        self.coarse_state: ViewState | None = None  # the view the coarse CPU image shows
         self.show_help = False
         self.opened_at = time.perf_counter()
         self.first_image_s: float | None = None   # seconds from opening to the first image
@@ -291,7 +297,19 @@ class ViewerApp:
         self.ctx.clear(*UI_BACKGROUND, depth=1.0)  # depth for the overlays' pre-pass
         vp = self.gl_viewport()
         st = self.model.state
-        self.image.draw(vp, tuple(st.tf.background))
+        under = None
+        vs = self.view_state()
+        if self.preview is not None and self.full_state is not None and self.full_state != vs:
+            self.image.clear_full()   # the full image shows another view: the preview of this one instead
+            self.full_state = None
+        if self.preview is not None and not self.image.complete and self.coarse_state != vs:
+            # the camera moved (or the TF changed) since the coarse image: the GPU preview shows
+            # this view now, until the exact tiles replace it
+            under = self.preview.render(st.camera, st.tf, vp[2], vp[3])
+            self.ctx.screen.use()
+            self.ctx.viewport = (0, 0, fw, fh)
+        self.showing_preview = under is not None
+        self.image.draw(vp, tuple(st.tf.background), under=under)
         self.overlays.draw(st.camera, vp, box=st.overlays.bounding_box, wireframe=st.overlays.wireframe)
         self.ui.render(imgui.get_draw_data())
 
@@ -338,6 +356,7 @@ class ViewerApp:
 
     def _show_coarse(self, img: np.ndarray) -> None:
         self.image.set_coarse(img)
+        self.coarse_state = self._job_state()
         if self._job_state() != self.full_state:
             # a coarse image of a newer view (camera or TF edit): it shows, not the stale full one
             self.image.clear_full()
@@ -350,6 +369,13 @@ class ViewerApp:
         if fut.exception() is not None:
             self.status = f"histogram / boundary failed: {fut.exception()}"
             return
+        grid = getattr(self.scene, "preview", None)
+        if grid is not None and self.preview is None:
+            try:
+                self.preview = GLPreview(self.ctx, *grid)
+                self.scheduler.coarse_motion = False   # the preview follows the camera, not CPU renders
+            except Exception as e:  # noqa: BLE001 - no 3D textures: coarse CPU images follow instead
+                self.status = f"GPU preview unavailable: {e}"
         if self.scene.boundary is not None and self.scene.mesh is not None:
             self.overlays.release()
             self.overlays = Overlays(self.ctx, self.scene.bounds, self.scene.mesh.points, self.scene.boundary)
@@ -364,6 +390,8 @@ class ViewerApp:
         fraction = 1.0 if full else (done / total if total and running == FULL else 0.0)
         if full:
             showing = "exact"
+        elif self.showing_preview:
+            showing = "preview"
         elif self.image.has_coarse:
             showing = "coarse"
         else:
@@ -415,6 +443,8 @@ class ViewerApp:
         self._prep_pool.shutdown(wait=True, cancel_futures=True)
         self.backend.close() if hasattr(self.backend, "close") else None
         self.image.release()
+        if self.preview is not None:
+            self.preview.release()
         self.overlays.release()
         self.ui.release()
         implot.destroy_context()
