@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+from typing import TextIO
+
 
 class UgviewError(Exception):
     """A user-facing error: bad input file, bad argument, not enough disk.
@@ -60,7 +64,8 @@ def install_warning_printer(all_categories: bool = False) -> None:
     if getattr(previous, "_ugview", False):
         return
 
-    def show(message, category, filename, lineno, file=None, line=None):  # type: ignore[no-untyped-def]
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: TextIO | None = None, line: str | None = None) -> None:
         if issubclass(category, UgviewWarning):
             print(f"ugview: warning: {message}", file=file or sys.stderr)
         elif _ALL_CATEGORIES:
@@ -69,12 +74,12 @@ def install_warning_printer(all_categories: bool = False) -> None:
         else:
             previous(message, category, filename, lineno, file, line)
 
-    show._ugview = True  # type: ignore[attr-defined]
+    show._ugview = True  # type: ignore[attr-defined]  # a mark on the function: installed once
     warnings.showwarning = show
     warnings.simplefilter("always", UgviewWarning)
 
 
-def deferred_signals():  # type: ignore[no-untyped-def]
+def deferred_signals() -> contextlib.AbstractContextManager[None]:
     """A context manager holding SIGINT and SIGTERM back from the calling thread while it runs.
 
     For C code that a signal would break midway without telling Python (an OpenCL kernel
@@ -82,11 +87,10 @@ def deferred_signals():  # type: ignore[no-untyped-def]
     stays pending and is delivered, as a ``KeyboardInterrupt`` in the main thread, when the
     block ends. A thread started inside the block inherits the mask and never receives them.
     """
-    import contextlib
     import signal
 
     @contextlib.contextmanager
-    def block():  # type: ignore[no-untyped-def]
+    def block() -> Iterator[None]:
         mask = getattr(signal, "pthread_sigmask", None)
         if mask is None:
             yield

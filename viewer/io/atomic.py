@@ -153,7 +153,7 @@ def write_array(f: BinaryIO, arr: np.ndarray, path: str | Path, temporary: bool 
     """
     data = np.ascontiguousarray(arr)
     try:
-        f.write(memoryview(data.reshape(-1).view(np.uint8)))
+        f.write(data.reshape(-1).view(np.uint8).data)
     except OSError as e:
         raise disk_error(path, e, temporary) from None
 

@@ -141,7 +141,7 @@ class ContainerWriter:
         rows = np.ascontiguousarray(rows, dtype=a["dtype"])
         if rows.shape[1:] != a["tail"]:
             raise ValueError(f"rows of shape {rows.shape[1:]} appended to an array of rows {a['tail']}")
-        mv = memoryview(rows.reshape(-1).view(np.uint8))
+        mv = rows.reshape(-1).view(np.uint8).data
         pos = 0
         while pos < len(mv):
             take = min(len(mv) - pos, self.block_bytes - a["_fill"])

@@ -43,7 +43,7 @@ def _append_hashed(w: ContainerWriter, h: hashlib._Hash, name: str, arr: np.ndar
     w.begin_array(name, arr.dtype, arr.shape[1:])
     for i in range(0, arr.shape[0], CHUNK_ROWS):
         rows = np.ascontiguousarray(arr[i:i + CHUNK_ROWS])
-        h.update(memoryview(rows.reshape(-1).view(np.uint8)))
+        h.update(rows.reshape(-1).view(np.uint8).data)
         w.append(rows)
     w.end_array()
 
@@ -155,7 +155,7 @@ class UgmReader:
         for name in ("points", "scalar", "cells"):
             if name not in arrays:
                 raise self._fail(f"has no {name!r} array (corrupt or not a mesh)")
-        want = {"points": ([np.dtype("<f4")], 2, 3), "scalar": ([np.dtype("<f4")], 1, None),
+        want: dict[str, tuple[list[np.dtype], int, int | None]] = {"points": ([np.dtype("<f4")], 2, 3), "scalar": ([np.dtype("<f4")], 1, None),
                 "cells": ([np.dtype("<i8"), np.dtype("<i4")], 2, 4)}
         n, t = self.n_points, self.n_cells
         meta = self._r.meta
@@ -379,7 +379,7 @@ def selection_file(path: str | Path, field: str | None, step: int | None, time: 
                     chunk = np.ascontiguousarray(read(i, min(rows, i + CHUNK_ROWS)))
                     if name == "cells":
                         chunk = chunk.astype("<i8", copy=False)
-                    h.update(memoryview(chunk.reshape(-1).view(np.uint8)))
+                    h.update(chunk.reshape(-1).view(np.uint8).data)
                     w.append(chunk)
                 w.end_array()
             w.meta.update({"scalar_name": r.scalar_name, "bounds": r.meta.get("bounds"),

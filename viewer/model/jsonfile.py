@@ -71,7 +71,7 @@ def parse_json_text(raw: bytes, what: str) -> Any:
         raise ValidationError(f"{what} is not valid JSON ({str(e)[:80] or type(e).__name__})") from None
 
 
-def load_json(path: str | Path, what: str, parse: Callable[[object], T]) -> T:
+def load_json(path: str | Path, what: str, parse: Callable[[Any], T]) -> T:
     """``parse(json of path)``; every failure is a ValidationError naming the file and ``what`` it is.
 
     Examples

@@ -45,7 +45,7 @@ def _check_points(name: str, pts: object, width: int) -> np.ndarray:
     return arr
 
 
-def _json_points(name: str, pts: object, width: int) -> object:
+def _json_points(name: str, pts: object, width: int) -> list[list[float]]:
     """JSON types only: a list of lists of ``width`` JSON numbers (no strings, no booleans)."""
     if not isinstance(pts, list) or not pts or not all(
             isinstance(p, list) and len(p) == width and all(is_number(x) for x in p) for p in pts):

@@ -54,7 +54,7 @@ class Value:
             return True
         if type(other) is not type(self):
             return NotImplemented
-        return self._key() == other._key()  # type: ignore[attr-defined]
+        return self._key() == other._key()
 
     def __ne__(self, other: object) -> bool:
         eq = self.__eq__(other)
@@ -83,7 +83,7 @@ class Value:
         if self.is_frozen:
             return self
         snap = self.copy()  # type: ignore[attr-defined]
-        for f in dataclasses.fields(snap):  # type: ignore[arg-type]
+        for f in dataclasses.fields(snap):
             object.__setattr__(snap, f.name, _deep_tuple(getattr(snap, f.name)))
         object.__setattr__(snap, "_frozen", True)
         return snap

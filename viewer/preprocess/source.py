@@ -172,7 +172,7 @@ class UgmStreamWriter:
     def append(self, rows: np.ndarray) -> None:
         dtype = np.int64 if self._name == "cells" else np.float32
         rows = np.ascontiguousarray(rows, dtype=dtype)
-        self._hash.update(memoryview(rows.reshape(-1).view(np.uint8)))
+        self._hash.update(rows.reshape(-1).view(np.uint8).data)
         if len(rows) and self._name == "points":
             self._lo, self._hi = np.minimum(self._lo, rows.min(0)), np.maximum(self._hi, rows.max(0))
         elif len(rows) and self._name == "scalar":
