@@ -89,6 +89,38 @@ def _common(p: argparse.ArgumentParser, cache: bool = True) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+MAX_SIDE = 1 << 17  # pixels: the width or height an image may have (as a session's sizes)
+
+
+def sweep_image_bytes(width: int, height: int, tile: int | None) -> int:
+    """What the ZSweep renderers hold for the image itself, whatever the mesh: one row band of
+    tiles (16 bytes a pixel, tiles up to 128 pixels on a GPU) and the per-tile lists
+    (about 160 bytes a tile of 32); each must fit a quarter of the budget."""
+    band = width * (tile or 128) * 16
+    tiles = -(-width // (tile or 32)) * -(-height // (tile or 32)) * 160
+    return 4 * max(band, tiles)
+
+
+def method_for_size(method: str, kind: str | None, width: int, height: int, tile: int | None,
+                    memory: int) -> str:
+    """``auto`` becomes ``mir`` for an image ZSweep cannot hold in ``memory``; an explicit
+    ``zsweep`` or ``ooc`` for such an image is refused, naming the limit. MIR holds any
+    image up to :data:`MAX_SIDE` a side in a row band (16 bytes a pixel of one row)."""
+    need = sweep_image_bytes(width, height, tile)
+    if need <= memory:
+        return method
+    from viewer.commands.preprocess import _fmt_bytes
+
+    if method == "auto" and kind != "ugc":
+        return "mir"
+    if method in ("zsweep", "ooc") or kind == "ugc":
+        raise UgviewError(f"--size {width}x{height}: {method if method != 'auto' else 'ooc'} holds rows of "
+                          f"tiles and per-tile lists that need about {_fmt_bytes(need)} for this image, "
+                          f"more than --memory {_fmt_bytes(memory)}; give a larger --memory, a smaller "
+                          "--size or --tile, or --method mir")
+    return method
+
+
 def parse_size(text: str) -> tuple[int, int]:
     """``"640x480"`` or ``"512"`` -> (w, h); whole numbers from 1 to :data:`MAX_SIDE`."""
     m = re.fullmatch(r"\s*(-?\d{1,30})\s*(?:[xX]\s*(-?\d{1,30})\s*)?", str(text))
@@ -193,6 +225,7 @@ def cmd_render(args: argparse.Namespace) -> int:
 
     args.input = select_input(args.input, args.field, args.step, args.time, args.cache)
     path, info = _resolve_input(args, args.memory)
+    args.method = method_for_size(args.method, info.get("kind"), w, h, args.tile, args.memory)
     cam = _camera(args, session, info["bounds"])
     tf = _tf(args, session, info)
     stats = RenderStats()

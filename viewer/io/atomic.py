@@ -165,6 +165,19 @@ def _is_dir(p: Path) -> bool:
         return False
 
 
+def refuse_special(target: str | Path) -> None:
+    """Refuse an output path that holds a device, pipe or socket (``/dev/null``, a FIFO): the
+    rename that makes outputs atomic would replace it. A symbolic link is fine: the link
+    itself is replaced, whatever it points at is left alone."""
+    try:
+        mode = os.lstat(target).st_mode
+    except (OSError, ValueError):
+        return
+    if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode) or stat.S_ISDIR(mode)):
+        raise UgviewError(f"{target}: is not a regular file (a device, pipe or socket); ugview writes "
+                          "each output to a temporary and renames it into place, so name a file")
+
+
 def _check_folder(target: Path) -> Path:
     folder = _folder_of(target)
     if not folder.is_dir():
@@ -189,6 +202,7 @@ def atomic_file(target: str | Path, mode: str = "wb") -> Iterator[BinaryIO]:
     'hello'
     """
     target = Path(target)
+    refuse_special(target)
     clean_stale_temporaries(_check_folder(target))
     fd, tmp = create_temporary(target)
     try:
@@ -220,6 +234,7 @@ def atomic_output(target: str | Path) -> Iterator[Path]:
     'hello'
     """
     target = Path(target)
+    refuse_special(target)
     clean_stale_temporaries(_check_folder(target))
     tmp = temp_path_for(target)
     try:
@@ -268,6 +283,7 @@ def check_outputs(outputs: Iterable[tuple[str, str | Path | None]],
             raise UgviewError(f"{out.name[:40]}...: {option} file name too long (more than 255 bytes)")
         if _is_dir(out):
             raise UgviewError(f"{out}: is a folder; {option} names a file")
+        refuse_special(out)
         folder = _check_folder(out)
         if not os.access(folder, os.W_OK | os.X_OK):
             raise UgviewError(f"{out}: cannot write into {folder} (Permission denied)")

@@ -12,6 +12,7 @@ import contextlib
 import json
 import math
 import os
+import stat
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -108,6 +109,10 @@ def save_json(path: str | Path, obj: object, what: str, indent: int = 1) -> None
     unpredictable name), renamed over it; a failure keeps the old file."""
     target = Path(path)
     folder = target.parent if str(target.parent) else Path(".")
+    with contextlib.suppress(OSError, ValueError):
+        mode = os.lstat(target).st_mode
+        if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode)):  # a device or pipe: a rename would replace it
+            raise ValidationError(f"{path}: is not a regular file; name a file to write the {what} to")
     text = json.dumps(obj, indent=indent) + "\n"
     tmp = None
     try:

@@ -151,14 +151,19 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     return out.array if sink is None else None
 
 
-def _launches(cells: np.ndarray, offsets: np.ndarray, tile: int, width: int, height: int):
-    """Whole row bands of tiles per launch until a launch lists ``LAUNCH_CELLS`` cells
+def _launches(cells: np.ndarray, offsets: np.ndarray, tile: int, width: int, height: int,
+              memory: int | None = None):
+    """Whole row bands of tiles per launch until a launch lists ``LAUNCH_CELLS`` cells, or its
+    tiles' image (16 bytes a pixel) would pass a quarter of ``memory`` (at least one band)
     (yields ``(tiles, cells, offsets)`` with offsets relative to the launch)."""
     ntx = -(-width // tile)
     tiles = list(tiles_of(width, height, tile))
+    band_bytes = ntx * tile * tile * 16
+    max_bands = max(1, (memory // 4) // band_bytes) if memory else 1 << 30
     first = 0
     for band_end in range(ntx, len(tiles) + 1, ntx):
-        if band_end == len(tiles) or offsets[band_end] - offsets[first] >= LAUNCH_CELLS:
+        if band_end == len(tiles) or offsets[band_end] - offsets[first] >= LAUNCH_CELLS \
+                or band_end - first >= max_bands * ntx:
             lo, hi = int(offsets[first]), int(offsets[band_end])
             yield tiles[first:band_end], cells[lo:hi], offsets[first:band_end + 1] - lo
             first = band_end
@@ -170,7 +175,7 @@ def _sweep_tiles(rt: object, camera: Camera, tf: TransferFunction, out: object,
                  on_progress: Callable[[int, int], None] | None) -> None:
     total = -(-width // tile) * -(-height // tile)
     done = 0
-    launches = _launches(cells, offsets, tile, width, height)
+    launches = _launches(cells, offsets, tile, width, height, memory)
     for x0, y0, img in sweep_tiles(rt, camera, tf, width, height, tile, memory, CAPACITY, st, mesh, launches,
                                    cancel):
         out.put(x0, y0, img)
