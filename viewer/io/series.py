@@ -24,11 +24,14 @@ import warnings
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 
 from viewer.errors import FormatError, UgviewError, UgviewWarning
 from viewer.model.mesh import TetMesh
+
+T = TypeVar("T")
 
 SERIES_SUFFIXES = (".pvd",)
 XDMF_SUFFIXES = (".xdmf", ".xmf")
@@ -141,14 +144,14 @@ def read_pvd(path: Path, scalar: str | None = None) -> TetMesh:
     if not entries:
         raise FormatError(path, "the collection lists no DataSet")
     steps: dict[float, Path] = {}
-    for k, e in enumerate(entries):
-        name = e.get("file")
+    for k, entry in enumerate(entries):
+        name = entry.get("file")
         if not name:
             raise FormatError(path, f"DataSet {k} has no file attribute")
         try:
-            t = float(e.get("timestep", k))
+            t = float(entry.get("timestep", k))
         except ValueError:
-            raise FormatError(path, f"DataSet {k} has timestep {e.get('timestep')!r}, not a number") from None
+            raise FormatError(path, f"DataSet {k} has timestep {entry.get('timestep')!r}, not a number") from None
         if t in steps:
             raise UgviewError(f"{path}: several parts at timestep {t:g}; multi-part collections are "
                               "not supported (merge the parts into one file per step)")
@@ -168,7 +171,7 @@ def read_xdmf_series(path: Path, scalar: str | None = None) -> TetMesh:
 
     from viewer.io.meshio_import import CORNERS, _tetrahedra, all_fields, choose_scalar
 
-    def quiet(fn: Callable, *a: object) -> object:
+    def quiet(fn: Callable[..., T], *a: object) -> T:
         try:
             with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
                 return fn(*a)
@@ -182,13 +185,13 @@ def read_xdmf_series(path: Path, scalar: str | None = None) -> TetMesh:
             raise FormatError(path, f"cannot read as an XDMF time series ({text[0][:160] if text else type(e).__name__})") from None
 
     reader = quiet(meshio.xdmf.TimeSeriesReader, str(path))
-    points, cells = quiet(reader.read_points_cells)  # type: ignore[attr-defined]
-    n_steps = int(reader.num_steps)  # type: ignore[attr-defined]
+    points, cells = quiet(reader.read_points_cells)
+    n_steps = int(reader.num_steps)
     if n_steps == 0:
         raise FormatError(path, "the time series has no steps")
 
-    def as_mesh(step: int) -> tuple[float, object]:
-        t, pd, cd = quiet(reader.read_data, step)  # type: ignore[attr-defined]
+    def as_mesh(step: int) -> tuple[float, Any]:
+        t, pd, cd = quiet(reader.read_data, step)
         return float(t), SimpleNamespace(points=points, cells=cells, point_data=pd, cell_data=cd)
 
     t0, mesh0 = as_mesh(0)
@@ -204,7 +207,7 @@ def read_xdmf_series(path: Path, scalar: str | None = None) -> TetMesh:
     if len(set(times)) != len(times):
         raise FormatError(path, "two steps have the same time")
     order = sorted(range(n_steps), key=lambda s: times[s])
-    vol_blocks = [b for b, blk in enumerate(cells) if blk.type in CORNERS]  # type: ignore[attr-defined]
+    vol_blocks = [b for b, blk in enumerate(cells) if blk.type in CORNERS]
 
     def step_fields_of(step: int) -> dict[str, np.ndarray]:
         _, mesh = as_mesh(order[step])
@@ -225,9 +228,9 @@ def read_xdmf_series(path: Path, scalar: str | None = None) -> TetMesh:
                    step_fields_of=step_fields_of if n_steps > 1 else None)
 
 
-def _xdmf_time(reader: object, step: int, path: Path) -> float:
+def _xdmf_time(reader: Any, step: int, path: Path) -> float:  # a meshio TimeSeriesReader
     """A step's ``<Time Value=...>`` from the collection, without reading its data."""
-    for c in list(reader.collection[step]):  # type: ignore[attr-defined]
+    for c in list(reader.collection[step]):
         if c.tag == "Time":
             try:
                 return float(c.attrib["Value"])
