@@ -35,7 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Direct volume rendering of a tetrahedral mesh into a PNG or NPY image.")
     p.add_argument("input", metavar="INPUT", nargs="?",
                    help="importable mesh, .ugm, .ugn (MIR) or .ugc (ooc); default: the --session's input")
-    p.add_argument("--method", default=None, choices=("auto", "mir", "zsweep", "ooc"),
+    from viewer.render.renderers import methods
+
+    p.add_argument("--method", default=None, choices=methods(),
                    help="default: the --session's method, else auto")
     p.add_argument("--camera", metavar="CAM.json", help="camera JSON (VTK semantics)")
     p.add_argument("--azimuth", type=finite_float, default=0.0, metavar="A", help="degrees, as vtkCamera.Azimuth")
