@@ -42,6 +42,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -358,9 +359,9 @@ def read_q_blocks(path: str | Path, grid: Layout, with_fields: bool = True
         options = []
         order = (grid.precision, 12 - grid.precision)
         for precision in order:
-            got = _q_layout(fh, grid, precision)
-            if got is not None:
-                options.append((precision, got[0]))
+            fit = _q_layout(fh, grid, precision)
+            if fit is not None:
+                options.append((precision, fit[0]))
         exact = [o for o in options if o[1] == fh.size]
         fits = [o for o in options if o[1] <= fh.size]
         if not (exact or fits):
@@ -404,6 +405,11 @@ def read_q(path: str | Path, dims: Sequence[int] | Layout) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- derived functions
+def _need(metrics: np.ndarray | None) -> np.ndarray:
+    assert metrics is not None, "the metrics are computed when a derivative field is asked for"
+    return metrics
+
+
 def _d_dxyz(f: np.ndarray, metrics: np.ndarray) -> np.ndarray:
     """(3, n) gradient of a (n,) function in x, y, z from its (i, j, k) differences."""
     return np.einsum("cdn,dn->cn", metrics, f)
@@ -454,7 +460,7 @@ def derive_block(q: np.ndarray, props: np.ndarray, points: np.ndarray, dims: tup
     p = (GAMMA - 1.0) * (e - 0.5 * d * v2)
     out: dict[str, np.ndarray] = {}
     want = set(names)
-    metrics = None
+    metrics: np.ndarray | None = None
     if want & {"swirl", "vorticity_magnitude", "vorticity_x", "vorticity_y", "vorticity_z",
                "pressure_gradient_x", "pressure_gradient_y", "pressure_gradient_z",
                "strain_rate_x", "strain_rate_y", "strain_rate_z"}:
@@ -493,12 +499,12 @@ def derive_block(q: np.ndarray, props: np.ndarray, points: np.ndarray, dims: tup
             s = {"x": u, "y": v, "z": w}[name[-1]]
         elif name.startswith("strain_rate_"):
             axis = "xyz".index(name[-1])
-            s = _d_dxyz(_index_differences((u, v, w)[axis], dims), metrics)[axis]
+            s = _d_dxyz(_index_differences((u, v, w)[axis], dims), _need(metrics))[axis]
         elif name.startswith("pressure_gradient_"):
-            s = _d_dxyz(_index_differences(p, dims), metrics)["xyz".index(name[-1])]
+            s = _d_dxyz(_index_differences(p, dims), _need(metrics))["xyz".index(name[-1])]
         elif name in ("swirl", "vorticity_magnitude") or name.startswith("vorticity_"):
             if vort is None:
-                gu, gv, gw = (_d_dxyz(_index_differences(c, dims), metrics) for c in (u, v, w))
+                gu, gv, gw = (_d_dxyz(_index_differences(c, dims), _need(metrics)) for c in (u, v, w))
                 vort = np.stack([gw[1] - gv[2], gu[2] - gw[0], gv[0] - gu[1]])
             if name == "vorticity_magnitude":
                 s = np.sqrt((vort * vort).sum(axis=0))
@@ -534,8 +540,8 @@ def hex_tetrahedra(dims: tuple[int, int, int]) -> np.ndarray:
     ni, nj, nk = dims
     if min(dims) < 2:
         return np.empty((0, 4), dtype=np.int64)
-    i, j, k = np.meshgrid(np.arange(ni - 1), np.arange(nj - 1), np.arange(nk - 1), indexing="ij")
-    i, j, k = (a.ravel(order="F") for a in (i, j, k))
+    grid = np.meshgrid(np.arange(ni - 1), np.arange(nj - 1), np.arange(nk - 1), indexing="ij")
+    i, j, k = (a.ravel(order="F") for a in grid)
     base = i + ni * (j + nj * k)
     offsets = np.array([(c & 1) + ni * ((c >> 1) & 1) + ni * nj * (c >> 2) for c in range(8)])
     corners = base[:, None] + offsets[None, :]          # (h, 8) global ids of the local corners
@@ -631,7 +637,7 @@ def read_plot3d(xyz: str | Path, q: str | Path | Sequence[str | Path] | None = N
     if name not in FIELDS:
         raise UgviewError(f"{xyz}: unknown PLOT3D scalar {scalar!r} (choose one of {', '.join(FIELDS)})")
     layout, points, iblanks = read_grid(xyz)
-    qpaths = [_resolve_q(xyz, p) for p in q] if isinstance(q, (list, tuple)) else [_resolve_q(xyz, q)]
+    qpaths = [_resolve_q(xyz, q)] if q is None or isinstance(q, (str, Path)) else [_resolve_q(xyz, p) for p in q]
     if not qpaths:
         raise UgviewError(f"{xyz}: no Q files given")
     parts, offset, blanked, dropped, raw = [], 0, [], 0, 0
@@ -658,7 +664,7 @@ def read_plot3d(xyz: str | Path, q: str | Path | Sequence[str | Path] | None = N
         fields, props = solution.read(qpaths[0])
     except UgviewError as e:
         raise e if str(e).startswith(str(qpaths[0])) else UgviewError(f"{qpaths[0]}: {e}") from None
-    meta = {"kind": "plot3d", "layout": layout.describe(), "blocks": [list(b) for b in layout.blocks],
+    meta: dict[str, Any] = {"kind": "plot3d", "layout": layout.describe(), "blocks": [list(b) for b in layout.blocks],
             "q_file": str(qpaths[0])}
     if len(layout.blocks) == 1:
         meta["dims"] = list(layout.blocks[0])
