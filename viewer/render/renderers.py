@@ -134,7 +134,8 @@ class Renderer(Protocol):
 class Recompositable(Protocol):
     """A renderer's cached view (MIR's sorted intersections): composite it again with a new TF."""
 
-    n_records: int
+    @property
+    def n_records(self) -> int: ...
 
     def composite(self, tf: TransferFunction, sink: Sink | None = None, *, cancel: Any = None,
                   on_progress: Progress | None = None, progress: bool = False,
@@ -158,7 +159,8 @@ class _TileBar:
     export reads its percentages from ``ugview render``'s stderr, as for MIR."""
 
     def __init__(self, desc: str) -> None:
-        self.desc, self.pb = desc, None
+        self.desc = desc
+        self.pb: Any = None
 
     def __call__(self, done: int, total: int) -> None:
         if self.pb is None:
@@ -330,8 +332,8 @@ def choose_method(method: str, kind: str | None, cells: int | None, points: int 
                               .format(method=method, kind=kind))
         return method
     for name in AUTO_ORDER + tuple(n for n in _REGISTRY if n not in AUTO_ORDER):
-        r = _REGISTRY.get(name)
-        if r is not None and kind in r.reads and r.fits(kind, cells, points, memory):
+        candidate = _REGISTRY.get(name)
+        if candidate is not None and kind in candidate.reads and candidate.fits(kind, cells, points, memory):
             return name
     raise UgviewError(f"no renderer reads a {kind} input")
 

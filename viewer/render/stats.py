@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 
 @dataclass(eq=False)
@@ -97,6 +97,9 @@ class RenderStats:
     output: str | None = None        # the file written
     # ---- keys without a field yet (written to the JSON too)
     extra: dict[str, Any] = field(default_factory=dict)
+    if TYPE_CHECKING:  # per instance, set with object.__setattr__ (no dataclass fields)
+        _set: ClassVar[set[str]]
+        _mirror: ClassVar[dict[str, Any] | None]
 
     def __post_init__(self) -> None:
         defaults = _defaults()
