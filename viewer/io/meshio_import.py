@@ -29,6 +29,7 @@ from __future__ import annotations
 import itertools
 import re
 import warnings
+from collections.abc import Sequence
 from functools import cache, lru_cache
 from pathlib import Path
 
@@ -56,7 +57,7 @@ QUADS = {"hexahedron": [(0, 1, 2, 3), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), 
          "tetra": []}
 
 
-def _orient(kind: str, tets: list[tuple[int, ...]]) -> np.ndarray:
+def _orient(kind: str, tets: Sequence[tuple[int, ...]]) -> np.ndarray:
     """Local tetrahedra reordered to positive volume on the reference cell."""
     ref = np.array(REFERENCE[kind], dtype=np.float64)
     t = np.array(tets, dtype=np.int64)
@@ -254,9 +255,9 @@ def _claims(path: Path, head: str) -> list[tuple[str, int, float]]:
         for m in re.finditer(r'NumberOfCells="\s*(\d+)', head):
             out.append(("cells", int(m.group(1)), 12.0 / squeeze))
     elif ext == ".msh":  # $Nodes: 2.2 gives the count, 4.x "blocks count min max"
-        m = re.search(r"\$Nodes\s*\n\s*(\d+)(?:\s+(\d+))?", head)
-        if m:
-            out.append(("nodes", int(m.group(2) or m.group(1)), 6.0))
+        nodes = re.search(r"\$Nodes\s*\n\s*(\d+)(?:\s+(\d+))?", head)
+        if nodes:
+            out.append(("nodes", int(nodes.group(2) or nodes.group(1)), 6.0))
     return out
 
 
@@ -405,9 +406,9 @@ def _meshio_read(path: Path) -> object:
                 reason = f"not a valid {path.suffix} file, or truncated: {reason}"
             problems.append(reason)
             continue
-        text = " ".join(said.getvalue().split())
-        if text:
-            warnings.warn(f"{path}: meshio says: {text.removeprefix('Warning: ')}", UgviewWarning,
+        said_text = " ".join(said.getvalue().split())
+        if said_text:
+            warnings.warn(f"{path}: meshio says: {said_text.removeprefix('Warning: ')}", UgviewWarning,
                           stacklevel=3)
         return mesh
     if path.suffix.lower() in VTK_SUFFIXES:
