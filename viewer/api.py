@@ -79,9 +79,11 @@ def _from_pyvista(mesh: Any) -> Any:
         return mesh
     import pyvista
 
-    to_meshio = getattr(pyvista, "to_meshio", None)
-    if to_meshio is None:
-        from pyvista.core.utilities.fileio import to_meshio  # older layouts
+    to_meshio: Any = getattr(pyvista, "to_meshio", None)
+    if to_meshio is None:  # older layouts
+        from pyvista.core.utilities import fileio
+
+        to_meshio = fileio.to_meshio
     return to_meshio(pyvista.wrap(mesh))
 
 
@@ -170,8 +172,10 @@ def render(mesh: MeshLike, *, camera: Camera | dict | None = None, tf: TransferF
         path, info = resolve_input(select_input(mesh, field, step, None, cache), method, cache, mem, progress)
         cam = as_camera(camera, info["bounds"])
         t = as_tf(tf, info["scalar_range"], info["bounds"])
-        img = dispatch_render(path, cam, t, w, h, method=method, memory=mem, cache_dir=cache,
+        out = dispatch_render(path, cam, t, w, h, method=method, memory=mem, cache_dir=cache,
                               progress=progress, hint=info)
+        assert out is not None  # no sink given: the array
+        img = out
     else:
         m = as_tetmesh(mesh, field, step)
         cam = as_camera(camera, m.bounds)
