@@ -32,11 +32,16 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from threading import Event
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from viewer.model import Camera, TetMesh, TransferFunction
 from viewer.render.stats import RenderStats
+
+if TYPE_CHECKING:
+    from viewer.render.cl import Runtime
+    from viewer.render.image import Sink
 from viewer.render.sweep import (
     argsort_stable,
     default_tile,
@@ -96,10 +101,10 @@ def bin_cells(camera: Camera, eyev: np.ndarray, cells: np.ndarray, tile: int, wi
 
 
 def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: int, height: int, *,
-                  tile: int | None = None, memory: int = 64 << 20, sink: object = None,
+                  tile: int | None = None, memory: int = 64 << 20, sink: Sink | None = None,
                   stats: RenderStats | dict | None = None, cancel: Event | None = None,
                   on_progress: Callable[[int, int], None] | None = None,
-                  runtime: object = None) -> np.ndarray | None:
+                  runtime: Runtime | None = None) -> np.ndarray | None:
     """Render ``mesh`` with in-core ZSweep.
 
     Returns the premultiplied RGBA image (height, width, 4) float32 when ``sink``
@@ -126,7 +131,7 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     st = RenderStats.of(stats)
     st.method, st.device, st.cells, st.tile, st.width, st.height = \
         "zsweep", rt.name, mesh.n_cells, tile, width, height
-    out = sink if sink is not None else ArraySink(width, height)
+    out: Sink = sink if sink is not None else ArraySink(width, height)
     try:
         eyev = eye_vertices(camera, mesh.points, mesh.scalar)
         cells4 = mesh.cells if mesh.cells.dtype == np.int32 else mesh.cells.astype(np.int32)
@@ -148,7 +153,7 @@ def render_zsweep(mesh: TetMesh, camera: Camera, tf: TransferFunction, width: in
     st.cpu_seconds = time.process_time() - cpu_start  # all threads, the driver's included
     st.us_per_cell = 1e6 * st.seconds / max(1, mesh.n_cells)
     note_device(st, rt, snap)
-    return out.array if sink is None else None
+    return out.array if sink is None and isinstance(out, ArraySink) else None
 
 
 def _launches(cells: np.ndarray, offsets: np.ndarray, tile: int, width: int, height: int,
@@ -169,7 +174,7 @@ def _launches(cells: np.ndarray, offsets: np.ndarray, tile: int, width: int, hei
             first = band_end
 
 
-def _sweep_tiles(rt: object, camera: Camera, tf: TransferFunction, out: object,
+def _sweep_tiles(rt: Runtime, camera: Camera, tf: TransferFunction, out: Sink,
                  mesh: tuple[np.ndarray, ...], cells: np.ndarray, offsets: np.ndarray,
                  tile: int, width: int, height: int, memory: int, st: RenderStats, cancel: Event | None,
                  on_progress: Callable[[int, int], None] | None) -> None:
