@@ -10,6 +10,7 @@ atomically, so nothing half-written is left).
 
 from __future__ import annotations
 
+import io
 import os
 import re
 import subprocess
@@ -18,6 +19,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import cast
 
 from viewer.model.session import Session
 
@@ -79,7 +81,8 @@ class Exporter:
 
     def _read(self) -> None:
         assert self.proc is not None and self.proc.stderr is not None
-        for chunk in iter(lambda: self.proc.stderr.read1(4096), b""):  # type: ignore[union-attr]
+        stderr = cast(io.BufferedReader, self.proc.stderr)  # typeshed: IO[bytes]; a pipe is buffered (bufsize -1)
+        for chunk in iter(lambda: stderr.read1(4096), b""):
             self._stderr = (self._stderr + chunk)[-8192:]
             hits = _PERCENT.findall(chunk)
             if hits:

@@ -109,14 +109,14 @@ class ContainerWriter:
                 raise
         return self
 
-    def __exit__(self, et: Any, ev: Any, tb: Any) -> bool:
+    def __exit__(self, et: Any, ev: Any, tb: Any) -> None:  # never swallows the exception
         try:
             if et is None:
                 self._finish()
         except BaseException:
             self._stack.__exit__(*__import__("sys").exc_info())
             raise
-        return bool(self._stack.__exit__(et, ev, tb))
+        self._stack.__exit__(et, ev, tb)
 
     def _write(self, b: bytes | memoryview) -> None:
         assert self._f is not None

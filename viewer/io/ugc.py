@@ -107,7 +107,7 @@ class UgcWriter:
         self._w.append(np.frombuffer(raw, np.uint8))
         self._offset += len(raw)
 
-    def __exit__(self, et: Any, ev: Any, tb: Any) -> bool:
+    def __exit__(self, et: Any, ev: Any, tb: Any) -> None:  # never swallows the exception
         if et is None:
             self._w.end_array()
             self._w.add_array("index", np.array(self._rows, dtype=INDEX_DTYPE))
@@ -118,7 +118,7 @@ class UgcWriter:
                 q = 1 + np.rint((g.values - lo) / ((hi - lo) or 1.0) * 65534).clip(0, 65534)
                 self._w.add_array("preview", np.where(g.inside > 0, q, 0).astype(np.uint16))
                 self._w.meta.update(preview_bounds=[float(v) for v in g.bounds], preview_range=[lo, hi])
-        return self._w.__exit__(et, ev, tb)
+        self._w.__exit__(et, ev, tb)
 
 
 def read_preview(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[float]] | None:

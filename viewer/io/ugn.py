@@ -109,7 +109,7 @@ class UgnWriter:
         self._w.append(cells)
         self._n += len(cells)
 
-    def __exit__(self, et: Any, ev: Any, tb: Any) -> bool:
+    def __exit__(self, et: Any, ev: Any, tb: Any) -> None:  # never swallows the exception
         if et is None:
             self._w.end_array()
             empty = self._n == 0
@@ -120,7 +120,7 @@ class UgnWriter:
                 "scalar_name": self._scalar_name,
                 "source_content_hash": self._hash,
             })
-        return self._w.__exit__(et, ev, tb)
+        self._w.__exit__(et, ev, tb)
 
 
 def describe(path: str | Path) -> dict[str, Any]:

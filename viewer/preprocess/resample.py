@@ -88,7 +88,7 @@ def source_bounds(src: object, chunk: int = 1 << 20) -> tuple[float, ...]:
     return tuple(float(v) for k in range(3) for v in (lo[k], hi[k]))
 
 
-def grid_shape(bounds: tuple[float, ...] | list[float], max_dim: int = PREVIEW_MAX_DIM) -> tuple[int, int, int]:
+def grid_shape(bounds: tuple[float, ...] | list[float] | np.ndarray, max_dim: int = PREVIEW_MAX_DIM) -> tuple[int, int, int]:
     """(nx, ny, nz): ``max_dim`` points on the longest axis, the same spacing on the others (>= 2 each)."""
     b = np.asarray(bounds, np.float64)
     ext = np.maximum(b[1::2] - b[0::2], 0.0)

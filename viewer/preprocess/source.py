@@ -180,7 +180,7 @@ class UgmStreamWriter:
         self._w.append(rows)
         self.counts[self._name] += len(rows)
 
-    def __exit__(self, et: Any, ev: Any, tb: Any) -> bool:
+    def __exit__(self, et: Any, ev: Any, tb: Any) -> None:  # never swallows the exception
         if et is None:
             empty = self.counts["points"] == 0
             self._w.meta.update({
@@ -189,7 +189,7 @@ class UgmStreamWriter:
                 "scalar_range": [0.0, 0.0] if empty else [self._slo, self._shi],
                 "n_points": self.counts["points"], "n_cells": self.counts["cells"],
                 "source": self._source, "content_hash": self._hash.hexdigest()})
-        return self._w.__exit__(et, ev, tb)
+        self._w.__exit__(et, ev, tb)
 
 
 def write_ugm(mesh: TetMesh, path: str | Path, source: str = "generated") -> str:

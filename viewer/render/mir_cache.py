@@ -190,8 +190,8 @@ def remember_verified(cache_dir: Path, path: Path, value: str) -> None:
         d = {k: v for k, v in d.items() if not k.startswith(prefix) or k == ident}  # older states of it
         items = list(d.items())[-MEMO_ENTRIES:]
         with contextlib.suppress(UgviewError, OSError):
-            with atomic_file(_memo_path(cache_dir), "w") as f:
-                f.write(json.dumps(dict(items)))
+            with atomic_file(_memo_path(cache_dir)) as f:
+                f.write(json.dumps(dict(items)).encode())
 
 
 def forget_verified(cache_dir: Path, path: Path) -> None:
@@ -292,9 +292,10 @@ def derived_lookup(source: str | Path | TetMesh, kind: str, cache_dir: Path,
 
             mesh = load(str(path))
         else:
-            mesh = source  # type: ignore[assignment]
+            assert isinstance(source, TetMesh)  # path is None only for a mesh in memory
+            mesh = source
         src = copy.copy(mesh)
-        src.meta = {**getattr(mesh, "meta", {}), "content_hash": want}  # type: ignore[union-attr]
+        src.meta = {**getattr(mesh, "meta", {}), "content_hash": want}
     build(src, out)
     remember_verified(cache_dir, out, f"{kind}:{want}")
     return out, False
@@ -349,17 +350,16 @@ class EntryWriter:
         self._w.append(recs)
         self.n += len(recs)
 
-    def __exit__(self, et: Any, ev: Any, tb: Any) -> bool:
+    def __exit__(self, et: Any, ev: Any, tb: Any) -> None:
         if et is None:
             self._w.end_array()
             offsets = np.zeros(self.height + 1, np.uint64)
             np.cumsum(self._rows, out=offsets[1:].view(np.int64))
             self._w.add_array("row_offsets", offsets)
             self._w.meta["n_records"] = self.n
-        out = self._w.__exit__(et, ev, tb)
+        self._w.__exit__(et, ev, tb)
         if et is None:  # written and renamed: its first use need not read it all again
             remember_verified(self.path.parent, self.path, "mir:" + key_digest(self.key))
-        return out
 
 
 class MirEntry:
