@@ -152,7 +152,8 @@ def test_ranks_give_the_single_process_image(inputs, name, method, n, tile, tmp_
         assert set(e) >= {"rank", "host", "seconds", "busy_seconds", "tiles", "cells_read", "bytes_read",
                           "peak_rss_mb"}
         assert 0 <= e["busy_seconds"] <= e["seconds"] <= st["seconds"] + 1e-6 and e["peak_rss_mb"] > 0
-        assert e["bytes_read"] > 0 and e["cells_read"] > 0
+        assert e["bytes_read"] >= 0 and e["cells_read"] >= 0  # a rank may get only empty tiles
+    assert sum(e["bytes_read"] for e in ranks) > 0 and sum(e["cells_read"] for e in ranks) > 0
     assert sum(e["tiles"] for e in ranks) == st["tiles"] == (-(-128 // tile)) ** 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npy", "stats.json"]
 
@@ -250,6 +251,13 @@ img = render_array(comm, sys.argv[1], view, 128, 128, method="zsweep", tile=16)
 assert (img is None) == (comm.Get_rank() != 0)
 if img is not None:
     np.save(sys.argv[2], img)
+import viewer
+rgba = viewer.render(sys.argv[1], comm=comm, size=(128, 128), method="ooc", alpha=True, cache=sys.argv[3])
+rgb = viewer.render(sys.argv[1], comm=comm, size=(128, 128), method="zsweep")
+assert (rgba is None) == (rgb is None) == (comm.Get_rank() != 0)
+if rgba is not None:
+    np.save(sys.argv[2] + ".ooc.npy", rgba)
+    assert rgb.shape == (128, 128, 3) and rgb.dtype == np.uint8
 try:  # rank 1 alone lacks its input: every rank raises the same error
     render_array(comm, sys.argv[1] + ".missing" if comm.Get_rank() == 1 else sys.argv[1], view, 64, 64)
 except UgviewError as e:
@@ -259,12 +267,19 @@ except UgviewError as e:
 
 @needs_mpi
 def test_python_api_is_collective(inputs, tmp_path):
+    """viewer.render.mpi.render_array and viewer.render(..., comm=MPI.COMM_WORLD) on 2 ranks."""
     script = tmp_path / "api.py"
     script.write_text(API_SCRIPT)
     src = inputs["demo"] / "demo.ugm"
-    r = subprocess.run([MPIEXEC, "-n", "2", sys.executable, str(script), str(src), str(tmp_path / "a.npy")],
+    r = subprocess.run([MPIEXEC, "-n", "2", sys.executable, str(script), str(src), str(tmp_path / "a.npy"),
+                        str(tmp_path / "cache")],
                        capture_output=True, text=True, timeout=120, env=_env())
     assert r.returncode == 0, r.stderr
     assert np.abs(np.load(tmp_path / "a.npy") - reference(src, "zsweep", 16)).max() < TOL
+    # viewer.render(..., comm=): out of core from a .ugm (rank 0 builds the metacells into the cache)
+    import viewer
+
+    one = viewer.render(src, size=(128, 128), method="ooc", alpha=True, cache=tmp_path / "cache1")
+    assert np.abs(np.load(tmp_path / "a.npy.ooc.npy") - one).max() < TOL
     errors = sorted(ln for ln in r.stdout.splitlines() if ln.startswith("error"))
     assert [ln.split()[1] for ln in errors] == ["0", "1"] and all("rank 1 on" in ln for ln in errors)

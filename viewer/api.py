@@ -45,13 +45,17 @@ def _size(size: Any) -> tuple[int, int]:
     return w, h
 
 
-def _check_comm(comm: Any) -> None:
+def _check_comm(comm: Any) -> int:
+    """The communicator's size (1 for None); above 1 it must be mpi4py's (docs/distributed.md)."""
     if comm is None:
-        return
+        return 1
     get_size = getattr(comm, "Get_size", None) or getattr(comm, "size", None)
     n = get_size() if callable(get_size) else get_size
     if n is not None and int(n) > 1:
-        raise UgviewError("MPI rendering is not available yet")
+        if type(comm).__module__.split(".")[0] != "mpi4py":
+            raise UgviewError(f"comm must be an mpi4py communicator, got {type(comm).__name__}")
+        return int(n)
+    return 1
 
 
 def as_tetmesh(mesh: MeshLike, field: str | None = None, step: int | None = None) -> TetMesh:
@@ -147,7 +151,8 @@ def render(mesh: MeshLike, *, camera: Camera | dict | None = None, tf: TransferF
     memory : the budget, bytes or text like "256M"
     field, step : the point field and time step to render (default: the mesh's own)
     cache : the cache folder (default ``$XDG_CACHE_HOME/ugview``)
-    comm : an MPI communicator (of size 1 for now)
+    comm : an mpi4py communicator; with several ranks the call is collective: rank 0 gets the
+        image, the others None (zsweep and ooc, docs/distributed.md)
     alpha : return float32 premultiplied RGBA (h, w, 4) instead of uint8 RGB (h, w, 3)
 
     Returns
@@ -162,9 +167,22 @@ def render(mesh: MeshLike, *, camera: Camera | dict | None = None, tf: TransferF
     from viewer.render.renderers import RenderRequest, choose_method, get_renderer, render_array
     from viewer.render.stats import RenderStats
 
-    _check_comm(comm)
     w, h = _size(size)
     mem = _memory(memory)
+    if _check_comm(comm) > 1:  # collective: the image on rank 0, None on the others
+        from viewer.render.mpi import render_array as render_on_ranks
+
+        is_path = isinstance(mesh, (str, Path))
+        made: list = []
+
+        def view_of(bounds: Any, scalar_range: Any) -> tuple[Camera, TransferFunction]:
+            made.append((as_camera(camera, bounds), as_tf(tf, scalar_range, bounds)))
+            return made[-1]
+
+        img = render_on_ranks(comm, mesh if is_path else as_tetmesh(mesh, field, step), view_of, w, h,
+                              method=method, memory=mem, cache_dir=cache, progress=progress,
+                              field=field if is_path else None, step=step if is_path else None)
+        return img if img is None or alpha else to_rgb8(img, made[-1][1].background)
     if isinstance(mesh, (str, Path)):
         # a file: exactly the command line's path (--field / --step, headers, cache, renderer input)
         from viewer.render.dispatch import select_input

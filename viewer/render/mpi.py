@@ -8,7 +8,9 @@ many more than ranks, and the ranks take them dynamically:
   :data:`CHUNKS_PER_RANK` chunks a rank; a rank sweeps a whole chunk before it
   takes the next, so its consecutive tiles reuse its resident metacells
   (out of core) and one kernel launch covers a chunk (in core);
-* **rank 0 dispatches** the chunks (first come, first served) and also renders:
+* **rank 0 dispatches** the chunks to whichever rank asks first, the heaviest first by an
+  estimate every rank can make (the cells listed per tile in core, the cells of the metacells a
+  tile meets out of core) among the chunks within the window of bands below; it also renders:
   it answers the other ranks' requests between its own launches and tiles; every
   other rank keeps :data:`REQUESTS_AHEAD` requests in flight so its next chunk is
   there before it needs it;
@@ -286,7 +288,9 @@ class Master:
         self.chunks = chunks_of(len(tiles), ntx, comm.Get_size())
         self.window = window_bands(sink.width if hasattr(sink, "width") else tiles[-1][0] + tiles[-1][2],
                                    tiles[0][3], self.n_bands, memory)
-        self.next = 0
+        self.next = 0                          # chunks handed out: order[:next]
+        self.order = list(range(len(self.chunks)))
+        self.cost: list[float] | None = None
         self.stopped = False
         self.waiting: deque[int] = deque()
         self.live = set(range(1, comm.Get_size()))
@@ -302,15 +306,39 @@ class Master:
     def _band_of(self, t: int) -> int:
         return t // self.ntx
 
+    def set_weights(self, weights: np.ndarray) -> None:
+        """Estimated cost of every tile (cells listed in core, metacell cells out of core): from now
+        on the heaviest chunk within the window goes first (longest-processing-time order)."""
+        w = np.asarray(weights, np.float64)
+        self.cost = [float(w[a:b].sum()) + (b - a) for a, b in self.chunks]
+
     def take(self) -> tuple[int, int] | None | bool:
-        """The next chunk, None when none is left (or after an error), False when the window is full."""
+        """The next chunk, None when none is left (or after an error), False when the window is full.
+
+        Chunks go in row-band order, or with :meth:`set_weights` the heaviest first among those
+        whose bands lie within the window (the sink still gets whole bands in order)."""
         if self.stopped or self.next >= len(self.chunks):
             return None
-        a, b = self.chunks[self.next]
-        if self._band_of(b - 1) >= self.emitted + self.window:
+        limit = self.emitted + self.window
+        if self.cost is None:
+            a, b = self.chunks[self.order[self.next]]
+            if self._band_of(b - 1) >= limit:
+                return False
+            self.next += 1
+            return a, b
+        best = -1
+        for i in range(self.next, len(self.order)):  # remaining chunks, in row-band order
+            c = self.order[i]
+            if self._band_of(self.chunks[c][1] - 1) >= limit:
+                break
+            if best < 0 or self.cost[c] > self.cost[self.order[best]]:
+                best = i
+        if best < 0:
             return False
+        c = self.order.pop(best)
+        self.order.insert(self.next, c)
         self.next += 1
-        return a, b
+        return self.chunks[c]
 
     def _answer_waiting(self) -> None:
         while self.waiting:
@@ -503,6 +531,8 @@ def _zsweep_rank(mesh: Any, camera: Any, tf: Any, width: int, height: int, tile:
         ranges = binned.result()
     ntx, nty = -(-width // tile), -(-height // tile)
     cells, offsets = tile_lists(ranges, order, ntx, nty)
+    if src.master is not None:
+        src.master.set_weights(np.diff(offsets))
     tiles = src.tiles
     listed = [0]
 
@@ -535,6 +565,8 @@ def _ooc_rank(path: Path, camera: Any, tf: Any, width: int, height: int, tile: i
         budget, step = O._check_budget(f, memory, tile, prefetch)
         near, _, mtiles = O.metacell_screen(f.index, camera, tile, width, height)
         lists = O._tile_lists(near, mtiles, tile, width, height)
+        if src.master is not None:
+            src.master.set_weights(ooc_weights(lists, f.index))
         lock = threading.Lock()
         st["cells_read"] = 0
 
@@ -576,6 +608,12 @@ def _ooc_rank(path: Path, camera: Any, tf: Any, width: int, height: int, tile: i
             flush()
         finally:
             pf.close()
+
+
+def ooc_weights(lists: list[np.ndarray], index: np.ndarray) -> np.ndarray:
+    """Out of core, each tile's estimated cost: the cells of the metacells it meets."""
+    n = index["n_cells"].astype(np.float64)
+    return np.array([n[np.asarray(k, np.int64)].sum() for k in lists])
 
 
 def peak_rss_mb() -> float:
@@ -695,13 +733,15 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
 
 def render_array(comm: Any, source: Any, view: Callable[[Any, Any], tuple[Any, Any]], width: int, height: int, *,
                  method: str = "auto", memory: int = 64 << 20, cache_dir: Any = None, tile: int | None = None,
-                 progress: bool = False, stats: RenderStats | dict | None = None) -> np.ndarray | None:
+                 progress: bool = False, stats: RenderStats | dict | None = None, field: str | None = None,
+                 step: int | None = None) -> np.ndarray | None:
     """Collective, for the Python API (``viewer.render(..., comm=MPI.COMM_WORLD)``): the (h, w, 4)
     float32 premultiplied RGBA image on rank 0, None on the others.
 
     ``source``: a path or a :class:`~viewer.model.TetMesh` (each rank's own). ``view(bounds,
-    scalar_range) -> (camera, tf)``. Whatever goes into the cache is built by rank 0 first. An
-    error on any rank is a :class:`~viewer.errors.UgviewError` on every rank.
+    scalar_range) -> (camera, tf)``; ``field`` / ``step`` select within a ``.ugm`` path. Whatever
+    goes into the cache is built by rank 0 first. An error on any rank is a
+    :class:`~viewer.errors.UgviewError` on every rank.
     """
     from viewer.model import TetMesh
     from viewer.render.image import ArraySink
@@ -723,6 +763,10 @@ def render_array(comm: Any, source: Any, view: Callable[[Any, Any], tuple[Any, A
 
         return resolve_input(source, method, cache_dir, memory, progress and rank == 0)
 
+    if not isinstance(source, TetMesh) and (field is not None or step is not None):
+        from viewer.render.dispatch import select_input
+
+        source = in_turn(lambda: select_input(source, field, step, None, cache_dir))
     path, info = in_turn(resolve)
 
     def choose() -> tuple[Any, Any, str]:

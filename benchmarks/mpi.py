@@ -1,0 +1,334 @@
+"""MPI benchmark (issue 14): Blunt Fin x8 (x64 with ``--sets x8,x64``) at 1024 x 1024, in-core and
+out-of-core ZSweep on 1 and 2 ranks at one OpenCL thread each, and a model that predicts the
+efficiency at 16, 64 and 256 ranks.
+
+* **1 rank** is the plain ``ugview render`` (no MPI) with ``POCL_MAX_PTHREAD_COUNT=1``; **2 ranks**
+  is ``mpiexec -n 2 ugview render`` (each rank gets 1 thread of the 2 cores). Time: the render's
+  ``seconds`` from ``--stats`` (rank 0's wall time from the first phase of the render to the last
+  tile in the sink; reading the mesh and the interpreter start-up are not in it) and the whole
+  command's wall time. Efficiency = T1 / (2 T2). Load imbalance = max / mean - 1 of the ranks'
+  busy seconds (render time less the time spent waiting for a chunk). Medians of ``--repeats``
+  interleaved runs.
+* **Per-tile costs** are measured in this process at one thread: each rank's renderer of
+  viewer/render/mpi.py fed one tile at a time by a local source (no MPI), the time between
+  consecutive finished tiles being the tile's cost, plus the per-rank set-up (eye space, sort,
+  binning in core; the metacell screen boxes out of core) that every rank repeats.
+* **The model** (assumptions in the written section): every rank pays the set-up; the chunks of
+  :func:`viewer.render.mpi.chunks_of` go to whichever rank is free first, heaviest first within
+  the window of bands (the dispatch of rank 0); a chunk costs its tiles' measured costs, an assumed network overhead, and out of core
+  the reads of the metacells its tiles meet beyond what one process reads; x64 and x512 scale the
+  costs by their cell count over x8's. Its 2-rank prediction is printed beside the measurement.
+
+``python benchmarks/mpi.py [--sets x8] [--size 1024] [--repeats 3]`` writes the "MPI (issue 14)"
+section of benchmarks/results.md. The machine is shared with other agents: numbers are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", "1")  # this process measures tiles at one thread
+os.environ.setdefault("POCL_CPU_MAX_CU_COUNT", "1")
+
+import numpy as np  # noqa: E402
+from common import WORK, machine, markdown_table, ugview_cmd, write_section  # noqa: E402
+
+TITLE = "MPI (issue 14)"
+MEMORY = {"zsweep": "2G", "ooc": "64M"}
+PAPER = "83 % at 16 processors (parallel ZSweep, Farias & Silva)"
+CHUNK_OVERHEAD = 0.5e-3  # s a chunk: the request's round trip and its tiles to rank 0 (assumed, a cluster network)
+CELLS = {"x8": 1, "x64": 8, "x512": 64}  # cells relative to x8
+
+
+def _mpiexec() -> str:
+    exe = shutil.which("mpiexec", path=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
+    if exe is None:
+        sys.exit("mpiexec not found: pip install -e '.[mpi]'")
+    return exe
+
+
+def run(ranks: int, src: Path, method: str, size: int) -> dict:
+    """One render; its --stats plus the command's wall time."""
+    with tempfile.TemporaryDirectory() as d:
+        stats = Path(d) / "s.json"
+        cmd = ugview_cmd("render", src, "--method", method, "--size", f"{size}x{size}", "--memory",
+                         MEMORY[method], "-o", Path(d) / "o.png", "--stats", stats, "--quiet")
+        env = dict(os.environ, POCL_MAX_PTHREAD_COUNT="1", POCL_CPU_MAX_CU_COUNT="1")
+        if ranks > 1:
+            cmd = [_mpiexec(), "-n", str(ranks), *cmd]
+        else:
+            for v in ("PMI_SIZE", "PMI_RANK", "OMPI_COMM_WORLD_SIZE", "PMIX_RANK"):
+                env.pop(v, None)
+        t = time.perf_counter()
+        r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        wall = time.perf_counter() - t
+        if r.returncode != 0:
+            raise RuntimeError(f"{' '.join(map(str, cmd))}: {r.stderr[-2000:]}")
+        st = json.loads(stats.read_text())
+    st["wall"] = wall
+    return st
+
+
+class LocalSource:
+    """A rank's tile source without MPI: one tile a chunk, each finished tile timed."""
+
+    def __init__(self, tiles: list) -> None:
+        self.tiles = tiles
+        self.index = {(x0, y0): k for k, (x0, y0, _, _) in enumerate(tiles)}
+        self.waited, self.count = [0.0], 0
+        self.times: dict[int, float] = {}
+        self.last = 0.0
+
+    def chunks(self, flush=lambda: None):
+        self.last = time.perf_counter()
+        for t in range(len(self.tiles)):
+            yield t, t + 1
+
+    def deliver(self, x0: int, y0: int, img) -> None:
+        now = time.perf_counter()
+        self.times[self.index[(x0, y0)]] = now - self.last
+        self.last = now
+        self.count += 1
+
+    def poll(self) -> None:
+        pass
+
+
+def tile_costs(src: Path, method: str, size: int, tile: int | None = None) -> dict:
+    """Per-tile seconds at one thread (``costs``), the set-up seconds, the tile size, tiles a band;
+    out of core also every tile's metacells (``lists``), their bytes and the read + prepare seconds a byte."""
+    from viewer.io import load
+    from viewer.model import Camera, TransferFunction
+    from viewer.render import mpi as M
+    from viewer.render.cl import get_runtime
+    from viewer.render.dispatch import input_summary
+    from viewer.render.stats import RenderStats
+    from viewer.render.sweep import default_tile, tiles_of
+
+    info = input_summary(src)
+    cam = Camera.reset_to(info["bounds"])
+    tf = TransferFunction.default(info["scalar_range"], info["bounds"])
+    rt = get_runtime()
+    tile = tile or default_tile(rt, in_core=method == "zsweep")
+    tiles = list(tiles_of(size, size, tile))
+    mesh = load(src) if method == "zsweep" else None
+    memory = 2 << 30 if method == "zsweep" else 64 << 20
+    for _ in range(2):  # the first run builds the kernels
+        ls = LocalSource(tiles)
+        st = RenderStats()
+        t0 = time.perf_counter()
+        if method == "zsweep":
+            M._zsweep_rank(mesh, cam, tf, size, size, tile, memory, ls, st, None, rt)
+        else:
+            M._ooc_rank(src, cam, tf, size, size, tile, memory, ls, st, None, rt)
+        total = time.perf_counter() - t0
+    costs = [ls.times[t] for t in range(len(tiles))]
+    out = {"costs": costs, "setup": max(0.0, total - sum(costs)), "tile": tile, "ntx": -(-size // tile),
+           "bytes_read": int(st.get("bytes_read", 0)), "size": size, "memory": memory}
+    if method == "zsweep":  # the dispatcher's weights: cells listed per tile
+        from viewer.render import zsweep as Z
+        from viewer.render.sweep import eye_vertices, tile_lists
+
+        ev = eye_vertices(cam, mesh.points, mesh.scalar)
+        c4 = mesh.cells.astype(np.int32)
+        _, offsets = tile_lists(Z.bin_cells(cam, ev, c4, tile, size, size), Z.sweep_order(ev, c4)[1],
+                                out["ntx"], out["ntx"])
+        out["weights"] = np.diff(offsets).astype(float)
+    if method == "ooc":
+        from viewer.io.ugc import MetacellFile
+        from viewer.render import ooc as O
+
+        with MetacellFile(src) as f:
+            near, _, mtiles = O.metacell_screen(f.index, cam, tile, size, size)
+            out["lists"] = O._tile_lists(near, mtiles, tile, size, size)
+            out["weights"] = M.ooc_weights(out["lists"], f.index)
+            out["nbytes"] = f.index["nbytes"].astype(float)
+            sample = list(range(0, len(f.index), max(1, len(f.index) // 40)))
+            t0 = time.perf_counter()
+            for k in sample:
+                O.prepare(f, k, cam, tile, size, size)
+            out["s_per_byte"] = (time.perf_counter() - t0) / max(1.0, out["nbytes"][sample].sum())
+    return out
+
+
+def chunk_reads(m: dict, ranks: int) -> list[float]:
+    """Out of core, per chunk: the bytes of the metacells its tiles meet (each chunk reads its own:
+    no reuse between a rank's chunks, an upper bound once chunks of one rank are far apart)."""
+    from viewer.render.mpi import chunks_of
+
+    out = []
+    for a, b in chunks_of(len(m["costs"]), m["ntx"], ranks):
+        ks = np.unique(np.concatenate([np.asarray(m["lists"][t], int) for t in range(a, b)] + [np.zeros(0, int)]))
+        out.append(float(m["nbytes"][ks].sum()))
+    return out
+
+
+def simulate(m: dict, ranks: int, scale: float = 1.0) -> tuple[float, float]:
+    """(makespan, bytes read) of rank 0's dispatch on ``ranks`` ranks, as viewer/render/mpi.py does it:
+    a free rank gets the heaviest chunk by the estimated weights among those within the window of
+    bands ahead of the first incomplete band (waiting when none is); a chunk costs its tiles'
+    measured costs, :data:`CHUNK_OVERHEAD`, and out of core the reads of its metacells beyond the
+    single process's share (``bytes_read`` of one process spread over the chunks)."""
+    from viewer.render.mpi import chunks_of, window_bands
+
+    costs = [c * scale for c in m["costs"]]
+    ntx = m["ntx"]
+    chunks = chunks_of(len(costs), ntx, ranks)
+    extra = [0.0] * len(chunks)
+    total_bytes = float(m["bytes_read"])
+    if "lists" in m and ranks > 1:
+        reads = chunk_reads(m, ranks)
+        share = m["bytes_read"] / max(1.0, sum(reads))
+        extra = [max(0.0, r * (1 - share)) * m["s_per_byte"] * scale for r in reads] if share < 1 else extra
+        total_bytes = max(total_bytes, sum(reads))
+    work = [CHUNK_OVERHEAD + e + sum(costs[a:b]) for (a, b), e in zip(chunks, extra, strict=True)]
+    est = [float(np.sum(m["weights"][a:b])) + (b - a) for a, b in chunks]
+    n_bands = -(-len(costs) // ntx)
+    window = window_bands(m["size"], m["tile"], n_bands, m["memory"])
+    last_band = [(b - 1) // ntx for _, b in chunks]
+    in_band: list[list[int]] = [[] for _ in range(n_bands)]
+    for c, (a, b) in enumerate(chunks):
+        for band in range(a // ntx, (b - 1) // ntx + 1):
+            in_band[band].append(c)
+    finish: list[float | None] = [None] * len(chunks)
+    free = [(m["setup"] * scale, r) for r in range(ranks)]
+    heapq.heapify(free)
+    remaining = list(range(len(chunks)))
+    while remaining:
+        t, r = heapq.heappop(free)
+        emitted = 0
+        while emitted < n_bands and all(finish[c] is not None and finish[c] <= t for c in in_band[emitted]):
+            emitted += 1
+        best = -1
+        for i, c in enumerate(remaining):
+            if last_band[c] >= emitted + window:
+                break
+            if best < 0 or est[c] > est[remaining[best]]:
+                best = i
+        if best < 0:  # the window is full: wait for the next chunk to finish
+            heapq.heappush(free, (min(f for f in finish if f is not None and f > t), r))
+            continue
+        c = remaining.pop(best)
+        finish[c] = t + work[c]
+        heapq.heappush(free, (finish[c], r))
+    return max(f for f in finish if f is not None), total_bytes
+
+
+def model(m: dict, level: str, method: str) -> list[list]:
+    """Rows of the model table for one measured set: predicted efficiency at 2-256 ranks."""
+    rows = []
+    t1 = m["setup"] + sum(m["costs"])
+    for target_level, scale in CELLS.items():
+        if scale < CELLS[level]:
+            continue
+        s = scale / CELLS[level]
+        effs = [f"{t1 * s / (n * simulate(m, n, s)[0]):.2f}" for n in (2, 16, 64, 256)]
+        reads = ([f"{simulate(m, n, s)[1] * s / 2**20:.0f}" for n in (1, 16, 256)] if method == "ooc"
+                 else ["-"] * 3)
+        rows.append([level, target_level, method, m["tile"], len(m["costs"]), f"{1e3 * m['setup'] * s:.0f}",
+                     f"{1e3 * t1 * s / len(m['costs']):.1f}", f"{1e3 * max(m['costs']) * s:.0f}", *effs,
+                     " / ".join(reads)])
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sets", default="x8")
+    ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--methods", default="zsweep,ooc")
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args()
+    from zsweep import prepare
+
+    work = WORK / "zsweep"
+    work.mkdir(parents=True, exist_ok=True)
+    measured, model_rows = [], []
+    for level in args.sets.split(","):
+        ugm, ugc = prepare(work, level)
+        for method in args.methods.split(","):
+            src = ugm if method == "zsweep" else ugc
+            runs: dict[int, list[dict]] = {1: [], 2: []}
+            for _ in range(args.repeats):  # interleaved: both see the same load of the shared machine
+                for n in (1, 2):
+                    runs[n].append(run(n, src, method, args.size))
+                    print(level, method, n, runs[n][-1]["seconds"], file=sys.stderr)
+            med = {n: statistics.median(r["seconds"] for r in runs[n]) for n in runs}
+            wall = {n: statistics.median(r["wall"] for r in runs[n]) for n in runs}
+            two = sorted(runs[2], key=lambda r: r["seconds"])[len(runs[2]) // 2]
+            imb = statistics.median(r["mpi"]["load_imbalance"] for r in runs[2])
+            per_rank = [round(e["bytes_read"] / 2**20, 1) for e in two["ranks"]]
+            one_read = statistics.median(r.get("bytes_read", 0) for r in runs[1]) / 2**20
+            if method == "zsweep":
+                one_read = src.stat().st_size / 2**20
+            rss = [e["peak_rss_mb"] for e in two["ranks"]]
+            measured.append([level, method, f"{med[1]:.2f}", f"{med[2]:.2f}", f"{med[1] / (2 * med[2]):.2f}",
+                             f"{wall[1] / (2 * wall[2]):.2f}", f"{100 * imb:.1f} %", f"{one_read:.1f}",
+                             " / ".join(f"{b:.1f}" for b in per_rank), " / ".join(f"{m:.0f}" for m in rss),
+                             two["mpi"]["chunks"]])
+            # ----- the model, from this set's measured tile costs (one thread, this process)
+            for m in [tile_costs(src, method, args.size)] + ([tile_costs(src, method, args.size, 32)]
+                                                             if method == "ooc" else []):
+                model_rows += model(m, level, method)
+    body = f"""Machine: {machine()}; **shared with 5 other agents** (2 cores), so every time is noisy:
+medians of {args.repeats} interleaved runs, 1 and 2 ranks measured in the same run. 1 rank = plain
+`ugview render` (no MPI), 2 ranks = `mpiexec -n 2 ugview render` (MPICH 5 from the `mpich` wheel),
+both at one PoCL thread a rank (`POCL_MAX_PTHREAD_COUNT=1`), {args.size} x {args.size}, `--memory`
+{MEMORY['zsweep']} in core and {MEMORY['ooc']} out of core. Efficiency = T1 / (2 T2) on the render's
+`seconds` (`--stats`), and on the whole command's wall time (start-up and reading included).
+Imbalance: max / mean - 1 of the ranks' busy seconds. MB read: the metacell bytes (out of core) or
+the .ugm (in core, every rank reads it all).
+
+{markdown_table(["set", "method", "T1 s", "T2 s", "efficiency", "eff. (wall)", "imbalance", "MB read (1)",
+                 "MB read per rank (2)", "peak RSS MB per rank", "chunks"], measured)}
+
+**Model** (fitted to this run's measured per-tile costs at one thread, `benchmarks/mpi.py`),
+predicted efficiency beside the paper's parallel ZSweep ({PAPER}). Assumptions: (1) every rank
+repeats the set-up (in core: eye space, depth sort and binning of the whole mesh; out of core: the
+metacells' screen boxes and tile lists), the serial part; (2) chunks of consecutive tiles
+(`chunks_of`: at least 8 a rank, at most 16 tiles) go to the first free rank, the heaviest first by
+the dispatcher's estimate (cells listed in core, metacell cells out of core) among those within the
+window of bands rank 0 may buffer (all 32 bands in core at 2G, 8 of 16 out of core at 64M);
+(3) a chunk costs the sum of its tiles' measured costs (each measured as a launch of its own, so
+the per-launch cost is in it) plus {1e3 * CHUNK_OVERHEAD:.1f} ms for the request's round trip and its
+tiles' transfer to rank 0 (an assumption for a cluster network; 16 MB of tiles in all at 1024 x
+1024); rank 0's gathering and PNG encoding are assumed not to slow its own rendering;
+(4) x64 / x512 scale each tile's cost and the set-up by the cell count (the subdivision keeps where
+the cells are), the image stays 1024 x 1024 and the tiles as they are, so at 256 ranks only 4
+tiles a rank are left in core (1024 tiles of 32 pixels) and 1 out of core (256 of 64 pixels);
+(5) out of core, a chunk reads every metacell its tiles meet (no reuse between a rank's chunks: an
+upper bound once a rank's chunks are far apart) and pays the read and preparation measured per byte
+beyond the single process's own reads, which its LRU cache shares between all tiles; (6) the shared
+file system delivers each rank's reads at the single-node rate (no contention), and one rank per core or GPU (no sharing of the device between ranks).
+
+{markdown_table(["measured", "predicted", "method", "tile", "tiles", "set-up ms", "mean tile ms",
+                 "max tile ms", "E(2)", "E(16)", "E(64)", "E(256)", "MB read at 1 / 16 / 256"], model_rows)}
+
+**What scales and what does not**: the sweep itself is image-space parallel and balances well while
+there are several chunks per rank; the in-core set-up (every rank sorts and bins the whole mesh)
+and the whole mesh in every rank's memory do not scale, so in core the serial part grows with the
+mesh; out of core the set-up is per metacell box and small, each rank reads only the metacells its
+tiles meet, but neighbours on different ranks read the same metacells again. At 256 ranks a 1024 x
+1024 image has too few tiles for balance: smaller `--tile` or larger images keep the ranks busy.
+
+`python benchmarks/mpi.py --sets {args.sets} --size {args.size} --repeats {args.repeats}`"""
+    print(body)
+    if not args.no_write:
+        write_section(TITLE, body)
+
+
+if __name__ == "__main__":
+    main()
