@@ -123,6 +123,36 @@ def method_for_size(method: str, kind: str | None, width: int, height: int, tile
     return method
 
 
+# The float32 kernels resolve meshes whose bounding-box diagonal lies in this range (measured:
+# the demo mesh renders the same image from 1e-12 to 1e12 times its size, not at 1e14 or 1e-14).
+MIN_EXTENT, MAX_EXTENT = 1e-11, 1e12
+MAX_CAMERA_DISTANCE = 1e8  # diagonals from the mesh's centre: beyond, float32 depths cannot separate cells
+
+
+def check_scale(bounds: Any, camera: Any) -> None:
+    """Refuse a mesh (or a camera) at a scale the float32 renderers cannot resolve, rather than
+    render NaN or a blank image: the bounding-box diagonal must lie in [MIN_EXTENT, MAX_EXTENT]
+    and the camera within MAX_CAMERA_DISTANCE diagonals of the mesh."""
+    import numpy as np
+
+    if bounds is None:
+        return
+    b = np.asarray(bounds, np.float64)
+    diag = float(np.linalg.norm(b[1::2] - b[0::2]))
+    if diag == 0.0:
+        return
+    if not MIN_EXTENT <= diag <= MAX_EXTENT:
+        raise UgviewError(f"the mesh's size (bounding-box diagonal {diag:.3g}) is beyond what the float32 "
+                          f"renderers resolve ({MIN_EXTENT:g} .. {MAX_EXTENT:g}); rescale the mesh's "
+                          "coordinates (another unit) and render again")
+    centre = (b[0::2] + b[1::2]) / 2
+    far = float(np.linalg.norm(np.asarray(camera.position, np.float64) - centre)) / diag
+    if far > MAX_CAMERA_DISTANCE:
+        raise UgviewError(f"the camera is {far:.3g} mesh sizes away from the mesh, beyond the "
+                          f"{MAX_CAMERA_DISTANCE:g} the float32 renderers resolve (a different scale of "
+                          "the camera's coordinates?); move it closer")
+
+
 def parse_size(text: str) -> tuple[int, int]:
     """``"640x480"`` or ``"512"`` -> (w, h); whole numbers from 1 to :data:`MAX_SIDE`."""
     m = re.fullmatch(r"\s*(-?\d{1,30})\s*(?:[xX]\s*(-?\d{1,30})\s*)?", str(text))
@@ -229,6 +259,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     path, info = _resolve_input(args, args.memory)
     args.method = method_for_size(args.method, info.get("kind"), w, h, args.tile, args.memory)
     cam = _camera(args, session, info["bounds"])
+    check_scale(info["bounds"], cam)
     tf = _tf(args, session, info)
     stats = RenderStats()
     sink = open_sink(args.output, w, h, tf.background, fmt=args.format, alpha=args.alpha)
