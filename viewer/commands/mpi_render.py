@@ -98,7 +98,7 @@ def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
         if rank == 0:
             from viewer.render.image import open_sink
 
-            folders = [Path(p).resolve().parent for p in (args.output, args.stats) if p]
+            folders: list[str | Path] = [Path(p).resolve().parent for p in (args.output, args.stats) if p]
             watcher = M.watch_temporaries(folders)
             sink = open_sink(args.output, w, h, tf.background, fmt=args.format, alpha=args.alpha)
 
@@ -118,6 +118,7 @@ def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
 
         def close_outputs() -> None:
             if rank == 0:
+                assert sink is not None  # opened on rank 0 (open_outputs)
                 sink.close()
                 stats.seconds_with_setup = time.perf_counter() - t0
                 stats.output = str(args.output)

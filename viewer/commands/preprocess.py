@@ -8,10 +8,13 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 from viewer.cli import parse_bytes
 from viewer.errors import UgviewError
+
+if TYPE_CHECKING:
+    from viewer.model import TetMesh
 
 T = TypeVar("T")
 
@@ -108,7 +111,7 @@ def _mesh_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scalar", metavar="NAME", help="scalar field of an imported MESH (as for import)")
 
 
-def _source(args: argparse.Namespace) -> object:
+def _source(args: argparse.Namespace) -> str | TetMesh:
     """The MESH argument: its path, or the imported mesh when --q or --scalar choose how to import it."""
     if args.q is None and args.scalar is None:
         return args.mesh
