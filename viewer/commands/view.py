@@ -9,9 +9,15 @@ screen and quits (for documentation and smoke tests).
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from viewer.cli import parse_bytes
 from viewer.errors import UgviewError
+
+if TYPE_CHECKING:
+    from viewer.app.scene import Scene
+    from viewer.app.window import ViewerApp
+    from viewer.model.session import Session
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,7 +46,7 @@ def keys_epilog() -> str:
     return "keys and mouse in the window:\n" + "\n".join(f"  {k:<28} {v}" for k, v in KEYS_HELP)
 
 
-def build_session(args: argparse.Namespace, scene: object) -> object:
+def build_session(args: argparse.Namespace, scene: Scene) -> Session:
     """The session to open: ``--session`` if given, else defaults; explicit options win."""
     from viewer.app.interaction import default_camera
     from viewer.commands.render import parse_size
@@ -96,7 +102,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
-def _snapshot(app: object, path: str, timeout: float) -> None:
+def _snapshot(app: ViewerApp, path: str, timeout: float) -> None:
     """Wait for the full image and the context overlays, then write the window as a PNG (streamed, atomic)."""
     import numpy as np
 
