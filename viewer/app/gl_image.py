@@ -13,7 +13,7 @@ from __future__ import annotations
 import moderngl
 import numpy as np
 
-from viewer.app.shaders import load_program
+from viewer.app.shaders import load_program, uniform
 
 QUAD = np.array([0, 0, 1, 0, 0, 1, 1, 1], dtype=np.float32)
 
@@ -27,7 +27,9 @@ class GLImage:
         self.vbo = ctx.buffer(QUAD.tobytes())
         self.vao = ctx.vertex_array(self.program, [(self.vbo, "2f", "in_corner")])
         self.size = (0, 0)
-        self.full = self.coarse = self.fbo = None
+        self.full: moderngl.Texture | None = None
+        self.coarse: moderngl.Texture | None = None
+        self.fbo: moderngl.Framebuffer | None = None
         self.covered = 0   # pixels of the full image uploaded since the last clear
         self.has_coarse = False
         self.tiles = 0
@@ -49,7 +51,7 @@ class GLImage:
     def clear_full(self) -> None:
         """Forget the full-resolution tiles (a new camera): the coarse image shows again."""
         w, h = self.size
-        if w and h:
+        if w and h and self.full is not None:
             self.full.write(bytes(w * h * 4))
         self.tiles = 0
         self.covered = 0
@@ -67,6 +69,7 @@ class GLImage:
         if tw <= 0 or th <= 0:
             return
         block = np.ascontiguousarray(tile[:th, :tw], dtype=np.uint8)
+        assert self.full is not None  # sized (resize) before any tile
         self.full.write(block.tobytes(), viewport=(x0, y0, tw, th))
         self.tiles += 1
         self.covered += tw * th
@@ -96,10 +99,10 @@ class GLImage:
         self.ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST)
         self.full.use(0)
         (under or self.coarse or self.full).use(1)
-        self.program["full"].value = 0
-        self.program["coarse"].value = 1
-        self.program["background"].value = tuple(float(c) for c in background)
-        self.program["use_coarse"].value = 1.0 if (self.has_coarse or under is not None) else 0.0
+        uniform(self.program, "full").value = 0
+        uniform(self.program, "coarse").value = 1
+        uniform(self.program, "background").value = tuple(float(c) for c in background)
+        uniform(self.program, "use_coarse").value = 1.0 if (self.has_coarse or under is not None) else 0.0
         self.vao.render(moderngl.TRIANGLE_STRIP)
 
     def _blit(self, viewport: tuple[int, int, int, int]) -> None:
@@ -111,6 +114,7 @@ class GLImage:
 
         x, y, w, h = viewport
         screen = self.ctx.fbo
+        assert self.fbo is not None
         GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self.fbo.glo)
         GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, screen.glo)
         GL.glBlitFramebuffer(0, 0, w, h, x, y + h, x + w, y, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)

@@ -13,7 +13,7 @@ import moderngl
 import numpy as np
 from imgui_bundle import imgui
 
-from viewer.app.shaders import load_program
+from viewer.app.shaders import load_program, uniform
 
 
 class ImGuiRenderer:
@@ -78,10 +78,11 @@ class ImGuiRenderer:
         ctx = self.ctx
         ctx.viewport = (0, 0, fw, fh)
         ctx.enable_only(moderngl.BLEND)
-        ctx.blend_func = (moderngl.SRC_ALPHA, moderngl.ONE_MINUS_SRC_ALPHA,
+        # moderngl's stub types blend_func as a pair; it also takes separate (rgb, alpha) factors
+        ctx.blend_func = (moderngl.SRC_ALPHA, moderngl.ONE_MINUS_SRC_ALPHA,  # type: ignore[assignment]
                           moderngl.ONE, moderngl.ONE_MINUS_SRC_ALPHA)
-        self.program["projection"].write(_ortho(dw, dh).tobytes())
-        self.program["Texture"].value = 0
+        uniform(self.program, "projection").write(_ortho(dw, dh).tobytes())
+        uniform(self.program, "Texture").value = 0
         try:
             for cmds in draw_data.cmd_lists:
                 self._draw_list(cmds, fh)

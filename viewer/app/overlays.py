@@ -14,7 +14,7 @@ from __future__ import annotations
 import moderngl
 import numpy as np
 
-from viewer.app.shaders import load_program
+from viewer.app.shaders import load_program, uniform
 from viewer.model.camera import Camera
 
 BOX_EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7],
@@ -97,7 +97,7 @@ class Overlays:
         ctx.viewport = viewport
         ctx.scissor = viewport
         mvp = view_projection(camera, viewport[2], viewport[3], self.bounds)
-        self.program["mvp"].write(mvp.T.astype("f4").tobytes())
+        uniform(self.program, "mvp").write(mvp.T.astype("f4").tobytes())
         try:
             if self._surface is not None:
                 self._depth_prepass(viewport)
@@ -126,19 +126,20 @@ class Overlays:
         ctx.cull_face = "back"
         ctx.depth_func = "<"
         ctx.blend_func = moderngl.ZERO, moderngl.ONE
-        self.program["depth_bias"].value = 0.0
-        self.program["color"].value = (0.0, 0.0, 0.0, 0.0)
+        uniform(self.program, "depth_bias").value = 0.0
+        uniform(self.program, "color").value = (0.0, 0.0, 0.0, 0.0)
         # push the surface back by its depth slope: lines lying on it (silhouettes seen at a grazing
         # angle) then pass the test along their whole length instead of dashing
         ctx.polygon_offset = (2.0, 4.0)
+        assert self._surface is not None  # drawn only when there is one (draw)
         self._surface[2].render(moderngl.TRIANGLES)
         ctx.polygon_offset = (0.0, 0.0)
         ctx.disable(moderngl.CULL_FACE)
 
     def _draw_lines(self, buffers: tuple, color: tuple[float, ...], bias: float) -> None:
         self.ctx.depth_func = "<="
-        self.program["depth_bias"].value = bias
-        self.program["color"].value = color
+        uniform(self.program, "depth_bias").value = bias
+        uniform(self.program, "color").value = color
         buffers[2].render(moderngl.LINES)
 
     def release(self) -> None:

@@ -42,3 +42,12 @@ def load_program(ctx: moderngl.Context, name: str,
         fragment_shader=stage_source(src, "FRAGMENT_SHADER", defines),
         geometry_shader=stage_source(src, "GEOMETRY_SHADER", defines) if has["GEOMETRY_SHADER"] else None,
     )
+
+
+def uniform(program: moderngl.Program, name: str) -> moderngl.Uniform:
+    """The uniform ``name`` of ``program`` (``program[name]`` may also be a block, an attribute
+    or a varying; a uniform is what the drawing code sets)."""
+    member = program[name]
+    if not isinstance(member, moderngl.Uniform):
+        raise TypeError(f"{name!r} is a {type(member).__name__} of the program, not a uniform")
+    return member
