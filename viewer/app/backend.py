@@ -86,12 +86,14 @@ class RenderBackend:
         method = self.resolve(req.state.method)
         kw = dict(sink=sink, stats=stats, cancel=cancel, on_progress=on_progress)
         if req.level.startswith(PREPARE):
-            return self._prepare(req, cam, tf, kw)
+            self._prepare(req, cam, tf, kw)
+            return None
         if self.can_recomposite(req.state, req.level):
             return self._composite(req.level, tf, sink, stats, cancel)
         use_mir = self.tf_edits_use_mir and method != "reference"
         if req.level == FULL:
-            tf_only = req.state.same_geometry(self.last_full) and req.state.tf != self.last_full.tf
+            last = self.last_full
+            tf_only = last is not None and req.state.same_geometry(last) and req.state.tf != last.tf
             self.last_full = req.state
             if method == "mir" or (tf_only and use_mir):
                 return self._mir(req, cam, tf, kw)

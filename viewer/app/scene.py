@@ -134,8 +134,8 @@ def open_scene(input_path: str | None, memory: int = 64 << 20, demo_cells: int =
     if kind == "ugm":
         from viewer.io.ugm import UgmReader
 
-        with UgmReader(p) as r:
-            meta, n_points, n_cells, name = r.meta, r.n_points, r.n_cells, r.scalar_name
+        with UgmReader(p) as ugm:
+            meta, n_points, n_cells, name = ugm.meta, ugm.n_points, ugm.n_cells, ugm.scalar_name
         if not fits_in_core(n_points, n_cells, memory):
             return Scene(path=p, bounds=tuple(meta["bounds"]), scalar_range=tuple(meta["scalar_range"]),
                          n_points=n_points, n_cells=n_cells, scalar_name=name)

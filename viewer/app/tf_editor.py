@@ -105,7 +105,8 @@ class TFEditor:
         new, any_hovered, remove = tf, False, None
         self.point_pixels = []
         for i, (s, a) in enumerate(pts):
-            col = imgui.ImVec4(*map(float, tf.rgb(s)), 1.0)
+            cr, cg, cb = (float(c) for c in tf.rgb(s))
+            col = imgui.ImVec4(cr, cg, cb, 1.0)
             changed, s2, a2, _, hovered, _ = implot.drag_point(i, float(s), float(a), col, POINT_RADIUS)
             px = implot.plot_to_pixels(float(s), float(a))
             self.point_pixels.append((px.x, px.y))
@@ -132,7 +133,8 @@ class TFEditor:
         lo, hi = tf_edit.scalar_span(tf)
         pad = (hi - lo) * 0.02
         xs = np.linspace(lo, hi, 65)
-        cols = [imgui.color_convert_float4_to_u32(imgui.ImVec4(*map(float, c), 1.0)) for c in tf.rgb(xs)]
+        cols = [imgui.color_convert_float4_to_u32(imgui.ImVec4(float(c[0]), float(c[1]), float(c[2]), 1.0))
+                for c in tf.rgb(xs)]
         dl = imgui.get_window_draw_list()
         to_px = lambda s: x + (s - (lo - pad)) / ((hi + pad) - (lo - pad)) * w  # noqa: E731
         for k in range(len(xs) - 1):
@@ -164,7 +166,7 @@ class TFEditor:
         s, r, g, b = tf.color[i]
         changed, rgb = imgui.color_edit3("colour##point", [r, g, b])
         if changed:
-            tf = tf_edit.set_color(tf, i, tuple(rgb))
+            tf = tf_edit.set_color(tf, i, (float(rgb[0]), float(rgb[1]), float(rgb[2])))
         imgui.set_next_item_width(200)
         lo, hi = tf_edit.scalar_span(tf)
         changed, s2 = imgui.drag_float("at scalar", float(s), (hi - lo) / 500 or 1e-3, format="%.4g")
