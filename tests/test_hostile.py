@@ -55,7 +55,7 @@ def meshes(tmp_path_factory) -> dict[str, Path]:
 
 @pytest.fixture()
 def work(tmp_path, meshes) -> Path:
-    for k, p in meshes.items():
+    for p in meshes.values():
         (tmp_path / p.name).write_bytes(p.read_bytes())
     (tmp_path / "tf.json").write_text(json.dumps(TF))
     return tmp_path
@@ -146,8 +146,7 @@ def _cache_files(cache: Path, suffix: str) -> list[Path]:
 
 @pytest.mark.parametrize("method, suffix", [("mir", ".ugn"), ("ooc", ".ugc")])
 def test_3_another_meshs_derived_file_under_this_name_is_a_miss(work, capsys, method, suffix):
-    (work / "a.vtu").write_bytes(b"")  # importable names take the derived path through the cache
-    import meshio
+    import meshio  # importable files take the derived path through the cache
 
     for name in ("a", "b"):
         m = demo_mesh(1500 if name == "a" else 4000)

@@ -94,6 +94,14 @@ def _common(p: argparse.ArgumentParser, cache: bool = True) -> None:
 MAX_SIDE = 1 << 17  # pixels: the width or height an image may have (as a session's sizes)
 
 
+def _budget(memory: int) -> int:
+    """``--memory`` raised to the 1M minimum (with a warning) and refused beyond the RAM, as for
+    the preprocessing commands."""
+    from viewer.commands.preprocess import checked_memory
+
+    return checked_memory(memory)
+
+
 def sweep_image_bytes(width: int, height: int, tile: int | None) -> int:
     """What the ZSweep renderers hold for the image itself, whatever the mesh: one row band of
     tiles (16 bytes a pixel, tiles up to 128 pixels on a GPU) and the per-tile lists
@@ -253,6 +261,7 @@ def cmd_render(args: argparse.Namespace) -> int:
 
     check_outputs([("-o", args.output), ("--stats", args.stats)],
                   [args.input, args.camera, args.tf, args.session])
+    args.memory = _budget(args.memory)
     from viewer.render.dispatch import select_input
 
     args.input = select_input(args.input, args.field, args.step, args.time, args.cache)
@@ -322,6 +331,7 @@ def cmd_composite(args: argparse.Namespace) -> int:
         args.entry = str(last_entry(args.cache))
     out = args.output or Path(args.entry).with_suffix(".npy" if args.format == "npy" else ".png").name
     check_outputs([("-o", out), ("--stats", args.stats)], [args.entry, args.tf])
+    args.memory = _budget(args.memory)
     tf = TransferFunction.load(args.tf)
     entry = MirEntry(args.entry)
     try:
