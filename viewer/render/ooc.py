@@ -2,7 +2,11 @@
 
 Per view, from the metacell index alone: every metacell's bounding box is
 projected (its 8 corners) to a screen rectangle and to the eye depths of its
-nearest and farthest corners. Per screen tile, in row-band order:
+nearest and farthest corners. Tiles are swept band by band, left to right or,
+where a simulation of the reads says it reads fewer metacells, every other band
+right to left (:func:`serpentine`: consecutive tiles are neighbours also at the
+turn; the finished tiles of a right-to-left band are held until the band is
+whole, so the sink still gets row-band order). Per screen tile:
 
 * the metacells whose rectangle meets the tile, ordered by nearest corner;
 * the sweep keeps a *pool* of the tile's cells from the metacells loaded so
@@ -24,9 +28,12 @@ ties broken by the smaller global vertex id. So each cell counts once.
 Metacells are read by :class:`~viewer.render.prefetch.Prefetcher` threads in
 sweep order ahead of need and prepared for the view on those threads (eye
 coordinates, the cells this metacell projects, packed and ordered by front
-depth, their tile ranges). Prepared metacells stay cached while the budget
-allows, so adjacent tiles do not re-read them. Memory: the budget covers the
+depth, their tile ranges). The whole need sequence (tiles in sweep order, each
+tile's metacells by nearest corner) is known from the index before the first
+read, so the cache evicts the prepared metacell needed farthest in the future
+(Belady), and adjacent tiles do not re-read what they share. Memory: the budget covers the
 resident metacells, the metacells being prepared, the tile's pool of loaded cells,
+one band of finished tiles (a right-to-left band's, held for the sink),
 its pending lists (on CPU drivers one pool per strip that follows the mean list
 depth, see :func:`viewer.render.sweep.pooled_lists`) and a share for what the C
 heap keeps (:data:`HEAP_SLACK`); it does not depend on the image size or on the
@@ -195,8 +202,15 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
                tile: int | None = None, memory: int = 64 << 20, prefetch: int = 2, sink: Sink | None = None,
                stats: RenderStats | dict | None = None, cancel: Event | None = None,
                on_progress: Callable[[int, int], None] | None = None,
-               runtime: Runtime | None = None) -> np.ndarray | None:
+               runtime: Runtime | None = None, order: str = "serpentine",
+               evict: str = "belady") -> np.ndarray | None:
     """Render a ``.ugc`` metacell file with out-of-core ZSweep (see the module docstring).
+
+    ``order``: 'serpentine' (every other band right to left, where :func:`simulated_reads`
+    says it reads fewer metacells than row order, the band it holds for the sink counted) or
+    'rows' (every band left to right); ``evict``: 'belady' or 'lru'. The image is the same with
+    all of them, only the metacell reads differ ('rows' and 'lru' are the former choices, kept
+    to measure against); ``stats`` gets ``tile_order``.
 
     Returns the premultiplied RGBA image (height, width, 4) float32 when ``sink``
     is None; otherwise streams tiles into ``sink``, closes it and returns None.
@@ -230,8 +244,10 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
         budget, step = _check_budget(f, memory, tile, prefetch)
         out: Sink = sink if sink is not None else ArraySink(width, height)
         try:
+            if order not in ("serpentine", "rows"):
+                raise ValueError(f"unknown tile order {order!r}")
             _render(f, camera, tf, width, height, tile, memory, (budget, step), prefetch, out, st, cancel,
-                    on_progress, rt)
+                    on_progress, rt, order == "serpentine", evict)
             out.close()
         except BaseException:
             out.abort()
@@ -293,11 +309,67 @@ def _tile_lists(near: np.ndarray, tiles: tuple[np.ndarray, ...], tile: int, widt
     return out
 
 
+def serpentine(ntx: int, nty: int) -> list[int]:
+    """Tile indices (row-band order: ``ty * ntx + tx``) in sweep order: band by band, every other
+    band right to left, so consecutive tiles are neighbours (they share most metacells) also
+    across the turn from one band to the next.
+
+    >>> serpentine(3, 2)
+    [0, 1, 2, 5, 4, 3]
+    """
+    return [ty * ntx + (tx if ty % 2 == 0 else ntx - 1 - tx) for ty in range(nty) for tx in range(ntx)]
+
+
+def tile_sequence(lists: list[np.ndarray], order: list[int]) -> list[int]:
+    """The need sequence: every tile's metacells (by nearest corner), the tiles in ``order``."""
+    return np.concatenate([lists[t] for t in order] + [np.zeros(0, np.int64)]).astype(np.int64).tolist()
+
+
+def simulated_reads(seq: list[int], size: np.ndarray, budget: int) -> int:
+    """Metacell reads of the need sequence ``seq`` with a cache of ``budget`` bytes under Belady's
+    rule (``size``: bytes per metacell): what the prefetcher does, read-ahead left out.
+
+    >>> simulated_reads([0, 1, 2, 0, 1, 2], np.ones(3, int), 2)
+    4
+    """
+    n = len(seq)
+    nxt = [0] * n
+    last: dict[int, int] = {}
+    for i in range(n - 1, -1, -1):
+        nxt[i] = last.get(seq[i], n + seq[i])  # never again: beyond the end, distinct
+        last[seq[i]] = i
+    cache: dict[int, int] = {}
+    used = reads = 0
+    for i, k in enumerate(seq):
+        if k not in cache:
+            reads += 1
+            while cache and used + size[k] > budget:
+                j = max(cache, key=cache.__getitem__)
+                used -= int(size[j])
+                del cache[j]
+            used += int(size[k])
+        cache[k] = nxt[i]
+    return reads
+
+
 def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, height: int, tile: int,
             memory: int, plan: tuple[int, int], prefetch: int, out: Sink, st: RenderStats, cancel: Event | None,
-            on_progress: Callable[[int, int], None] | None, rt: Runtime) -> None:
+            on_progress: Callable[[int, int], None] | None, rt: Runtime, serpentine_order: bool = True,
+            evict: str = "belady") -> None:
     near, _, mtiles = metacell_screen(f.index, camera, tile, width, height)
     lists = _tile_lists(near, mtiles, tile, width, height)
+    rects = list(tiles_of(width, height, tile))
+    ntx = -(-width // tile)
+    # serpentine order: the sink takes row-band order (left to right), so a right-to-left band's
+    # tiles are held until the band is whole: one band of images, taken from the metacells' share;
+    # taken where it reads fewer metacells than row order with the whole share (both simulated)
+    order, budget, st["tile_order"] = list(range(len(rects))), plan[0], "rows"
+    if serpentine_order:
+        size = np.array([_estimate(f.index, k) for k in range(len(f.index))], np.int64)
+        snake, less = serpentine(ntx, len(rects) // ntx), plan[0] - tile * width * 16
+        if less >= size.max(initial=0) and (simulated_reads(tile_sequence(lists, snake), size, less)
+                                            < simulated_reads(tile_sequence(lists, order), size, budget)):
+            order, budget, st["tile_order"] = snake, less, "serpentine"
 
     lock = threading.Lock()
 
@@ -314,25 +386,32 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
         return st.pool_bytes + sweeper.lists_bytes - base_lists
 
     st.pool_bytes = 0
-    pf = Prefetcher(load, lambda k: _estimate(f.index, k), np.concatenate(lists + [np.zeros(0, int)]).tolist(),
-                    plan[0], prefetch, st, external)
+    pf = Prefetcher(load, lambda k: _estimate(f.index, k), tile_sequence(lists, order), budget, prefetch, st,
+                    external, policy=evict)
     st.projected_cells = 0
+    position = {(x0, y0): t for t, (x0, y0, _, _) in enumerate(rects)}
+    held: dict[int, np.ndarray] = {}  # finished tiles not yet due in row-band order
+    due = 0
     try:
         done = 0
-        for t, (x0, y0, tw, th) in enumerate(tiles_of(width, height, tile)):
+        for n, t in enumerate(order):
+            x0, y0, tw, th = rects[t]
             check_cancel(cancel)
             sweeper.begin(x0, y0, tw, th)
             _sweep_tile(sweeper, pf, lists[t], near, (x0 // tile, y0 // tile), plan[1], st, cancel)
             sweeper.finish()  # the next tile's first step is prepared while the device finishes this one
             pf.release_all()
-            for tx0, ty0, img in sweeper.completed() + (sweeper.flush() if t == len(lists) - 1 else []):
-                out.put(tx0, ty0, img)
+            for tx0, ty0, img in sweeper.completed() + (sweeper.flush() if n == len(order) - 1 else []):
+                held[position[(tx0, ty0)]] = img
                 done += 1
                 if on_progress is not None:
-                    on_progress(done, len(lists))
+                    on_progress(done, len(rects))
+            while due in held:
+                out.put(rects[due][0], rects[due][1], held.pop(due))
+                due += 1
     finally:
         pf.close()
-    st.tiles = len(lists)
+    st.tiles = len(rects)
 
 
 @dataclass

@@ -5,20 +5,22 @@ metacells (tile by tile, each tile's metacells by nearest corner): the
 *need sequence*. A :class:`Prefetcher` walks it ahead of the sweep with a
 small :class:`~concurrent.futures.ThreadPoolExecutor`, so disk reads (and the
 per-view NumPy preparation of a metacell, which releases the GIL in its big
-array operations) overlap the kernels. Loaded metacells stay resident in an
-LRU cache while the budget allows, so a metacell needed by the next tile of
-the band is not read again; a metacell is *pinned* while the sweep of the
-current tile needs it and evictable once the sweep has passed its farthest
-corner. Admission: resident + in-flight bytes stay within the budget, except
-that a metacell the sweep needs *now* is always loaded (the renderer checks
-up front that the largest one fits).
+array operations) overlap the kernels. Loaded metacells stay resident while
+the budget allows; when it does not, the resident metacell whose next use in
+the need sequence is farthest away is evicted (Belady's rule, optimal for a
+known sequence: a metacell never needed again goes first). A read ahead is
+admitted only where it fits, after evicting metacells needed *later* than it
+(never one needed sooner, which would only be read again). A metacell is
+*pinned* while the sweep of the current tile needs it. A metacell the sweep
+needs *now* is always loaded (the renderer checks up front that the largest
+one fits).
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections import OrderedDict
+from bisect import bisect_left
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
@@ -38,6 +40,8 @@ class Prefetcher:
     workers : prefetch threads (0: read synchronously when needed).
     external : ``external() -> bytes`` the renderer holds outside the cache (its pool
         of unswept cells, grown pending lists); the cache shrinks to make room.
+    policy : ``'belady'`` (evict the metacell needed farthest ahead; default) or ``'lru'`` (least
+        recently used: the policy before the need sequence was used, kept to measure against).
     stats : :class:`RenderStats` (or a dict) updated with ``metacells_read``, ``bytes_read`` (by ``load``'s caller),
         ``prefetch_hits``, ``prefetch_waits_seconds``, ``max_resident_metacells``.
 
@@ -51,14 +55,19 @@ class Prefetcher:
 
     def __init__(self, load: Callable[[int], tuple[Any, int]], estimate: Callable[[int], int],
                  sequence: Sequence[int], budget: int, workers: int, stats: RenderStats | dict,
-                 external: Callable[[], int] | None = None) -> None:
-        self.load, self.estimate = load, estimate
+                 external: Callable[[], int] | None = None, policy: str = "belady") -> None:
+        if policy not in ("belady", "lru"):
+            raise ValueError(f"unknown eviction policy {policy!r}")
+        self.load, self.estimate, self.policy = load, estimate, policy
+        self.last_used: dict[int, int] = {}  # for 'lru': cursor at the last get
         self.external = external or (lambda: 0)
         self.seq, self.cursor = list(sequence), 0
         self.budget, self.workers = int(budget), int(workers)
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ugview-prefetch") \
             if workers > 0 else None
-        self.cache: OrderedDict[int, tuple[Any, int]] = OrderedDict()
+        self.cache: dict[int, tuple[Any, int]] = {}
+        self.uses: dict[int, list[int]] = {}  # per metacell its positions in seq (indexed lazily: seq may grow)
+        self._indexed = 0
         self.inflight: dict[int, tuple[Future, int]] = {}
         self.pinned: set[int] = set()
         self.lock = threading.Lock()
@@ -71,8 +80,8 @@ class Prefetcher:
         """Metacell ``k``'s value, pinned; blocks until read if it is not resident yet."""
         with self.lock:
             self._advance(k)
+            self.last_used[k] = self.cursor
             if k in self.cache:
-                self.cache.move_to_end(k)
                 self.pinned.add(k)
                 self.stats.prefetch_hits += 1
                 value = self.cache[k][0]
@@ -112,9 +121,22 @@ class Prefetcher:
 
     # -------------------------------------------------------------- internal
     def _advance(self, k: int) -> None:
-        while self.cursor < len(self.seq) and self.seq[self.cursor] != k:
-            self.cursor += 1
-        self.cursor += 1
+        """Move the cursor past the next use of ``k`` (uses skipped by the sweep, e.g. of a tile
+        that went opaque early, are passed over)."""
+        p = self.next_use(k)
+        if p < len(self.seq):
+            self.cursor = int(p) + 1
+
+    def next_use(self, k: int) -> float:
+        """Position in the need sequence of the next use of ``k`` at or after the cursor (inf: none)."""
+        for i in range(self._indexed, len(self.seq)):  # mpi ranks extend seq chunk by chunk
+            self.uses.setdefault(int(self.seq[i]), []).append(i)
+        self._indexed = len(self.seq)
+        p = self.uses.get(k)
+        if not p:
+            return float("inf")
+        j = bisect_left(p, self.cursor)
+        return p[j] if j < len(p) else float("inf")
 
     def _submit_now(self, k: int) -> Future:
         self.stats.metacells_read += 1
@@ -128,39 +150,40 @@ class Prefetcher:
         return (sum(n for _, n in self.cache.values()) + sum(e for _, e in self.inflight.values())
                 + int(self.external()))
 
-    def _window(self) -> set[int]:
-        return set(self.seq[self.cursor:self.cursor + 4 * max(1, self.workers) + 4])
-
-    def _evict(self) -> None:
-        """Drop least recently used, unpinned metacells not needed soon, down to the budget."""
-        soon = self._window()
-        over = self._resident() - self.budget
-        for k in list(self.cache):
-            if over <= 0:
-                break
-            if k in self.pinned or k in soon:
-                continue
-            over -= self.cache.pop(k)[1]
+    def _evict(self, need: int = 0, before: float = -1.0) -> bool:
+        """Evict unpinned metacells, farthest next use first, until ``need`` more bytes fit the
+        budget; only those next used after position ``before``. Returns whether it fits."""
+        over = self._resident() + need - self.budget
+        if over > 0:
+            victims = sorted(((self.next_use(k), k) for k in self.cache if k not in self.pinned), reverse=True)
+            if self.policy == "lru":  # oldest use first, any next use
+                victims = sorted(((float("inf"), k) for k in self.cache if k not in self.pinned),
+                                 key=lambda v: self.last_used.get(v[1], -1))
+            for nxt, k in victims:
+                if over <= 0 or nxt <= before:
+                    break
+                over -= self.cache.pop(k)[1]
         count = len(self.cache) + len(self.inflight)
         self.stats.max_resident_metacells = max(self.stats.max_resident_metacells, count)
+        return over <= 0
 
     def _schedule(self) -> None:
-        """Start reads for the next needed metacells while the budget and the thread count allow."""
+        """Start reads for the next needed metacells while the thread count allows, each only where it
+        fits the budget after evicting metacells needed later than it."""
         if self.pool is None:
             return
         seen: set[int] = set()
-        for k in self.seq[self.cursor:self.cursor + 64]:
+        for pos in range(self.cursor, min(len(self.seq), self.cursor + 64)):
             if len(self.inflight) >= 2 * self.workers:
                 break
+            k = int(self.seq[pos])
             if k in seen or k in self.cache or k in self.inflight:
                 seen.add(k)
                 continue
             seen.add(k)
             est = int(self.estimate(k))
-            if self._resident() + est > self.budget:
-                self._evict()
-                if self._resident() + est > self.budget:
-                    break
+            if not self._evict(est, before=pos):
+                break
             self.stats.metacells_read += 1
             self.inflight[k] = (self.pool.submit(self.load, k), est)
         count = len(self.cache) + len(self.inflight)
