@@ -86,7 +86,7 @@ class GLImage:
         self.coarse.write(np.ascontiguousarray(image, dtype=np.uint8).tobytes())
         self.has_coarse = True
 
-    def draw(self, viewport: tuple[int, int, int, int], background: tuple[float, float, float],
+    def draw(self, viewport: tuple[int, int, int, int], background: tuple[float, ...],
              under: moderngl.Texture | None = None) -> None:
         """Draw into ``viewport`` (x, y from the bottom, w, h in framebuffer pixels); ``under`` replaces
         the coarse image where full tiles are missing (the GPU preview while the camera moves)."""

@@ -15,6 +15,7 @@ import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import glfw
 import moderngl
@@ -36,6 +37,13 @@ from viewer.errors import UgviewError
 from viewer.model.camera import Camera
 from viewer.model.session import Session
 from viewer.model.transfer import TransferFunction
+
+if TYPE_CHECKING:
+    import ctypes
+
+    from viewer.render.cl import Runtime
+
+    GLFWWindow = ctypes._Pointer[glfw._GLFWwindow]  # what glfw.create_window returns
 
 __all__ = ["PANEL_WIDTH", "ViewerApp"]
 UI_BACKGROUND = (0.11, 0.11, 0.12)
@@ -331,11 +339,14 @@ class ViewerApp:
     def _apply(self, messages: list[Message]) -> None:
         for m in messages:
             if m.kind == "tile":
+                assert m.data is not None  # tiles and images carry their pixels
                 self._start_full_if_new()
                 self.image.put_tile(m.x0, m.y0, m.data)
             elif m.kind == "image" and m.level == COARSE:
+                assert m.data is not None
                 self._show_coarse(m.data)
             elif m.kind == "image" and m.level == FULL:
+                assert m.data is not None
                 self._start_full_if_new()
                 self.image.put_tile(0, 0, m.data)
             elif m.kind == "done" and m.level in (COARSE, FULL):
@@ -463,7 +474,7 @@ def _no_tqdm_monitor() -> None:
         pass
 
 
-def _open_window(size: tuple[int, int], visible: bool, title: str = "ugview") -> object:
+def _open_window(size: tuple[int, int], visible: bool, title: str = "ugview") -> GLFWWindow:
     if not glfw.init():
         raise UgviewError("cannot open a window: no display (set DISPLAY, or run under xvfb-run)")
     glfw.window_hint(glfw.CONTEXT_VERSION_MAJOR, 3)
@@ -522,7 +533,7 @@ def _prewarm_kernels(backend: object, method: str) -> None:
     from viewer.render.cl import prewarm
     from viewer.render.sweep import sweep_kernel
 
-    def kernels(rt: object) -> list:
+    def kernels(rt: Runtime) -> list:
         first = [] if chosen == "mir" else [sweep_kernel(rt, indexed=chosen == "zsweep")]
         # transfer-function edits re-composite with MIR: its kernels next
         return first + [("mir_project", "mir_count", None), ("mir_composite", "mir_composite", None)]
