@@ -16,7 +16,7 @@ import math
 import moderngl
 import numpy as np
 
-from viewer.app.shaders import load_program
+from viewer.app.shaders import load_program, uniform
 from viewer.model.camera import Camera
 from viewer.model.transfer import TransferFunction
 
@@ -98,24 +98,25 @@ class GLPreview:
         diag = float(np.linalg.norm(self.hi - self.lo))
         step = diag / (2.0 * max(self.n))
         p = self.program
-        p["volume"].value = 0
-        p["tf_table"].value = 1
-        p["grid_lo"].value = tuple(map(float, self.lo))
-        p["grid_hi"].value = tuple(map(float, self.hi))
-        p["grid_n"].value = tuple(float(v) for v in self.n)
-        p["tf_span"].value = self._span
-        p["tf_n"].value = float(TF_ENTRIES)
-        p["eye"].value = tuple(map(float, camera.position))
-        p["right"].value = tuple(map(float, right))
-        p["up"].value = tuple(map(float, up))
-        p["fwd"].value = tuple(map(float, fwd))
-        p["half_extent"].value = (float(sx), float(sy))
-        p["parallel"].value = 1 if camera.parallel_projection else 0
-        p["step_len"].value = float(step)
-        p["max_steps"].value = int(math.ceil(diag / step)) + 2
-        p["background"].value = tuple(float(c) for c in tf.background)
+        uniform(p, "volume").value = 0
+        uniform(p, "tf_table").value = 1
+        uniform(p, "grid_lo").value = tuple(map(float, self.lo))
+        uniform(p, "grid_hi").value = tuple(map(float, self.hi))
+        uniform(p, "grid_n").value = tuple(float(v) for v in self.n)
+        uniform(p, "tf_span").value = self._span
+        uniform(p, "tf_n").value = float(TF_ENTRIES)
+        uniform(p, "eye").value = tuple(map(float, camera.position))
+        uniform(p, "right").value = tuple(map(float, right))
+        uniform(p, "up").value = tuple(map(float, up))
+        uniform(p, "fwd").value = tuple(map(float, fwd))
+        uniform(p, "half_extent").value = (float(sx), float(sy))
+        uniform(p, "parallel").value = 1 if camera.parallel_projection else 0
+        uniform(p, "step_len").value = float(step)
+        uniform(p, "max_steps").value = int(math.ceil(diag / step)) + 2
+        uniform(p, "background").value = tuple(float(c) for c in tf.background)
         self.volume.use(0)
         self.table.use(1)
+        assert self.fbo is not None  # made with the target above
         self.fbo.use()
         self.ctx.viewport = (0, 0, w, h)
         self.ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST)
@@ -127,6 +128,7 @@ class GLPreview:
 
     def read(self) -> np.ndarray:
         """The last rendered preview as (h, w, 3) uint8, row 0 at the top (tests)."""
+        assert self.target is not None and self.fbo is not None, "read() before render()"
         w, h = self.target.size
         raw = self.fbo.read(components=3, alignment=1)
         return np.frombuffer(raw, np.uint8).reshape(h, w, 3).copy()   # row 0 is the image's top
