@@ -254,24 +254,28 @@ def test_13_own_file_headers_are_checked(work, capsys, change, words):
     one_error(*render(capsys, work, inp="x.ugm"), *words)
 
 
-def test_6_a_mesh_at_extreme_scales_renders_as_at_unit_size_or_is_refused(work, capsys):
+def test_6_a_mesh_at_extreme_scales_renders_the_image_of_unit_size(work, capsys):
+    """Meshes outside the float32 kernels' range are moved to unit size at the boundary
+    (commands.render.unit_size): the same image as the mesh at its own size."""
     from viewer.io import load
 
     m = load(str(work / "a.ugm"))
-    assert render(capsys, work, "--method", "zsweep", out="unit.npy")[0] == 0
-    unit = np.load(work / "unit.npy")
-    for f in (1e-18, 1e18, 1e30):
+    for method in ("mir", "zsweep", "ooc"):
+        assert render(capsys, work, "--method", method, out=f"unit_{method}.npy")[0] == 0
+    for f in (1e-30, 1e-18, 1e18, 1e30):
         m2 = type(m)(points=m.points * f, cells=m.cells, scalar=m.scalar, scalar_name=m.scalar_name)
         write_ugm(work / "s.ugm", m2, source="scaled")
         for method in ("mir", "zsweep", "ooc"):
             rc, err = render(capsys, work, "--method", method, inp="s.ugm", out="s.npy")
-            if rc == 2:
-                one_error(rc, err, "scale")
-                continue
-            assert rc == 0, err
+            assert rc == 0, (f, method, err)
             img = np.load(work / "s.npy")
             assert np.isfinite(img).all()
-            assert np.abs(img - unit).max() < 1e-3, (f, method)
+            assert np.abs(img - np.load(work / f"unit_{method}.npy")).max() < 1e-4, (f, method)
+
+
+def test_6_a_camera_float32_cannot_place_is_refused(work, capsys):
+    (work / "far.json").write_text(json.dumps({"position": [1e30, 0, 0], "focal_point": [0, 0, 0]}))
+    one_error(*render(capsys, work, "--camera", work / "far.json"), "camera")
 
 
 # ------------------------------------------------------------------ 8. constant scalar

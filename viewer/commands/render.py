@@ -137,6 +137,39 @@ MIN_EXTENT, MAX_EXTENT = 1e-11, 1e12
 MAX_CAMERA_DISTANCE = 1e8  # diagonals from the mesh's centre: beyond, float32 depths cannot separate cells
 
 
+def _extent(bounds: Any) -> float | None:
+    import numpy as np
+
+    if bounds is None:
+        return None
+    b = np.asarray(bounds, np.float64)
+    return float(np.linalg.norm(b[1::2] - b[0::2])) or None
+
+
+def unit_size(path: str, bounds: Any, camera: Any, tf: Any) -> tuple[Any, Any, Any]:
+    """The mesh, camera and transfer function moved into coordinates where the mesh's bounding
+    box is centred at 0 with a diagonal of 1, so the float32 renderers see the same numbers as
+    for a mesh of unit size: points and camera positions ``(x - centre) / diagonal``, parallel
+    scale and unit distance divided by the diagonal. The image is the same (perspective and
+    optical depths are invariant under the change). The mesh is loaded into memory for this."""
+    import numpy as np
+
+    from viewer.io import load
+
+    b = np.asarray(bounds, np.float64)
+    centre, size = (b[0::2] + b[1::2]) / 2, float(np.linalg.norm(b[1::2] - b[0::2]))
+    mesh = load(path)
+    moved = type(mesh)(points=(mesh.points.astype(np.float64) - centre) / size, cells=mesh.cells,
+                       scalar=mesh.scalar, scalar_name=mesh.scalar_name)
+    cam = camera.copy()
+    cam.position = ((np.asarray(camera.position, np.float64) - centre) / size).tolist()
+    cam.focal_point = ((np.asarray(camera.focal_point, np.float64) - centre) / size).tolist()
+    cam.parallel_scale = camera.parallel_scale / size
+    t = tf.to_dict()
+    t["unit_distance"] = tf.unit_distance / size
+    return moved, cam, type(tf).from_dict(t)
+
+
 def check_scale(bounds: Any, camera: Any) -> None:
     """Refuse a mesh (or a camera) at a scale the float32 renderers cannot resolve, rather than
     render NaN or a blank image: the bounding-box diagonal must lie in [MIN_EXTENT, MAX_EXTENT]
@@ -268,13 +301,26 @@ def cmd_render(args: argparse.Namespace) -> int:
     path, info = _resolve_input(args, args.memory)
     args.method = method_for_size(args.method, info.get("kind"), w, h, args.tile, args.memory)
     cam = _camera(args, session, info["bounds"])
-    check_scale(info["bounds"], cam)
     tf = _tf(args, session, info)
+    source: Any = path
+    if _extent(info["bounds"]) is not None and not MIN_EXTENT <= _extent(info["bounds"]) <= MAX_EXTENT \
+            and info.get("kind") not in ("ugn", "ugc"):  # (cells without indices: refused below)
+        source, cam, tf = unit_size(args.input, info["bounds"], cam, tf)
+    check_scale(source.bounds if not isinstance(source, (str, Path)) else info["bounds"], cam)
     stats = RenderStats()
     sink = open_sink(args.output, w, h, tf.background, fmt=args.format, alpha=args.alpha)
     try:
-        render(path, cam, tf, w, h, method=args.method, memory=args.memory, cache_dir=args.cache,
-               tile=args.tile, sink=sink, stats=stats, progress=not args.quiet, hint=info)
+        if isinstance(source, (str, Path)):
+            render(path, cam, tf, w, h, method=args.method, memory=args.memory, cache_dir=args.cache,
+                   tile=args.tile, sink=sink, stats=stats, progress=not args.quiet, hint=info)
+        else:  # a mesh moved to unit size (unit_size)
+            from viewer.render.renderers import RenderRequest, choose
+
+            request = RenderRequest(source, cam, tf, w, h, memory=args.memory, tile=args.tile,
+                                    cache_dir=args.cache, progress=not args.quiet)
+            renderer = choose(request, args.method)
+            renderer.render(request, sink, None, stats)
+            stats.method = getattr(renderer, "name", None) or stats.method
     except BaseException:
         sink.abort()
         raise
