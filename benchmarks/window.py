@@ -87,6 +87,7 @@ class Probe:
     def __init__(self, app) -> None:  # noqa: ANN001 - ViewerApp
         self.app = app
         self.frames: list[float] = []
+        self.shown: list[str] = []   # what the first changed frame of each event showed
 
     def frame(self) -> np.ndarray:
         t0 = time.perf_counter()
@@ -111,6 +112,7 @@ class Probe:
             view = self.frame()
             now = time.perf_counter()
             if not np.array_equal(view, before):
+                self.shown.append(self.app.screen_status().showing)
                 return view, now - t_event
             if now - t_event > timeout:
                 return view, float("nan")
@@ -160,7 +162,7 @@ def gesture_repeat(p: Probe, act, n: int) -> dict:  # noqa: ANN001 - act() injec
     return {"latency": lat, "ui": ui, "exact": float(np.median(exact))}
 
 
-def bench(path: Path, quick: bool, label: str) -> tuple[list[list], str]:
+def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0) -> tuple[list[list], str]:
     import glfw
 
     from viewer.app.interaction import default_camera
@@ -182,14 +184,16 @@ def bench(path: Path, quick: bool, label: str) -> tuple[list[list], str]:
         first = time.perf_counter() - t_open
         x0, y0, w, h = app.view_rect
         n = 6 if quick else 20
+        p.shown.clear()
         r = gesture_drag(p, (x0 + w / 2, y0 + h / 2), (4, 0), n, glfw.MOUSE_BUTTON_LEFT)
-        rows.append(["camera drag", r])
+        rows.append(["camera drag", r | {"shown": list(p.shown)}])
+        p.shown.clear()
 
         def wheel(k: int) -> None:
             app.on_cursor_pos(None, x0 + w / 2, y0 + h / 2)
             app.on_scroll(None, 0, 1 if k % 2 == 0 else -1)
 
-        rows.append(["wheel zoom", gesture_repeat(p, wheel, 3 if quick else 6)])
+        rows.append(["wheel zoom", gesture_repeat(p, wheel, 3 if quick else 6) | {"shown": list(p.shown)}])
         ed = app.panels.tf_editor
         px, py, pw, ph = ed.plot_rect
         app.on_cursor_pos(None, px + pw / 2, py + ph / 2)      # the pointer reaches the editor first
@@ -203,11 +207,15 @@ def bench(path: Path, quick: bool, label: str) -> tuple[list[list], str]:
         while not (be.can_recomposite(app.view_state(), FULL) and be.can_recomposite(app.view_state(), COARSE)
                    and not app.scheduler.busy):                 # the MIR views built ahead (on hover)
             p.frame()
+            if time.perf_counter() - t_prep > prepare_timeout:
+                break
         prep = time.perf_counter() - t_prep
         proj0 = app.backend.projections
         tx, ty = ed.point_pixels[-1]
+        p.shown.clear()
         r = gesture_drag(p, (tx, ty), (0, 8), n, glfw.MOUSE_BUTTON_LEFT, on_view=False)
-        rows.append(["TF drag", r])
+        rows.append(["TF drag", r | {"shown": list(p.shown)}])
+        p.shown.clear()
 
         def dclick(k: int) -> None:
             x = px + pw * (0.3 + 0.1 * k)
@@ -220,7 +228,8 @@ def bench(path: Path, quick: bool, label: str) -> tuple[list[list], str]:
                 app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.RELEASE, 0)
                 app.step()
 
-        rows.append(["double-click add", gesture_repeat(p, dclick, 3 if quick else 5)])
+        rows.append(["double-click add", gesture_repeat(p, dclick, 3 if quick else 5) | {"shown": list(p.shown)}])
+        p.shown.clear()
         names = [nm for nm in ed.presets if nm != ed.preset] + [ed.preset]
 
         def cmap(k: int) -> None:
@@ -229,7 +238,7 @@ def bench(path: Path, quick: bool, label: str) -> tuple[list[list], str]:
             lo, hi = tf_edit.scalar_span(app.tf)
             ed.set_tf(app.tf.with_colormap(names[k % len(names)], (lo, hi)))
 
-        rows.append(["colour-map change", gesture_repeat(p, cmap, 3 if quick else 5)])
+        rows.append(["colour-map change", gesture_repeat(p, cmap, 3 if quick else 5) | {"shown": list(p.shown)}])
         reproj = app.backend.projections - proj0
     finally:
         app.close()
@@ -237,7 +246,8 @@ def bench(path: Path, quick: bool, label: str) -> tuple[list[list], str]:
     for name, r in rows:
         lat = np.array(r["latency"]) * 1000
         ui = np.array(r["ui"]) * 1000
-        out.append([label, name, len(lat), float(np.nanmedian(lat)), float(np.nanpercentile(lat, 95)),
+        shown = max(set(r["shown"]), key=r["shown"].count) if r["shown"] else "n/a"
+        out.append([label, name, len(lat), shown, float(np.nanmedian(lat)), float(np.nanpercentile(lat, 95)),
                     float(np.median(ui)), float(np.percentile(ui, 95)), float(ui.max()), r["exact"]])
     note = (f"{label}: first exact image {first:.1f} s after opening; MIR views built ahead on hovering the "
             f"TF editor {prep:.1f} s; projections during the TF edits: {reproj}.")
@@ -270,7 +280,7 @@ def main() -> int:
             xvfb.terminate()
             xvfb.wait()
     load = os.getloadavg()[0]
-    head = ["mesh", "gesture", "events", "latency median ms", "latency p95 ms", "UI frame median ms",
+    head = ["mesh", "gesture", "events", "first shown", "latency median ms", "latency p95 ms", "UI frame median ms",
             "UI frame p95 ms", "UI frame max ms", "to exact s"]
     text = "\n".join([
         f"Window {SIZE[0] + 380}x{SIZE[1]} ({SIZE[0]}x{SIZE[1]} view) under Xvfb (Mesa llvmpipe), events injected "
