@@ -63,7 +63,7 @@ import traceback
 from collections import deque
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -312,7 +312,7 @@ class Master:
         w = np.asarray(weights, np.float64)
         self.cost = [float(w[a:b].sum()) + (b - a) for a, b in self.chunks]
 
-    def take(self) -> tuple[int, int] | None | bool:
+    def take(self) -> tuple[int, int] | None | Literal[False]:
         """The next chunk, None when none is left (or after an error), False when the window is full.
 
         Chunks go in row-band order, or with :meth:`set_weights` the heaviest first among those
@@ -499,6 +499,7 @@ class _Source:
     def chunks(self, flush: Callable[[], None] = lambda: None) -> Iterator[tuple[int, int]]:
         if self.master is not None:
             return self.master.chunks_for_self(flush, self.waited)
+        assert self.worker is not None  # every rank but 0 has one
         return self.worker.chunks(flush, self.waited)
 
     def deliver(self, x0: int, y0: int, img: np.ndarray) -> None:
@@ -508,6 +509,7 @@ class _Source:
             self.master.put(t, np.array(img, np.float32))
             self.master.service()
         else:
+            assert self.worker is not None
             self.worker.deliver(t, img)
 
     def poll(self) -> None:
@@ -683,6 +685,7 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
     except Exception as e:  # noqa: BLE001 - agreed below, so no rank waits for a dead one
         error = e
     if rank == 0:
+        assert master is not None  # rank 0 runs the master
         if error is not None:
             master.stop()
         try:
@@ -692,6 +695,7 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
         error = error or master.sink_error
     else:
         w = src.worker
+        assert w is not None
         if error is not None:
             w.fail()
         with contextlib.suppress(Exception):
@@ -719,6 +723,7 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
             if total:
                 st[k] = total
         busy = [r["busy_seconds"] for r in ranks]
+        assert master is not None
         st["ranks"] = ranks
         st["mpi"] = {"size": size, "chunks": len(master.chunks), "chunk_tiles": master.chunks[0][1]
                      - master.chunks[0][0], "window_bands": master.window,
@@ -790,7 +795,7 @@ def render_array(comm: Any, source: Any, view: Callable[[Any, Any], tuple[Any, A
     sink = ArraySink(width, height) if rank == 0 else None
     render_parallel(comm, chosen, src, cam, tf, width, height, memory=memory, tile=tile, sink=sink, stats=st,
                     input_bytes=nbytes, everywhere=True)
-    if rank != 0:
+    if sink is None:  # every rank but 0
         return None
     sink.close()
     return sink.array
