@@ -137,7 +137,7 @@ def as_tf(tf: TransferFunction | dict | str | None, scalar_range: Any, bounds: A
 def render(mesh: MeshLike, *, camera: Camera | dict | None = None, tf: TransferFunction | dict | str | None = None,
            size: tuple[int, int] = (512, 512), method: str = "auto", memory: int | str = "256M",
            field: str | None = None, step: int | None = None, cache: str | Path | None = None,
-           comm: Any = None, alpha: bool = False, progress: bool = False) -> np.ndarray:
+           comm: Any = None, alpha: bool = False, progress: bool = False) -> np.ndarray | None:
     """Render ``mesh`` as ``ugview render`` does; the image as a NumPy array.
 
     Parameters
@@ -159,7 +159,8 @@ def render(mesh: MeshLike, *, camera: Camera | dict | None = None, tf: TransferF
     -------
     numpy.ndarray
         (h, w, 3) uint8 RGB composited over ``tf.background``, equal to the PNG of
-        ``ugview render``; with ``alpha`` the (h, w, 4) float32 of ``--format npy``.
+        ``ugview render``; with ``alpha`` the (h, w, 4) float32 of ``--format npy``; None on
+        the ranks other than 0 of a ``comm`` of several ranks (hence the type ``ndarray | None``).
     """
     from viewer.render.dispatch import render as dispatch_render
     from viewer.render.dispatch import resolve_input
