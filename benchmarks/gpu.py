@@ -48,10 +48,8 @@ TARGETS = ("Targets on one H100 or H200 (issue 10): Blunt Fin 1024 x 1024 in-cor
 
 
 def _oracle():
-    try:
-        from oracle import render_reference  # tests/oracle.py, where the test oracle lives
-    except ImportError:
-        from viewer.reference import render_reference
+    from oracle import render_reference  # tests/oracle.py (tests/ is on sys.path above)
+
     return render_reference
 
 

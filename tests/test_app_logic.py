@@ -117,14 +117,16 @@ def _wait(sched, cond, timeout=30.0):
 
 
 def test_coarse_then_full_with_tiles_equal_to_the_reference(tiny_scene):
+    from oracle import render_reference
+
     from viewer.app.backend import RenderBackend
     from viewer.app.scheduler import COARSE, FULL, Scheduler, ViewState, display_rgba8
-    from viewer.reference import render_reference
 
     threads = set(threading.enumerate())
     cam = default_camera(tiny_scene.bounds)
     tf = TransferFunction.default(tiny_scene.scalar_range, tiny_scene.bounds)
-    sched = Scheduler(RenderBackend(tiny_scene, force_method="reference"), coarse_factor=4, settle=0.05)
+    sched = Scheduler(RenderBackend(tiny_scene, force_method="reference", reference=render_reference),
+                      coarse_factor=4, settle=0.05)
     try:
         state = ViewState.of(cam, tf, "auto", 24, 16)
         sched.set_view(state)
@@ -153,7 +155,7 @@ def test_a_new_view_cancels_stale_full_work_and_drops_its_tiles(tiny_scene):
 
     def slow_backend(req, sink, cancel, stats, on_progress):
         """Renders bands of a real reference image, waiting between bands like a slow kernel."""
-        from viewer.reference import render_reference
+        from oracle import render_reference
 
         img = render_reference(tiny_scene.mesh, req.state.camera_obj(), req.state.tf_obj(),
                                req.width, req.height).astype(np.float32)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from oracle import integrate_segments, psi
 
 from viewer.model import TransferFunction
-from viewer.reference import integrate_segments, psi
 
 scipy = pytest.importorskip("scipy")
 

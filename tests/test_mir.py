@@ -6,11 +6,11 @@ import threading
 
 import numpy as np
 import pytest
+from oracle import render_reference
 
 from viewer.errors import FormatError
 from viewer.model import Camera, TransferFunction
 from viewer.preprocess import generate as gen
-from viewer.reference import render_reference
 
 pytest.importorskip("pyopencl")
 from viewer.render import Cancelled  # noqa: E402

@@ -6,12 +6,12 @@ import os
 
 import numpy as np
 import pytest
+from oracle import render_reference
 
 from viewer.errors import FormatError, UgviewError
 from viewer.model import Camera, TransferFunction
 from viewer.preprocess import generate
 from viewer.preprocess.metacells import build_metacells
-from viewer.reference import render_reference
 
 pytest.importorskip("pyopencl")
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from oracle import render_reference
 
 from viewer.model import Camera, TetMesh, TransferFunction
-from viewer.reference import render_reference
 
 cl = pytest.importorskip("pyopencl")
 

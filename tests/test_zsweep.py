@@ -6,10 +6,10 @@ import threading
 
 import numpy as np
 import pytest
+from oracle import render_reference
 
 from viewer.model import Camera, TetMesh, TransferFunction
 from viewer.preprocess import generate
-from viewer.reference import render_reference
 
 pytest.importorskip("pyopencl")
 

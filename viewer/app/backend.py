@@ -19,6 +19,7 @@ import numpy as np
 from viewer.app.scene import Scene
 from viewer.app.scheduler import FULL, PREPARE, RenderRequest, ViewState
 from viewer.model.camera import Camera
+from viewer.model.mesh import TetMesh
 from viewer.model.transfer import TransferFunction
 from viewer.render.image import ArraySink, Sink
 from viewer.render.renderers import MirRenderer, get_renderer, methods
@@ -32,9 +33,14 @@ class RenderBackend:
     """Calls zsweep / ooc / mir (or the float64 reference on tiny meshes) for the scheduler."""
 
     def __init__(self, scene: Scene, memory: int = 64 << 20, tf_edits_use_mir: bool = True,
-                 force_method: str | None = None) -> None:
+                 force_method: str | None = None,
+                 reference: Callable[[TetMesh, Camera, TransferFunction, int, int], np.ndarray] | None = None,
+                 ) -> None:
         self.scene = scene
-        self.force_method = force_method  # 'reference' in tests of the window alone
+        # tests of the window alone: force_method='reference' renders with ``reference``, the
+        # float64 oracle the tests pass in (tests/oracle.py; it is not part of the package)
+        self.force_method = force_method
+        self.reference = reference
         self.memory = memory
         self.tf_edits_use_mir = tf_edits_use_mir
         self.mir_views: dict[str, tuple[tuple, Any]] = {}  # level -> (geometry, MirView)
@@ -156,9 +162,9 @@ class RenderBackend:
         return out
 
     def _reference(self, cam: Camera, tf: TransferFunction, w: int, h: int, kw: dict) -> np.ndarray | None:
-        from viewer.reference import render_reference
-
-        img = render_reference(self._mesh(), cam, tf, w, h).astype(np.float32)
+        if self.reference is None:
+            raise RuntimeError("force_method='reference' needs the reference renderer passed in (reference=)")
+        img = self.reference(self._mesh(), cam, tf, w, h).astype(np.float32)
         if kw["sink"] is None:
             return img
         band = max(1, h // 4)
