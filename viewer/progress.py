@@ -21,3 +21,10 @@ def bar(total: float | None, desc: str, unit: str = "it", **kw: Any) -> tqdm:
     disable = _quiet or (not sys.stderr.isatty() and not os.environ.get("UGVIEW_PROGRESS"))
     return tqdm(total=total, desc=desc, unit=unit, disable=disable, leave=False,
                 dynamic_ncols=True, file=sys.stderr, **kw)
+
+
+def maybe_bar(desc: str | None, total: float | None, unit: str = "it") -> tqdm:
+    """A progress bar when ``desc`` is given (as :func:`bar`), else a silent one."""
+    if desc:
+        return bar(total, desc, unit=unit)
+    return tqdm(total=total, disable=True)

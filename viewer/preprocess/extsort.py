@@ -29,7 +29,6 @@ import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -41,7 +40,7 @@ from viewer.io.atomic import (
     open_exclusive,
     write_array,
 )
-from viewer.progress import bar
+from viewer.progress import maybe_bar
 
 KeyFunc = Callable[[np.ndarray], np.ndarray]
 
@@ -80,15 +79,6 @@ def pack_key(hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
     [4294967296, 5]
     """
     return (np.asarray(hi).astype(np.uint64) << np.uint64(32)) | np.asarray(lo).astype(np.uint32).astype(np.uint64)
-
-
-def maybe_bar(desc: str | None, total: float | None, unit: str = "it") -> Any:
-    """A progress bar when ``desc`` is given, else a silent one."""
-    if desc:
-        return bar(total, desc, unit=unit)
-    from tqdm import tqdm
-
-    return tqdm(total=total, disable=True)
 
 
 def work_folder(out_path: str | Path, tmpdir: str | Path | None = None) -> Path:

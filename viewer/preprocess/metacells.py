@@ -40,7 +40,6 @@ from viewer.model.mesh import TetMesh
 from viewer.preprocess.extsort import (
     KeyFunc,
     external_sort,
-    maybe_bar,
     pack_key,
     private_folder,
     sortable_f32,
@@ -48,6 +47,7 @@ from viewer.preprocess.extsort import (
 )
 from viewer.preprocess.normalize import _corner_records
 from viewer.preprocess.source import MeshSource, SortedGather, open_source
+from viewer.progress import maybe_bar
 
 Fetch = Callable[[int, int], tuple[np.ndarray, ...]]
 DEFAULT_VERTICES_PER_METACELL = 4096

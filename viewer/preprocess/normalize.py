@@ -28,8 +28,9 @@ import numpy as np
 from viewer.errors import FormatError
 from viewer.io.ugn import UgnWriter
 from viewer.model.mesh import TetMesh
-from viewer.preprocess.extsort import external_sort, maybe_bar, work_folder
+from viewer.preprocess.extsort import external_sort, work_folder
 from viewer.preprocess.source import MeshSource, SortedGather, open_source
+from viewer.progress import maybe_bar
 
 CORNER = np.dtype([("vertex", "<i8"), ("position", "<u8")])
 VALUE = np.dtype([("position", "<u8"), ("xyzs", "<f4", (4,))])

@@ -34,11 +34,11 @@ from viewer.preprocess.extsort import (
     KeyFunc,
     display_folder,
     external_sort,
-    maybe_bar,
     private_folder,
     work_folder,
 )
 from viewer.preprocess.source import MeshSource, SortedGather, UgmStreamWriter, open_source
+from viewer.progress import maybe_bar
 
 EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 # nodes 0-3: corners; 4-9: midpoints of EDGES in order (m01, m02, m03, m12, m13, m23)

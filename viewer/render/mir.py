@@ -62,7 +62,7 @@ import numpy as np
 
 from viewer.errors import UgviewError
 from viewer.model import Camera, TetMesh, TransferFunction
-from viewer.preprocess.extsort import maybe_bar
+from viewer.progress import maybe_bar
 from viewer.render.image import ArraySink, Sink
 from viewer.render.mir_build import LOCAL, _check_cancel, _cl, _global, build_entry
 from viewer.render.mir_cache import (

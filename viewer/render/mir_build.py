@@ -27,7 +27,8 @@ import numpy as np
 from viewer.errors import UgviewError
 from viewer.io.ugn import UgnReader
 from viewer.model import Camera
-from viewer.preprocess.extsort import external_sort, maybe_bar
+from viewer.preprocess.extsort import external_sort
+from viewer.progress import maybe_bar
 from viewer.render import Cancelled
 from viewer.render.mir_cache import RECORD, EntryWriter, pixel_of
 

@@ -164,7 +164,7 @@ class _TileBar:
 
     def __call__(self, done: int, total: int) -> None:
         if self.pb is None:
-            from viewer.preprocess.extsort import maybe_bar
+            from viewer.progress import maybe_bar
 
             self.pb = maybe_bar(self.desc, total, unit="tile")
         self.pb.update(done - self.pb.n)
