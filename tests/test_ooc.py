@@ -135,7 +135,8 @@ def test_command_line_errors_and_render(tmp_path):
     assert st["method"] == "ooc" and all(k in st for k in STAT_KEYS)
     small = run("--memory", "70K", "-o", str(tmp_path / "small.png"))
     assert small.returncode == 2 and "vertices-per-metacell" in small.stderr
-    assert small.stderr.count("\n") == 1 and not (tmp_path / "small.png").exists()
+    errors = [ln for ln in small.stderr.splitlines() if not ln.startswith("ugview: warning:")]  # 70K -> 1M
+    assert len(errors) == 1 and not (tmp_path / "small.png").exists()
     f = MetacellFile(path)
     k = 1
     at = f._data_offset + int(f.index["offset"][k]) + 3

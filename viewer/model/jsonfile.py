@@ -111,7 +111,7 @@ def save_json(path: str | Path, obj: object, what: str, indent: int = 1) -> None
     folder = target.parent if str(target.parent) else Path(".")
     with contextlib.suppress(OSError, ValueError):
         mode = os.lstat(target).st_mode
-        if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode)):  # a device or pipe: a rename would replace it
+        if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode) or stat.S_ISDIR(mode)):  # a device or pipe
             raise ValidationError(f"{path}: is not a regular file; name a file to write the {what} to")
     text = json.dumps(obj, indent=indent) + "\n"
     tmp = None
