@@ -34,10 +34,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("info", help="describe a mesh or a ugview file",
                        description="Kind, vertices, cells, bounds, scalar and its range, boundary faces and "
-                                   "connected boundary surfaces. Own files (.ugm, .ugn, .ugc) are checked "
-                                   "whole: every block's checksum is verified.")
+                                   "connected boundary surfaces. Own files (.ugm, .ugn, .ugc) up to 16 MiB "
+                                   "are checked whole: every block's checksum is verified; bigger ones are "
+                                   "described from their header alone unless --verify is given.")
     p.add_argument("file", metavar="FILE", help="any file `ugview import` reads, or a .ugm, .ugn, .ugc file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--verify", action="store_true",
+                   help="own files: verify every block's checksum (and a .ugm's boundary) however big")
     p.add_argument("--q", metavar="QFILE", help="PLOT3D Q (solution) file")
     p.add_argument("--scalar", "--field", dest="scalar", metavar="NAME", help="field to report")
     g = p.add_mutually_exclusive_group()
@@ -92,6 +95,9 @@ def cmd_import(args: argparse.Namespace) -> int:
 # The boundary is found in core (a sort of 4 faces a cell): above this many cells
 # ``info`` on a .ugm reports the header's numbers and skips it rather than use gigabytes.
 TOPOLOGY_CELL_LIMIT = 16_000_000
+# Own files above this size are described from their header unless ``--verify`` (reading and
+# checking every block of Blunt Fin x64's 400 MB .ugm took 26 s, silent)
+HEADER_ONLY_BYTES = 16 << 20
 
 
 def _topology(cells: Any) -> tuple[int, int]:
@@ -101,29 +107,35 @@ def _topology(cells: Any) -> tuple[int, int]:
     return int(faces.shape[0]), boundary_surfaces(faces)
 
 
-def _describe_big_ugm(path: str) -> dict[str, Any] | None:
-    """The record of a .ugm too big for the in-core boundary pass, from its header; else None."""
+def _describe_big_ugm(path: str, verify: bool = True) -> dict[str, Any] | None:
+    """The record of a .ugm from its header: when not ``verify``, or when it is too big for the
+    in-core boundary pass (its blocks verified); else None."""
     from viewer.io.ugm import UgmReader
 
     with UgmReader(path) as r:
-        if r.n_cells <= TOPOLOGY_CELL_LIMIT:
+        if verify and r.n_cells <= TOPOLOGY_CELL_LIMIT:
             return None
-        r.verify()
+        if verify:
+            r.verify()
+            print(f"ugview: warning: {path}: {r.n_cells:,} cells; boundary faces and surfaces are not "
+                  f"computed above {TOPOLOGY_CELL_LIMIT:,}", file=sys.stderr)
+        else:
+            print(f"ugview: note: {path}: described from its header; boundary faces and surfaces, and "
+                  f"every block's checksum, with --verify", file=sys.stderr)
         meta = r.meta
-        print(f"ugview: warning: {path}: {r.n_cells:,} cells; boundary faces and surfaces are not "
-              f"computed above {TOPOLOGY_CELL_LIMIT:,}", file=sys.stderr)
         return {"kind": "ugm", "vertices": r.n_points, "cells": r.n_cells, "bounds": meta.get("bounds"),
                 "scalar": r.scalar_name, "scalar_range": meta.get("scalar_range"),
                 "boundary_faces": None, "boundary_surfaces": None, "fields": r.fields, "times": r.times}
 
 
 def describe_mesh(path: str, scalar: str | None = None, q: str | None = None, step: int | None = None,
-                  time: float | None = None) -> dict[str, Any]:
-    """The ``info`` record of any importable mesh or ``.ugm`` file (its scalar: ``scalar`` at ``step``)."""
+                  time: float | None = None, verify: bool = True) -> dict[str, Any]:
+    """The ``info`` record of any importable mesh or ``.ugm`` file (its scalar: ``scalar`` at ``step``);
+    a ``.ugm`` from its header alone unless ``verify``."""
     from viewer.io import kind_of, load
 
     if kind_of(path) == "ugm" and scalar is None and step is None and time is None:
-        record = _describe_big_ugm(path)
+        record = _describe_big_ugm(path, verify)
         if record is not None:
             return record
     mesh = load(path, scalar=scalar, q=q, step=step, time=time)
@@ -135,7 +147,7 @@ def describe_mesh(path: str, scalar: str | None = None, q: str | None = None, st
             "fields": list(mesh.fields), "times": list(mesh.times)}
 
 
-def _describe_derived(kind: str, path: str) -> dict[str, Any] | None:
+def _describe_derived(kind: str, path: str, verify: bool = True) -> dict[str, Any] | None:
     """``viewer.io.ugn.describe`` / ``viewer.io.ugc.describe``, or None while they do not exist."""
     try:
         module = importlib.import_module(f"viewer.io.{kind}")
@@ -144,7 +156,9 @@ def _describe_derived(kind: str, path: str) -> dict[str, Any] | None:
             return None
         raise
     describe = getattr(module, "describe", None)
-    return None if describe is None else dict(describe(path))
+    if describe is None:
+        return None
+    return dict(describe(path, verify=verify) if kind in ("ugn", "ugc") else describe(path))
 
 
 def _format_value(key: str, value: Any) -> str:
@@ -176,18 +190,28 @@ def print_record(record: dict[str, Any], as_json: bool) -> None:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit flush is quiet
 
 
+def _big(path: str) -> bool:
+    import os
+
+    try:
+        return os.path.getsize(path) > HEADER_ONLY_BYTES
+    except OSError:
+        return False
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     """Print what ``args.file`` holds."""
     from viewer.io import kind_of
 
     install_warning_printer()
     kind = kind_of(args.file)
+    verify = bool(getattr(args, "verify", False)) or not _big(args.file)
     if kind in ("ugn", "ugc", "mir"):
-        record = _describe_derived(kind, args.file)
+        record = _describe_derived(kind, args.file, verify)
         if record is None:
             raise UgviewError(f"{args.file}: is a .{kind} file; info does not describe those yet")
         print_record(record, args.json)
         return 0
-    print_record(describe_mesh(args.file, scalar=args.scalar, q=args.q, step=args.step, time=args.time),
-                 args.json)
+    print_record(describe_mesh(args.file, scalar=args.scalar, q=args.q, step=args.step, time=args.time,
+                               verify=verify), args.json)
     return 0

@@ -213,10 +213,12 @@ class MetacellFile:
             self.close()
 
 
-def describe(path: str | Path) -> dict[str, Any]:
-    """Summary for ``ugview info`` (``cells`` is the mesh's distinct cell count)."""
-    with ContainerReader(path, KIND, versions=(VERSION,)) as r:
-        r.verify()  # every block of the data and the index: "is this file whole?"
+def describe(path: str | Path, verify: bool = True) -> dict[str, Any]:
+    """Summary for ``ugview info`` (``cells`` is the mesh's distinct cell count); ``verify``: every
+    block of the data and the index checked ("is this file whole?"), else the header and index alone."""
+    if verify:
+        with ContainerReader(path, KIND, versions=(VERSION,)) as r:
+            r.verify()
     with MetacellFile(path) as f:
         m = f.meta
         return {"kind": KIND, "vertices": m.get("n_vertices"), "cells": m.get("n_cells"),

@@ -123,10 +123,11 @@ class UgnWriter:
         self._w.__exit__(et, ev, tb)
 
 
-def describe(path: str | Path) -> dict[str, Any]:
-    """Summary for ``ugview info``."""
+def describe(path: str | Path, verify: bool = True) -> dict[str, Any]:
+    """Summary for ``ugview info``: from the header, and every block checked when ``verify``."""
     with UgnReader(path) as r:
-        r.verify()
+        if verify:
+            r.verify()
         m = r.meta
         return {"kind": KIND, "vertices": None, "cells": r.n_cells, "bounds": m.get("bounds"),
                 "scalar": m.get("scalar_name"), "scalar_range": m.get("scalar_range"),
