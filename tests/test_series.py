@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 import tracemalloc
 import warnings
 from pathlib import Path
@@ -164,3 +165,72 @@ def test_multi_part_pvd_is_refused(tmp_path):
                                     "</Collection></VTKFile>")
     with pytest.raises(UgviewError, match="multi-part"):
         load(tmp_path / "m.pvd")
+
+
+# ---------------------------------------------------------------- ugview animate
+@pytest.fixture(scope="module")
+def wave(tmp_path_factory):
+    from viewer.io.ugm import write_ugm
+    from viewer.model.mesh import TetMesh
+    from viewer.model.transfer import TransferFunction
+    from viewer.preprocess.generate import demo_mesh
+
+    d = tmp_path_factory.mktemp("wave")
+    base = demo_mesh(3000)
+    p = base.points.astype(np.float64)
+
+    def of(s):
+        return {"a": np.sin(3 * p[:, 0] + 0.8 * s) * np.cos(2 * p[:, 1])}
+
+    first = of(0)
+    write_ugm(d / "wave.ugm", TetMesh(base.points, base.cells, first["a"], "a", fields=first,
+                                      times=[0.1 * s for s in range(4)], step_fields_of=of))
+    TransferFunction.default((-1.0, 1.0), base.bounds).save(d / "tf.json")
+    return d / "wave.ugm", d / "tf.json"
+
+
+def _png(path):
+    from viewer.render.image import read_png
+
+    return read_png(path).astype(int)
+
+
+def test_animate_steps_equal_render_of_each_step(tmp_path, wave, capsys):
+    pytest.importorskip("pyopencl")
+    ugm, tf = wave
+    common = ["--size", "40x32", "--tf", str(tf), "--cache", str(tmp_path / "c"), "--quiet"]
+    assert main(["animate", str(ugm), "--steps", "1:4", "--method", "zsweep", *common, "-o",
+                 str(tmp_path / "frames")]) == 0
+    frames = sorted((tmp_path / "frames").glob("frame_*.png"))
+    assert [f.name for f in frames] == ["frame_0000.png", "frame_0001.png", "frame_0002.png"]
+    for k, step in enumerate((1, 2, 3)):
+        assert main(["render", str(ugm), "--step", str(step), "--method", "zsweep", *common, "-o",
+                     str(tmp_path / f"r{step}.png")]) == 0
+        assert np.array_equal(_png(frames[k]), _png(tmp_path / f"r{step}.png"))
+    assert not np.array_equal(_png(frames[0]), _png(frames[2]))  # the steps differ
+    assert main(["animate", str(ugm), "--orbit", "90", "--frames", "3", "--step", "2", "--method", "zsweep",
+                 *common, "-o", str(tmp_path / "orbit")]) == 0
+    assert main(["render", str(ugm), "--step", "2", "--azimuth", "30", "--method", "zsweep", *common,
+                 "-o", str(tmp_path / "o30.png")]) == 0
+    assert np.array_equal(_png(tmp_path / "orbit" / "frame_0001.png"), _png(tmp_path / "o30.png"))
+
+
+def test_animate_mp4_and_without_imageio_ffmpeg(tmp_path, wave, capsys, monkeypatch):
+    pytest.importorskip("pyopencl")
+    ugm, tf = wave
+    common = ["--size", "40x32", "--tf", str(tf), "--cache", str(tmp_path / "c"), "--quiet"]
+    try:
+        import imageio_ffmpeg
+    except ImportError:  # the movie extra is not installed: only the refusal below is checked
+        imageio_ffmpeg = None
+    if imageio_ffmpeg is not None:
+        assert main(["animate", str(ugm), *common, "-o", str(tmp_path / "m.mp4")]) == 0
+        reader = imageio_ffmpeg.read_frames(str(tmp_path / "m.mp4"))
+        meta = next(reader)
+        assert tuple(meta["size"]) == (40, 32) and sum(1 for _ in reader) == 4
+    capsys.readouterr()
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)
+    assert main(["animate", str(ugm), *common, "-o", str(tmp_path / "n.mp4")]) == 2
+    assert "imageio-ffmpeg" in capsys.readouterr().err and not (tmp_path / "n.mp4").exists()
+    assert main(["animate", str(ugm), "--steps", "7:9", *common, "-o", str(tmp_path / "x")]) == 2
+    assert "no step of 0..3" in capsys.readouterr().err

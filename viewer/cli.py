@@ -31,7 +31,7 @@ if os.path.basename(sys.argv[0]).startswith("ugview"):  # the console script: qu
     for _sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(_sig, _quit_at_once)
 
-COMMAND_MODULES = ("mesh", "preprocess", "render", "view", "cache")
+COMMAND_MODULES = ("mesh", "preprocess", "render", "view", "cache", "animate")
 
 
 _UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
