@@ -234,3 +234,18 @@ def test_animate_mp4_and_without_imageio_ffmpeg(tmp_path, wave, capsys, monkeypa
     assert "imageio-ffmpeg" in capsys.readouterr().err and not (tmp_path / "n.mp4").exists()
     assert main(["animate", str(ugm), "--steps", "7:9", *common, "-o", str(tmp_path / "x")]) == 2
     assert "no step of 0..3" in capsys.readouterr().err
+
+
+def test_info_reads_a_q_pattern_as_steps(tmp_path, capsys):
+    dims = (3, 3, 2)
+    pts, _ = block(dims)
+    n = len(pts)
+    (tmp_path / "gxyz.bin").write_bytes(np.array(dims, ">i4").tobytes() + pts.T.astype(">f4").tobytes())
+    for k in range(2):
+        q = np.vstack([np.full(n, 1.0 + k), np.zeros((3, n)), np.full(n, 3.0)])
+        (tmp_path / f"q{k}.bin").write_bytes(np.array(dims, ">i4").tobytes()
+                                             + np.array([0.5, 0, 1e6, 0.5 * k], ">f4").tobytes()
+                                             + q.astype(">f4").tobytes())
+    rc, out, _ = run(capsys, "info", tmp_path / "gxyz.bin", "--q", tmp_path / "q*.bin", "--json", "--step", "1")
+    rec = json.loads(out)
+    assert rc == 0 and rec["times"] == [0.0, 0.5] and rec["scalar_range"] == [2.0, 2.0]

@@ -212,6 +212,11 @@ def cmd_info(args: argparse.Namespace) -> int:
             raise UgviewError(f"{args.file}: is a .{kind} file; info does not describe those yet")
         print_record(record, args.json)
         return 0
-    print_record(describe_mesh(args.file, scalar=args.scalar, q=args.q, step=args.step, time=args.time,
+    q = args.q
+    if q is not None and any(c in q for c in "*?["):  # a quoted pattern: the Q files of a time series
+        from viewer.io.series import expand_pattern
+
+        q = expand_pattern(q)
+    print_record(describe_mesh(args.file, scalar=args.scalar, q=q, step=args.step, time=args.time,
                                verify=verify), args.json)
     return 0
