@@ -137,3 +137,17 @@ def test_cli_metacells(tmp_path, capsys):
         check_invariants(g.holed_mesh(), f, 30)
     assert main(["metacells", str(tmp_path / "h.ugm"), "-o", str(tmp_path / "no" / "x.ugc")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_a_build_says_what_it_builds_where_bars_show(tmp_path, capsys, monkeypatch):
+    from viewer.preprocess.generate import holed_mesh
+    from viewer.preprocess.normalize import normalize
+
+    monkeypatch.setenv("UGVIEW_PROGRESS", "1")
+    build_metacells(holed_mesh(), tmp_path / "h.ugc", vertices_per_metacell=20, progress=True)
+    normalize(holed_mesh(), tmp_path / "h.ugn", progress=True)
+    err = capsys.readouterr().err
+    assert "building the metacells of the mesh" in err and "building the normalized file" in err
+    monkeypatch.delenv("UGVIEW_PROGRESS")
+    build_metacells(holed_mesh(), tmp_path / "g.ugc", vertices_per_metacell=20, progress=True)
+    assert "building" not in capsys.readouterr().err  # not a terminal: no bars, no line

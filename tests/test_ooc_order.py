@@ -26,9 +26,8 @@ def optimal_reads(seq: list[int], capacity: int) -> int:
             continue
         reads += 1
         if len(cache) >= capacity:
-            def nxt(j: int) -> int:
-                return next((p for p in range(i + 1, len(seq)) if seq[p] == j), len(seq) + j)
-            cache.remove(max(cache, key=nxt))
+            ahead = seq[i + 1:]
+            cache.remove(max(cache, key=lambda j: ahead.index(j) if j in ahead else len(seq) + j))
         cache.add(k)
     return reads
 
@@ -62,7 +61,7 @@ def run(seq: list[int], budget: int, workers: int, policy: str = "belady") -> di
 def test_serpentine_visits_every_tile_once_and_neighbours_follow():
     order = serpentine(5, 4)
     assert sorted(order) == list(range(20))
-    for a, b in zip(order, order[1:]):  # each step moves to an adjacent tile
+    for a, b in zip(order, order[1:], strict=False):  # each step moves to an adjacent tile
         (ya, xa), (yb, xb) = divmod(a, 5), divmod(b, 5)
         assert abs(ya - yb) + abs(xa - xb) == 1
     assert tile_sequence([np.array([3, 1]), np.array([2])], [1, 0]) == [2, 3, 1]
@@ -78,7 +77,7 @@ def test_each_item_read_once_when_the_budget_holds_the_working_set(workers):
 
 def test_synchronous_reads_are_beladys_optimum_and_beat_lru():
     rng = random.Random(7)
-    for trial in range(20):
+    for _ in range(20):
         seq = [rng.randrange(9) for _ in range(120)]
         cap = rng.randrange(2, 6)
         got = run(seq, budget=cap, workers=0)["metacells_read"]

@@ -81,6 +81,27 @@ def pack_key(hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
     return (np.asarray(hi).astype(np.uint64) << np.uint64(32)) | np.asarray(lo).astype(np.uint32).astype(np.uint64)
 
 
+def announce(message: str) -> None:
+    """One line on stderr saying what a long step is building, where its progress bars show
+    (a terminal, or UGVIEW_PROGRESS set; never when quiet): a render that builds metacells or a
+    normalized file first says so before the bars start."""
+    import os
+    import sys
+
+    from viewer import progress as _progress
+
+    if _progress._quiet or not (sys.stderr.isatty() or os.environ.get("UGVIEW_PROGRESS")):
+        return
+    from tqdm import tqdm
+
+    tqdm.write(f"ugview: {message}", file=sys.stderr)
+
+
+def source_name(mesh: object) -> str:
+    """A mesh source as messages name it: its file name, or 'the mesh' for one in memory."""
+    return Path(mesh).name if isinstance(mesh, (str, Path)) else "the mesh"
+
+
 def work_folder(out_path: str | Path, tmpdir: str | Path | None = None) -> Path:
     """The folder for a pass's temporaries: ``tmpdir``, else the output's folder (which must exist).
 

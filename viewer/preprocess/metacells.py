@@ -39,12 +39,14 @@ from viewer.io.ugc import Metacell, UgcWriter
 from viewer.model.mesh import TetMesh
 from viewer.preprocess.extsort import (
     KeyFunc,
+    announce,
     external_sort,
     pack_key,
     private_folder,
     sortable_f32,
     work_folder,
 )
+from viewer.preprocess.extsort import source_name as _name
 from viewer.preprocess.normalize import _corner_records
 from viewer.preprocess.source import MeshSource, SortedGather, open_source
 from viewer.progress import maybe_bar
@@ -250,6 +252,8 @@ def build_metacells(mesh: str | Path | TetMesh, out_path: str | Path,
     folder = work_folder(out_path, tmpdir)
     plan = _Plan(memory, folder, progress)
     with open_source(mesh) as src, private_folder(folder, "mc") as tmp:
+        if progress:
+            announce(f"building the metacells of {_name(mesh)} ({src.n_cells:,} cells) in {out_path}")
         vfile = Path(tmp) / "vertices"
         s = _partition(src, plan, m, vfile)
         fetch, fh = _vertex_file_reader(vfile, src.n_points)

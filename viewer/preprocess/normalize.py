@@ -28,7 +28,8 @@ import numpy as np
 from viewer.errors import FormatError
 from viewer.io.ugn import UgnWriter
 from viewer.model.mesh import TetMesh
-from viewer.preprocess.extsort import external_sort, work_folder
+from viewer.preprocess.extsort import announce, external_sort, work_folder
+from viewer.preprocess.extsort import source_name as _name
 from viewer.preprocess.source import MeshSource, SortedGather, open_source
 from viewer.progress import maybe_bar
 
@@ -87,6 +88,8 @@ def normalize(mesh: str | Path | TetMesh, out_path: str | Path, memory: int = DE
     out_path = Path(out_path)
     tmpdir = work_folder(out_path, tmpdir)
     with open_source(mesh) as src:
+        if progress:
+            announce(f"building the normalized file of {_name(mesh)} ({src.n_cells:,} cells) in {out_path}")
         sort_mem = max(1 << 16, memory // 3)  # two sorts run at once; a merge peaks near 1.5x its share
         chunk = max(1024, memory // 64 // 16)
         gather = SortedGather(src.read_vertices, src.n_points, max(1024, memory // 20 // 16))
