@@ -135,8 +135,7 @@ def _warnings_as_lines() -> None:
 
     from viewer.errors import install_warning_printer
 
-    install_warning_printer(all_categories=True)
-    warnings.simplefilter("default")  # each distinct warning once per place
+    install_warning_printer(all_categories=True)  # Python's filters stay: ResourceWarning etc. hidden
     warnings.simplefilter("always", UgviewWarning)
 
 
