@@ -212,10 +212,10 @@ def test_exit_while_opencl_still_starts_is_clean():
     once unwound inside the driver at shutdown: "terminate called without an active exception",
     exit -6, seen in `test_ooc.py::test_command_line_errors_and_render`)."""
     code = ("import random, sys, time\n"
-            "from viewer.render.cl import prewarm, _cl\n"
+            "from viewer.render.cl import opencl, prewarm\n"
             "def build(rt):\n"
             "    src = '__kernel void k(__global float *o) { o[0] = %r; }' % random.random()\n"
-            "    _cl().Program(rt.context, src).build()\n"
+            "    opencl().Program(rt.context, src).build()\n"
             "    return []\n"
             "prewarm(build)\n"
             "time.sleep(float(sys.argv[1]))\n"

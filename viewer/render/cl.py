@@ -55,7 +55,8 @@ def kernels_dir() -> Path:
     return Path(str(resources.files("viewer.kernels")))
 
 
-def _cl():  # imported lazily so `ugview info` etc. never need OpenCL
+def opencl() -> Any:
+    """The pyopencl module, imported on first use (so `ugview info` etc. never need OpenCL)."""
     import pyopencl as cl
 
     return cl
@@ -63,7 +64,7 @@ def _cl():  # imported lazily so `ugview info` etc. never need OpenCL
 
 def list_devices() -> list[tuple[str, cl_t.Device]]:
     """``[("p:d", device), ...]`` for every device of every platform."""
-    cl = _cl()
+    cl = opencl()
     try:
         platforms = cl.get_platforms()
     except cl.Error:
@@ -79,13 +80,13 @@ def list_devices() -> list[tuple[str, cl_t.Device]]:
 
 
 def describe_device(dev: Any) -> str:
-    cl = _cl()
+    cl = opencl()
     kind = cl.device_type.to_string(dev.type)
     return f"{dev.name.strip()} [{kind}, {dev.platform.name.strip()}]"
 
 
 def choose_device(spec: str | None = None) -> cl_t.Device:
-    cl = _cl()
+    cl = opencl()
     devices = list_devices()
     if not devices:
         raise UgviewError(INSTALL_HINT)
@@ -102,7 +103,7 @@ def choose_device(spec: str | None = None) -> cl_t.Device:
 
 def default_variant(dev: Any) -> str:
     """The kernel variant a device gets without ``UGVIEW_CL_VARIANT``: ``cpu`` on CPU devices."""
-    return "cpu" if dev.type & _cl().device_type.CPU else "gpu"
+    return "cpu" if dev.type & opencl().device_type.CPU else "gpu"
 
 
 def variant_from_env(value: str | None = None) -> str | None:
@@ -161,7 +162,7 @@ class Runtime:
     def is_cpu(self) -> bool:
         """The device is a CPU (its memory is process memory). Which kernel variant runs is
         :attr:`variant`, which ``UGVIEW_CL_VARIANT`` may set against the device's kind."""
-        return bool(self.device.type & _cl().device_type.CPU)
+        return bool(self.device.type & opencl().device_type.CPU)
 
     @property
     def serial(self) -> bool:
@@ -187,7 +188,7 @@ class Runtime:
         """Copy ``host`` to the device buffer ``buf`` (counted; ``enqueue_copy``'s keywords), on
         ``queue`` (default: the runtime's queue)."""
         self.counters.bytes_to_device += int(host.nbytes)
-        return _cl().enqueue_copy(queue or self.queue, buf, host, is_blocking=is_blocking, **kw)
+        return opencl().enqueue_copy(queue or self.queue, buf, host, is_blocking=is_blocking, **kw)
 
     @property
     def copy_queue(self) -> cl_t.CommandQueue:
@@ -196,18 +197,18 @@ class Runtime:
         with self._lock:
             q = self._copy_queue
             if q is None:
-                q = self._copy_queue = _cl().CommandQueue(self.context, self.device)
+                q = self._copy_queue = opencl().CommandQueue(self.context, self.device)
             return q
 
     def read(self, host: np.ndarray, buf: cl_t.Buffer, is_blocking: bool = True, **kw: Any) -> cl_t.Event:
         """Copy the device buffer ``buf`` into ``host`` (counted; ``enqueue_copy``'s keywords)."""
         self.counters.bytes_from_device += int(host.nbytes)
-        return _cl().enqueue_copy(self.queue, host, buf, is_blocking=is_blocking, **kw)
+        return opencl().enqueue_copy(self.queue, host, buf, is_blocking=is_blocking, **kw)
 
     def launch(self, kernel: cl_t.Kernel, global_size: tuple[int, ...], local_size: tuple[int, ...] | None,
                *args: Any, wait_for: Sequence[cl_t.Event] | None = None) -> cl_t.Event:
         """Enqueue ``kernel`` (with ``args`` set first if given; counted)."""
-        cl = _cl()
+        cl = opencl()
         self.counters.launches += 1
         if args:
             kernel.set_args(*args)
@@ -221,7 +222,7 @@ class Runtime:
     def buffer(self, nbytes: int, flags: Any = None, host: np.ndarray | None = None) -> cl_t.Buffer:
         """A device buffer; with ``host`` it is created holding a copy of it (counted). Allocation
         failures (a GPU's memory full) become :class:`DeviceMemoryError`."""
-        cl = _cl()
+        cl = opencl()
         mf = cl.mem_flags
         flags = mf.READ_WRITE if flags is None else flags
         self.counters.device_bytes_allocated += int(host.nbytes if host is not None else nbytes)
@@ -252,7 +253,7 @@ class Runtime:
         big = source.nbytes > RESIDENT_DIGEST_BYTES
         if big and self.serial:
             host = make() if make is not None else source
-            return self.buffer(host.nbytes, _cl().mem_flags.READ_ONLY, host=np.ascontiguousarray(host))
+            return self.buffer(host.nbytes, opencl().mem_flags.READ_ONLY, host=np.ascontiguousarray(host))
         if big:
             key: tuple = (name, id(source), source.__array_interface__["data"][0], source.nbytes)
         else:
@@ -263,7 +264,7 @@ class Runtime:
                 self._resident[key] = hit
                 return hit[0]
         host = np.ascontiguousarray(make() if make is not None else source)
-        buf = self.buffer(host.nbytes, _cl().mem_flags.READ_ONLY, host=host)
+        buf = self.buffer(host.nbytes, opencl().mem_flags.READ_ONLY, host=host)
         with self._lock:
             self._resident[key] = (buf, weakref.ref(source) if big else None)
             while len(self._resident) > RESIDENT_ENTRIES:
@@ -276,7 +277,7 @@ class Runtime:
         (its buffers are process memory already)."""
         if self.is_cpu:
             return np.empty(shape, dtype)
-        cl = _cl()
+        cl = opencl()
         n = int(np.prod(shape)) * np.dtype(dtype).itemsize
         buf = cl.Buffer(self.context, cl.mem_flags.READ_WRITE | cl.mem_flags.ALLOC_HOST_PTR, max(n, 1))
         arr, _ev = cl.enqueue_map_buffer(self.queue, buf, cl.map_flags.READ | cl.map_flags.WRITE, 0,
@@ -285,7 +286,7 @@ class Runtime:
 
     def program(self, name: str, defines: dict[str, object] | None = None) -> cl_t.Program:
         """Build ``kernels/<name>.cl`` once for these defines."""
-        cl = _cl()
+        cl = opencl()
         key = (name, tuple(sorted((defines or {}).items())))
         with self._lock:
             prg = self._programs.get(key)
@@ -339,7 +340,7 @@ class DeviceMemoryError(UgviewError):
 
 
 def _out_of_memory(e: Any) -> bool:
-    cl = _cl()
+    cl = opencl()
     codes = {cl.status_code.MEM_OBJECT_ALLOCATION_FAILURE, cl.status_code.OUT_OF_RESOURCES,
              cl.status_code.OUT_OF_HOST_MEMORY, cl.status_code.INVALID_BUFFER_SIZE}
     code = getattr(e, "code", None)
@@ -350,7 +351,7 @@ def _out_of_memory(e: Any) -> bool:
 
 @cache
 def _runtime_for(spec: str | None, variant: str | None) -> Runtime:
-    cl = _cl()
+    cl = opencl()
     dev = choose_device(spec)
     ctx = cl.Context([dev])
     return Runtime(device=dev, context=ctx, queue=cl.CommandQueue(ctx), variant=variant or default_variant(dev))

@@ -63,8 +63,10 @@ import numpy as np
 from viewer.errors import UgviewError
 from viewer.model import Camera, TetMesh, TransferFunction
 from viewer.progress import maybe_bar
+from viewer.render import check_cancel
+from viewer.render.cl import opencl
 from viewer.render.image import ArraySink, Sink
-from viewer.render.mir_build import LOCAL, _check_cancel, _cl, _global, build_entry
+from viewer.render.mir_build import LOCAL, build_entry, global_size
 from viewer.render.mir_cache import (
     RECORD,
     MirEntry,
@@ -145,7 +147,7 @@ class MirView:
 
     def _make_resident(self) -> None:
         """Upload the records, and every pixel's first record (so a composite needs no search)."""
-        cl = _cl()
+        cl = opencl()
         buf = self.rt.buffer(self.entry.nbytes, cl.mem_flags.READ_ONLY)
         step = max(1, (8 << 20) // RECORD.itemsize)
         npx = self.width * self.height
@@ -175,8 +177,8 @@ class MirView:
                 sbase: int = 0) -> None:
         k = self.rt.kernel("mir_composite", "mir_composite")
         with self.rt.launch_lock:
-            self.rt.launch(k, _global(npix), (LOCAL,), rec_buf, np.uint64(n), np.uint32(pix0), np.int32(npix),
-                           np.int32(self.width), np.int32(self.height), self._cam4.view(_cl().cltypes.float4)[0],
+            self.rt.launch(k, global_size(npix), (LOCAL,), rec_buf, np.uint64(n), np.uint32(pix0), np.int32(npix),
+                           np.int32(self.width), np.int32(self.height), self._cam4.view(opencl().cltypes.float4)[0],
                            tf_buf, np.int32(ntf), state, np.int32(sbase))
 
     def _buffer(self, name: str, nbytes: int) -> Any:
@@ -200,9 +202,9 @@ class MirView:
             elif self._resident is not None:
                 k = self.rt.kernel("mir_composite", "mir_composite_resident")
                 with self.rt.launch_lock:
-                    self.rt.launch(k, _global(npix), (LOCAL,), self._resident, self._first, np.uint32(r0 * W),
+                    self.rt.launch(k, global_size(npix), (LOCAL,), self._resident, self._first, np.uint32(r0 * W),
                                    np.int32(npix), np.int32(self.width), np.int32(self.height),
-                                   self._cam4.view(_cl().cltypes.float4)[0], tf_buf, np.int32(ntf), state)
+                                   self._cam4.view(opencl().cltypes.float4)[0], tf_buf, np.int32(ntf), state)
             else:
                 piece = max(1024, self.memory // 8 // RECORD.itemsize)
                 rb = self._buffer("records", min(b - a, piece) * RECORD.itemsize)
@@ -242,7 +244,7 @@ class MirView:
         try:
             with maybe_bar("mir: composite" if progress else None, self.height, unit="row") as pb:
                 for r0 in range(0, self.height, rows):
-                    _check_cancel(cancel)
+                    check_cancel(cancel)
                     r1 = min(self.height, r0 + rows)
                     out.put(0, r0, self._band(r0, r1, tf_buf, len(table)))
                     pb.update(r1 - r0)

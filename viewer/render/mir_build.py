@@ -29,22 +29,12 @@ from viewer.io.ugn import UgnReader
 from viewer.model import Camera
 from viewer.preprocess.extsort import external_sort
 from viewer.progress import maybe_bar
-from viewer.render import Cancelled
+from viewer.render import check_cancel
+from viewer.render.cl import opencl
 from viewer.render.mir_cache import RECORD, EntryWriter, pixel_of
 
 PREFETCH = 2  # projected batches queued ahead of the sort
 Progress = Callable[[int, int], None] | None
-
-
-def _cl() -> Any:
-    import pyopencl as cl
-
-    return cl
-
-
-def _check_cancel(cancel: Any) -> None:
-    if cancel is not None and cancel.is_set():
-        raise Cancelled()
 
 
 def projection_params(camera: Camera, width: int, height: int) -> np.ndarray:
@@ -60,7 +50,8 @@ def projection_params(camera: Camera, width: int, height: int) -> np.ndarray:
 LOCAL = 64  # fixed work-group size: PoCL specializes (compiles) a kernel per local size
 
 
-def _global(n: int) -> tuple[int]:
+def global_size(n: int) -> tuple[int]:
+    """The launch size for ``n`` work items: whole work-groups of LOCAL."""
     return (max(1, -(-n // LOCAL)) * LOCAL,)
 
 
@@ -88,7 +79,7 @@ class Projector:
     """
 
     def __init__(self, runtime: Any, camera: Camera, width: int, height: int, batch_records: int) -> None:
-        cl = _cl()
+        cl = opencl()
         self.rt, self.W, self.H = runtime, int(width), int(height)
         self.cam = runtime.buffer(0, cl.mem_flags.READ_ONLY, host=projection_params(camera, width, height))
         self.cap = max(self.W, int(batch_records))
@@ -123,7 +114,7 @@ class Projector:
     def count(self, cells_buf: Any, first: int, n: int, counts_buf: Any, rows: tuple[int, int]) -> np.ndarray:
         """Records of each of cells ``first .. first + n`` within ``rows`` (mir_count)."""
         with self.rt.launch_lock:
-            self.rt.launch(self.count_k, _global(n), (LOCAL,), cells_buf, *self._args(first, n, rows), counts_buf)
+            self.rt.launch(self.count_k, global_size(n), (LOCAL,), cells_buf, *self._args(first, n, rows), counts_buf)
             counts = np.empty(n, np.uint32)
             self.rt.read(counts, counts_buf, src_offset=4 * first)
         return counts
@@ -133,7 +124,7 @@ class Projector:
         total = np.zeros(1, np.uint32)
         with self.rt.launch_lock:
             self.rt.write(self.counter, total)
-            self.rt.launch(self.append_k, _global(n), (LOCAL,), cells_buf, *self._args(first, n, rows),
+            self.rt.launch(self.append_k, global_size(n), (LOCAL,), cells_buf, *self._args(first, n, rows),
                            self.out, np.uint32(self.cap), self.counter)
             self.rt.read(total, self.counter)
             recs = np.empty(min(int(total[0]), self.cap), RECORD)
@@ -146,7 +137,7 @@ class Projector:
         buf = self.buffer("areas", 4 * k)
         out = np.empty(k, np.float32)
         with self.rt.launch_lock:
-            self.rt.launch(self.area_k, _global(k), (LOCAL,), cells_buf, np.int32(0), np.int32(k), self.cam,
+            self.rt.launch(self.area_k, global_size(k), (LOCAL,), cells_buf, np.int32(0), np.int32(k), self.cam,
                            np.int32(self.W), np.int32(self.H), buf)
             self.rt.read(out, buf)
         return out
@@ -266,7 +257,7 @@ def build_entry(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, runt
             done = 0
             with maybe_bar("mir: project" if progress else None, r.n_cells, unit="cell") as pb:
                 for chunk in r.iter_chunks(chunk_cells):
-                    _check_cancel(cancel)
+                    check_cancel(cancel)
                     yield from proj.project(chunk)
                     done += len(chunk)
                     pb.update(len(chunk))
@@ -289,7 +280,7 @@ def build_entry(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, runt
             counts = np.zeros(npx, np.int64) if 8 * (npx + 1) <= dev.n * RECORD.itemsize else None
             with EntryWriter(path, key, meta) as w:
                 for piece in dev.pieces(out_records):
-                    _check_cancel(cancel)
+                    check_cancel(cancel)
                     w.append(piece)
                     if counts is not None:
                         counts += np.bincount(pixel_of(piece["key"]), minlength=npx)
@@ -310,7 +301,7 @@ def build_entry(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, runt
                                     progress="mir: sort" if progress else None, out_records=out_records)
             with EntryWriter(path, key, meta) as w:
                 for piece in canonical_ties(ordered):
-                    _check_cancel(cancel)
+                    check_cancel(cancel)
                     w.append(piece)
             if keep is not None:
                 keep["sort"] = "host"

@@ -557,9 +557,10 @@ def _ooc_rank(path: Path, camera: Any, tf: Any, width: int, height: int, tile: i
     import threading
 
     from viewer.io.ugc import MetacellFile
+    from viewer.render import check_cancel
     from viewer.render import ooc as O
     from viewer.render.prefetch import Prefetcher
-    from viewer.render.sweep import TileSweeper, check_cancel
+    from viewer.render.sweep import TileSweeper
 
     O.limit_allocator_slack()
     with MetacellFile(path) as f:

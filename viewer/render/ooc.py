@@ -56,6 +56,7 @@ import numpy as np
 from viewer.errors import UgviewError
 from viewer.io.ugc import MetacellFile
 from viewer.model import Camera, TransferFunction
+from viewer.render import check_cancel
 from viewer.render.prefetch import Prefetcher
 from viewer.render.stats import RenderStats
 
@@ -67,7 +68,6 @@ from viewer.render.sweep import (
     TileSweeper,
     argsort_stable,
     cell_tiles,
-    check_cancel,
     default_tile,
     eye_vertices,
     row_min,

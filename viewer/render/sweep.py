@@ -42,6 +42,7 @@ import numpy as np
 
 from viewer.errors import UgviewError
 from viewer.model import Camera, TransferFunction
+from viewer.render import check_cancel
 from viewer.render.stats import RenderStats
 
 if TYPE_CHECKING:
@@ -436,14 +437,6 @@ class SweepState:
         self.stats.overflow_retries += int(status[:, 4].sum())
         self.stats.kernel_seconds += time.perf_counter() - t0  # the host waiting on the device
         return status
-
-
-def check_cancel(cancel: Event | None) -> None:
-    """Raise :class:`viewer.render.Cancelled` if the ``cancel`` event is set."""
-    if cancel is not None and cancel.is_set():
-        from viewer.render import Cancelled
-
-        raise Cancelled()
 
 
 class _Tile:
