@@ -110,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _interrupted() -> int:
+    import gc
+
+    gc.collect()  # generators left suspended by the interrupt (sorts) run their cleanup now
     print("ugview: interrupted", file=sys.stderr)
     return 130
 

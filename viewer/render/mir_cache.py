@@ -461,6 +461,9 @@ def find_entry(path: Path, key: dict[str, Any]) -> MirEntry | None:
             entry.close()
             _warn_rebuild(path, f"is damaged ({e.problem})")
             return None
+        except BaseException:
+            entry.close()
+            raise
         remember_verified(path.parent, path, want)
     with contextlib.suppress(OSError):
         os.utime(path)
