@@ -10,6 +10,7 @@ drawing; tests drive it frame by frame with synthetic events.
 
 from __future__ import annotations
 
+import queue
 import sys
 import time
 from collections import deque
@@ -85,6 +86,7 @@ class ViewerApp:
                                                 tf_edits_use_mir=getattr(scene, "kind", "ugm") != "ugc")
         _prewarm_kernels(self.backend, session.method)
         self.scheduler = Scheduler(self.backend, coarse_factor=coarse_factor, settle=settle)
+        self.scheduler.messages = _WakingQueue()   # a worker's message wakes run()'s wait at once
         self.exporter = Exporter()
         self.controller = CameraController()
         self.cursor = (-1.0, -1.0)  # last cursor position seen (window pixels); events carry none
@@ -437,11 +439,18 @@ class ViewerApp:
         raise TimeoutError("viewer: condition not reached in time")
 
     def run(self) -> None:
-        """The event loop, until the window is closed."""
+        """The event loop, until the window is closed.
+
+        It never spins: between frames it waits for input or a worker's message (which posts an
+        empty GLFW event), at most 10 ms while a render runs or a view waits to settle, else 0.5 s;
+        on a few cores a spinning UI thread takes the CPU the renderer needs.
+        """
         while not glfw.window_should_close(self.window):
             self.step()
-            if not self.scheduler.busy and self.scheduler.messages.empty() and not self.exporter.running:
-                glfw.wait_events_timeout(1 / 30)  # idle: do not spin a core
+            if not self.scheduler.messages.empty():
+                continue
+            pending = self.scheduler.busy or self.scheduler.shown_full != self.scheduler.target
+            glfw.wait_events_timeout(0.01 if pending or self.exporter.running else 0.5)
 
     def close(self) -> None:
         """Stop the workers (joined), free GL objects, close the window."""
@@ -462,6 +471,17 @@ class ViewerApp:
         imgui.destroy_context()
         glfw.destroy_window(self.window)
         glfw.terminate()
+
+
+class _WakingQueue(queue.Queue):
+    """The scheduler's message queue: each message also wakes the GL thread's event wait."""
+
+    def put(self, item, block: bool = True, timeout: float | None = None) -> None:  # noqa: ANN001
+        super().put(item, block, timeout)
+        try:
+            glfw.post_empty_event()   # thread-safe in GLFW
+        except Exception:  # noqa: BLE001 - GLFW already terminated (window closed): nothing to wake
+            pass
 
 
 def _no_tqdm_monitor() -> None:
