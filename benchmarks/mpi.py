@@ -85,6 +85,8 @@ def run(ranks: int, src: Path, method: str, size: int) -> dict:
 class LocalSource:
     """A rank's tile source without MPI: one tile a chunk, each finished tile timed."""
 
+    master = None  # no dispatcher: the tiles in order
+
     def __init__(self, tiles: list) -> None:
         self.tiles = tiles
         self.index = {(x0, y0): k for k, (x0, y0, _, _) in enumerate(tiles)}
@@ -153,7 +155,7 @@ def tile_costs(src: Path, method: str, size: int, tile: int | None = None) -> di
 
         with MetacellFile(src) as f:
             near, _, mtiles = O.metacell_screen(f.index, cam, tile, size, size)
-            out["lists"] = O._tile_lists(near, mtiles, tile, size, size)
+            out["lists"] = O.metacell_tile_lists(near, mtiles, tile, size, size)
             out["weights"] = M.ooc_weights(out["lists"], f.index)
             out["nbytes"] = f.index["nbytes"].astype(float)
             sample = list(range(0, len(f.index), max(1, len(f.index) // 40)))
@@ -275,7 +277,9 @@ def main() -> None:
             if method == "zsweep":
                 one_read = src.stat().st_size / 2**20
             rss = [e["peak_rss_mb"] for e in two["ranks"]]
-            measured.append([level, method, f"{med[1]:.2f}", f"{med[2]:.2f}", f"{med[1] / (2 * med[2]):.2f}",
+            cpu1 = statistics.median(r.get("cpu_seconds", 0.0) for r in runs[1])
+            measured.append([level, method, f"{med[1]:.2f}", f"{cpu1:.2f}", f"{med[2]:.2f}",
+                             f"{med[1] / (2 * med[2]):.2f}",
                              f"{wall[1] / (2 * wall[2]):.2f}", f"{100 * imb:.1f} %", f"{one_read:.1f}",
                              " / ".join(f"{b:.1f}" for b in per_rank), " / ".join(f"{m:.0f}" for m in rss),
                              two["mpi"]["chunks"]])
@@ -289,10 +293,12 @@ medians of {args.repeats} interleaved runs, 1 and 2 ranks measured in the same r
 both at one PoCL thread a rank (`POCL_MAX_PTHREAD_COUNT=1`), {args.size} x {args.size}, `--memory`
 {MEMORY['zsweep']} in core and {MEMORY['ooc']} out of core. Efficiency = T1 / (2 T2) on the render's
 `seconds` (`--stats`), and on the whole command's wall time (start-up and reading included).
+CPU s (1): the 1-rank run's process CPU time, all threads: above T1 where its prefetch
+threads (out of core) or binning thread (in core) used the second core, which 2 ranks cannot.
 Imbalance: max / mean - 1 of the ranks' busy seconds. MB read: the metacell bytes (out of core) or
 the .ugm (in core, every rank reads it all).
 
-{markdown_table(["set", "method", "T1 s", "T2 s", "efficiency", "eff. (wall)", "imbalance", "MB read (1)",
+{markdown_table(["set", "method", "T1 s", "CPU s (1)", "T2 s", "efficiency", "eff. (wall)", "imbalance", "MB read (1)",
                  "MB read per rank (2)", "peak RSS MB per rank", "chunks"], measured)}
 
 **Model** (fitted to this run's measured per-tile costs at one thread, `benchmarks/mpi.py`),

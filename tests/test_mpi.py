@@ -146,6 +146,8 @@ def test_ranks_give_the_single_process_image(inputs, name, method, n, tile, tmp_
     assert np.abs(img - ref).max() < TOL
     st = json.loads(stats.read_text())
     assert st["method"] == method and st["mpi"]["size"] == n
+    ntx = -(-128 // tile)
+    assert st["mpi"]["max_buffered_tiles"] <= st["mpi"]["window_bands"] * ntx  # rank 0's bound
     ranks = st["ranks"]
     assert [e["rank"] for e in ranks] == list(range(n))
     for e in ranks:
@@ -283,3 +285,35 @@ def test_python_api_is_collective(inputs, tmp_path):
     assert np.abs(np.load(tmp_path / "a.npy.ooc.npy") - one).max() < TOL
     errors = sorted(ln for ln in r.stdout.splitlines() if ln.startswith("error"))
     assert [ln.split()[1] for ln in errors] == ["0", "1"] and all("rank 1 on" in ln for ln in errors)
+
+
+def test_dispatch_window_and_heaviest_first():
+    """Rank 0's dispatcher (no MPI needed): chunks only within the window of bands, the heaviest
+    first once weights are known, bands into the sink in order whatever order tiles arrive in."""
+    from viewer.render.image import ArraySink
+    from viewer.render.sweep import tiles_of
+
+    class Comm:
+        def Get_size(self):  # noqa: N802 - mpi4py's name
+            return 2
+
+    tiles = list(tiles_of(64, 64, 16))  # 4 bands of 4 tiles
+    sink = ArraySink(64, 64)
+    band_bytes = 16 * 64 * 16
+    m = M.Master(Comm(), tiles, 4, sink, memory=8 * 2 * band_bytes)  # a window of 2 bands
+    assert m.window == 2 and m.chunks == [(a, a + 1) for a in range(16)]
+    weights = np.zeros(16)
+    weights[[2, 5]] = [10, 20]  # tile 5 (band 1) is the heaviest, then tile 2 (band 0)
+    m.set_weights(weights)
+    taken = []
+    while (c := m.take()) not in (None, False):
+        taken.append(c[0])
+    assert taken[:2] == [5, 2] and sorted(taken) == list(range(8))  # bands 0 and 1 only
+    for t in range(4, 8):  # band 1 arrives first: buffered, nothing written
+        m.put(t, np.full((16, 16, 4), t, np.float32))
+    assert m.emitted == 0 and sink.next_row == 0 and m.max_buffered == 4
+    for t in range(4):
+        m.put(t, np.full((16, 16, 4), t, np.float32))
+    assert m.emitted == 2 and sink.next_row == 32
+    assert m.take() is not False  # the window moved on
+    assert sink.array[20, 20, 0] == 5 and sink.array[0, 0, 0] == 0

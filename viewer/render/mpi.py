@@ -517,13 +517,72 @@ class _Source:
             self.master.service()
 
 
+def tile_weights(ranges: tuple[np.ndarray, ...], ntx: int, nty: int) -> np.ndarray:
+    """Cells listed per tile (row-band order) from the cells' tile ranges, without listing them:
+    a 2-D difference array of the rectangles, summed up both axes."""
+    tx0, tx1, ty0, ty1 = (np.asarray(r, np.int64) for r in ranges)
+    keep = (tx0 <= tx1) & (ty0 <= ty1)
+    tx0, tx1, ty0, ty1 = tx0[keep], tx1[keep], ty0[keep], ty1[keep]
+    w = ntx + 1
+    d = np.zeros((nty + 1) * w, np.int64)
+    for ys, xs, sign in ((ty0, tx0, 1), (ty0, tx1 + 1, -1), (ty1 + 1, tx0, -1), (ty1 + 1, tx1 + 1, 1)):
+        d += sign * np.bincount(ys * w + xs, minlength=len(d))
+    grid = d.reshape(nty + 1, w).cumsum(axis=0).cumsum(axis=1)
+    return grid[:nty, :ntx].ravel()
+
+
+class ChunkLists:
+    """In core, the cells of a chunk's tiles in sweep order, listed when the chunk comes: a rank
+    lists only its own tiles (one masked pass over the cells of the chunk's band, cached for the
+    band's next chunk), not the whole image's tile lists that one process sorts. The same
+    cells in the same order as :func:`viewer.render.sweep.tile_lists` gives each tile."""
+
+    def __init__(self, ranges: tuple[np.ndarray, ...], order: np.ndarray, ntx: int) -> None:
+        self.sorted = tuple(np.asarray(r)[order] for r in ranges)  # tx0, tx1, ty0, ty1 in sweep order
+        self.order, self.ntx = order, ntx
+        self.band: tuple[int, np.ndarray] | None = None
+
+    def _meeting_rows(self, r0: int, r1: int) -> np.ndarray:
+        if r0 == r1 and self.band is not None and self.band[0] == r0:
+            return self.band[1]
+        tx0, tx1, ty0, ty1 = self.sorted
+        sel = np.nonzero((ty0 <= r1) & (ty1 >= r0) & (tx0 <= tx1))[0]
+        if r0 == r1:
+            self.band = (r0, sel)
+        return sel
+
+    def __call__(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """(cells, offsets) of tiles ``a`` to ``b - 1``, offsets relative to the chunk."""
+        from viewer.render.sweep import tile_lists
+
+        ntx = self.ntx
+        r0, r1 = a // ntx, (b - 1) // ntx
+        c0, c1 = (a % ntx, (b - 1) % ntx) if r0 == r1 else (0, ntx - 1)
+        sel = self._meeting_rows(r0, r1)
+        tx0, tx1, ty0, ty1 = (r[sel] for r in self.sorted)
+        meets = (tx0 <= c1) & (tx1 >= c0)
+        sel, tx0, tx1, ty0, ty1 = sel[meets], tx0[meets], tx1[meets], ty0[meets], ty1[meets]
+        w, h = c1 - c0 + 1, r1 - r0 + 1
+        local = (np.clip(tx0, c0, c1) - c0, np.clip(tx1, c0, c1) - c0, np.clip(ty0, r0, r1) - r0,
+                 np.clip(ty1, r0, r1) - r0)
+        lc, loff = tile_lists(local, np.arange(len(sel), dtype=np.int32), w, h)
+        cells = self.order[sel][lc]
+        parts, offsets = [], [0]
+        for t in range(a, b):
+            lt = (t // ntx - r0) * w + (t % ntx - c0)
+            parts.append(cells[loff[lt]:loff[lt + 1]])
+            offsets.append(offsets[-1] + len(parts[-1]))
+        return (np.concatenate(parts) if parts else cells[:0]), np.asarray(offsets, np.int64)
+
+
 def _zsweep_rank(mesh: Any, camera: Any, tf: Any, width: int, height: int, tile: int, memory: int,
                  src: _Source, st: RenderStats, cancel: Any, rt: Any) -> None:
-    """In-core ZSweep of the chunks this rank gets (the set-up of render_zsweep, then one launch a chunk)."""
+    """In-core ZSweep of the chunks this rank gets: render_zsweep's eye space, sweep order and
+    binning, then each chunk's tiles listed (:class:`ChunkLists`) and swept in one launch."""
     from concurrent.futures import ThreadPoolExecutor
 
     from viewer.render import zsweep as Z
-    from viewer.render.sweep import eye_vertices, sweep_tiles, tile_lists
+    from viewer.render.sweep import eye_vertices, sweep_tiles
 
     eyev = eye_vertices(camera, mesh.points, mesh.scalar)
     cells4 = mesh.cells if mesh.cells.dtype == np.int32 else mesh.cells.astype(np.int32)
@@ -532,17 +591,17 @@ def _zsweep_rank(mesh: Any, camera: Any, tf: Any, width: int, height: int, tile:
         front, order = Z.sweep_order(eyev, cells4)
         ranges = binned.result()
     ntx, nty = -(-width // tile), -(-height // tile)
-    cells, offsets = tile_lists(ranges, order, ntx, nty)
     if src.master is not None:
-        src.master.set_weights(np.diff(offsets))
+        src.master.set_weights(tile_weights(ranges, ntx, nty))
+    lists = ChunkLists(ranges, order, ntx)
     tiles = src.tiles
     listed = [0]
 
     def launches() -> Iterator[tuple]:
         for a, b in src.chunks():
-            lo, hi = int(offsets[a]), int(offsets[b])
-            listed[0] += hi - lo
-            yield tiles[a:b], cells[lo:hi], offsets[a:b + 1] - lo
+            cells, offsets = lists(a, b)
+            listed[0] += len(cells)
+            yield tiles[a:b], cells, offsets
 
     for x0, y0, img in sweep_tiles(rt, camera, tf, width, height, tile, memory, Z.CAPACITY, st,
                                    (eyev, cells4, front, mesh.cells), launches(), cancel):
@@ -565,9 +624,9 @@ def _ooc_rank(path: Path, camera: Any, tf: Any, width: int, height: int, tile: i
     O.limit_allocator_slack()
     with MetacellFile(path) as f:
         st.cells, st.metacells_total, st.bytes_read = int(f.meta.get("n_cells", 0)), len(f.index), 0
-        budget, step = O._check_budget(f, memory, tile, prefetch)
+        budget, step = O.check_budget(f, memory, tile, prefetch)
         near, _, mtiles = O.metacell_screen(f.index, camera, tile, width, height)
-        lists = O._tile_lists(near, mtiles, tile, width, height)
+        lists = O.metacell_tile_lists(near, mtiles, tile, width, height)
         if src.master is not None:
             src.master.set_weights(ooc_weights(lists, f.index))
         lock = threading.Lock()
@@ -588,7 +647,7 @@ def _ooc_rank(path: Path, camera: Any, tf: Any, width: int, height: int, tile: i
 
         st["pool_bytes"] = 0
         st["projected_cells"] = 0
-        pf = Prefetcher(load, lambda k: O._estimate(f.index, k), [], budget, prefetch, st, external)
+        pf = Prefetcher(load, lambda k: O.estimate_bytes(f.index, k), [], budget, prefetch, st, external)
 
         def flush() -> None:
             for x0, y0, img in sweeper.flush():
@@ -603,7 +662,7 @@ def _ooc_rank(path: Path, camera: Any, tf: Any, width: int, height: int, tile: i
                     src.poll()
                     x0, y0, tw, th = src.tiles[t]
                     sweeper.begin(x0, y0, tw, th)
-                    O._sweep_tile(sweeper, pf, lists[t], near, (x0 // tile, y0 // tile), step, st, cancel)
+                    O.sweep_one_tile(sweeper, pf, lists[t], near, (x0 // tile, y0 // tile), step, st, cancel)
                     sweeper.finish()
                     pf.release_all()
                     for tx0, ty0, img in sweeper.completed():
