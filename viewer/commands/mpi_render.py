@@ -106,9 +106,9 @@ def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
         M.phase(comm, open_outputs)
         bar = None
         if rank == 0 and not args.quiet:
-            from viewer.render.renderers import _TileBar
+            from viewer.render.renderers import TileBar
 
-            bar = _TileBar(f"{chosen} on {comm.Get_size()} ranks: render")
+            bar = TileBar(f"{chosen} on {comm.Get_size()} ranks: render")
         try:
             M.render_parallel(comm, chosen, source, cam, tf, w, h, memory=args.memory, tile=args.tile,
                               sink=sink, stats=stats, on_progress=bar, input_bytes=nbytes)

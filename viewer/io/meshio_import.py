@@ -163,7 +163,7 @@ def split_cells(kind: str, cells: np.ndarray) -> np.ndarray:
     return out
 
 
-def _tetrahedra(mesh: object, source: str) -> tuple[np.ndarray, list[int]]:
+def to_tetrahedra(mesh: object, source: str) -> tuple[np.ndarray, list[int]]:
     """All volume cells as tetrahedra, and the block numbers of the volume blocks."""
     parts, blocks, quadratic, skipped = [], [], set(), set()
     for b, block in enumerate(mesh.cells):  # type: ignore[attr-defined]
@@ -376,7 +376,7 @@ def _vtk_read(path: Path) -> object | None:
                            cell_data=arrays(ug.GetCellData(), True))
 
 
-def _meshio_read(path: Path) -> object:
+def meshio_read(path: Path) -> object:
     """Call meshio's reader for the extension directly: ``meshio.read`` prints and exits on failure.
 
     Where meshio fails on a ``.vtk`` or ``.vtu`` file, VTK's own reader is tried when the
@@ -457,8 +457,8 @@ def read_meshio(path: str | Path, scalar: str | None = None) -> TetMesh:
     every point field (cell data averaged to the vertices); ``scalar`` is the default field."""
     path = Path(path)
     source = str(path)
-    mesh = _meshio_read(path)
-    cells, blocks = _tetrahedra(mesh, source)
+    mesh = meshio_read(path)
+    cells, blocks = to_tetrahedra(mesh, source)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UgviewWarning)  # all_fields says them once
         name, values = choose_scalar(mesh, scalar, blocks, source)
@@ -476,7 +476,7 @@ def read_meshio(path: str | Path, scalar: str | None = None) -> TetMesh:
 def from_meshio(mesh: object, scalar: str | None = None, source: str = "meshio.Mesh") -> TetMesh:
     """A ``meshio.Mesh`` in memory into an (unvalidated) :class:`TetMesh`, as :func:`read_meshio`
     reads a file: volume cells split into tetrahedra, every point field kept."""
-    cells, blocks = _tetrahedra(mesh, source)
+    cells, blocks = to_tetrahedra(mesh, source)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UgviewWarning)  # all_fields says them once
         name, values = choose_scalar(mesh, scalar, blocks, source)

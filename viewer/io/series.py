@@ -77,7 +77,7 @@ def _times_of(files: list[Path]) -> list[float]:
 # ---------------------------------------------------------------- one file a step
 def _step_reader(files: list[Path], first: TetMesh, source: str) -> Callable[[int], Mapping]:
     """Fields of step ``s`` read from ``files[s]`` (its geometry checked against the first's)."""
-    from viewer.io.meshio_import import CORNERS, _meshio_read, all_fields
+    from viewer.io.meshio_import import CORNERS, all_fields, meshio_read
 
     names = list(first.fields)
 
@@ -85,7 +85,7 @@ def _step_reader(files: list[Path], first: TetMesh, source: str) -> Callable[[in
         path = files[step]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UgviewWarning)  # the first step said them
-            mesh = _meshio_read(path)
+            mesh = meshio_read(path)
             n = len(mesh.points)  # type: ignore[attr-defined]
             if n != first.n_points:
                 raise UgviewError(f"{path}: step {step} of {source} has {n:,} vertices, the first "
@@ -169,7 +169,7 @@ def read_xdmf_series(path: Path, scalar: str | None = None) -> TetMesh:
 
     import meshio
 
-    from viewer.io.meshio_import import CORNERS, _tetrahedra, all_fields, choose_scalar
+    from viewer.io.meshio_import import CORNERS, all_fields, choose_scalar, to_tetrahedra
 
     def quiet(fn: Callable[..., T], *a: object) -> T:
         try:
@@ -196,7 +196,7 @@ def read_xdmf_series(path: Path, scalar: str | None = None) -> TetMesh:
 
     t0, mesh0 = as_mesh(0)
     source = str(path)
-    tets, blocks = _tetrahedra(mesh0, source)
+    tets, blocks = to_tetrahedra(mesh0, source)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UgviewWarning)
         name, values = choose_scalar(mesh0, scalar, blocks, source)

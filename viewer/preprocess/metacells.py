@@ -47,7 +47,7 @@ from viewer.preprocess.extsort import (
     work_folder,
 )
 from viewer.preprocess.extsort import source_name as _name
-from viewer.preprocess.normalize import _corner_records
+from viewer.preprocess.normalize import corner_records
 from viewer.preprocess.source import MeshSource, SortedGather, open_source
 from viewer.progress import maybe_bar
 
@@ -266,7 +266,7 @@ def build_metacells(mesh: str | Path | TetMesh, out_path: str | Path,
 def _write(src: MeshSource, plan: _Plan, fetch: Fetch, out_path: Path, m: int, s: int) -> int:
     t = src.n_cells
     gather = SortedGather(fetch, src.n_points, plan.window)
-    corners = plan.sort(_corner_records(src, plan.chunk), lambda r: r["vertex"], "sort corners by vertex")
+    corners = plan.sort(corner_records(src, plan.chunk), lambda r: r["vertex"], "sort corners by vertex")
     cells = plan.sort(_corner_values(corners, gather), lambda r: r["position"], "cell order")
 
     def records() -> Iterator[np.ndarray]:

@@ -38,7 +38,7 @@ VALUE = np.dtype([("position", "<u8"), ("xyzs", "<f4", (4,))])
 DEFAULT_MEMORY = 64 << 20
 
 
-def _corner_records(src: MeshSource, chunk_cells: int) -> Iterator[np.ndarray]:
+def corner_records(src: MeshSource, chunk_cells: int) -> Iterator[np.ndarray]:
     for start, cells in src.iter_cells(chunk_cells):
         rec = np.empty(cells.size, CORNER)
         rec["vertex"] = cells.reshape(-1)
@@ -93,7 +93,7 @@ def normalize(mesh: str | Path | TetMesh, out_path: str | Path, memory: int = DE
         sort_mem = max(1 << 16, memory // 3)  # two sorts run at once; a merge peaks near 1.5x its share
         chunk = max(1024, memory // 64 // 16)
         gather = SortedGather(src.read_vertices, src.n_points, max(1024, memory // 20 // 16))
-        corners = external_sort(_corner_records(src, chunk), lambda r: r["vertex"], sort_mem, tmpdir,
+        corners = external_sort(corner_records(src, chunk), lambda r: r["vertex"], sort_mem, tmpdir,
                                 progress="normalize: sort by vertex" if progress else None,
                                 out_records=chunk * 4)
         values = external_sort(_vertex_values(corners, gather), lambda r: r["position"], sort_mem, tmpdir,

@@ -241,7 +241,7 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
     with MetacellFile(metacells_path) as f:
         st.method, st.device, st.cells, st.tile = "ooc", rt.name, int(f.meta.get("n_cells", 0)), tile
         st.width, st.height, st.metacells_total, st.bytes_read = width, height, len(f.index), 0
-        budget, step = _check_budget(f, memory, tile, prefetch)
+        budget, step = check_budget(f, memory, tile, prefetch)
         out: Sink = sink if sink is not None else ArraySink(width, height)
         try:
             if order not in ("serpentine", "rows"):
@@ -259,7 +259,7 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
     return out.array if sink is None and isinstance(out, ArraySink) else None
 
 
-def _estimate(index: np.ndarray, k: int) -> int:
+def estimate_bytes(index: np.ndarray, k: int) -> int:
     """Prepared bytes of metacell ``k`` at most (all its cells projected by it): eye vertices, and
     per cell its local ids, front and about 2 tile-list entries."""
     nv, nc = int(index["n_vertices"][k]), int(index["n_cells"][k])
@@ -267,7 +267,7 @@ def _estimate(index: np.ndarray, k: int) -> int:
     return PREPARED_BYTES_PER_VERTEX * nv + per_cell * nc
 
 
-def _check_budget(f: MetacellFile, memory: int, tile: int, prefetch: int) -> tuple[int, int]:
+def check_budget(f: MetacellFile, memory: int, tile: int, prefetch: int) -> tuple[int, int]:
     """Split the budget: ``(bytes for resident metacells, cells packed per sweep step)``.
 
     The budget covers the tile's pending lists, the working set of a sweep step
@@ -282,7 +282,7 @@ def _check_budget(f: MetacellFile, memory: int, tile: int, prefetch: int) -> tup
     if len(f.index) == 0:
         return max(int(memory) - lists, 0), MIN_TAKE
     raw = int(f.index["nbytes"].max())
-    prepared = max(_estimate(f.index, k) for k in range(len(f.index)))
+    prepared = max(estimate_bytes(f.index, k) for k in range(len(f.index)))
     preparing = max(1, prefetch) * PREPARE_FACTOR * raw
     step = int(np.clip((int(memory) // 8) // STEP_BYTES_PER_CELL, MIN_TAKE, TAKE))
     slack = int(HEAP_SLACK * int(memory))
@@ -296,7 +296,7 @@ def _check_budget(f: MetacellFile, memory: int, tile: int, prefetch: int) -> tup
     return budget, step
 
 
-def _tile_lists(near: np.ndarray, tiles: tuple[np.ndarray, ...], tile: int, width: int,
+def metacell_tile_lists(near: np.ndarray, tiles: tuple[np.ndarray, ...], tile: int, width: int,
                 height: int) -> list[np.ndarray]:
     """For every tile (row-band order) its metacells ordered by nearest corner."""
     tx0, tx1, ty0, ty1 = tiles
@@ -357,7 +357,7 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
             on_progress: Callable[[int, int], None] | None, rt: Runtime, serpentine_order: bool = True,
             evict: str = "belady") -> None:
     near, _, mtiles = metacell_screen(f.index, camera, tile, width, height)
-    lists = _tile_lists(near, mtiles, tile, width, height)
+    lists = metacell_tile_lists(near, mtiles, tile, width, height)
     rects = list(tiles_of(width, height, tile))
     ntx = -(-width // tile)
     # serpentine order: the sink takes row-band order (left to right), so a right-to-left band's
@@ -365,7 +365,7 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
     # taken where it reads fewer metacells than row order with the whole share (both simulated)
     order, budget, st["tile_order"] = list(range(len(rects))), plan[0], "rows"
     if serpentine_order:
-        size = np.array([_estimate(f.index, k) for k in range(len(f.index))], np.int64)
+        size = np.array([estimate_bytes(f.index, k) for k in range(len(f.index))], np.int64)
         snake, less = serpentine(ntx, len(rects) // ntx), plan[0] - tile * width * 16
         if less >= size.max(initial=0) and (simulated_reads(tile_sequence(lists, snake), size, less)
                                             < simulated_reads(tile_sequence(lists, order), size, budget)):
@@ -386,7 +386,7 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
         return st.pool_bytes + sweeper.lists_bytes - base_lists
 
     st.pool_bytes = 0
-    pf = Prefetcher(load, lambda k: _estimate(f.index, k), tile_sequence(lists, order), budget, prefetch, st,
+    pf = Prefetcher(load, lambda k: estimate_bytes(f.index, k), tile_sequence(lists, order), budget, prefetch, st,
                     external, policy=evict)
     st.projected_cells = 0
     position = {(x0, y0): t for t, (x0, y0, _, _) in enumerate(rects)}
@@ -398,7 +398,7 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
             x0, y0, tw, th = rects[t]
             check_cancel(cancel)
             sweeper.begin(x0, y0, tw, th)
-            _sweep_tile(sweeper, pf, lists[t], near, (x0 // tile, y0 // tile), plan[1], st, cancel)
+            sweep_one_tile(sweeper, pf, lists[t], near, (x0 // tile, y0 // tile), plan[1], st, cancel)
             sweeper.finish()  # the next tile's first step is prepared while the device finishes this one
             pf.release_all()
             for tx0, ty0, img in sweeper.completed() + (sweeper.flush() if n == len(order) - 1 else []):
@@ -480,7 +480,7 @@ def kth_front(runs: list[Run], k: int, below: float = math.inf) -> float:
     return float(np.partition(cand, k - 1)[k - 1]) if len(cand) >= k else math.inf
 
 
-def _sweep_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.ndarray,
+def sweep_one_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.ndarray,
                 txy: tuple[int, int], step: int, st: RenderStats, cancel: Event | None) -> None:
     """Sweep one tile over its metacells (ordered by nearest corner ``near``).
 

@@ -154,7 +154,7 @@ def _has(module: str) -> bool:
     return True
 
 
-class _TileBar:
+class TileBar:
     """A progress bar over the tiles of a ZSweep render (``on_progress(done, total)``); the window's
     export reads its percentages from ``ugview render``'s stderr, as for MIR."""
 
@@ -199,7 +199,7 @@ class ZSweepRenderer:
         from viewer.render.zsweep import render_zsweep
 
         st = RenderStats.of(stats)
-        bar = _TileBar("zsweep: render") if request.progress and request.on_progress is None else None
+        bar = TileBar("zsweep: render") if request.progress and request.on_progress is None else None
         try:
             mesh = _mesh_of(request.input)
             render_zsweep(mesh, request.camera, request.tf, request.width, request.height, tile=request.tile,
@@ -230,7 +230,7 @@ class OocRenderer:
         from viewer.render.ooc import render_ooc
 
         st = RenderStats.of(stats)
-        bar = _TileBar("ooc: render") if request.progress and request.on_progress is None else None
+        bar = TileBar("ooc: render") if request.progress and request.on_progress is None else None
         try:
             mc = metacells_for(request.input, request.cache_dir, request.memory, request.progress, st)
             render_ooc(mc, request.camera, request.tf, request.width, request.height, tile=request.tile,
