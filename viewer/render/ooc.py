@@ -470,6 +470,13 @@ def kth_front(runs: list[Run], k: int, below: float = math.inf) -> float:
     left (the k-th of all runs is no later), so the candidates stay near k however many
     metacells the tile has loaded.
     """
+    cand = k_smallest(runs, k, below)
+    return float(cand.max()) if len(cand) >= k else math.inf
+
+
+def k_smallest(runs: list[Run], k: int, below: float = math.inf) -> np.ndarray:
+    """The k smallest unswept fronts of the runs (all of them if fewer), unordered; only fronts up
+    to ``below`` or the k-th front of a run that has k left are gathered (see :func:`kth_front`)."""
     bound = below
     for r in runs:
         if len(r.front) - r.pos >= k:
@@ -477,7 +484,7 @@ def kth_front(runs: list[Run], k: int, below: float = math.inf) -> float:
     heads = [r.front[r.pos:r.pos + int(np.searchsorted(r.front[r.pos:r.pos + k], bound, side="right"))]
              for r in runs]
     cand = np.concatenate(heads) if heads else np.zeros(0, np.float32)
-    return float(np.partition(cand, k - 1)[k - 1]) if len(cand) >= k else math.inf
+    return np.partition(cand, k - 1)[:k] if len(cand) > k else cand
 
 
 def sweep_one_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: np.ndarray,
@@ -492,8 +499,12 @@ def sweep_one_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: 
     runs: list[Run] = []
     i = 0
     while not sweeper.done:
-        # load every metacell whose nearest corner this step's sweep will reach
-        while i < len(mcs) and near[mcs[i]] <= kth_front(runs, step):
+        # load every metacell whose nearest corner this step's sweep will reach; the step's k-th
+        # front only drops as runs join, so the k smallest fronts are merged in, run by run
+        # (a gather over every run per metacell was quadratic in a deep tile's metacells)
+        best = k_smallest(runs, step)
+        kth = float(best.max()) if len(best) >= step else math.inf
+        while i < len(mcs) and near[mcs[i]] <= kth:
             k = int(mcs[i])
             run = tile_run(pf.get(k), *txy)
             pf.release(k)  # the run holds what this tile needs of k; the cache may evict it
@@ -501,6 +512,10 @@ def sweep_one_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: 
             if len(run.front):
                 runs.append(run)
                 st.pool_bytes += run.nbytes
+                best = np.concatenate([best, run.front[:step]])
+                if len(best) > step:
+                    best = np.partition(best, step - 1)[:step]
+                kth = float(best.max()) if len(best) >= step else math.inf
             i += 1
         if not runs:
             break
