@@ -349,8 +349,10 @@ def test_15_sigint_at_start_up_is_quiet(work):
         time.sleep(delay)
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=120)
-        if err.startswith("Fatal Python error: init_"):
-            continue  # CPython's own start-up, before any line of ugview runs: out of our reach
+        ours = str(Path(__file__).resolve().parents[1] / "viewer")
+        if err.startswith("Fatal Python error: init_") or ("Traceback" in err and ours not in err):
+            continue  # CPython's start-up or the import of viewer/__init__.py itself, before any line
+            # of ugview runs (the first line installs the quiet handler): out of our reach
         assert "Traceback" not in err and "error generated" not in err, (delay, err)
         # -SIGINT: the signal came before the interpreter set its handlers (nothing ran yet)
         assert p.returncode in (0, 130, -signal.SIGINT), (delay, p.returncode, err)
@@ -401,3 +403,25 @@ def test_18_sigterm_during_a_render_cleans_its_temporaries(work):
     assert left == []
     if p.returncode != 0:
         assert p.returncode == 130 and not (work / "o.png").exists()
+
+
+def test_15_the_compilers_stray_summary_line_is_dropped_and_the_rest_kept(capfd):
+    from viewer.errors import quiet_compiler_noise
+
+    with quiet_compiler_noise():
+        os.write(2, b"kept before\n1 error generated.\n2 warnings and 1 error generated.\nkept after\n")
+    assert capfd.readouterr().err == "kept before\nkept after\n"
+
+
+@pytest.mark.skipif(not SCRIPT.exists(), reason="the ugview console script is not installed")
+def test_15_sigint_during_a_cold_kernel_build_prints_no_compiler_error(work):
+    env = dict(os.environ, POCL_KERNEL_CACHE="0")  # every build compiles
+    for delay in (0.5, 0.9, 1.3):
+        p = subprocess.Popen([str(SCRIPT), "render", str(work / "a.ugm"), "--method", "zsweep", "--size", "32x32",
+                              "--cache", str(work / "cache"), "-o", str(work / "o.png"), "--quiet"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        time.sleep(delay)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=180)
+        assert "generated." not in err and "Traceback" not in err, (delay, err)
+        assert p.returncode in (0, 130), (delay, p.returncode, err)

@@ -14,10 +14,25 @@ calling it calls :func:`viewer.api.render`.
 
 from __future__ import annotations
 
-import importlib
+import _signal  # the C module: ``signal`` imports enum first, which takes milliseconds
+import os
 import sys
-import types
-from typing import Any
+
+if os.path.basename((getattr(sys, "argv", None) or [""])[0]).startswith("ugview"):
+    # the console script: a Ctrl-C (or SIGTERM) while it starts leaves quietly, before any import
+    # (viewer.cli.main takes over once the command runs)
+    def _quit(signum: int, frame: object) -> None:
+        try:
+            os.write(2, b"ugview: interrupted\n")
+        finally:
+            os._exit(130)
+
+    for _sig in (_signal.SIGINT, _signal.SIGTERM):
+        _signal.signal(_sig, _quit)
+
+import importlib  # noqa: E402 - after the handlers above
+import types  # noqa: E402
+from typing import Any  # noqa: E402
 
 importlib.import_module("viewer.render")
 

@@ -7,29 +7,32 @@ Each group of sub-commands lives in ``viewer/commands/<group>.py`` and exposes
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import importlib
-import math
 import os
-import re
 import signal
 import sys
-from typing import Any
-
-from viewer.errors import UgviewError, UgviewWarning
 
 
 def _quit_at_once(signum: int, frame: object) -> None:
     """SIGINT / SIGTERM before any work has started: nothing to clean, leave at once, quietly."""
-    with contextlib.suppress(OSError):
+    try:
         os.write(2, b"ugview: interrupted\n")
+    except OSError:
+        pass
     os._exit(130)
 
 
-if os.path.basename(sys.argv[0]).startswith("ugview"):  # the console script: quiet from the first import
+if os.path.basename(sys.argv[0]).startswith("ugview"):  # the console script: quiet before any other import
     for _sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(_sig, _quit_at_once)
+
+import argparse  # noqa: E402 - after the handlers above, which must come first
+import contextlib  # noqa: E402
+import importlib  # noqa: E402
+import math  # noqa: E402
+import re  # noqa: E402
+from typing import Any  # noqa: E402
+
+from viewer.errors import UgviewError, UgviewWarning  # noqa: E402
 
 COMMAND_MODULES = ("mesh", "preprocess", "render", "view", "cache", "animate")
 

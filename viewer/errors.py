@@ -102,3 +102,60 @@ def deferred_signals() -> contextlib.AbstractContextManager[None]:
             mask(signal.SIG_SETMASK, old)
 
     return block()
+
+
+def quiet_compiler_noise():  # type: ignore[no-untyped-def]
+    """A context manager that drops a kernel compiler's stray summary lines from stderr.
+
+    An interrupt during an OpenCL build makes LLVM's signal handler remove the compiler's
+    temporary files, and clang then prints ``1 error generated.`` on the process's stderr
+    (fd 2) by itself; the build's real errors reach us in the exception. While the block
+    runs, fd 2 goes through a pipe whose reader forwards every other line unchanged.
+    """
+    import contextlib
+    import os
+    import re
+    import threading
+
+    noise = re.compile(rb"^\d+ (warning|error)s? (and \d+ (warning|error)s? )?generated\.\s*$")
+
+    @contextlib.contextmanager
+    def filtered():  # type: ignore[no-untyped-def]
+        try:
+            saved = os.dup(2)
+            r, w = os.pipe()
+        except OSError:
+            yield
+            return
+
+        def forward() -> None:
+            with os.fdopen(r, "rb", buffering=0) as src:
+                pending = b""
+                while True:
+                    chunk = src.read(65536)
+                    if not chunk:
+                        break
+                    pending += chunk
+                    *lines, pending = pending.split(b"\n")
+                    for line in lines:
+                        if not noise.match(line):
+                            os.write(saved, line + b"\n")
+                if pending and not noise.match(pending):
+                    os.write(saved, pending)
+
+        reader = threading.Thread(target=forward, name="ugview-stderr-filter", daemon=True)
+        reader.start()
+        os.dup2(w, 2)
+        os.close(w)
+        try:
+            yield
+        finally:
+            import sys
+
+            with contextlib.suppress(Exception):
+                sys.stderr.flush()
+            os.dup2(saved, 2)  # the pipe's last writer closes: the reader drains and stops
+            reader.join(timeout=5)
+            os.close(saved)
+
+    return filtered()

@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from viewer.errors import UgviewError, deferred_signals
+from viewer.errors import UgviewError, deferred_signals, quiet_compiler_noise
 
 if TYPE_CHECKING:  # pyopencl's types; the module itself is imported lazily (_cl)
     import pyopencl as cl_t
@@ -294,7 +294,7 @@ class Runtime:
                 src = (kernels_dir() / f"{name}.cl").read_text()
                 opts = [f"-I{kernels_dir()}"] + [f"-D{k}={v}" for k, v in sorted((defines or {}).items())]
                 try:
-                    with deferred_signals():  # an interrupt waits for the build (no stray clang errors)
+                    with deferred_signals(), quiet_compiler_noise():  # no stray "1 error generated."
                         prg = cl.Program(self.context, src).build(options=opts)
                 except cl.RuntimeError as e:
                     raise RuntimeError(f"OpenCL build of kernels/{name}.cl failed:\n{e}") from None
