@@ -14,7 +14,7 @@ efficiency at 16, 64 and 256 ranks.
   consecutive finished tiles being the tile's cost, plus the per-rank set-up (eye space, sort,
   binning in core; the metacell screen boxes out of core) that every rank repeats.
 * **The model** (assumptions in the written section): every rank pays the set-up; the chunks of
-  :func:`viewer.render.mpi.chunks_of` go to whichever rank is free first, heaviest first within
+  :func:`viewer.render.mpi.chunks_by_weight` go to whichever rank is free first, heaviest first within
   the window of bands (the dispatch of rank 0); a chunk costs its tiles' measured costs, an assumed network overhead, and out of core
   the reads of the metacells its tiles meet beyond what one process reads; x64 and x512 scale the
   costs by their cell count over x8's. Its 2-rank prediction is printed beside the measurement.
@@ -169,10 +169,10 @@ def tile_costs(src: Path, method: str, size: int, tile: int | None = None) -> di
 def chunk_reads(m: dict, ranks: int) -> list[float]:
     """Out of core, per chunk: the bytes of the metacells its tiles meet (each chunk reads its own:
     no reuse between a rank's chunks, an upper bound once chunks of one rank are far apart)."""
-    from viewer.render.mpi import chunks_of
+    from viewer.render.mpi import chunks_by_weight
 
     out = []
-    for a, b in chunks_of(len(m["costs"]), m["ntx"], ranks):
+    for a, b in chunks_by_weight(m["weights"], m["ntx"], ranks):
         ks = np.unique(np.concatenate([np.asarray(m["lists"][t], int) for t in range(a, b)] + [np.zeros(0, int)]))
         out.append(float(m["nbytes"][ks].sum()))
     return out
@@ -184,11 +184,11 @@ def simulate(m: dict, ranks: int, scale: float = 1.0) -> tuple[float, float]:
     bands ahead of the first incomplete band (waiting when none is); a chunk costs its tiles'
     measured costs, :data:`CHUNK_OVERHEAD`, and out of core the reads of its metacells beyond the
     single process's share (``bytes_read`` of one process spread over the chunks)."""
-    from viewer.render.mpi import chunks_of, window_bands
+    from viewer.render.mpi import chunks_by_weight, window_bands
 
     costs = [c * scale for c in m["costs"]]
     ntx = m["ntx"]
-    chunks = chunks_of(len(costs), ntx, ranks)
+    chunks = chunks_by_weight(m["weights"], ntx, ranks)
     extra = [0.0] * len(chunks)
     total_bytes = float(m["bytes_read"])
     if "lists" in m and ranks > 1:
@@ -258,8 +258,10 @@ def main() -> None:
 
     work = WORK / "zsweep"
     work.mkdir(parents=True, exist_ok=True)
-    measured, model_rows = [], []
+    saved = work / "mpi-rows.json"  # rows of earlier runs of other sets are kept and shown too
+    rows_by_set = json.loads(saved.read_text()) if saved.exists() else {}
     for level in args.sets.split(","):
+        measured, model_rows = [], []
         ugm, ugc = prepare(work, level)
         for method in args.methods.split(","):
             src = ugm if method == "zsweep" else ugc
@@ -278,34 +280,48 @@ def main() -> None:
                 one_read = src.stat().st_size / 2**20
             rss = [e["peak_rss_mb"] for e in two["ranks"]]
             cpu1 = statistics.median(r.get("cpu_seconds", 0.0) for r in runs[1])
+            cpu2 = statistics.median(sum(e["cpu_seconds"] for e in r["ranks"]) for r in runs[2])
             measured.append([level, method, f"{med[1]:.2f}", f"{cpu1:.2f}", f"{med[2]:.2f}",
                              f"{med[1] / (2 * med[2]):.2f}",
-                             f"{wall[1] / (2 * wall[2]):.2f}", f"{100 * imb:.1f} %", f"{one_read:.1f}",
+                             f"{wall[1] / (2 * wall[2]):.2f}", f"{cpu1 / cpu2:.2f}", f"{100 * imb:.1f} %",
+                             f"{one_read:.1f}",
                              " / ".join(f"{b:.1f}" for b in per_rank), " / ".join(f"{m:.0f}" for m in rss),
                              two["mpi"]["chunks"]])
             # ----- the model, from this set's measured tile costs (one thread, this process)
             for m in [tile_costs(src, method, args.size)] + ([tile_costs(src, method, args.size, 32)]
                                                              if method == "ooc" else []):
                 model_rows += model(m, level, method)
+        rows_by_set[level] = {"measured": measured, "model": model_rows, "repeats": args.repeats}
+        saved.write_text(json.dumps(rows_by_set, indent=1))
+    measured = [r for v in rows_by_set.values() for r in v["measured"]]
+    model_rows = [r for v in rows_by_set.values() for r in v["model"]]
+    repeats = ", ".join(f"{k}: {v['repeats']}" for k, v in rows_by_set.items())
     body = f"""Machine: {machine()}; **shared with 5 other agents** (2 cores), so every time is noisy:
-medians of {args.repeats} interleaved runs, 1 and 2 ranks measured in the same run. 1 rank = plain
+medians of interleaved runs ({repeats}), 1 and 2 ranks measured in the same run. 1 rank = plain
 `ugview render` (no MPI), 2 ranks = `mpiexec -n 2 ugview render` (MPICH 5 from the `mpich` wheel),
 both at one PoCL thread a rank (`POCL_MAX_PTHREAD_COUNT=1`), {args.size} x {args.size}, `--memory`
 {MEMORY['zsweep']} in core and {MEMORY['ooc']} out of core. Efficiency = T1 / (2 T2) on the render's
 `seconds` (`--stats`), and on the whole command's wall time (start-up and reading included).
 CPU s (1): the 1-rank run's process CPU time, all threads: above T1 where its prefetch
 threads (out of core) or binning thread (in core) used the second core, which 2 ranks cannot.
+Work eff. (CPU): that CPU time over the 2 ranks' CPU time summed over their renders (what the
+distribution adds in work: the repeated set-up, re-read metacells, messages, the sleeps of
+waiting ranks), less sensitive to the other agents' load than the times.
 Imbalance: max / mean - 1 of the ranks' busy seconds. MB read: the metacell bytes (out of core) or
 the .ugm (in core, every rank reads it all).
 
-{markdown_table(["set", "method", "T1 s", "CPU s (1)", "T2 s", "efficiency", "eff. (wall)", "imbalance", "MB read (1)",
+{markdown_table(["set", "method", "T1 s", "CPU s (1)", "T2 s", "efficiency", "eff. (wall)", "work eff. (CPU)",
+                 "imbalance", "MB read (1)",
                  "MB read per rank (2)", "peak RSS MB per rank", "chunks"], measured)}
 
 **Model** (fitted to this run's measured per-tile costs at one thread, `benchmarks/mpi.py`),
 predicted efficiency beside the paper's parallel ZSweep ({PAPER}). Assumptions: (1) every rank
 repeats the set-up (in core: eye space, depth sort and binning of the whole mesh; out of core: the
-metacells' screen boxes and tile lists), the serial part; (2) chunks of consecutive tiles
-(`chunks_of`: at least 8 a rank, at most 16 tiles) go to the first free rank, the heaviest first by
+metacells' screen boxes and tile lists), the serial part; in core a chunk's tiles are listed when it
+comes (in the measured tile costs: the first tile of a band pays the band's pass over the cells, as
+a rank's first chunk in a band does); (2) chunks of consecutive tiles
+(`chunks_by_weight`: at least 8 a rank, at most 16 tiles, none heavier than 1/(8 N) of the
+estimated total unless a single tile is) go to the first free rank, the heaviest first by
 the dispatcher's estimate (cells listed in core, metacell cells out of core) among those within the
 window of bands rank 0 may buffer (all 32 bands in core at 2G, 8 of 16 out of core at 64M);
 (3) a chunk costs the sum of its tiles' measured costs (each measured as a launch of its own, so

@@ -305,6 +305,7 @@ def test_dispatch_window_and_heaviest_first():
     weights = np.zeros(16)
     weights[[2, 5]] = [10, 20]  # tile 5 (band 1) is the heaviest, then tile 2 (band 0)
     m.set_weights(weights)
+    assert m.chunks == M.chunks_by_weight(weights, 4, 2)
     taken = []
     while (c := m.take()) not in (None, False):
         taken.append(c[0])
@@ -317,3 +318,26 @@ def test_dispatch_window_and_heaviest_first():
     assert m.emitted == 2 and sink.next_row == 32
     assert m.take() is not False  # the window moved on
     assert sink.array[20, 20, 0] == 5 and sink.array[0, 0, 0] == 0
+
+
+@pytest.mark.parametrize("width,height,tile", [(128, 128, 16), (100, 70, 16), (64, 64, 7)])
+def test_chunk_lists_equal_the_whole_tile_lists(width, height, tile):
+    """A rank's per-chunk lists (chunks straddling bands included) and the dispatcher's weights are
+    what one process's tile_lists gives those tiles."""
+    from viewer.model import Camera
+    from viewer.preprocess.generate import demo_mesh
+    from viewer.render import zsweep as Z
+    from viewer.render.sweep import eye_vertices, tile_lists
+
+    mesh = demo_mesh(3000)
+    cam = Camera.reset_to(mesh.bounds).azimuth(30)
+    ev, c4 = eye_vertices(cam, mesh.points, mesh.scalar), mesh.cells.astype(np.int32)
+    ranges, order = Z.bin_cells(cam, ev, c4, tile, width, height), Z.sweep_order(ev, c4)[1]
+    ntx, nty = -(-width // tile), -(-height // tile)
+    cells, offsets = tile_lists(ranges, order, ntx, nty)
+    assert (M.tile_weights(ranges, ntx, nty) == np.diff(offsets)).all()
+    lists = M.ChunkLists(ranges, order, ntx)
+    for ranks in (1, 3, 7):
+        for a, b in M.chunks_of(ntx * nty, ntx, ranks):
+            cc, oo = lists(a, b)
+            assert (cc == cells[offsets[a]:offsets[b]]).all() and (oo == offsets[a:b + 1] - offsets[a]).all()

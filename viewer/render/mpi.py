@@ -5,7 +5,8 @@ many more than ranks, and the ranks take them dynamically:
 
 * **tiles in chunks**: the tiles in row-band order are cut into chunks of up to
   :data:`MAX_CHUNK` consecutive tiles (neighbours along a band), at least
-  :data:`CHUNKS_PER_RANK` chunks a rank; a rank sweeps a whole chunk before it
+  :data:`CHUNKS_PER_RANK` chunks a rank, and cut further where the tiles are heavy
+  (:func:`chunks_by_weight`); a rank sweeps a whole chunk before it
   takes the next, so its consecutive tiles reuse its resident metacells
   (out of core) and one kernel launch covers a chunk (in core);
 * **rank 0 dispatches** the chunks to whichever rank asks first, the heaviest first by an
@@ -272,6 +273,30 @@ def chunks_of(n_tiles: int, ntx: int, ranks: int) -> list[tuple[int, int]]:
     return [(a, min(a + size, n_tiles)) for a in range(0, n_tiles, size)]
 
 
+def chunks_by_weight(weights: np.ndarray, ntx: int, ranks: int) -> list[tuple[int, int]]:
+    """:func:`chunks_of` cut further where the estimated weights are heavy: a chunk ends before it
+    would weigh more than ``total / (CHUNKS_PER_RANK * ranks)`` (a tile heavier than that is a
+    chunk of its own), so that heaviest-first dispatch can balance the ranks.
+
+    >>> chunks_by_weight(np.array([1, 1, 1, 1, 9, 1, 1, 1.]), 8, 1)
+    [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 6), (6, 7), (7, 8)]
+    >>> chunks_by_weight(np.array([1, 1, 1, 1, 8, 1, 1, 1.]), 8, 1)[:1]
+    [(0, 1)]
+    """
+    w = np.asarray(weights, np.float64) + 1.0  # a tile costs something even when empty
+    cap = w.sum() / max(1, CHUNKS_PER_RANK * ranks)
+    out = []
+    for a, b in chunks_of(len(w), ntx, ranks):
+        start, acc = a, 0.0
+        for t in range(a, b):
+            if t > start and acc + w[t] > cap:
+                out.append((start, t))
+                start, acc = t, 0.0
+            acc += w[t]
+        out.append((start, b))
+    return out
+
+
 def window_bands(width: int, tile: int, n_bands: int, memory: int) -> int:
     """Bands rank 0 may buffer ahead of the first incomplete one: an eighth of ``memory``, at least 2."""
     band = tile * width * 16
@@ -309,7 +334,11 @@ class Master:
     def set_weights(self, weights: np.ndarray) -> None:
         """Estimated cost of every tile (cells listed in core, metacell cells out of core): from now
         on the heaviest chunk within the window goes first (longest-processing-time order)."""
+        if self.next:  # chunks already handed out keep their cut
+            raise RuntimeError("set_weights after the dispatch began")
         w = np.asarray(weights, np.float64)
+        self.chunks = chunks_by_weight(w, self.ntx, self.comm.Get_size())
+        self.order = list(range(len(self.chunks)))
         self.cost = [float(w[a:b].sum()) + (b - a) for a, b in self.chunks]
 
     def take(self) -> tuple[int, int] | None | Literal[False]:
@@ -621,7 +650,6 @@ def _ooc_rank(path: Path, camera: Any, tf: Any, width: int, height: int, tile: i
     from viewer.render.prefetch import Prefetcher
     from viewer.render.sweep import TileSweeper
 
-    O.limit_allocator_slack()
     with MetacellFile(path) as f:
         st.cells, st.metacells_total, st.bytes_read = int(f.meta.get("n_cells", 0)), len(f.index), 0
         budget, step = O.check_budget(f, memory, tile, prefetch)
@@ -733,6 +761,7 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
         budget = max(memory // 2, memory - master.window * the_tile * width * 16)
     barrier(comm)
     t_render = time.perf_counter()
+    cpu_render = time.process_time()
     error: BaseException | None = None
     try:
         if method == "zsweep":
@@ -763,7 +792,8 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
         w.end()
     seconds = time.perf_counter() - t_render
     entry = {"rank": rank, "host": socket.gethostname(), "seconds": round(seconds, 4),
-             "busy_seconds": round(max(0.0, seconds - src.waited[0]), 4), "tiles": src.count,
+             "busy_seconds": round(max(0.0, seconds - src.waited[0]), 4),
+             "cpu_seconds": round(time.process_time() - cpu_render, 4), "tiles": src.count,
              "cells_read": int(st.get("cells_read", 0)), "bytes_read": int(st.bytes_read),
              "peak_rss_mb": round(peak_rss_mb(), 1)}
     counters = {k: st.get(k, 0) for k in SUMMED}
