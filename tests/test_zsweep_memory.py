@@ -25,7 +25,8 @@ CHILD = textwrap.dedent("""
     import json, resource, sys
     from viewer.model import Camera, TransferFunction
     from viewer.render.image import NpySink
-    from viewer.render.ooc import render_ooc
+    from viewer.render.ooc import limit_allocator_slack, render_ooc
+    limit_allocator_slack()  # as `ugview render` sets it (viewer.cli._process_settings)
     ugc, cam, tf, w, h, budget, out = sys.argv[1:8]
     cam, tf = Camera.load(cam), TransferFunction.load(tf)
     st = {}

@@ -145,6 +145,34 @@ def _warnings_as_lines() -> None:
     warnings.simplefilter("always", UgviewWarning)
 
 
+PREPROCESS_COMMANDS = ("normalize", "metacells", "generate")
+RENDER_COMMANDS = ("render", "composite", "animate", "view")
+
+
+def _process_settings(args: argparse.Namespace) -> None:
+    """The process-wide settings a command runs with, made here only (the library, called from
+    Python, leaves the process as it finds it): the quiet flag of the progress bars; glibc's
+    allocator (a fixed mmap threshold, so freed buffers go back to the system and the RSS stays
+    near the memory budget: 128 KiB for the external sorts of preprocessing, 1 MiB and two heaps
+    for rendering, see ``viewer.render.ooc.limit_allocator_slack``); and for the window a 1 ms GIL
+    switch interval (render workers run Python between kernel launches; with the default 5 ms a
+    frame could wait several intervals for the GIL)."""
+    from viewer.progress import set_quiet
+
+    set_quiet(bool(getattr(args, "quiet", False)))
+    command = getattr(args, "command", None)
+    if command in PREPROCESS_COMMANDS:
+        from viewer.commands.preprocess import return_freed_memory
+
+        return_freed_memory()
+    elif command in RENDER_COMMANDS:
+        from viewer.render.ooc import limit_allocator_slack
+
+        limit_allocator_slack()
+    if command == "view":
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one ``ugview`` command; the exit status (0, 2 for a user error, 130 when interrupted).
 
@@ -167,9 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         _signals(_raise_interrupt)
     try:
         _warnings_as_lines()
-        if hasattr(args, "quiet"):
-            from viewer.progress import set_quiet
-            set_quiet(bool(args.quiet))
+        _process_settings(args)
         return int(args.func(args) or 0)
     except UgviewError as e:
         print(f"ugview: error: {e}", file=sys.stderr)

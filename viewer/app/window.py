@@ -11,7 +11,6 @@ drawing; tests drive it frame by frame with synthetic events.
 from __future__ import annotations
 
 import queue
-import sys
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -65,11 +64,8 @@ class ViewerApp:
     def __init__(self, scene: Scene, session: Session, *, visible: bool = True,
                  backend: RenderBackend | None = None, coarse_factor: int = 4, settle: float = 0.12) -> None:
         _no_tqdm_monitor()
-        # Render workers run Python between kernel launches; with the default 5 ms GIL switch
-        # interval a frame could wait several intervals for the GIL (frames over 33 ms while an
-        # out-of-core render streamed). 1 ms keeps the UI thread's waits short.
-        self._switch_interval = sys.getswitchinterval()
-        sys.setswitchinterval(min(self._switch_interval, 0.001))
+        # `ugview view` runs with a 1 ms GIL switch interval (viewer.cli._process_settings): frames
+        # went over 33 ms at the default 5 ms while an out-of-core render streamed
         self.scene = scene
         self.session = session
         # what is shown, changed only through the model's actions (panels, input handlers, scripts)
@@ -457,7 +453,6 @@ class ViewerApp:
         if self.closed:
             return
         self.closed = True
-        sys.setswitchinterval(self._switch_interval)
         self.exporter.cancel()
         self.scheduler.close()
         self._prep_pool.shutdown(wait=True, cancel_futures=True)

@@ -249,7 +249,6 @@ def subdivided_counts(n_points: int, n_cells: int, levels: int) -> tuple[int, in
 
 def cmd_normalize(args: argparse.Namespace) -> int:
     stop_cleanly_on_sigterm()
-    return_freed_memory()
     from viewer.errors import install_warning_printer
     from viewer.preprocess.normalize import normalize
 
@@ -268,7 +267,6 @@ def cmd_normalize(args: argparse.Namespace) -> int:
 
 def cmd_metacells(args: argparse.Namespace) -> int:
     stop_cleanly_on_sigterm()
-    return_freed_memory()
     from viewer.errors import install_warning_printer
     from viewer.preprocess.metacells import build_metacells
 
@@ -311,7 +309,6 @@ MAX_SUBDIVIDED_VERTICES = 1 << 32  # edge keys a * n + b are uint64
 
 def cmd_subdivide(args: argparse.Namespace) -> int:
     stop_cleanly_on_sigterm()
-    return_freed_memory()
     from viewer.errors import install_warning_printer
     from viewer.preprocess.subdivide import subdivide
 

@@ -233,7 +233,6 @@ def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction,
 
     t_start = time.perf_counter()
     cpu_start = time.process_time()
-    limit_allocator_slack()
     rt = runtime or get_runtime()
     snap = rt.counters.snapshot()
     tile = int(tile or default_tile(rt))
