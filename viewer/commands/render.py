@@ -400,15 +400,28 @@ def cmd_composite(args: argparse.Namespace) -> int:
 
 
 def cmd_devices(args: argparse.Namespace) -> int:
-    from viewer.render.cl import INSTALL_HINT, choose_device, describe_device, list_devices
+    from viewer.render.cl import (
+        GPU_LOCAL,
+        INSTALL_HINT,
+        choose_device,
+        default_variant,
+        describe_device,
+        list_devices,
+        variant_from_env,
+    )
 
     devices = list_devices()
     if not devices:
         raise UgviewError(INSTALL_HINT)
     chosen = choose_device()
+    forced = variant_from_env()
     for key, dev in devices:
         mark = "*" if dev == chosen else " "
         mem = getattr(dev, "global_mem_size", 0) / (1 << 30)
+        variant = forced or default_variant(dev)
+        local = 1 if variant == "cpu" else GPU_LOCAL
         print(f"{mark} {key}  {describe_device(dev)}  {getattr(dev, 'max_compute_units', '?')} units, "
-              f"{mem:.1f} GiB")
+              f"{mem:.1f} GiB, {variant} kernels (work-groups of {local})")
+    if forced:
+        print(f"(UGVIEW_CL_VARIANT={forced} chooses the kernel variant for every device)")
     return 0
