@@ -1,4 +1,4 @@
-// Exact emission-absorption integration of one ray segment (DESIGN.md section 2).
+// Exact emission-absorption integration of one ray segment (docs/design.md section 2).
 //
 // Inside a cell the scalar is linear along the ray, so a segment is given by
 // (s_front, s_back, length). The transfer function table holds the union of the

@@ -1,4 +1,4 @@
-// MIR step 3 (DESIGN.md section 4): composite each pixel's sorted segments.
+// MIR step 3 (docs/design.md section 4): composite each pixel's sorted segments.
 //
 // One work item per pixel of a run of consecutive pixels [pix0, pix0 + npix).
 // The records (sorted by pixel, then z_front) may be any contiguous piece of

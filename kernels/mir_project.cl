@@ -1,4 +1,4 @@
-// MIR step 1 (DESIGN.md section 4): project cells of the normalized file to pixel segments.
+// MIR step 1 (docs/design.md section 4): project cells of the normalized file to pixel segments.
 //
 // One work item per cell. The cell's 4 vertices (x, y, z, s) go to eye space
 // with the camera basis passed as floats, by the same instruction sequence for

@@ -1,4 +1,4 @@
-// ZSweep batched for data-parallel kernels (DESIGN.md section 4), one work-group per screen tile.
+// ZSweep batched for data-parallel kernels (docs/design.md section 4), one work-group per screen tile.
 //
 // Cells come packed: float16 = 4 vertices x (x_eye, y_eye, z_eye, s), the 4 vertices in
 // increasing global vertex id. The canonical face order of ug_tet_setup then only needs the

@@ -1,4 +1,4 @@
-"""The architecture: arrows point one way, app -> render -> preprocess -> io -> model (DESIGN.md section 5)."""
+"""The architecture: arrows point one way, app -> render -> preprocess -> io -> model (docs/design.md section 5)."""
 
 from __future__ import annotations
 

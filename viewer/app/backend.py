@@ -3,7 +3,7 @@
 Runs on the render worker only. Picks the method like ``ugview render
 --method auto``; keeps the last :class:`MirView` so that a transfer-function
 edit with a still camera re-composites the cached sorted intersections
-instead of re-projecting the mesh (DESIGN.md section 4, MIR step 3).
+instead of re-projecting the mesh (docs/design.md section 4, MIR step 3).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The one container behind every ugview file format (DESIGN.md section 3).
+"""The one container behind every ugview file format (docs/design.md section 3).
 
 Layout, all little-endian::
 

@@ -1,4 +1,4 @@
-"""The indexed mesh file ``.ugm`` (DESIGN.md section 3), a container of kind ``ugm``, version 2.
+"""The indexed mesh file ``.ugm`` (docs/design.md section 3), a container of kind ``ugm``, version 2.
 
 Arrays, in this order:
 

@@ -1,6 +1,6 @@
 """A camera with VTK's semantics, so one JSON gives the same view in VTK and here.
 
-Conventions (DESIGN.md section 2): perspective with a *vertical* view angle in
+Conventions (docs/design.md section 2): perspective with a *vertical* view angle in
 degrees, or parallel projection with ``parallel_scale`` = half the view height
 in world units; pixel (i, j) is sampled through its centre (i + 0.5, j + 0.5);
 row 0 is the top row of the image.

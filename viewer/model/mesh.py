@@ -1,4 +1,4 @@
-"""The indexed tetrahedral mesh every layer shares (DESIGN.md section 2)."""
+"""The indexed tetrahedral mesh every layer shares (docs/design.md section 2)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Transfer functions with VTK's unstructured-grid integrator semantics (DESIGN.md section 2).
+"""Transfer functions with VTK's unstructured-grid integrator semantics (docs/design.md section 2).
 
 Colour c(s) and opacity alpha(s) are piecewise linear over the scalar, clamped
 to their end values outside their control points (VTK's default clamping).

@@ -1,4 +1,4 @@
-"""One external merge sort for every out-of-core pass (DESIGN.md section 3).
+"""One external merge sort for every out-of-core pass (docs/design.md section 3).
 
 Normalization, metacell construction, subdivision and the MIR renderer's
 intersection sort all sort NumPy structured records that may not fit in

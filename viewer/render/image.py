@@ -12,7 +12,7 @@ appears only when ``close()`` succeeds; ``abort()`` (or leaving the ``with``
 block by an exception, e.g. :class:`viewer.render.Cancelled`) removes the
 partial file.
 
-Saving (render_api.md): PNG RGB is ``rgb + (1 - alpha) * background`` in
+Saving (docs/design.md section 2): PNG RGB is ``rgb + (1 - alpha) * background`` in
 8 bits; PNG RGBA stores straight alpha (``rgb / alpha``); ``.npy`` stores the
 float32 premultiplied RGBA as it is.
 

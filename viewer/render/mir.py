@@ -1,4 +1,4 @@
-"""MIR, memory-insensitive rendering (Farias & Silva 2001; DESIGN.md section 4), on OpenCL.
+"""MIR, memory-insensitive rendering (Farias & Silva 2001; docs/design.md section 4), on OpenCL.
 
 1. **Project** (``kernels/mir_project.cl``, driven by :mod:`viewer.render.mir_build`):
    the normalized ``.ugn`` file is streamed in chunks of cells; per chunk a

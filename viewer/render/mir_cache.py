@@ -1,6 +1,6 @@
 """The MIR cache: normalized meshes and sorted intersection files, keyed by content.
 
-A **cache entry** is the sorted intersection file of one view (DESIGN.md
+A **cache entry** is the sorted intersection file of one view (docs/design.md
 section 4): a container of kind ``'mir'`` (magic ``UGVMIRX``), version
 :data:`VERSION`, with
 

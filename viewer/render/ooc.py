@@ -1,4 +1,4 @@
-"""Out-of-core ZSweep over metacells (DESIGN.md section 4; Farias & Silva 2001, "Out-of-core ZSweep").
+"""Out-of-core ZSweep over metacells (docs/design.md section 4; Farias & Silva 2001, "Out-of-core ZSweep").
 
 Per view, from the metacell index alone: every metacell's bounding box is
 projected (its 8 corners) to a screen rectangle and to the eye depths of its

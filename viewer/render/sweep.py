@@ -1,4 +1,4 @@
-"""The tile sweep shared by in-core and out-of-core ZSweep (DESIGN.md section 4).
+"""The tile sweep shared by in-core and out-of-core ZSweep (docs/design.md section 4).
 
 The sweep itself runs on the device: ``zs_sweep`` of ``kernels/zsweep.cl``
 takes *jobs* (a pixel rectangle and a range of packed cells sorted by the

@@ -1,4 +1,4 @@
-"""In-core ZSweep, batched for data-parallel kernels (DESIGN.md section 4; Farias & Silva 2001).
+"""In-core ZSweep, batched for data-parallel kernels (docs/design.md section 4; Farias & Silva 2001).
 
 The whole indexed mesh is in memory. Per view:
 
