@@ -104,7 +104,7 @@ def deferred_signals() -> contextlib.AbstractContextManager[None]:
     return block()
 
 
-def quiet_compiler_noise():  # type: ignore[no-untyped-def]
+def quiet_compiler_noise() -> contextlib.AbstractContextManager[None]:
     """A context manager that drops a kernel compiler's stray summary lines from stderr.
 
     An interrupt during an OpenCL build makes LLVM's signal handler remove the compiler's
@@ -112,7 +112,6 @@ def quiet_compiler_noise():  # type: ignore[no-untyped-def]
     (fd 2) by itself; the build's real errors reach us in the exception. While the block
     runs, fd 2 goes through a pipe whose reader forwards every other line unchanged.
     """
-    import contextlib
     import os
     import re
     import threading
@@ -120,7 +119,7 @@ def quiet_compiler_noise():  # type: ignore[no-untyped-def]
     noise = re.compile(rb"^\d+ (warning|error)s? (and \d+ (warning|error)s? )?generated\.\s*$")
 
     @contextlib.contextmanager
-    def filtered():  # type: ignore[no-untyped-def]
+    def filtered() -> Iterator[None]:
         try:
             saved = os.dup(2)
             r, w = os.pipe()

@@ -193,6 +193,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
             else:
                 image = render(target, cam, tf, w, h, method=args.method, memory=args.memory,
                                cache_dir=args.cache, hint=hint)
+                assert image is not None  # no sink: the image comes back
                 writer.add(np.ascontiguousarray(to_rgb8(image, tf.background)))
             if progress is not None:
                 progress.update(1)

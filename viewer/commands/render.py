@@ -257,8 +257,8 @@ def _write_stats(path: str | None, stats: RenderStats) -> None:
         return
     from viewer.io.atomic import atomic_file
 
-    with atomic_file(path, "w") as f:
-        f.write(json.dumps(stats.as_dict(), indent=1, default=str) + "\n")
+    with atomic_file(path) as f:
+        f.write((json.dumps(stats.as_dict(), indent=1, default=str) + "\n").encode())
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -303,7 +303,8 @@ def cmd_render(args: argparse.Namespace) -> int:
     cam = _camera(args, session, info["bounds"])
     tf = _tf(args, session, info)
     source: Any = path
-    if _extent(info["bounds"]) is not None and not MIN_EXTENT <= _extent(info["bounds"]) <= MAX_EXTENT \
+    extent = _extent(info["bounds"])
+    if extent is not None and not MIN_EXTENT <= extent <= MAX_EXTENT \
             and info.get("kind") not in ("ugn", "ugc"):  # (cells without indices: refused below)
         source, cam, tf = unit_size(args.input, info["bounds"], cam, tf)
     check_scale(source.bounds if not isinstance(source, (str, Path)) else info["bounds"], cam)
