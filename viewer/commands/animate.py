@@ -25,7 +25,7 @@ MOVIE_EXTRA = "pip install 'ugview[movie]'"
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``animate``."""
-    from viewer.commands.render import _common
+    from viewer.commands.render import common_args
 
     p = sub.add_parser("animate", help="render every time step (or an orbit) to PNG frames or an MP4",
                        description="One frame per time step of a .ugm (--steps), or per angle of a camera "
@@ -44,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tf", metavar="TF.json", help="transfer function JSON (default: over every frame's range)")
     p.add_argument("--size", default=None, metavar="WxH", help="frame size (default 512x512)")
     p.add_argument("--fps", type=finite_float, default=10.0, metavar="F", help="MP4 frames a second (10)")
-    _common(p)
+    common_args(p)
     p.add_argument("-o", "--output", required=True, metavar="DIR|movie.mp4",
                    help="a folder for frame_0000.png ..., or an .mp4 file")
     p.set_defaults(func=cmd_animate)
@@ -150,7 +150,7 @@ class _Movie:
 def cmd_animate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from viewer.commands.render import _camera, _tf, parse_size
+    from viewer.commands.render import camera_of_args, parse_size, tf_of_args
     from viewer.io.atomic import check_outputs
     from viewer.progress import bar
     from viewer.render.dispatch import render, select_input
@@ -170,8 +170,8 @@ def cmd_animate(args: argparse.Namespace) -> int:
     _, info = _resolve(first, args.method, args.cache, args.memory, progress=not args.quiet)
     if series_range is not None:
         info = dict(info, scalar_range=list(series_range))
-    base = _camera(args, {}, info["bounds"])
-    tf = _tf(args, {}, info)
+    base = camera_of_args(args, {}, info["bounds"])
+    tf = tf_of_args(args, {}, info)
     writer = _Movie(out, w, h, args.fps) if movie else None
     ok = False
     progress = bar(len(frames), "frames", unit="frame") if not args.quiet else None

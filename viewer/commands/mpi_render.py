@@ -41,7 +41,7 @@ def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
         return first if rank == 0 else rest
 
     def setup() -> tuple[dict, int, int]:
-        session = R._load_session(args.session)
+        session = R.load_session_dict(args.session)
         if not args.input and session.get("input"):
             args.input = str(Path(args.session).resolve().parent / session["input"])
         if not args.input:
@@ -65,13 +65,13 @@ def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
     if select is not None and any(getattr(args, k, None) is not None for k in ("field", "step", "time")):
         args.input = in_turn(lambda: select(args.input, args.field, args.step, args.time, args.cache))
 
-    path, info = in_turn(lambda: R._resolve_input(args, args.memory))
+    path, info = in_turn(lambda: R.resolve_args_input(args, args.memory))
 
     def choose() -> tuple[Any, Any, str]:
         from viewer.render.renderers import choose_method
 
-        cam = R._camera(args, session, info["bounds"])
-        tf = R._tf(args, session, info)
+        cam = R.camera_of_args(args, session, info["bounds"])
+        tf = R.tf_of_args(args, session, info)
         chosen = choose_method(args.method, info["kind"], info["cells"], info["points"], args.memory)
         M.check_method(chosen)
         return cam, tf, chosen
@@ -122,7 +122,7 @@ def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
                 sink.close()
                 stats.seconds_with_setup = time.perf_counter() - t0
                 stats.output = str(args.output)
-                R._write_stats(args.stats, stats)
+                R.write_stats(args.stats, stats)
 
         M.phase(comm, close_outputs)
     except BaseException:
@@ -132,6 +132,6 @@ def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
     finally:
         M.stop_watching(watcher)
     if rank == 0:
-        R._summary(args, stats, w, h)
+        R.print_summary(args, stats, w, h)
         sys.stdout.flush()  # before MPI finalizes at exit
     return 0

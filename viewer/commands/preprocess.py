@@ -73,7 +73,7 @@ def _physical_memory() -> int | None:
         return None
 
 
-def _fmt_bytes(n: float) -> str:
+def fmt_bytes(n: float) -> str:
     for unit, size in (("T", 1 << 40), ("G", 1 << 30), ("M", 1 << 20), ("K", 1 << 10)):
         if n >= size:
             return f"{n / size:.3g}{unit}"
@@ -84,10 +84,10 @@ def checked_memory(memory: int) -> int:
     """The budget to use: raised to :data:`MIN_MEMORY` with a warning; more than the RAM is an error."""
     ram = _physical_memory()
     if ram is not None and memory > ram:
-        raise UgviewError(f"--memory {_fmt_bytes(memory)} is more than this machine's memory "
-                          f"({_fmt_bytes(ram)}); the budget must fit in RAM")
+        raise UgviewError(f"--memory {fmt_bytes(memory)} is more than this machine's memory "
+                          f"({fmt_bytes(ram)}); the budget must fit in RAM")
     if memory < MIN_MEMORY:
-        print(f"ugview: warning: --memory {_fmt_bytes(memory)} is below the minimum of 1M; using 1M",
+        print(f"ugview: warning: --memory {fmt_bytes(memory)} is below the minimum of 1M; using 1M",
               file=sys.stderr)
         return MIN_MEMORY
     return memory
@@ -225,8 +225,8 @@ def check_space(out: Path, need: int, what: str) -> None:
     folder = out.parent if str(out.parent) else Path(".")
     free = _free_bytes(folder)
     if free is not None and need > free:
-        raise UgviewError(f"{out}: {what} needs at least {_fmt_bytes(need)} but {folder} has only "
-                          f"{_fmt_bytes(free)} free")
+        raise UgviewError(f"{out}: {what} needs at least {fmt_bytes(need)} but {folder} has only "
+                          f"{fmt_bytes(free)} free")
 
 
 def subdivided_counts(n_points: int, n_cells: int, levels: int) -> tuple[int, int]:
@@ -295,7 +295,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     ram = _physical_memory()
     if ram is not None and args.cells * DEMO_BYTES_PER_CELL > ram:
         raise UgviewError(f"--cells {args.cells:,}: the demo mesh is made in memory and would need about "
-                          f"{_fmt_bytes(args.cells * DEMO_BYTES_PER_CELL)} ({_fmt_bytes(ram)} here); "
+                          f"{fmt_bytes(args.cells * DEMO_BYTES_PER_CELL)} ({fmt_bytes(ram)} here); "
                           "make a smaller one and use `ugview generate subdivide` to grow it")
     check_space(out, 32 * args.cells, f"a demo mesh of {args.cells:,} cells")
     mesh = _guard(out, lambda: demo_mesh(args.cells))

@@ -50,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--format", choices=("png", "npy"), default=None, help="default: from the output name")
     p.add_argument("--session", metavar="FILE", help="viewer session JSON (camera, transfer function, size)")
     add_selection(p)
-    _common(p)
+    common_args(p)
     p.add_argument("--print-entry", action="store_true",
                    help="print only the MIR cache entry's path (what 'ugview composite' takes); needs --method mir")
     p.add_argument("-o", "--output", required=True, metavar="OUT.png")
@@ -66,7 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tf", required=True, metavar="TF.json", help="the new transfer function JSON")
     p.add_argument("--alpha", action="store_true", help="PNG with straight alpha instead of the background")
     p.add_argument("--format", choices=("png", "npy"), default=None, help="default: from the output name")
-    _common(p)
+    common_args(p)
     p.add_argument("-o", "--output", metavar="OUT.png", help="default: ENTRY's name with .png, here")
     p.set_defaults(func=cmd_composite)
 
@@ -83,7 +83,7 @@ def add_selection(p: argparse.ArgumentParser) -> None:
     g.add_argument("--time", type=finite_float, metavar="T", help="time step of a .ugm nearest time T")
 
 
-def _common(p: argparse.ArgumentParser, cache: bool = True) -> None:
+def common_args(p: argparse.ArgumentParser, cache: bool = True) -> None:
     p.add_argument("--memory", type=parse_bytes, default=64 << 20, metavar="SIZE", help="budget (64M)")
     if cache:
         p.add_argument("--cache", metavar="DIR", help="cache folder (default $XDG_CACHE_HOME/ugview)")
@@ -119,14 +119,14 @@ def method_for_size(method: str, kind: str | None, width: int, height: int, tile
     need = sweep_image_bytes(width, height, tile)
     if need <= memory:
         return method
-    from viewer.commands.preprocess import _fmt_bytes
+    from viewer.commands.preprocess import fmt_bytes
 
     if method == "auto" and kind != "ugc":
         return "mir"
     if method in ("zsweep", "ooc") or kind == "ugc":
         raise UgviewError(f"--size {width}x{height}: {method if method != 'auto' else 'ooc'} holds rows of "
-                          f"tiles and per-tile lists that need about {_fmt_bytes(need)} for this image, "
-                          f"more than --memory {_fmt_bytes(memory)}; give a larger --memory, a smaller "
+                          f"tiles and per-tile lists that need about {fmt_bytes(need)} for this image, "
+                          f"more than --memory {fmt_bytes(memory)}; give a larger --memory, a smaller "
                           "--size or --tile, or --method mir")
     return method
 
@@ -208,7 +208,7 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def _load_session(path: str | None) -> dict[str, Any]:
+def load_session_dict(path: str | None) -> dict[str, Any]:
     """The parsed ``--session``: its present keys checked strictly (viewer.model.session)."""
     from viewer.model.jsonfile import load_json
     from viewer.model.session import parse_render_session
@@ -218,7 +218,7 @@ def _load_session(path: str | None) -> dict[str, Any]:
     return load_json(path, "session file", parse_render_session)
 
 
-def _camera(args: argparse.Namespace, session: dict[str, Any], bounds: Any) -> Any:
+def camera_of_args(args: argparse.Namespace, session: dict[str, Any], bounds: Any) -> Any:
     from viewer.model import Camera
 
     if args.camera:
@@ -235,7 +235,7 @@ def _camera(args: argparse.Namespace, session: dict[str, Any], bounds: Any) -> A
     return cam
 
 
-def _tf(args: argparse.Namespace, session: dict[str, Any], info: dict[str, Any]) -> Any:
+def tf_of_args(args: argparse.Namespace, session: dict[str, Any], info: dict[str, Any]) -> Any:
     from viewer.model import TransferFunction
 
     if args.tf:
@@ -245,14 +245,14 @@ def _tf(args: argparse.Namespace, session: dict[str, Any], info: dict[str, Any])
     return TransferFunction.default(info["scalar_range"], info["bounds"])
 
 
-def _resolve_input(args: argparse.Namespace, memory: int) -> tuple[str, dict[str, Any]]:
+def resolve_args_input(args: argparse.Namespace, memory: int) -> tuple[str, dict[str, Any]]:
     """The path to render and its bounds / scalar range (importables are normalized into the cache)."""
     from viewer.render.dispatch import resolve_input
 
     return resolve_input(args.input, args.method, args.cache, memory, progress=not args.quiet)
 
 
-def _write_stats(path: str | None, stats: RenderStats) -> None:
+def write_stats(path: str | None, stats: RenderStats) -> None:
     if not path:
         return
     from viewer.io.atomic import atomic_file
@@ -281,7 +281,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     if args.method in (None, "auto", "zsweep", "ooc"):
         prewarm(lambda rt: [sweep_kernel(rt, indexed=args.method != "ooc"), sweep_kernel(rt, indexed=False)]
                 [:1 if args.method in ("zsweep", "ooc") else 2])
-    session = _load_session(args.session)
+    session = load_session_dict(args.session)
     if not args.input and session.get("input"):  # a viewer session names its input (relative: to itself)
         args.input = str(Path(args.session).resolve().parent / session["input"])
     if not args.input:
@@ -298,10 +298,10 @@ def cmd_render(args: argparse.Namespace) -> int:
     from viewer.render.dispatch import select_input
 
     args.input = select_input(args.input, args.field, args.step, args.time, args.cache)
-    path, info = _resolve_input(args, args.memory)
+    path, info = resolve_args_input(args, args.memory)
     args.method = method_for_size(args.method, info.get("kind"), w, h, args.tile, args.memory)
-    cam = _camera(args, session, info["bounds"])
-    tf = _tf(args, session, info)
+    cam = camera_of_args(args, session, info["bounds"])
+    tf = tf_of_args(args, session, info)
     source: Any = path
     extent = _extent(info["bounds"])
     if extent is not None and not MIN_EXTENT <= extent <= MAX_EXTENT \
@@ -327,15 +327,15 @@ def cmd_render(args: argparse.Namespace) -> int:
         raise
     stats.seconds_with_setup = time.perf_counter() - t0
     stats.output = str(args.output)
-    _write_stats(args.stats, stats)
+    write_stats(args.stats, stats)
     if args.print_entry:
         print(stats.cache_entry)
         return 0
-    _summary(args, stats, w, h)
+    print_summary(args, stats, w, h)
     return 0
 
 
-def _summary(args: argparse.Namespace, stats: RenderStats, w: int, h: int) -> None:
+def print_summary(args: argparse.Namespace, stats: RenderStats, w: int, h: int) -> None:
     """One line on what was written; the MIR cache entry is what ``ugview composite`` takes."""
     if args.quiet:
         return
@@ -395,8 +395,8 @@ def cmd_composite(args: argparse.Namespace) -> int:
                             width=entry.width, height=entry.height, output=str(out))
     finally:
         entry.close()
-    _write_stats(args.stats, stats)
-    _summary(args, stats, stats.width, stats.height)
+    write_stats(args.stats, stats)
+    print_summary(args, stats, stats.width, stats.height)
     return 0
 
 
