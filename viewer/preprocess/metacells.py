@@ -16,9 +16,11 @@ Everything goes through :func:`~viewer.preprocess.extsort.external_sort`:
    file, then sorted back into cell order (as in normalization), so every
    cell knows its corners' values and owners;
 3. each cell is emitted once per distinct owner of its corners, together
-   with one record per owned vertex, and everything is sorted by
-   ``(metacell, cell, slot)``; each metacell's records are then contiguous
-   and are encoded one metacell at a time.
+   with one record per owned vertex, and everything is put in
+   ``(metacell, cell, slot)`` order (the stream is in cell order already, so a
+   stable distribution into one temporary file per range of metacells does
+   it, :func:`_by_metacell`); each metacell's records are then contiguous and
+   are encoded one metacell at a time.
 
 The default ``M`` is 4096 vertices: on tetrahedra split from hex grids (about
 5 cells a vertex) a metacell is then roughly 0.5 MB, small enough to cull
@@ -229,6 +231,69 @@ def _metacell_groups(records: Iterator[np.ndarray], n_cells: int) -> Iterator[np
         yield np.concatenate(pieces)
 
 
+def _by_metacell(records: Iterator[np.ndarray], n_cells: int, n_metacells: int,
+                 plan: _Plan) -> Iterator[np.ndarray]:
+    """The records in (metacell, cell, slot) order, as the sort by ``key`` would give them.
+
+    The stream already comes in (cell, slot) order, owned vertices after all cells, so a stable
+    distribution by metacell is that sort: records are appended to one temporary file per range of
+    metacells (buffered, a share of the budget for all the buffers), then each file is read back
+    and ordered by metacell in memory, stably, or by an external sort if it is bigger than a sort's
+    share. One write and one read of the records instead of a merge sort's runs and passes (the
+    former sort of Blunt Fin x64's 2.2 GB of records was most of its build).
+    """
+    stride = np.uint64(4 * (n_cells + 1))
+    files = max(1, min(n_metacells, 256))
+    per = -(-n_metacells // files)  # metacells a file
+    buffer = max(1 << 16, plan.sort_mem // 2 // files)  # bytes pending a file before it is written
+    with private_folder(plan.tmpdir, "mcb") as tmp:
+        paths = [Path(tmp) / f"bucket{b:04d}" for b in range(files)]
+        outs = [open_exclusive(p) for p in paths]
+        counts = [0] * files
+        try:
+            pending: list[list[np.ndarray]] = [[] for _ in range(files)]
+            held = [0] * files
+            for chunk in records:
+                if not len(chunk):
+                    continue
+                bucket = (chunk["key"] // stride // np.uint64(per)).astype(np.int64)
+                order = np.argsort(bucket, kind="stable")
+                edges = np.searchsorted(bucket[order], np.arange(files + 1))
+                for b in np.flatnonzero(np.diff(edges)).tolist():
+                    part = chunk[order[edges[b]:edges[b + 1]]]
+                    pending[b].append(part)
+                    held[b] += part.nbytes
+                    counts[b] += len(part)
+                    if held[b] >= buffer:
+                        write_array(outs[b], np.concatenate(pending[b]), plan.tmpdir, temporary=True)
+                        pending[b], held[b] = [], 0
+            for b in range(files):
+                if pending[b]:
+                    write_array(outs[b], np.concatenate(pending[b]), plan.tmpdir, temporary=True)
+                    pending[b] = []
+        finally:
+            for f in outs:
+                f.close()
+        with maybe_bar("metacells: group by metacell" if plan.progress else None, sum(counts), unit="rec") as pb:
+            for b, path in enumerate(paths):
+                if counts[b] * MREC.itemsize <= plan.sort_mem // 2:
+                    rec = np.fromfile(path, MREC, count=counts[b])
+                    if len(rec):
+                        yield rec[np.argsort(rec["key"] // stride, kind="stable")]
+                else:
+                    yield from external_sort(_file_chunks(path, counts[b], plan.chunk * 4),
+                                             lambda r: r["key"] // stride, plan.sort_mem, plan.tmpdir,
+                                             out_records=plan.chunk * 4)
+                path.unlink()
+                pb.update(counts[b])
+
+
+def _file_chunks(path: Path, n: int, chunk: int) -> Iterator[np.ndarray]:
+    with open(path, "rb") as f:
+        for start in range(0, n, chunk):
+            yield np.fromfile(f, MREC, count=min(chunk, n - start))
+
+
 def build_metacells(mesh: str | Path | TetMesh, out_path: str | Path,
                     vertices_per_metacell: int | None = None, memory: int = 64 << 20,
                     tmpdir: str | Path | None = None, progress: bool = True) -> int:
@@ -273,7 +338,7 @@ def _write(src: MeshSource, plan: _Plan, fetch: Fetch, out_path: Path, m: int, s
         yield from _membership(_whole_cells(cells), t)
         yield from _owned_records(fetch, src.n_points, t, plan.chunk)
 
-    grouped = plan.sort(records(), lambda r: r["key"], "group by metacell")
+    grouped = _by_metacell(records(), t, s ** 3, plan)
     meta = {"n_vertices": src.n_points, "n_cells": t, "scalar_name": src.scalar_name,
             "vertices_per_metacell": m, "slabs": s, "source_content_hash": src.content_hash}
     lo, hi = np.full(4, np.inf), np.full(4, -np.inf)
