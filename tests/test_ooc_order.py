@@ -3,6 +3,7 @@ sequence; the image does not depend on either."""
 
 from __future__ import annotations
 
+import math
 import random
 from collections import OrderedDict
 
@@ -175,3 +176,21 @@ def test_simulated_reads_agree_with_the_prefetcher():
     seq = [rng.randrange(10) for _ in range(200)]
     for cap in (2, 4, 7):
         assert ooc.simulated_reads(seq, np.ones(10, int), cap) == run(seq, cap, 0)["metacells_read"]
+
+
+def test_k_smallest_with_many_short_runs_is_exact():
+    rng = np.random.default_rng(5)
+    for trial in range(30):
+        runs = []
+        for _ in range(int(rng.integers(5, 60))):
+            n = int(rng.integers(1, 300))
+            front = np.sort(rng.integers(0, 50, n).astype(np.float32) if trial % 2 else
+                            rng.random(n, dtype=np.float32))
+            r = ooc.Run(np.zeros((1, 4), np.float32), np.zeros((n, 4), np.uint16), front)
+            r.pos = int(rng.integers(0, n))
+            runs.append(r)
+        alive = np.concatenate([r.front[r.pos:] for r in runs])
+        for k in (1, 7, 100, 1000):
+            got = np.sort(ooc.k_smallest(runs, k))
+            assert np.array_equal(got, np.sort(alive)[:k])
+            assert ooc.kth_front(runs, k) == (float(np.sort(alive)[k - 1]) if len(alive) >= k else math.inf)

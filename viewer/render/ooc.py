@@ -475,11 +475,28 @@ def kth_front(runs: list[Run], k: int, below: float = math.inf) -> float:
 
 def k_smallest(runs: list[Run], k: int, below: float = math.inf) -> np.ndarray:
     """The k smallest unswept fronts of the runs (all of them if fewer), unordered; only fronts up
-    to ``below`` or the k-th front of a run that has k left are gathered (see :func:`kth_front`)."""
+    to ``below`` or the k-th front of a run that has k left are gathered (see :func:`kth_front`).
+
+    Where many runs each hold fewer than k (a deep tile: hundreds of metacells), that bound is
+    loose and the gather was every unswept front, each step; every run's fronts sampled with
+    stride s give a tighter one: a run's j-th sample has at least j s + 1 fronts at or before
+    it, so the first sample (in value order) where these guarantees add up to k bounds the k-th
+    front, and about k + s per run fronts are gathered.
+    """
     bound = below
     for r in runs:
         if len(r.front) - r.pos >= k:
             bound = min(bound, float(r.front[r.pos + k - 1]))
+    if len(runs) > 4 and sum(min(len(r.front) - r.pos, k) for r in runs) > 4 * k:
+        s = max(1, k // 32)
+        samples = [r.front[r.pos:r.pos + k:s] for r in runs]
+        vals = np.concatenate(samples)
+        gain = np.full(len(vals), s, np.int64)
+        gain[np.cumsum([0] + [len(h) for h in samples[:-1]])] = 1  # a run's first sample: itself
+        order = np.argsort(vals, kind="stable")  # a run's samples stay a prefix, ties included
+        i = int(np.searchsorted(np.cumsum(gain[order]), k))
+        if i < len(vals):
+            bound = min(bound, float(vals[order[i]]))
     heads = [r.front[r.pos:r.pos + int(np.searchsorted(r.front[r.pos:r.pos + k], bound, side="right"))]
              for r in runs]
     cand = np.concatenate(heads) if heads else np.zeros(0, np.float32)
