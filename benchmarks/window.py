@@ -81,6 +81,10 @@ def ensure_bluntfin(work: Path) -> Path:
     return bf
 
 
+class _CameraOnly(Exception):
+    """Ends a run after the camera gestures (x64: MIR views of 12 M cells take too long to build here)."""
+
+
 class Probe:
     """Steps a window, reads every frame back and times events to changed pixels."""
 
@@ -162,7 +166,8 @@ def gesture_repeat(p: Probe, act, n: int) -> dict:  # noqa: ANN001 - act() injec
     return {"latency": lat, "ui": ui, "exact": float(np.median(exact))}
 
 
-def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0) -> tuple[list[list], str]:
+def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0,
+          camera_only: bool = False) -> tuple[list[list], str]:
     import glfw
 
     from viewer.app.interaction import default_camera
@@ -194,6 +199,8 @@ def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0) -
             app.on_scroll(None, 0, 1 if k % 2 == 0 else -1)
 
         rows.append(["wheel zoom", gesture_repeat(p, wheel, 3 if quick else 6) | {"shown": list(p.shown)}])
+        if camera_only:
+            raise _CameraOnly()
         ed = app.panels.tf_editor
         px, py, pw, ph = ed.plot_rect
         app.on_cursor_pos(None, px + pw / 2, py + ph / 2)      # the pointer reaches the editor first
@@ -240,6 +247,8 @@ def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0) -
 
         rows.append(["colour-map change", gesture_repeat(p, cmap, 3 if quick else 5) | {"shown": list(p.shown)}])
         reproj = app.backend.projections - proj0
+    except _CameraOnly:
+        prep, reproj = float("nan"), 0
     finally:
         app.close()
     out = []
@@ -249,6 +258,8 @@ def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0) -
         shown = max(set(r["shown"]), key=r["shown"].count) if r["shown"] else "n/a"
         out.append([label, name, len(lat), shown, float(np.nanmedian(lat)), float(np.nanpercentile(lat, 95)),
                     float(np.median(ui)), float(np.percentile(ui, 95)), float(ui.max()), r["exact"]])
+    if camera_only:
+        return out, f"{label}: first exact image {first:.1f} s after opening (camera gestures only)."
     note = (f"{label}: first exact image {first:.1f} s after opening; MIR views built ahead on hovering the "
             f"TF editor {prep:.1f} s; projections during the TF edits: {reproj}.")
     return out, note
@@ -258,21 +269,22 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer events a gesture")
     ap.add_argument("--x8", type=Path, help="Blunt Fin x8 .ugm (ugview generate subdivide --levels 1)")
-    ap.add_argument("--x64", type=Path, help="Blunt Fin x64 .ugm (--levels 2)")
+    ap.add_argument("--x64", type=Path, help="Blunt Fin x64 .ugm (--levels 2; camera gestures only)")
+    ap.add_argument("--skip-x1", action="store_true", help="leave Blunt Fin itself out")
     ap.add_argument("--work", type=Path, default=Path("/tmp/ugview-bench-window"))
     ap.add_argument("--no-write", action="store_true", help="print, do not write results.md")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("UGVIEW_CACHE", str(args.work / "cache"))
     os.environ.setdefault("XDG_CACHE_HOME", str(args.work / "cache"))
-    inputs = [("Blunt Fin", ensure_bluntfin(args.work))]
+    inputs = [] if args.skip_x1 else [("Blunt Fin", ensure_bluntfin(args.work))]
     inputs += [(lab, p) for lab, p in (("x8", args.x8), ("x64", args.x64)) if p]
     xvfb = ensure_display()
     rows: list[list] = []
     notes: list[str] = []
     try:
         for label, path in inputs:
-            r, note = bench(path, args.quick, label)
+            r, note = bench(path, args.quick, label, camera_only=label == "x64")
             rows += r
             notes.append(note)
     finally:
