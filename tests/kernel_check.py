@@ -67,6 +67,26 @@ def main(out_dir: str) -> int:
         view.close()
         with MirView(entry, memory=1 << 20, resident_bytes=0) as v:  # banded, from the entry
             np.save(out / f"{name}-mir-banded.npy", v.composite(tf))
+    # the device radix sort (kernels/mir_sort.cl), which MIR uses in the gpu variant, run in this
+    # variant too: records with runs of equal keys over more than one work-group's block
+    from viewer.render.cl import get_runtime
+    from viewer.render.mir_cache import RECORD
+    from viewer.render.mir_sort import DeviceRecords
+
+    rng = np.random.default_rng(3)
+    n = 2500
+    recs = np.zeros(n, RECORD)
+    pix, z = rng.integers(0, 300, n).astype(np.uint64), rng.integers(0, 1 << 32, n).astype(np.uint64)
+    pix[::4], z[::4] = 7, 99
+    recs["key"] = (pix << np.uint64(32)) | z
+    recs["zb"], recs["sf"], recs["sb"] = rng.random(n), rng.random(n), rng.random(n)
+    dev = DeviceRecords(get_runtime(), n)
+    dev.append(recs)
+    import viewer.render.mir_sort as ms
+
+    ms.BLOCK = 1024  # several work-groups
+    dev.sort(300)
+    np.save(out / "sort-records.npy", dev.read(0, n).view(np.float32).reshape(n, -1))
     print("kernel check: done", flush=True)
     return 0
 

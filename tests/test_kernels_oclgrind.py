@@ -65,6 +65,9 @@ def test_kernels_clean_under_oclgrind(variant, oclgrind_icd, pocl_images, tmp_pa
     for name in images:
         a, b = np.load(tmp_path / name), np.load(pocl_images / name)
         assert a.shape == b.shape
+        if name.startswith("sort-"):  # sorted records, as float32 words: bit for bit
+            assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), name
+            continue
         assert np.isfinite(a).all(), name
         assert np.abs(a - b).max() <= TOL, f"{name}: Oclgrind {variant} differs from PoCL"
         assert b[..., 3].max() > 0.05, f"{name}: the scene must show something"
