@@ -175,3 +175,17 @@ def test_mir_sorted_on_the_device_writes_the_host_entry(headroom, tmp_path, monk
     assert out["gpu"][2] == ("device" if headroom > 1 else "host")
     assert np.array_equal(out["cpu"][1], out["gpu"][1])  # the same entry, bit for bit
     assert np.array_equal(out["cpu"][0], out["gpu"][0])
+
+
+def test_auto_goes_out_of_core_when_the_mesh_does_not_fit_the_gpu():
+    from types import SimpleNamespace
+
+    from viewer.render.dispatch import _device_fit, mesh_bytes
+
+    need = mesh_bytes(1_000_000, 200_000)
+    small_gpu = SimpleNamespace(is_cpu=False, global_mem=need)  # half of it is less than the mesh
+    big_gpu = SimpleNamespace(is_cpu=False, global_mem=4 * need)
+    cpu = SimpleNamespace(is_cpu=True, global_mem=need)  # the host budget decides there
+    assert _device_fit("zsweep", small_gpu, 1_000_000, 200_000) == "ooc"
+    assert _device_fit("zsweep", big_gpu, 1_000_000, 200_000) == "zsweep"
+    assert _device_fit("zsweep", cpu, 1_000_000, 200_000) == "zsweep"

@@ -118,6 +118,8 @@ def render(input_path: str | Path, camera: Camera, tf: TransferFunction, width: 
         from viewer.render.sweep import sweep_kernel
 
         prewarm(lambda rt: [sweep_kernel(rt, indexed=chosen == "zsweep")])
+    if method == "auto" and chosen == "zsweep" and info["cells"] is not None and info["points"] is not None:
+        chosen = _device_fit(chosen, runtime, info["cells"], info["points"])
     st = RenderStats.of(stats)
     request = RenderRequest(input_path, camera, tf, width, height, memory=memory, tile=tile, cache_dir=cache_dir,
                             progress=progress, on_progress=on_progress, runtime=runtime)
@@ -125,6 +127,18 @@ def render(input_path: str | Path, camera: Camera, tf: TransferFunction, width: 
     get_renderer(chosen).render(request, out, cancel, st)
     st.method = chosen
     return out.array if sink is None else None
+
+
+def _device_fit(chosen: str, runtime: Any, cells: int, points: int) -> str:
+    """``auto`` on a GPU: in-core ZSweep keeps the mesh in the device's memory, so a mesh that does
+    not fit half of it goes out of core instead (a CPU device's memory is the host's, which the
+    budget already bounds)."""
+    from viewer.render.cl import get_runtime
+
+    rt = runtime or get_runtime()
+    if not rt.is_cpu and mesh_bytes(cells, points) > rt.global_mem // 2:
+        return "ooc"
+    return chosen
 
 
 def _metacells_for(path: Path, cache_dir: str | Path | None, memory: int, progress: bool) -> Path:
