@@ -1,5 +1,9 @@
 """The interactive window: GLFW + moderngl, Dear ImGui panels, progressive volume image.
 
+What is shown is :class:`viewer.app.state.ViewerState`, changed through the
+model's actions; while the camera moves the GPU preview
+(:mod:`viewer.app.preview`) is on screen, at rest the exact renderer's tiles.
+
 Everything here runs on the GL (main) thread and never waits for a kernel or
 a disk read: renders run in :mod:`viewer.app.scheduler`'s worker, the
 histogram and boundary faces in a preparation thread, screenshots in a
@@ -407,9 +411,19 @@ class ViewerApp:
             showing = "nothing yet"
         note = ""
         if self.first_image_s is None and not sched.last_error:
-            note = (f"first image: starting OpenCL and building its kernels "
-                    f"(once a session), {time.perf_counter() - self.opened_at:.0f} s")
+            note = f"first image: {self._first_wait()}, {time.perf_counter() - self.opened_at:.0f} s"
         return ScreenStatus(showing=showing, running=running, fraction=fraction, note=note)
+
+    def _first_wait(self) -> str:
+        """What the first image waits for (the status line says it, so a long first wait is explained)."""
+        be = self.backend
+        try:
+            method = be.resolve(self.model.state.method) if hasattr(be, "resolve") else ""
+        except Exception:  # noqa: BLE001 - the render reports it
+            method = ""
+        if method == "ooc" and getattr(be, "_metacell_path", "") is None and getattr(self.scene, "kind", "") != "ugc":
+            return "building the metacells for out-of-core rendering (once a mesh, kept in the cache)"
+        return "starting OpenCL and building its kernels (once a session)"
 
     @property
     def has_context(self) -> bool:
