@@ -65,6 +65,18 @@ def test_metacells_store_the_preview_and_it_reads_back(tmp_path):
     assert len(MetacellFile(p)) > 1                               # the metacells are there as before
 
 
+def test_a_ugc_without_the_preview_section_reads_as_none(tmp_path):
+    """Files written before the preview existed (or by another writer) still open: no preview, coarse CPU images."""
+    from viewer.io.ugc import Metacell, UgcWriter, read_preview
+
+    p = tmp_path / "old.ugc"
+    mc = Metacell(np.arange(4), np.eye(4, 3, k=-1, dtype=np.float32), np.ones(4, np.float32),
+                  np.array([[0, 1, 2, 3]]), 4)
+    with UgcWriter(p, {"n_vertices": 4, "n_cells": 1}) as w:
+        w.add(mc)
+    assert read_preview(p) is None
+
+
 @pytest.mark.gl
 def test_window_shows_the_preview_while_the_camera_moves_and_exact_at_rest(tmp_path, x_display):
     import os
