@@ -35,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import OrderedDict
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -157,6 +158,7 @@ def tile_costs(src: Path, method: str, size: int, tile: int | None = None) -> di
             near, _, mtiles = O.metacell_screen(f.index, cam, tile, size, size)
             out["lists"] = O.metacell_tile_lists(near, mtiles, tile, size, size)
             out["weights"] = M.ooc_weights(out["lists"], f.index)
+            out["cache"] = O.check_budget(f, memory, tile, 2)[0]
             out["nbytes"] = f.index["nbytes"].astype(float)
             sample = list(range(0, len(f.index), max(1, len(f.index) // 40)))
             t0 = time.perf_counter()
@@ -166,37 +168,48 @@ def tile_costs(src: Path, method: str, size: int, tile: int | None = None) -> di
     return out
 
 
-def chunk_reads(m: dict, ranks: int) -> list[float]:
-    """Out of core, per chunk: the bytes of the metacells its tiles meet (each chunk reads its own:
-    no reuse between a rank's chunks, an upper bound once chunks of one rank are far apart)."""
-    from viewer.render.mpi import chunks_by_weight
+class RankCache:
+    """Out of core, a rank's LRU cache of metacells (the budget's share for them): the bytes a
+    chunk's tiles read that are not resident."""
 
-    out = []
-    for a, b in chunks_by_weight(m["weights"], m["ntx"], ranks):
-        ks = np.unique(np.concatenate([np.asarray(m["lists"][t], int) for t in range(a, b)] + [np.zeros(0, int)]))
-        out.append(float(m["nbytes"][ks].sum()))
-    return out
+    def __init__(self, m: dict) -> None:
+        self.m, self.cache, self.held = m, OrderedDict(), 0.0
+
+    def misses(self, tiles: range) -> float:
+        read = 0.0
+        for t in tiles:
+            for k in self.m["lists"][t]:
+                k = int(k)
+                if k in self.cache:
+                    self.cache.move_to_end(k)
+                    continue
+                nb = float(self.m["nbytes"][k])
+                read += nb
+                self.cache[k] = nb
+                self.held += nb
+                while self.held > self.m["cache"] and len(self.cache) > 1:
+                    self.held -= self.cache.popitem(last=False)[1]
+        return read
 
 
 def simulate(m: dict, ranks: int, scale: float = 1.0) -> tuple[float, float]:
     """(makespan, bytes read) of rank 0's dispatch on ``ranks`` ranks, as viewer/render/mpi.py does it:
     a free rank gets the heaviest chunk by the estimated weights among those within the window of
     bands ahead of the first incomplete band (waiting when none is); a chunk costs its tiles'
-    measured costs, :data:`CHUNK_OVERHEAD`, and out of core the reads of its metacells beyond the
-    single process's share (``bytes_read`` of one process spread over the chunks)."""
+    measured costs and :data:`CHUNK_OVERHEAD`; out of core each rank keeps its own LRU cache of
+    metacells, and a chunk pays the read and preparation of its misses beyond what the single
+    process read for the same tiles (its tiles in row-band order through one cache: already in the
+    measured tile costs)."""
     from viewer.render.mpi import chunks_by_weight, window_bands
 
     costs = [c * scale for c in m["costs"]]
     ntx = m["ntx"]
     chunks = chunks_by_weight(m["weights"], ntx, ranks)
-    extra = [0.0] * len(chunks)
-    total_bytes = float(m["bytes_read"])
-    if "lists" in m and ranks > 1:
-        reads = chunk_reads(m, ranks)
-        share = m["bytes_read"] / max(1.0, sum(reads))
-        extra = [max(0.0, r * (1 - share)) * m["s_per_byte"] * scale for r in reads] if share < 1 else extra
-        total_bytes = max(total_bytes, sum(reads))
-    work = [CHUNK_OVERHEAD + e + sum(costs[a:b]) for (a, b), e in zip(chunks, extra, strict=True)]
+    ooc = "lists" in m
+    if ooc:
+        one = RankCache(m)
+        base = [one.misses(range(t, t + 1)) for t in range(len(costs))]
+        caches = [RankCache(m) for _ in range(ranks)]
     est = [float(np.sum(m["weights"][a:b])) + (b - a) for a, b in chunks]
     n_bands = -(-len(costs) // ntx)
     window = window_bands(m["size"], m["tile"], n_bands, m["memory"])
@@ -209,6 +222,7 @@ def simulate(m: dict, ranks: int, scale: float = 1.0) -> tuple[float, float]:
     free = [(m["setup"] * scale, r) for r in range(ranks)]
     heapq.heapify(free)
     remaining = list(range(len(chunks)))
+    total_read = 0.0
     while remaining:
         t, r = heapq.heappop(free)
         emitted = 0
@@ -224,9 +238,15 @@ def simulate(m: dict, ranks: int, scale: float = 1.0) -> tuple[float, float]:
             heapq.heappush(free, (min(f for f in finish if f is not None and f > t), r))
             continue
         c = remaining.pop(best)
-        finish[c] = t + work[c]
+        a, b = chunks[c]
+        work = CHUNK_OVERHEAD + sum(costs[a:b])
+        if ooc:
+            read = caches[r].misses(range(a, b))
+            total_read += read
+            work += max(0.0, read - sum(base[a:b])) * m["s_per_byte"] * scale
+        finish[c] = t + work
         heapq.heappush(free, (finish[c], r))
-    return max(f for f in finish if f is not None), total_bytes
+    return max(f for f in finish if f is not None), (total_read if ooc else 0.0)
 
 
 def model(m: dict, level: str, method: str) -> list[list]:
@@ -253,6 +273,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--methods", default="zsweep,ooc")
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--note", default="", help="a sentence added under the measured table")
+    ap.add_argument("--model-only", action="store_true", help="keep the saved runs of the sets, redo the model")
     args = ap.parse_args()
     from zsweep import prepare
 
@@ -260,11 +282,18 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     saved = work / "mpi-rows.json"  # rows of earlier runs of other sets are kept and shown too
     rows_by_set = json.loads(saved.read_text()) if saved.exists() else {}
-    for level in args.sets.split(","):
+    for level in [x for x in args.sets.split(",") if x]:  # --sets '': the table of the saved rows
         measured, model_rows = [], []
         ugm, ugc = prepare(work, level)
         for method in args.methods.split(","):
             src = ugm if method == "zsweep" else ugc
+            if args.model_only:
+                measured = rows_by_set[level]["measured"]
+                args.repeats = rows_by_set[level]["repeats"]
+                for m in [tile_costs(src, method, args.size)] + ([tile_costs(src, method, args.size, 32)]
+                                                                 if method == "ooc" else []):
+                    model_rows += model(m, level, method)
+                continue
             runs: dict[int, list[dict]] = {1: [], 2: []}
             for _ in range(args.repeats):  # interleaved: both see the same load of the shared machine
                 for n in (1, 2):
@@ -314,7 +343,9 @@ the .ugm (in core, every rank reads it all).
                  "imbalance", "MB read (1)",
                  "MB read per rank (2)", "peak RSS MB per rank", "chunks"], measured)}
 
-**Model** (fitted to this run's measured per-tile costs at one thread, `benchmarks/mpi.py`),
+{args.note}
+
+**Model** (built on the per-tile costs measured at one thread in the same runs, `benchmarks/mpi.py`),
 predicted efficiency beside the paper's parallel ZSweep ({PAPER}). Assumptions: (1) every rank
 repeats the set-up (in core: eye space, depth sort and binning of the whole mesh; out of core: the
 metacells' screen boxes and tile lists), the serial part; in core a chunk's tiles are listed when it
@@ -328,25 +359,36 @@ window of bands rank 0 may buffer (all 32 bands in core at 2G, 8 of 16 out of co
 the per-launch cost is in it) plus {1e3 * CHUNK_OVERHEAD:.1f} ms for the request's round trip and its
 tiles' transfer to rank 0 (an assumption for a cluster network; 16 MB of tiles in all at 1024 x
 1024); rank 0's gathering and PNG encoding are assumed not to slow its own rendering;
-(4) x64 / x512 scale each tile's cost and the set-up by the cell count (the subdivision keeps where
-the cells are), the image stays 1024 x 1024 and the tiles as they are, so at 256 ranks only 4
+(4) x64 / x512 scale each tile's cost, the set-up and out of core the bytes read by the cell count
+(the subdivision keeps where the cells are; the cache is taken to hold the same share of them), the image stays 1024 x 1024 and the tiles as they are, so at 256 ranks only 4
 tiles a rank are left in core (1024 tiles of 32 pixels) and 1 out of core (256 of 64 pixels);
-(5) out of core, a chunk reads every metacell its tiles meet (no reuse between a rank's chunks: an
-upper bound once a rank's chunks are far apart) and pays the read and preparation measured per byte
-beyond the single process's own reads, which its LRU cache shares between all tiles; (6) the shared
+(5) out of core, each rank has its own LRU cache of metacells as large as one process's (from
+`--memory`), and a chunk pays the read and preparation (measured per byte) of its cache misses
+beyond what the single process read for those tiles (already in their measured costs); (6) the shared
 file system delivers each rank's reads at the single-node rate (no contention), and one rank per core or GPU (no sharing of the device between ranks).
 
 {markdown_table(["measured", "predicted", "method", "tile", "tiles", "set-up ms", "mean tile ms",
                  "max tile ms", "E(2)", "E(16)", "E(64)", "E(256)", "MB read at 1 / 16 / 256"], model_rows)}
 
-**What scales and what does not**: the sweep itself is image-space parallel and balances well while
-there are several chunks per rank; the in-core set-up (every rank sorts and bins the whole mesh)
-and the whole mesh in every rank's memory do not scale, so in core the serial part grows with the
-mesh; out of core the set-up is per metacell box and small, each rank reads only the metacells its
-tiles meet, but neighbours on different ranks read the same metacells again. At 256 ranks a 1024 x
-1024 image has too few tiles for balance: smaller `--tile` or larger images keep the ranks busy.
+Where a set was also measured itself, its own row checks the extrapolation of assumption (4) from
+the smaller set.
 
-`python benchmarks/mpi.py --sets {args.sets} --size {args.size} --repeats {args.repeats}`"""
+**What scales and what does not**: the sweep itself is image-space parallel and the dispatch
+balances 2 ranks within a few per cent; the ranks' tiles give the single process's image
+bit for bit. What limits more ranks, by the model: (a) Blunt Fin's boundary layer makes single
+tiles up to 4 % (x8) and 8 % (x64) of the whole image's work, more than a rank's share at 16 ranks
+(6 %), so no dispatch order balances them: smaller tiles help out of core (E(16) 0.32 -> 0.47 with
+`--tile 32`), larger images more; (b) in core every rank repeats the eye space, depth sort and
+binning of the whole mesh (about 10 % of the one-thread work at x64) and holds the whole mesh;
+(c) out of core neighbouring tiles on other ranks read the same metacells again (the reads grow
+from 38 MB on 1 rank to about 240-320 MB summed over 16). The paper's parallel ZSweep reached 83 %
+on 16 processors; this implementation, by its model, about 0.6 in core and 0.3-0.45 out of core
+at 16 ranks on this 1024 x 1024 view. Splitting the heavy tiles between ranks (by depth or by
+rows) and distributing the in-core set-up are the next steps.
+
+Commands: `python benchmarks/mpi.py --sets x8 --repeats 3`, then `--sets x64 --methods zsweep
+--repeats 1` (each set's rows are kept in benchmarks/_work/zsweep/mpi-rows.json; `--sets ''` writes
+the section from them)."""
     print(body)
     if not args.no_write:
         write_section(TITLE, body)
