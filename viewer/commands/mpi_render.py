@@ -29,10 +29,13 @@ def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
     rank = comm.Get_rank()
     M.hosts(comm)
     if rank != 0:
-        args.quiet = True  # one progress bar and one summary: rank 0's
+        args.quiet = True  # one progress bar, one summary and one copy of each warning: rank 0's
+        import warnings
+
         from viewer.progress import set_quiet
 
         set_quiet(True)
+        warnings.filterwarnings("ignore")
 
     def in_turn(fn: Any) -> Any:
         """``fn`` on rank 0 first (it may fill the cache), then on the others."""
