@@ -80,6 +80,7 @@ from viewer.render.sweep import (
 PREPARED_BYTES_PER_VERTEX = 16          # eye (x, y, z, s)
 CAPACITY = 128
 TAKE, MIN_TAKE = 1 << 16, 2048  # cells packed and handed to the sweeper per step (bounds the copies)
+ALL = 1 << 62  # a take without a batch bound (the cells tied at the bound)
 STEP_BYTES_PER_CELL = 400  # packed (64) x 3 copies, work items (~5 x 16), row temporaries (~128)
 PREPARE_FACTOR = 6  # raw bytes + id gathers and sorts while a metacell is prepared
 HEAP_SLACK = 0.2  # of the budget: freed blocks the C heap keeps, the driver's upload buffers (measured
@@ -537,9 +538,10 @@ def sweep_one_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: 
             break
         limit = float(near[mcs[i]]) if i < len(mcs) else math.inf
         packed, front = take(runs, limit, step)
-        if len(front) == 0:  # ties at the batch bound: take them
+        if len(front) == 0:  # ties at the batch bound: take them, all of them (a grid plane square to
+            # the view gives thousands of cells one front; bounded by ``step`` this looped forever)
             nf = min(r.next_front for r in runs)
-            packed, front = take(runs, float(np.nextafter(np.float32(nf), np.float32(np.inf))), step)
+            packed, front = take(runs, float(np.nextafter(np.float32(nf), np.float32(np.inf))), ALL)
         z = min(limit, min((r.next_front for r in runs), default=math.inf))
         st.pool_bytes = sum(r.nbytes for r in runs)
         st.max_pool_bytes = max(st.max_pool_bytes, st.pool_bytes)
