@@ -84,7 +84,7 @@ typedef struct {
 } zs_view;
 
 UG_INLINE void zs_ray(const zs_view *v, int i, int j, float3 *o, float3 *d) {
-    // exactly as tests/test_raytet.py and every other renderer: pixel centres in float32
+    // exactly as tests/render/test_raytet.py and every other renderer: pixel centres in float32
     float X = (2.0f * ((float)i + 0.5f) / (float)v->W - 1.0f) * v->sx;
     float Y = (1.0f - 2.0f * ((float)j + 0.5f) / (float)v->H) * v->sy;
     *o = v->parallel ? (float3)(X, Y, 0.0f) : (float3)(0.0f);

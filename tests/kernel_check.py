@@ -4,7 +4,7 @@
 in-core ZSweep, out-of-core ZSweep and MIR (projection, sort, composite from the
 cache entry and from resident records) on whatever OpenCL device and kernel
 variant the environment chooses (``UGVIEW_CL_DEVICE``, ``UGVIEW_CL_VARIANT``) and
-writes ``OUT_DIR/<scene>-<method>.npy``. tests/test_kernels_oclgrind.py runs it
+writes ``OUT_DIR/<scene>-<method>.npy``. tests/render/test_kernels_oclgrind.py runs it
 under Oclgrind (a simulated device that reports data races, out-of-bounds
 accesses and barrier divergence) and compares the images with PoCL's; the scenes
 are small because Oclgrind interprets every work item.

@@ -99,7 +99,7 @@ def test_clear_errors(demo):
         def Get_size(self):  # noqa: N802 - mpi4py's name
             return self.n
 
-    with pytest.raises(UgviewError, match="must be an mpi4py communicator"):  # tests/test_mpi.py runs MPI
+    with pytest.raises(UgviewError, match="must be an mpi4py communicator"):  # tests/render/test_mpi.py runs MPI
         viewer.render(mesh, comm=Comm(4), size=(8, 8))
     assert viewer.render(mesh, comm=Comm(1), size=(8, 6), method="zsweep").shape == (6, 8, 3)
     # the default field and step are accepted by name

@@ -37,7 +37,7 @@ Memory: a 4 MB chunk of cells, up to 3 projection batches of ``memory/16``
 of output (``memory/16``): independent of mesh size and of image size. Device
 buffers are allocated once and reused (PoCL does not give freed buffers back
 promptly). Measured peak RSS: Blunt Fin x1 vs x8 at 1024 x 1024 differ by
-5-35 MB; single tetrahedron at 512 vs 4096 by a few MB (tests/test_mir_memory.py).
+5-35 MB; single tetrahedron at 512 vs 4096 by a few MB (tests/render/test_mir_memory.py).
 
 Speed (benchmarks/results.md, "MIR (Table 2)", PoCL on 2 shared CPU cores):
 Blunt Fin 512 x 512 renders in about 3 to 4.6 s wall (about 3.2 s of CPU time,

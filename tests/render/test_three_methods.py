@@ -12,7 +12,7 @@ from viewer.model import Camera, TransferFunction
 
 pytest.importorskip("pyopencl")
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 SETS = {"bluntfin": ("bluntfinxyz.bin", "bluntfinq.bin"), "comb": ("combxyz.bin", "combq.bin")}
 VIEWS = [(0.0, 0.0, False), (60.0, 30.0, False), (-125.0, -25.0, True)]  # azimuth, elevation, parallel
 SIZE = 512

@@ -349,7 +349,7 @@ def test_15_sigint_at_start_up_is_quiet(work):
         time.sleep(delay)
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=120)
-        ours = str(Path(__file__).resolve().parents[1] / "viewer")
+        ours = str(Path(__file__).resolve().parents[2] / "viewer")
         if err.startswith("Fatal Python error: init_") or ("Traceback" in err and ours not in err):
             continue  # CPython's start-up or the import of viewer/__init__.py itself, before any line
             # of ugview runs (the first line installs the quiet handler): out of our reach

@@ -21,7 +21,7 @@ TOL = 1 / 255
 
 
 def grid_edges_case() -> tuple[TetMesh, Camera, int]:
-    """tests/test_raytet.py's exact-through-edges view: half the rays run along shared faces and edges."""
+    """tests/render/test_raytet.py's exact-through-edges view: half the rays run along shared faces and edges."""
     from test_raytet import cube_grid
 
     mesh = cube_grid(3)

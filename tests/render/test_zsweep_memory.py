@@ -18,7 +18,7 @@ import pytest
 
 pytest.importorskip("pyopencl")
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 BUDGET = 24 << 20
 
 CHILD = textwrap.dedent("""

@@ -16,7 +16,7 @@ from viewer.io.ugm import read_ugm, write_ugm
 from viewer.model.mesh import TetMesh
 from viewer.model.topology import boundary_faces, boundary_surfaces
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 BLUNTFIN = DATA / "bluntfinxyz.bin"
 needs_data = pytest.mark.skipif(not BLUNTFIN.exists(), reason="NASA grids missing")
 KEYS = ["kind", "vertices", "cells", "bounds", "scalar", "scalar_range", "boundary_faces",

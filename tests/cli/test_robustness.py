@@ -31,7 +31,7 @@ from viewer.io.ugm import write_ugm
 from viewer.preprocess import extsort, metacells, subdivide
 from viewer.preprocess.generate import demo_mesh
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 UGVIEW = [sys.executable, "-m", "viewer.cli"]
 
 
@@ -729,7 +729,7 @@ def test_readme_tour_lines_run_as_written(tmp_path):
     (comments stripped; `view` needs a window: the viewer's tests cover it)."""
     if not (DATA / "bluntfinxyz.bin").exists():
         pytest.skip("NASA data not found in ../shared/data")
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     readme = (root / "README.md").read_text()
     tour = readme.split("## Tour", 1)[1].split("```")[1]
     lines = [ln.split("#", 1)[0].split() for ln in tour.strip().splitlines()]

@@ -20,7 +20,7 @@ import pytest
 from viewer.render import sweep
 from viewer.render.mir_cache import RECORD
 
-KERNELS = Path(__file__).resolve().parents[1] / "kernels"
+KERNELS = Path(__file__).resolve().parents[2] / "kernels"
 CTYPES = {"int": "<i4", "uint": "<u4", "unsigned": "<u4", "unsigned int": "<u4", "float": "<f4",
           "long": "<i8", "ulong": "<u8", "short": "<i2", "ushort": "<u2", "char": "i1", "uchar": "u1"}
 # mir_record names the u64 sort key's two little-endian halves: zkey (z bits), pixel

@@ -16,7 +16,7 @@ import pytest
 
 pytest.importorskip("pyopencl")
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 BUDGET_MB = 64
 SLACK_MB = 16
 

@@ -20,7 +20,7 @@ import pytest
 
 from viewer.render import mpi as M
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 BIN = Path(sys.executable).parent
 MPIEXEC = shutil.which("mpiexec", path=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}")
 TOL = 1 / 255
@@ -263,7 +263,8 @@ if rgba is not None:
 try:  # rank 1 alone lacks its input: every rank raises the same error
     render_array(comm, sys.argv[1] + ".missing" if comm.Get_rank() == 1 else sys.argv[1], view, 64, 64)
 except UgviewError as e:
-    print("error", comm.Get_rank(), e, flush=True)
+    sys.stdout.write(f"error {comm.Get_rank()} {e}\\n")  # one write: the ranks' lines must not interleave
+    sys.stdout.flush()
 """
 
 

@@ -19,7 +19,7 @@ from viewer.render.image import read_png, to_rgb8
 
 pytest.importorskip("pyopencl")
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 
 
 @pytest.fixture(scope="module")

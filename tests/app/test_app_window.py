@@ -8,6 +8,7 @@ is left. Each check compares pixels read back from the framebuffer.
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -72,6 +73,32 @@ def offline(app, tf=None, method="zsweep"):
 def frames(app, n=2):
     for _ in range(n):
         app.step()
+
+
+REFERENCE = Path(__file__).resolve().parents[1] / "data" / "window-demo.png"
+
+
+def test_window_matches_its_reference_screenshot(app):
+    """The whole window (panel and volume) against a stored screenshot, within a tolerance (as vispy's
+    and PyVista's image tests): a change in what the window draws, its layout, fonts, colours or
+    image, shows here. ``UGVIEW_UPDATE_REFERENCE=1`` writes the reference anew (look at it)."""
+    import os
+
+    from PIL import Image
+
+    settle(app)
+    shot = app.run_until(lambda: True, capture=True).astype(int)
+    if os.environ.get("UGVIEW_UPDATE_REFERENCE") == "1" or not REFERENCE.exists():
+        REFERENCE.parent.mkdir(exist_ok=True)
+        Image.fromarray(shot.astype(np.uint8)).save(REFERENCE)
+        pytest.skip(f"wrote the reference screenshot {REFERENCE}")
+    ref = np.asarray(Image.open(REFERENCE).convert("RGB")).astype(int)
+    assert shot.shape == ref.shape, "the window's size changed"
+    diff = np.abs(shot - ref).max(axis=2)
+    # the volume is exact up to rounding; text and lines are drawn by llvmpipe alike every run:
+    # allow a few stray pixels (a changing number in the stats) and small differences everywhere
+    assert diff.mean() < 1.0, f"mean difference {diff.mean():.2f}"
+    assert (diff > 24).mean() < 0.01, f"{(diff > 24).mean():.2%} of the pixels differ by more than 24"
 
 
 def test_window_shows_the_volume_equal_to_the_offline_render(app):

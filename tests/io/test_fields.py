@@ -18,7 +18,7 @@ from viewer.io.plot3d import hex_tetrahedra
 from viewer.io.ugm import UgmReader, read_ugm, write_ugm
 from viewer.model.mesh import LazyFields, TetMesh
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 BLUNTFIN = DATA / "bluntfinxyz.bin"
 
 

@@ -20,7 +20,7 @@ import pytest
 
 pytest.importorskip("pyopencl")
 
-HERE = Path(__file__).resolve().parent
+HERE = Path(__file__).resolve().parents[1]  # tests/, where kernel_check.py is
 ICD_LIB = Path("/usr/lib/oclgrind/liboclgrind-rt-icd.so")
 TOL = 1 / 255
 VARIANTS = ("cpu", "gpu")

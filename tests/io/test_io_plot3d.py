@@ -14,7 +14,7 @@ from viewer.errors import FormatError, UgviewError, UgviewWarning
 from viewer.io import load
 from viewer.io.plot3d import find_q_file, hex_tetrahedra, read_plot3d, read_q
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 BLUNTFIN = DATA / "bluntfinxyz.bin"
 COMB = DATA / "combxyz.bin"
 needs_data = pytest.mark.skipif(not (BLUNTFIN.exists() and COMB.exists()), reason="NASA grids missing")

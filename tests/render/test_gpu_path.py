@@ -20,7 +20,7 @@ from viewer.model import Camera, TransferFunction  # noqa: E402
 from viewer.preprocess.generate import demo_mesh, holed_mesh  # noqa: E402
 from viewer.render import cl as clmod  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_variant_switch_and_its_errors(monkeypatch):
