@@ -192,3 +192,25 @@ def test_view_opens_the_window_on_a_mesh(demo, tmp_path, monkeypatch):
     opened.clear()
     viewer.view(path)
     assert opened[0][0].path == path and opened[0][1].input == str(path)
+
+
+@pytest.mark.parametrize("scale", [1e-13, 1e14])
+def test_a_mesh_at_an_extreme_scale_renders_the_unit_size_image(scale, tmp_path):
+    """The Python API moves a mesh the float32 renderers cannot resolve to unit size, as
+    ``ugview render`` does (viewer.render.limits), for a TetMesh and for a file."""
+    import numpy as np
+
+    import viewer
+    from viewer.io.ugm import write_ugm
+    from viewer.model import TetMesh
+    from viewer.preprocess.generate import demo_mesh
+
+    m = demo_mesh(2000)
+    big = TetMesh(m.points.astype(np.float64) * scale, m.cells, m.scalar, m.scalar_name)
+    want = viewer.render(m, size=(40, 32), method="zsweep")
+    got = viewer.render(big, size=(40, 32), method="zsweep")
+    assert want[..., :].max() > 20 and np.abs(got.astype(int) - want).max() <= 1
+    path = tmp_path / "scaled.ugm"
+    write_ugm(path, big)
+    got_file = viewer.render(path, size=(40, 32), method="zsweep", cache=tmp_path / "cache")
+    assert np.abs(got_file.astype(int) - want).max() <= 1

@@ -184,21 +184,35 @@ def render(mesh: MeshLike, *, camera: Camera | dict | None = None, tf: TransferF
                               method=method, memory=mem, cache_dir=cache, progress=progress,
                               field=field if is_path else None, step=step if is_path else None)
         return img if img is None or alpha else to_rgb8(img, made[-1][1].background)
+    from viewer.render.limits import check_scale, method_for_size, needs_unit_size, to_unit_size
+
+    m: TetMesh | None = None
     if isinstance(mesh, (str, Path)):
         # a file: exactly the command line's path (--field / --step, headers, cache, renderer input)
         from viewer.render.dispatch import select_input
 
-        path, info = resolve_input(select_input(mesh, field, step, None, cache), method, cache, mem, progress)
+        selected = select_input(mesh, field, step, None, cache)
+        path, info = resolve_input(selected, method, cache, mem, progress)
         cam = as_camera(camera, info["bounds"])
         t = as_tf(tf, info["scalar_range"], info["bounds"])
-        out = dispatch_render(path, cam, t, w, h, method=method, memory=mem, cache_dir=cache,
-                              progress=progress, hint=info)
-        assert out is not None  # no sink given: the array
-        img = out
+        method = method_for_size(method, info.get("kind"), w, h, None, mem)
+        if needs_unit_size(info["bounds"]) and info.get("kind") not in ("ugn", "ugc"):
+            m, cam, t = to_unit_size(load(selected), info["bounds"], cam, t)  # as ugview render does
+        else:
+            check_scale(info["bounds"], cam)
+            out = dispatch_render(path, cam, t, w, h, method=method, memory=mem, cache_dir=cache,
+                                  progress=progress, hint=info)
+            assert out is not None  # no sink given: the array
+            img = out
     else:
         m = as_tetmesh(mesh, field, step)
         cam = as_camera(camera, m.bounds)
         t = as_tf(tf, m.scalar_range, m.bounds)
+        method = method_for_size(method, "tetmesh", w, h, None, mem)
+        if needs_unit_size(m.bounds):
+            m, cam, t = to_unit_size(m, m.bounds, cam, t)
+    if m is not None:
+        check_scale(m.bounds, cam)
         chosen = choose_method(method, "tetmesh", m.n_cells, m.n_points, mem)
         req = RenderRequest(m, cam, t, w, h, memory=mem, cache_dir=cache, progress=progress)
         img, _ = render_array(get_renderer(chosen), req, stats=RenderStats())
