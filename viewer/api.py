@@ -180,13 +180,14 @@ def render(mesh: MeshLike, *, camera: Camera | dict | None = None, tf: TransferF
             made.append((as_camera(camera, bounds), as_tf(tf, scalar_range, bounds)))
             return made[-1]
 
-        img = render_on_ranks(comm, mesh if is_path else as_tetmesh(mesh, field, step), view_of, w, h,
-                              method=method, memory=mem, cache_dir=cache, progress=progress,
-                              field=field if is_path else None, step=step if is_path else None)
-        return img if img is None or alpha else to_rgb8(img, made[-1][1].background)
+        ranked = render_on_ranks(comm, mesh if is_path else as_tetmesh(mesh, field, step), view_of, w, h,
+                                 method=method, memory=mem, cache_dir=cache, progress=progress,
+                                 field=field if is_path else None, step=step if is_path else None)
+        return ranked if ranked is None or alpha else to_rgb8(ranked, made[-1][1].background)
     from viewer.render.limits import check_scale, method_for_size, needs_unit_size, to_unit_size
 
-    m: TetMesh | None = None
+    m: TetMesh | None = None  # set: render this mesh in memory (given, or moved to unit size)
+    img: np.ndarray | None = None
     if isinstance(mesh, (str, Path)):
         # a file: exactly the command line's path (--field / --step, headers, cache, renderer input)
         from viewer.render.dispatch import select_input
@@ -216,6 +217,7 @@ def render(mesh: MeshLike, *, camera: Camera | dict | None = None, tf: TransferF
         chosen = choose_method(method, "tetmesh", m.n_cells, m.n_points, mem)
         req = RenderRequest(m, cam, t, w, h, memory=mem, cache_dir=cache, progress=progress)
         img, _ = render_array(get_renderer(chosen), req, stats=RenderStats())
+    assert img is not None
     if alpha:
         return img
     return to_rgb8(img, t.background)

@@ -205,9 +205,17 @@ def atomic_file(target: str | Path, mode: str = "wb") -> Iterator[BinaryIO]:
     refuse_special(target)
     clean_stale_temporaries(_check_folder(target))
     fd, tmp = create_temporary(target)
-    try:
+    with _replace_on_success(tmp, target):
         with os.fdopen(fd, mode) as f:
             yield f  # type: ignore[misc]
+
+
+@contextlib.contextmanager
+def _replace_on_success(tmp: Path, target: Path) -> Iterator[None]:
+    """Rename ``tmp`` over ``target`` when the block succeeds; remove it on any failure (a disk
+    error becomes one :func:`disk_error` naming the target)."""
+    try:
+        yield
         os.replace(tmp, target)
     except OSError as e:
         with contextlib.suppress(OSError):
@@ -237,17 +245,8 @@ def atomic_output(target: str | Path) -> Iterator[Path]:
     refuse_special(target)
     clean_stale_temporaries(_check_folder(target))
     tmp = temp_path_for(target)
-    try:
+    with _replace_on_success(tmp, target):
         yield tmp
-        os.replace(tmp, target)
-    except OSError as e:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise disk_error(target, e) from None
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
 
 
 # ------------------------------------------------------------- outputs checked before any work

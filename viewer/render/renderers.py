@@ -182,6 +182,23 @@ def _mesh_of(source: str | Path | TetMesh) -> TetMesh:
     return load(source)
 
 
+def _tile_render(name: str, request: RenderRequest, sink: Sink, stats: RenderStats | dict | None,
+                 sweep: Callable[[RenderStats, Any], None]) -> RenderStats:
+    """Run a ZSweep renderer's ``sweep(stats, on_progress)`` with a tile progress bar where the
+    request shows progress and gives no callback of its own; the sink is aborted on any failure."""
+    st = RenderStats.of(stats)
+    bar = TileBar(f"{name}: render") if request.progress and request.on_progress is None else None
+    try:
+        sweep(st, request.on_progress or bar)
+    except BaseException:
+        sink.abort()
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    return st
+
+
 # --------------------------------------------------------------- renderers
 class ZSweepRenderer:
     """In-core ZSweep (:func:`viewer.render.zsweep.render_zsweep`): the whole indexed mesh in memory."""
@@ -198,20 +215,12 @@ class ZSweepRenderer:
                stats: RenderStats | dict | None = None) -> RenderStats:
         from viewer.render.zsweep import render_zsweep
 
-        st = RenderStats.of(stats)
-        bar = TileBar("zsweep: render") if request.progress and request.on_progress is None else None
-        try:
-            mesh = _mesh_of(request.input)
-            render_zsweep(mesh, request.camera, request.tf, request.width, request.height, tile=request.tile,
-                          memory=request.memory, sink=sink, stats=st, cancel=cancel,
-                          on_progress=request.on_progress or bar, runtime=request.runtime)
-        except BaseException:
-            sink.abort()
-            raise
-        finally:
-            if bar is not None:
-                bar.close()
-        return st
+        def sweep(st: RenderStats, on_progress: Any) -> None:
+            render_zsweep(_mesh_of(request.input), request.camera, request.tf, request.width, request.height,
+                          tile=request.tile, memory=request.memory, sink=sink, stats=st, cancel=cancel,
+                          on_progress=on_progress, runtime=request.runtime)
+
+        return _tile_render("zsweep", request, sink, stats, sweep)
 
 
 class OocRenderer:
@@ -229,20 +238,13 @@ class OocRenderer:
                stats: RenderStats | dict | None = None) -> RenderStats:
         from viewer.render.ooc import render_ooc
 
-        st = RenderStats.of(stats)
-        bar = TileBar("ooc: render") if request.progress and request.on_progress is None else None
-        try:
+        def sweep(st: RenderStats, on_progress: Any) -> None:
             mc = metacells_for(request.input, request.cache_dir, request.memory, request.progress, st)
             render_ooc(mc, request.camera, request.tf, request.width, request.height, tile=request.tile,
-                       memory=request.memory, sink=sink, stats=st, cancel=cancel,
-                       on_progress=request.on_progress or bar, runtime=request.runtime)
-        except BaseException:
-            sink.abort()
-            raise
-        finally:
-            if bar is not None:
-                bar.close()
-        return st
+                       memory=request.memory, sink=sink, stats=st, cancel=cancel, on_progress=on_progress,
+                       runtime=request.runtime)
+
+        return _tile_render("ooc", request, sink, stats, sweep)
 
 
 class MirRenderer:
