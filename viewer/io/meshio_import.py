@@ -29,7 +29,7 @@ from __future__ import annotations
 import itertools
 import re
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import cache, lru_cache
 from pathlib import Path
 
@@ -456,8 +456,25 @@ def read_meshio(path: str | Path, scalar: str | None = None) -> TetMesh:
     """Read any meshio format with volume cells into an (unvalidated) :class:`TetMesh` holding
     every point field (cell data averaged to the vertices); ``scalar`` is the default field."""
     path = Path(path)
-    source = str(path)
-    mesh = meshio_read(path)
+
+    def fail(problem: str) -> None:
+        raise FormatError(path, problem)
+
+    return _tetmesh_of(meshio_read(path), scalar, str(path), path.suffix.lstrip(".") or "meshio", fail)
+
+
+def from_meshio(mesh: object, scalar: str | None = None, source: str = "meshio.Mesh") -> TetMesh:
+    """A ``meshio.Mesh`` in memory into an (unvalidated) :class:`TetMesh`, as :func:`read_meshio`
+    reads a file: volume cells split into tetrahedra, every point field kept."""
+
+    def fail(problem: str) -> None:
+        raise UgviewError(f"{source}: {problem}")
+
+    return _tetmesh_of(mesh, scalar, source, "meshio", fail)
+
+
+def _tetmesh_of(mesh: object, scalar: str | None, source: str, kind: str,
+                fail: Callable[[str], None]) -> TetMesh:
     cells, blocks = to_tetrahedra(mesh, source)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UgviewWarning)  # all_fields says them once
@@ -466,23 +483,7 @@ def read_meshio(path: str | Path, scalar: str | None = None) -> TetMesh:
     fields[name] = values
     points = np.asarray(mesh.points, dtype=np.float64)  # type: ignore[attr-defined]
     if points.ndim != 2 or points.shape[1] not in (2, 3):
-        raise FormatError(path, f"points of shape {points.shape}, expected (n, 3)")
+        fail(f"points of shape {points.shape}, expected (n, 3)")
     if points.shape[1] == 2:
-        raise FormatError(path, "points are 2-D; volume cells need 3-D coordinates")
-    return TetMesh(points, cells, values, name, {"kind": path.suffix.lstrip(".") or "meshio"},
-                   fields=fields)
-
-
-def from_meshio(mesh: object, scalar: str | None = None, source: str = "meshio.Mesh") -> TetMesh:
-    """A ``meshio.Mesh`` in memory into an (unvalidated) :class:`TetMesh`, as :func:`read_meshio`
-    reads a file: volume cells split into tetrahedra, every point field kept."""
-    cells, blocks = to_tetrahedra(mesh, source)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UgviewWarning)  # all_fields says them once
-        name, values = choose_scalar(mesh, scalar, blocks, source)
-    fields = all_fields(mesh, blocks, source, name)
-    fields[name] = values
-    points = np.asarray(mesh.points, dtype=np.float64)  # type: ignore[attr-defined]
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise UgviewError(f"{source}: points of shape {points.shape}, expected (n, 3)")
-    return TetMesh(points, cells, values, name, {"kind": "meshio"}, fields=fields)
+        fail("points are 2-D; volume cells need 3-D coordinates")
+    return TetMesh(points, cells, values, name, {"kind": kind}, fields=fields)
