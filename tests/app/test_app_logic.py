@@ -262,3 +262,36 @@ def test_tf_edits_hold_full_work_while_dragging_and_cancel_stale_recomposites(ti
     finally:
         gate.set()
         sched.close()
+
+
+@pytest.mark.parametrize("method", ["zsweep", "ooc", "mir"])
+def test_the_window_renders_an_extreme_scale_mesh_as_at_unit_size(method, tmp_path, monkeypatch):
+    """The window's backend renders a mesh far beyond what float32 resolves (1e-14 of the demo
+    mesh's size) as ugview render does: at unit size, the same image as the mesh at its own size;
+    the window's camera keeps the mesh's own units."""
+    import threading
+
+    from viewer.app.backend import RenderBackend
+    from viewer.app.scene import Scene
+    from viewer.app.scheduler import FULL, RenderRequest, ViewState
+    from viewer.io.ugm import write_ugm
+    from viewer.model import Camera, TetMesh, TransferFunction
+    from viewer.preprocess.generate import demo_mesh
+    from viewer.render.stats import RenderStats
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    images = []
+    for scale in (1.0, 1e-14):
+        m = demo_mesh(1500)
+        m = TetMesh(m.points.astype(np.float64) * scale, m.cells, m.scalar, m.scalar_name)
+        path = tmp_path / f"m{scale:g}.ugm"
+        write_ugm(path, m)
+        backend = RenderBackend(Scene.from_mesh(m, path))
+        assert backend.unit_size == (scale != 1.0)
+        cam = Camera.reset_to(m.bounds).azimuth(30)
+        tf = TransferFunction.default(m.scalar_range, m.bounds)
+        req = RenderRequest(1, ViewState.of(cam, tf, method, 32, 24), FULL, 32, 24)
+        images.append(backend(req, None, threading.Event(), RenderStats(), lambda d, t: None))
+        backend.close()
+    assert images[0][..., 3].max() > 0.2
+    assert np.abs(images[0] - images[1]).max() < 1 / 255

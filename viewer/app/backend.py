@@ -22,6 +22,7 @@ from viewer.model.camera import Camera
 from viewer.model.mesh import TetMesh
 from viewer.model.transfer import TransferFunction
 from viewer.render.image import ArraySink, Sink
+from viewer.render.limits import needs_unit_size, unit_mesh, unit_view
 from viewer.render.renderers import MirRenderer, get_renderer, methods
 from viewer.render.renderers import RenderRequest as Request
 from viewer.render.stats import RenderStats
@@ -50,6 +51,10 @@ class RenderBackend:
         self._metacell_path: Path | None = None
         self._lock = threading.Lock()
         self.projections = 0   # renders that projected the mesh (not re-composites): tests count them
+        # a mesh whose size the float32 renderers cannot resolve is rendered at unit size, as by
+        # `ugview render` (viewer.render.limits); the window's camera and overlays keep its own units
+        self.unit_size = needs_unit_size(scene.bounds) and Path(scene.path).suffix not in (".ugn", ".ugc")
+        self._unit_mesh: TetMesh | None = None
 
     # ------------------------------------------------------------ policy
     def resolve(self, method: str) -> str:
@@ -88,6 +93,8 @@ class RenderBackend:
     def __call__(self, req: RenderRequest, sink: Sink | None, cancel: threading.Event,
                  stats: RenderStats, on_progress: Callable[[int, int], None]) -> np.ndarray | None:
         cam, tf = req.state.camera_obj(), req.state.tf_obj()
+        if self.unit_size:  # a mesh the float32 renderers cannot resolve as it is (render.limits)
+            cam, tf = unit_view(self.scene.bounds, cam, tf)
         stats = RenderStats.of(stats)
         method = self.resolve(req.state.method)
         kw = dict(sink=sink, stats=stats, cancel=cancel, on_progress=on_progress)
@@ -138,7 +145,8 @@ class RenderBackend:
         self.projections += 1
         kw["stats"].method = "mir"
         # the dispatcher's default cache: exports and `ugview render` reuse the same entries
-        request = Request(self.scene.path, cam, tf, w, h, memory=self.memory, on_progress=kw["on_progress"])
+        source = self._mesh() if self.unit_size else self.scene.path
+        request = Request(source, cam, tf, w, h, memory=self.memory, on_progress=kw["on_progress"])
         view = MirRenderer().render_view(request, kw["sink"], kw["cancel"], kw["stats"])
         image = None if kw["sink"] is not None else getattr(view, "image", None)
         if keep is None:
@@ -182,13 +190,18 @@ class RenderBackend:
             from viewer.io import load
 
             self.scene.mesh = load(self.scene.path)
+        if self.unit_size:  # the renderers' copy at unit size (the window keeps its own coordinates)
+            if self._unit_mesh is None:
+                self._unit_mesh = unit_mesh(self.scene.mesh, self.scene.bounds)
+            return self._unit_mesh
         return self.scene.mesh
 
     def _metacells(self):  # noqa: ANN202 - Path
         from viewer.render.renderers import metacells_for
 
         if self._metacell_path is None:  # built once into the dispatcher's cache, as `ugview render` does
-            self._metacell_path = metacells_for(Path(self.scene.path), None, self.memory, False)
+            source = self._mesh() if self.unit_size else Path(self.scene.path)
+            self._metacell_path = metacells_for(source, None, self.memory, False)
         return self._metacell_path
 
     def close(self) -> None:

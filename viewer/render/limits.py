@@ -78,17 +78,31 @@ def to_unit_size(mesh: TetMesh, bounds: Any, camera: Camera,
     for a mesh of unit size: points and camera positions ``(x - centre) / diagonal``, parallel
     scale and unit distance divided by the diagonal. The image is the same (perspective and
     optical depths are invariant under the change)."""
+    return (unit_mesh(mesh, bounds), *unit_view(bounds, camera, tf))
+
+
+def _frame(bounds: Any) -> tuple[np.ndarray, float]:
     b = np.asarray(bounds, np.float64)
-    centre, size = (b[0::2] + b[1::2]) / 2, float(np.linalg.norm(b[1::2] - b[0::2]))
-    moved = type(mesh)(points=(mesh.points.astype(np.float64) - centre) / size, cells=mesh.cells,
-                       scalar=mesh.scalar, scalar_name=mesh.scalar_name)
+    return (b[0::2] + b[1::2]) / 2, float(np.linalg.norm(b[1::2] - b[0::2]))
+
+
+def unit_mesh(mesh: TetMesh, bounds: Any) -> TetMesh:
+    """The mesh's part of :func:`to_unit_size`."""
+    centre, size = _frame(bounds)
+    return type(mesh)(points=(mesh.points.astype(np.float64) - centre) / size, cells=mesh.cells,
+                      scalar=mesh.scalar, scalar_name=mesh.scalar_name)
+
+
+def unit_view(bounds: Any, camera: Camera, tf: TransferFunction) -> tuple[Camera, TransferFunction]:
+    """The camera's and transfer function's part of :func:`to_unit_size` (per frame, in the window)."""
+    centre, size = _frame(bounds)
     cam = camera.copy()
     cam.position = ((np.asarray(camera.position, np.float64) - centre) / size).tolist()
     cam.focal_point = ((np.asarray(camera.focal_point, np.float64) - centre) / size).tolist()
     cam.parallel_scale = camera.parallel_scale / size
     t = tf.to_dict()
     t["unit_distance"] = tf.unit_distance / size
-    return moved, cam, type(tf).from_dict(t)
+    return cam, type(tf).from_dict(t)
 
 
 def check_scale(bounds: Any, camera: Any) -> None:
