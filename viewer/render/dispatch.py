@@ -4,14 +4,8 @@ The renderers, ``--method auto`` and the metacell cache live in the registry
 (:mod:`viewer.render.renderers`); :func:`render` here adds what ``ugview
 render`` needs around it: the input's header summary (:func:`input_summary`),
 the OpenCL start-up overlapping the input's reading, and an image array when
-no sink is given.
-
-Examples
---------
->>> choose_method("auto", "ugn", cells=10, points=10, memory=1 << 30)
-'mir'
->>> choose_method("auto", "ugm", cells=1000, points=300, memory=64 << 20)
-'zsweep'
+no sink is given. ``choose_method`` (re-exported here) is documented, with examples, in the
+registry.
 """
 
 from __future__ import annotations
