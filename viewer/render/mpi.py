@@ -12,7 +12,8 @@ many more than ranks, and the ranks take them dynamically:
 * **rank 0 dispatches** the chunks to whichever rank asks first, the heaviest first by an
   estimate every rank can make (the cells listed per tile in core, the cells of the metacells a
   tile meets out of core) among the chunks within the window of bands below; it also renders:
-  it answers the other ranks' requests between its own launches and tiles; every
+  a thread of its own answers the other ranks' requests (and takes their tiles) while rank 0's
+  kernels run, the only thread of rank 0 that calls MPI during the render; every
   other rank keeps :data:`REQUESTS_AHEAD` requests in flight so its next chunk is
   there before it needs it;
 * **finished tiles go to rank 0**, which puts them into the sink in row-band
@@ -59,6 +60,7 @@ import contextlib
 import os
 import socket
 import sys
+import threading
 import time
 import traceback
 from collections import deque
@@ -74,7 +76,7 @@ from viewer.render.stats import RenderStats
 MAX_CHUNK = 16        # tiles in a chunk at most
 CHUNKS_PER_RANK = 8   # chunks a rank at least (dynamic balance near the end of the image)
 REQUESTS_AHEAD = 2    # requests a worker keeps in flight
-TAG_REQ, TAG_WORK, TAG_TILE, TAG_ERR, TAG_DONE = 11, 12, 13, 14, 15
+TAG_REQ, TAG_WORK, TAG_TILE, TAG_ERR, TAG_DONE, TAG_WEIGHTS = 11, 12, 13, 14, 15, 16
 # variables a launcher sets: the job's size where known, else only that it is an MPI launch
 SIZE_VARS = ("PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MV2_COMM_WORLD_SIZE")
 LAUNCH_VARS = ("PMIX_RANK", "PMI_RANK", "OMPI_COMM_WORLD_RANK", "MPI_LOCALNRANKS")
@@ -322,6 +324,13 @@ class Master:
         self.max_buffered = 0
         self.on_progress = on_progress
         self.sink_error: BaseException | None = None
+        # rank 0 serves the other ranks on a thread of its own while its kernels run (a request
+        # answered only between rank 0's launches left the other rank idle: Blunt Fin x8 in core,
+        # rank 1 waited 1.5 s of 6.5 s for its chunks); the lock guards the dispatch and the sink
+        self.lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._halt = threading.Event()
+        self.serve_error: BaseException | None = None
 
     # --------------------------------------------------------- dispatch
     def _band_of(self, t: int) -> int:
@@ -373,12 +382,15 @@ class Master:
             r = self.waiting.popleft()
             self.comm.send(c, dest=r, tag=TAG_WORK)
 
-    def service(self) -> None:
-        """Handle every message that has arrived (requests, tiles, errors, ends); never blocks long."""
+    def service(self) -> bool:
+        """Handle every message that has arrived (requests, tiles, errors, ends); never blocks long.
+        Returns whether there was one."""
         from mpi4py import MPI
 
         status = MPI.Status()
+        handled = False
         while self.comm.Iprobe(source=MPI.ANY_SOURCE, tag=MPI.ANY_TAG, status=status):
+            handled = True
             src, tag = status.Get_source(), status.Get_tag()
             msg = self.comm.recv(source=src, tag=tag)
             if tag == TAG_REQ:
@@ -390,6 +402,39 @@ class Master:
             elif tag == TAG_DONE:
                 self.live.discard(src)
         self._answer_waiting()
+        return handled
+
+    @property
+    def serving(self) -> bool:
+        return self._thread is not None
+
+    def serve_in_background(self) -> None:
+        """From now on a thread serves the other ranks (the only thread of this rank calling MPI
+        until :meth:`stop_serving`); call it once the weights are set."""
+        if self._thread is None and self.live:
+            self._halt.clear()
+            self._thread = threading.Thread(target=self._serve, name="ugview-mpi-dispatch", daemon=True)
+            self._thread.start()
+
+    def _serve(self) -> None:
+        delay = 1e-4
+        try:
+            while not self._halt.is_set():
+                with self.lock:
+                    busy = self.service()
+                delay = 1e-4 if busy else min(delay * 2, 2e-3)
+                self._halt.wait(delay)
+        except BaseException as e:  # noqa: BLE001 - agreed at the end of the render
+            self.serve_error = e
+            with self.lock:
+                self.stop()
+
+    def stop_serving(self) -> None:
+        """End the serving thread (before :meth:`finish`, which serves on the calling thread)."""
+        if self._thread is not None:
+            self._halt.set()
+            self._thread.join()
+            self._thread = None
 
     def stop(self) -> None:
         """After an error anywhere: no more chunks; every request is answered with None."""
@@ -422,10 +467,14 @@ class Master:
 
     # ------------------------------------------------------------ rank 0
     def chunks_for_self(self, flush: Callable[[], None], waited: list[float]) -> Iterator[tuple[int, int]]:
-        """Rank 0's own chunks; while the window is full it delivers its pending tiles and serves."""
+        """Rank 0's own chunks (the serving thread answers the others meanwhile); while the window is
+        full it delivers its pending tiles and waits."""
+        self.serve_in_background()
         while True:
-            self.service()
-            c = self.take()
+            with self.lock:
+                if not self.serving:
+                    self.service()
+                c = self.take()
             if c is None:
                 return
             if c is False:
@@ -433,10 +482,12 @@ class Master:
                 flush()
                 delay = 1e-4
                 while c is False:
-                    self.service()
-                    c = self.take()
                     time.sleep(delay)
                     delay = min(delay * 2, 2e-3)
+                    with self.lock:
+                        if not self.serving:
+                            self.service()
+                        c = self.take()
                 waited[0] += time.perf_counter() - t0
                 if c is None:
                     return
@@ -444,6 +495,7 @@ class Master:
 
     def finish(self) -> None:
         """Serve until every other rank has ended (and, without an error, every band is out)."""
+        self.stop_serving()
         delay = 1e-4
         while self.live or (not self.stopped and self.emitted < self.n_bands):
             self.service()
@@ -531,49 +583,111 @@ class _Source:
         t = self.index[(x0, y0)]
         self.count += 1
         if self.master is not None:
-            self.master.put(t, np.array(img, np.float32))
-            self.master.service()
+            img = np.array(img, np.float32)
+            with self.master.lock:
+                self.master.put(t, img)
+                if not self.master.serving:
+                    self.master.service()
         else:
             assert self.worker is not None
             self.worker.deliver(t, img)
 
     def poll(self) -> None:
-        if self.master is not None:
-            self.master.service()
+        if self.master is not None and not self.master.serving:
+            with self.master.lock:
+                self.master.service()
 
 
 def tile_weights(ranges: tuple[np.ndarray, ...], ntx: int, nty: int) -> np.ndarray:
     """Cells listed per tile (row-band order) from the cells' tile ranges, without listing them:
     a 2-D difference array of the rectangles, summed up both axes."""
-    tx0, tx1, ty0, ty1 = (np.asarray(r, np.int64) for r in ranges)
-    keep = (tx0 <= tx1) & (ty0 <= ty1)
-    tx0, tx1, ty0, ty1 = tx0[keep], tx1[keep], ty0[keep], ty1[keep]
+    keep = np.flatnonzero((ranges[0] <= ranges[1]) & (ranges[2] <= ranges[3]))
+    tx0, tx1, ty0, ty1 = (np.take(np.asarray(r, np.int64 if (ntx + 1) * (nty + 1) >= 2**31 else np.int32), keep)
+                          for r in ranges)
     w = ntx + 1
-    d = np.zeros((nty + 1) * w, np.int64)
-    for ys, xs, sign in ((ty0, tx0, 1), (ty0, tx1 + 1, -1), (ty1 + 1, tx0, -1), (ty1 + 1, tx1 + 1, 1)):
-        d += sign * np.bincount(ys * w + xs, minlength=len(d))
+    n = (nty + 1) * w
+    a, b = ty0 * w, (ty1 + 1) * w
+    d = np.bincount(a + tx0, minlength=n)
+    d -= np.bincount(a + tx1 + 1, minlength=n)
+    d -= np.bincount(b + tx0, minlength=n)
+    d += np.bincount(b + tx1 + 1, minlength=n)
     grid = d.reshape(nty + 1, w).cumsum(axis=0).cumsum(axis=1)
     return grid[:nty, :ntx].ravel()
 
 
+def shared_tile_weights(src: Any, ranges: tuple[np.ndarray, ...], ntx: int, nty: int) -> np.ndarray | None:
+    """:func:`tile_weights` with the cells shared among the ranks, summed on rank 0 (None on the
+    others): rank 0 alone summing every cell held the other ranks up before their first chunk
+    (they wait for the dispatch, which waits for the weights). Point to point, not a collective:
+    a rank that failed before sending its part sends its error instead (:meth:`Worker.fail`), and
+    rank 0 then stops the dispatch rather than wait."""
+    comm = getattr(src, "comm", None)
+    if comm is None or comm.Get_size() == 1:
+        return tile_weights(ranges, ntx, nty)
+    from mpi4py import MPI
+
+    n, rank, size = len(ranges[0]), comm.Get_rank(), comm.Get_size()
+    lo, hi = n * rank // size, n * (rank + 1) // size
+    mine = np.ascontiguousarray(tile_weights(tuple(r[lo:hi] for r in ranges), ntx, nty), np.int64)
+    if rank != 0:  # pickled, as every message rank 0's service() may take (and drop, after an error)
+        comm.send(mine, dest=0, tag=TAG_WEIGHTS)
+        return None
+    total = mine.copy()
+    pending, status, delay = set(range(1, size)), MPI.Status(), 1e-4
+    while pending:
+        if comm.Iprobe(source=MPI.ANY_SOURCE, tag=TAG_WEIGHTS, status=status):
+            total += comm.recv(source=status.Get_source(), tag=TAG_WEIGHTS)
+            pending.discard(status.Get_source())
+            delay = 1e-4
+        elif comm.Iprobe(source=MPI.ANY_SOURCE, tag=TAG_ERR, status=status):
+            comm.recv(source=status.Get_source(), tag=TAG_ERR)
+            if src.master is not None:
+                src.master.stop()  # that rank's own error is what the ranks agree on
+            break
+        else:
+            time.sleep(delay)
+            delay = min(delay * 2, 2e-3)
+    return total
+
+
 class ChunkLists:
     """In core, the cells of a chunk's tiles in sweep order, listed when the chunk comes: a rank
-    lists only its own tiles (one masked pass over the cells of the chunk's band, cached for the
-    band's next chunk), not the whole image's tile lists that one process sorts. The same
+    lists only its own tiles (from the cells of the chunk's band: every band's cells are grouped
+    once, at the first chunk), not the whole image's tile lists that one process sorts. The same
     cells in the same order as :func:`viewer.render.sweep.tile_lists` gives each tile."""
 
     def __init__(self, ranges: tuple[np.ndarray, ...], order: np.ndarray, ntx: int) -> None:
         self.sorted = tuple(np.asarray(r)[order] for r in ranges)  # tx0, tx1, ty0, ty1 in sweep order
         self.order, self.ntx = order, ntx
-        self.band: tuple[int, np.ndarray] | None = None
+        self._by_band: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _bands(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every band's cells (positions in sweep order, ascending), band after band, and the
+        offsets of each band's run: the (cell, band) pairs of one expansion and one stable sort by
+        band, once (a pass over every cell for each chunk cost more than the tiles' own lists)."""
+        if self._by_band is None:
+            tx0, tx1, ty0, ty1 = self.sorted
+            span = np.where(tx0 <= tx1, np.maximum(ty1 - ty0 + 1, 0), 0).astype(np.int32)
+            item = np.repeat(np.arange(len(span), dtype=np.int32), span)
+            rank = np.arange(len(item), dtype=np.int32)
+            rank -= (np.cumsum(span, dtype=np.int32) - span)[item]
+            band = ty0[item] + rank
+            nb = int(band.max()) + 1 if len(band) else 1
+            by = np.argsort(band.astype(np.uint16) if nb < 2**16 else band, kind="stable")
+            offsets = np.zeros(nb + 1, np.int64)
+            np.cumsum(np.bincount(band, minlength=nb), out=offsets[1:])
+            self._by_band = (item[by], offsets)
+        return self._by_band
 
     def _meeting_rows(self, r0: int, r1: int) -> np.ndarray:
-        if r0 == r1 and self.band is not None and self.band[0] == r0:
-            return self.band[1]
-        tx0, tx1, ty0, ty1 = self.sorted
-        sel = np.nonzero((ty0 <= r1) & (ty1 >= r0) & (tx0 <= tx1))[0]
-        if r0 == r1:
-            self.band = (r0, sel)
+        cells, offsets = self._bands()
+        nb = len(offsets) - 1
+        runs = [cells[offsets[r]:offsets[r + 1]] for r in range(r0, r1 + 1) if r < nb]
+        if not runs:
+            return cells[:0]
+        sel = runs[0]
+        for more in runs[1:]:  # a chunk across bands (a band's width not a multiple of the chunk's)
+            sel = np.union1d(sel, more)
         return sel
 
     def __call__(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
@@ -584,14 +698,27 @@ class ChunkLists:
         r0, r1 = a // ntx, (b - 1) // ntx
         c0, c1 = (a % ntx, (b - 1) % ntx) if r0 == r1 else (0, ntx - 1)
         sel = self._meeting_rows(r0, r1)
-        tx0, tx1, ty0, ty1 = (r[sel] for r in self.sorted)
-        meets = (tx0 <= c1) & (tx1 >= c0)
-        sel, tx0, tx1, ty0, ty1 = sel[meets], tx0[meets], tx1[meets], ty0[meets], ty1[meets]
+        S = self.sorted
+        # np.take: several times fancy indexing's speed on these gathers; the columns first, the
+        # rows only of the cells that meet the chunk's columns
+        tx0, tx1 = np.take(S[0], sel), np.take(S[1], sel)
+        keep = np.flatnonzero((tx0 <= c1) & (tx1 >= c0))
+        sel, tx0, tx1 = np.take(sel, keep), np.take(tx0, keep), np.take(tx1, keep)
         w, h = c1 - c0 + 1, r1 - r0 + 1
-        local = (np.clip(tx0, c0, c1) - c0, np.clip(tx1, c0, c1) - c0, np.clip(ty0, r0, r1) - r0,
-                 np.clip(ty1, r0, r1) - r0)
-        lc, loff = tile_lists(local, np.arange(len(sel), dtype=np.int32), w, h)
-        cells = self.order[sel][lc]
+        np.clip(tx0, c0, c1, out=tx0)
+        np.clip(tx1, c0, c1, out=tx1)
+        tx0 -= c0
+        tx1 -= c0
+        if r0 == r1:  # one band: every cell here spans its only row
+            ty0 = ty1 = np.zeros(len(sel), tx0.dtype)
+        else:
+            ty0, ty1 = np.take(S[2], sel), np.take(S[3], sel)
+            np.clip(ty0, r0, r1, out=ty0)
+            np.clip(ty1, r0, r1, out=ty1)
+            ty0 -= r0
+            ty1 -= r0
+        lc, loff = tile_lists((tx0, tx1, ty0, ty1), np.arange(len(sel), dtype=np.int32), w, h)
+        cells = np.take(self.order, np.take(sel, lc))
         parts, offsets = [], [0]
         for t in range(a, b):
             lt = (t // ntx - r0) * w + (t % ntx - c0)
@@ -609,6 +736,7 @@ def _zsweep_rank(mesh: Any, camera: Any, tf: Any, width: int, height: int, tile:
     from viewer.render import zsweep as Z
     from viewer.render.sweep import eye_vertices, sweep_tiles
 
+    t0 = time.perf_counter()
     eyev = eye_vertices(camera, mesh.points, mesh.scalar)
     cells4 = mesh.cells if mesh.cells.dtype == np.int32 else mesh.cells.astype(np.int32)
     with ThreadPoolExecutor(1) as pool:
@@ -616,15 +744,20 @@ def _zsweep_rank(mesh: Any, camera: Any, tf: Any, width: int, height: int, tile:
         front, order = Z.sweep_order(eyev, cells4)
         ranges = binned.result()
     ntx, nty = -(-width // tile), -(-height // tile)
-    if src.master is not None:
-        src.master.set_weights(tile_weights(ranges, ntx, nty))
+    weights = shared_tile_weights(src, ranges, ntx, nty)
+    if src.master is not None and weights is not None:
+        src.master.set_weights(weights)
     lists = ChunkLists(ranges, order, ntx)
     tiles = src.tiles
     listed = [0]
+    st["setup_seconds"] = time.perf_counter() - t0
+    st["list_seconds"] = 0.0
 
     def launches() -> Iterator[tuple]:
         for a, b in src.chunks():
+            tl = time.perf_counter()
             cells, offsets = lists(a, b)
+            st["list_seconds"] += time.perf_counter() - tl
             listed[0] += len(cells)
             yield tiles[a:b], cells, offsets
 
@@ -638,14 +771,13 @@ def _ooc_rank(path: Path, camera: Any, tf: Any, width: int, height: int, tile: i
               src: _Source, st: RenderStats, cancel: Any, rt: Any, prefetch: int = 2) -> None:
     """Out-of-core ZSweep of this rank's chunks, with render_ooc's pieces; the prefetcher's need
     sequence grows by each chunk's metacells as the chunk arrives."""
-    import threading
-
     from viewer.io.ugc import MetacellFile
     from viewer.render import check_cancel
     from viewer.render import ooc as O
     from viewer.render.prefetch import Prefetcher
     from viewer.render.sweep import TileSweeper
 
+    t0 = time.perf_counter()
     with MetacellFile(path) as f:
         st.cells, st.metacells_total, st.bytes_read = int(f.meta.get("n_cells", 0)), len(f.index), 0
         budget, step = O.check_budget(f, memory, tile, prefetch)
@@ -653,6 +785,7 @@ def _ooc_rank(path: Path, camera: Any, tf: Any, width: int, height: int, tile: i
         lists = O.metacell_tile_lists(near, mtiles, tile, width, height)
         if src.master is not None:
             src.master.set_weights(ooc_weights(lists, f.index))
+        st["setup_seconds"] = time.perf_counter() - t0
         lock = threading.Lock()
         st["cells_read"] = 0
 
@@ -771,13 +904,14 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
         error = e
     if rank == 0:
         assert master is not None  # rank 0 runs the master
+        master.stop_serving()
         if error is not None:
             master.stop()
         try:
             master.finish()
         except BaseException as e:  # noqa: BLE001 - agreed below
             error = error or e
-        error = error or master.sink_error
+        error = error or master.sink_error or master.serve_error
     else:
         w = src.worker
         assert w is not None
@@ -790,6 +924,9 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
     entry = {"rank": rank, "host": socket.gethostname(), "seconds": round(seconds, 4),
              "busy_seconds": round(max(0.0, seconds - src.waited[0]), 4),
              "cpu_seconds": round(time.process_time() - cpu_render, 4), "tiles": src.count,
+             "wait_seconds": round(src.waited[0], 4), "setup_seconds": round(float(st.get("setup_seconds", 0.0)), 4),
+             "list_seconds": round(float(st.get("list_seconds", 0.0)), 4),
+             "kernel_seconds": round(float(st.get("kernel_seconds", 0.0)), 4),
              "cells_read": int(st.get("cells_read", 0)), "bytes_read": int(st.bytes_read),
              "peak_rss_mb": round(peak_rss_mb(), 1)}
     counters = {k: st.get(k, 0) for k in SUMMED}
