@@ -252,3 +252,23 @@ def test_distribution_is_the_stable_sort(tmp_path, dense, n_keys):
                                            40_000 if dense else n_keys, plan, "", dense=dense)))
     assert np.array_equal(out, rec[np.argsort(rec["position"], kind="stable")])
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("memory", [96 << 10, 1 << 30])
+def test_owners_in_memory_or_through_the_corner_sort_give_the_same_file(tmp_path, monkeypatch, memory):
+    """Owners held whole (cells read once) and owners from the owner file in step with the
+    vertex-sorted corners (cell order by distribution) write the same bytes, a field and a step
+    more than the default included."""
+    from viewer.preprocess import metacells
+
+    from viewer.io.ugm import write_ugm as write_series
+
+    mesh = _series(8_000)
+    write_series(tmp_path / "d.ugm", mesh)
+    build_metacells(tmp_path / "d.ugm", tmp_path / "held.ugc", 200, memory=memory, progress=False)
+    monkeypatch.setattr(metacells, "HOLD_OWNERS", False)
+    build_metacells(tmp_path / "d.ugm", tmp_path / "sorted.ugc", 200, memory=memory, progress=False)
+    assert (tmp_path / "held.ugc").read_bytes() == (tmp_path / "sorted.ugc").read_bytes()
+    with MetacellFile(tmp_path / "sorted.ugc") as f:
+        assert f.fields == ["A", "B", "C"] and f.times == [0.0, 0.5, 1.0]
+        check_invariants(mesh, f, 200)

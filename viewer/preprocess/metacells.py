@@ -7,20 +7,31 @@ cut it into ``S`` metacells. Every vertex is *owned* by exactly one metacell.
 A metacell stores its owned vertices, every cell incident to one of them,
 and the other vertices those cells use, so it renders on its own.
 
-Everything goes through :func:`~viewer.preprocess.extsort.external_sort`:
+Everything goes through :func:`~viewer.preprocess.extsort.external_sort` or a
+stable distribution into temporary files:
 
-1. three sorts (x; slab, y; part, z) give each vertex its metacell, a fourth
-   puts them back in vertex order into a temporary *vertex file*
-   ``(x, y, z, s, owner)``;
-2. the cell corners are sorted by vertex and scanned in step with the vertex
-   file, then sorted back into cell order (as in normalization), so every
-   cell knows its corners' values and owners;
-3. each cell is emitted once per distinct owner of its corners, together
-   with one record per owned vertex, and everything is put in
-   ``(metacell, cell, slot)`` order (the stream is in cell order already, so a
-   stable distribution into one temporary file per range of metacells does
-   it, :func:`_by_metacell`); each metacell's records are then contiguous and
-   are encoded one metacell at a time.
+1. three sorts (x; slab, y; part, z) give each vertex its metacell, its *owner*;
+   the owners in vertex order are kept in memory where they fit a sort's share
+   of the budget (4 bytes a vertex: Blunt Fin x64's 2 M vertices), else a fourth
+   sort writes them to a temporary *owner file*;
+2. every cell gets its corners' owners: straight from the owner array as the
+   cells are read, else the corners are sorted by vertex, scanned in step with
+   the owner file and put back in cell order (as in normalization);
+3. each cell is emitted once per distinct owner of its corners (its 4 vertex
+   ids, keyed ``(metacell, cell, slot)``), together with one record per owned
+   vertex, and everything is put in that key order (the stream is in cell
+   order already, so a stable distribution into one temporary file per range
+   of metacells does it, :func:`_by_metacell`); each metacell's records are then
+   contiguous and give its vertices (increasing id), local cells and owned mask,
+   kept in a temporary *topology file*;
+4. the metacells' vertices (their *slots*, in file order) are sorted by vertex,
+   scanned in step with the mesh's vertices for their coordinates and scalar,
+   and sorted back by slot; each metacell is then encoded with its values.
+
+Only vertex ids travel through the big passes (16-byte records, not 36 with the
+coordinates and scalar of every corner); the coordinates go through step 4's
+sorts, one record per stored vertex (Blunt Fin x64: 3.0 M, against 58 M
+corner records).
 
 The default ``M`` is 4096 vertices: on tetrahedra split from hex grids (about
 5 cells a vertex) a metacell is then roughly 0.5 MB, small enough to cull
@@ -30,12 +41,10 @@ finely, big enough that one ``pread`` amortizes its seek.
 from __future__ import annotations
 
 import collections
-import itertools
 import math
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import BinaryIO
 
 import numpy as np
 
@@ -62,10 +71,14 @@ from viewer.progress import maybe_bar
 
 Fetch = Callable[[int, int], tuple[np.ndarray, ...]]
 DEFAULT_VERTICES_PER_METACELL = 4096
+HOLD_OWNERS = True  # False: the owner file and the corner sort whatever the size (the tests' other path)
 VREC = np.dtype([("vertex", "<i8"), ("xyzs", "<f4", (4,)), ("group", "<u4")])
-VFILE = np.dtype([("xyzs", "<f4", (4,)), ("owner", "<u4")])
-CREC = np.dtype([("position", "<u8"), ("vertex", "<i8"), ("xyzs", "<f4", (4,)), ("owner", "<u4")])
-MREC = np.dtype([("key", "<u8"), ("vertex", "<i8"), ("xyzs", "<f4", (4,)), ("owner", "<u4")])
+VOWN = np.dtype([("vertex", "<i8"), ("owner", "<u4")])
+CREC = np.dtype([("position", "<u8"), ("vertex", "<i8"), ("owner", "<u4")])
+MREC = np.dtype([("key", "<u8"), ("vertex", "<i8")])
+SLOT = np.dtype([("vertex", "<i8"), ("slot", "<u8")])
+XYZS = np.dtype([("slot", "<u8"), ("xyzs", "<f4", (4,))])
+VALUE = np.dtype([("slot", "<u8"), ("value", "<f4")])
 
 
 class _Plan:
@@ -76,7 +89,8 @@ class _Plan:
         # holds up to three of its chunks (being made, queued, being used): a quarter of the budget a sort
         self.sort_mem = max(1 << 16, memory // 4)
         self.chunk = max(1024, memory // 64 // 32)
-        self.window = max(1024, memory // 20 // VFILE.itemsize)
+        self.window = max(1024, memory // 20 // 20)
+        self.owner_bytes = self.sort_mem if HOLD_OWNERS else 0  # every vertex's owner in memory up to this
         self.tmpdir, self.progress = tmpdir, progress
 
     def sort(self, chunks: Iterator[np.ndarray], key: KeyFunc, desc: str) -> Iterator[np.ndarray]:
@@ -132,8 +146,9 @@ def _assign(sorted_chunks: Iterator[np.ndarray], n: int, s: int, level: int) -> 
         yield out
 
 
-def _partition(src: MeshSource, plan: _Plan, m: int, vfile: Path) -> int:
-    """Write the vertex file (vertex order: x, y, z, s, owner); return S (pieces per axis)."""
+def _partition(src: MeshSource, plan: _Plan, m: int, ofile: Path) -> tuple[int, np.ndarray | None]:
+    """Each vertex's metacell: S (pieces per axis) and the owners in vertex order, in memory where
+    they fit ``plan.owner_bytes`` (else None, and they are written to ``ofile``, uint32)."""
     n = src.n_points
     s = max(1, math.ceil((n / m) ** (1 / 3) - 1e-9))
     by_x = plan.sort(_counted(_vertex_records(src, plan.chunk), "read vertices", n, plan), lambda r: sortable_f32(r["xyzs"][:, 0]), "sort by x")
@@ -141,32 +156,61 @@ def _partition(src: MeshSource, plan: _Plan, m: int, vfile: Path) -> int:
                      "sort by y")
     by_z = plan.sort(background(_assign(by_y, n, s, 2)), lambda r: pack_key(r["group"], sortable_f32(r["xyzs"][:, 2])),
                      "sort by z")
-    back = plan.sort(background(_assign(by_z, n, s, 3)), lambda r: r["vertex"], "vertex order")
-    with open_exclusive(vfile) as f:
-        for chunk in back:
-            out = np.empty(len(chunk), VFILE)
-            out["xyzs"], out["owner"] = chunk["xyzs"], chunk["group"]
-            write_array(f, out, plan.tmpdir, temporary=True)
-    return s
+    placed = background(_assign(by_z, n, s, 3))
+    if 4 * n <= plan.owner_bytes:
+        owner = np.empty(n, np.uint32)
+        for chunk in placed:  # every vertex once: put in its place, no sort
+            owner[chunk["vertex"]] = chunk["group"]
+        return s, owner
+
+    def slim() -> Iterator[np.ndarray]:
+        for chunk in placed:
+            rec = np.empty(len(chunk), VOWN)
+            rec["vertex"], rec["owner"] = chunk["vertex"], chunk["group"]
+            yield rec
+
+    with open_exclusive(ofile) as f:
+        for chunk in plan.sort(slim(), lambda r: r["vertex"], "vertex order"):
+            write_array(f, chunk["owner"], plan.tmpdir, temporary=True)
+    return s, None
 
 
-def _vertex_file_reader(vfile: Path, n: int) -> tuple[Fetch, BinaryIO]:
-    f = open(vfile, "rb")
+def _owner_reader(owner: np.ndarray | None, ofile: Path, n: int) -> tuple[Fetch, Callable[[], None]]:
+    """``fetch(start, stop) -> (owners,)`` of vertices ``[start, stop)``, and its closer."""
+    if owner is not None:
+        held = owner
+        return (lambda a, b: (held[a:min(b, n)],)), (lambda: None)
+    f = open(ofile, "rb")
 
     def fetch(start: int, stop: int) -> tuple[np.ndarray, ...]:
-        f.seek(start * VFILE.itemsize)
-        rec = np.fromfile(f, VFILE, count=max(0, min(stop, n) - start))
-        return rec["xyzs"], rec["owner"]
-    return fetch, f
+        f.seek(start * 4)
+        return (np.fromfile(f, np.uint32, count=max(0, min(stop, n) - start)),)
+    return fetch, f.close
 
 
-# ---------------------------------------------------------------- 2. cells with corner values
-def _corner_values(corners: Iterator[np.ndarray], gather: SortedGather) -> Iterator[np.ndarray]:
+# ---------------------------------------------------------------- 2. cells with their corners' owners
+def _cells_direct(src: MeshSource, owner: np.ndarray, chunk: int) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """``(first cell, (k, 4) vertex ids, (k, 4) owners)`` in cell order, the owners held whole."""
+    for start, cells in src.iter_cells(chunk):
+        yield start, cells, np.take(owner, cells)
+
+
+def _corner_owners(corners: Iterator[np.ndarray], gather: SortedGather) -> Iterator[np.ndarray]:
     for chunk in corners:
-        xyzs, owner = gather(chunk["vertex"])
         rec = np.empty(len(chunk), CREC)
-        rec["position"], rec["vertex"], rec["xyzs"], rec["owner"] = chunk["position"], chunk["vertex"], xyzs, owner
+        rec["position"], rec["vertex"], rec["owner"] = chunk["position"], chunk["vertex"], gather(chunk["vertex"])[0]
         yield rec
+
+
+def _cells_sorted(src: MeshSource, plan: _Plan, fetch: Fetch) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """As :func:`_cells_direct`, the owners read from the owner file in step with the vertex-sorted corners."""
+    t = src.n_cells
+    gather = SortedGather(fetch, src.n_points, plan.window)
+    corners = plan.sort(background(_counted(corner_records(src, plan.chunk), "read cells", 4 * t, plan)),
+                        lambda r: r["vertex"], "sort corners by vertex")
+    # the merge and the gather on a worker thread, the distribution on this one: two cores
+    for c in _whole_cells(_cell_order(background(_corner_owners(corners, gather)), 4 * t, plan)):
+        yield int(c["position"][0, 0]) // 4, c["vertex"], c["owner"]
 
 
 def _whole_cells(values: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
@@ -182,12 +226,11 @@ def _whole_cells(values: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
 
 
 # ---------------------------------------------------------------- 3. (metacell, cell, slot) records
-def _membership(cells: Iterator[np.ndarray], n_cells: int) -> Iterator[np.ndarray]:
+def _membership(cells: Iterator[tuple[int, np.ndarray, np.ndarray]], n_cells: int) -> Iterator[np.ndarray]:
     """Each cell once per distinct owner among its corners, as 4 records keyed (metacell, cell, slot)."""
     stride = np.uint64(4 * (n_cells + 1))
     slots = np.arange(4, dtype=np.uint64)
-    for c in cells:
-        owner = c["owner"]
+    for start, vertex, owner in cells:
         o0, o1, o2, o3 = owner[:, 0], owner[:, 1], owner[:, 2], owner[:, 3]
         first = np.empty(owner.shape, bool)  # corner j's owner is none of corners 0..j-1's
         first[:, 0] = True
@@ -195,10 +238,10 @@ def _membership(cells: Iterator[np.ndarray], n_cells: int) -> Iterator[np.ndarra
         first[:, 2] = (o2 != o0) & (o2 != o1)
         first[:, 3] = (o3 != o0) & (o3 != o1) & (o3 != o2)
         ci, cj = np.nonzero(first)
-        # CREC and MREC share one layout: the rows move as blocks, the key replaces the position
-        rec = _take(c.reshape(-1), (4 * ci[:, None] + np.arange(4)).reshape(-1)).view(MREC).reshape(-1, 4)
-        cell = c["position"][ci, 0] // np.uint64(4)
-        rec["key"] = (owner[ci, cj].astype(np.uint64) * stride + 4 * cell)[:, None] + slots
+        rec = np.empty((len(ci), 4), MREC)
+        rec["vertex"] = np.take(vertex, ci, axis=0)
+        cell = ci.astype(np.uint64) + np.uint64(start)
+        rec["key"] = (owner[ci, cj].astype(np.uint64) * stride + np.uint64(4) * cell)[:, None] + slots
         yield rec.reshape(-1)
 
 
@@ -206,11 +249,10 @@ def _owned_records(fetch: Fetch, n: int, n_cells: int, chunk: int) -> Iterator[n
     """One record per vertex, keyed after all cells of its owner (cell id = n_cells)."""
     stride = np.uint64(4 * (n_cells + 1))
     for start in range(0, n, chunk):
-        xyzs, owner = fetch(start, start + chunk)
+        (owner,) = fetch(start, start + chunk)
         rec = np.empty(len(owner), MREC)
         rec["key"] = owner.astype(np.uint64) * stride + np.uint64(4 * n_cells)
         rec["vertex"] = np.arange(start, start + len(owner))
-        rec["xyzs"], rec["owner"] = xyzs, owner
         yield rec
 
 
@@ -223,16 +265,16 @@ def _sort_rows(cells: np.ndarray) -> np.ndarray:
     return np.stack(k, axis=1)
 
 
-def _encode_metacell(rec: np.ndarray, n_cells: int) -> Metacell:
-    """Build one metacell from its records (cells' corners, then its owned vertices), stored ready
-    for the renderer: vertices in increasing global id, each cell row increasing, compact indices."""
+def _topology(rec: np.ndarray, n_cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One metacell's vertices (increasing global id), local cells (rows increasing, compact
+    indices) and owned mask, from its records (cells' corners, then its owned vertices)."""
     stride = 4 * (n_cells + 1)
     is_owned_rec = (rec["key"] % np.uint64(stride)) >= np.uint64(4 * n_cells)
-    corners, owned = rec[~is_owned_rec], rec[is_owned_rec]
+    corners, owned = rec["vertex"][~is_owned_rec], rec["vertex"][is_owned_rec]
     # one sort of every owned and corner vertex id gives the vertices in increasing global id and
     # each corner's local index (a run of equal ids is one vertex): no search per corner
     n_own = len(owned)
-    allv = np.concatenate([owned["vertex"], corners["vertex"]])
+    allv = np.concatenate([owned, corners])
     order = stable_argsort(allv)
     sv = allv[order]
     new = np.empty(len(sv), bool)
@@ -242,13 +284,10 @@ def _encode_metacell(rec: np.ndarray, n_cells: int) -> Metacell:
     local_all = np.empty(len(sv), np.int64)
     local_all[order] = rank
     ids = sv[new]
-    first = order[new]  # a record of each vertex (its values are the same in all of them)
-    xyzs = np.concatenate([owned["xyzs"], corners["xyzs"]])[first]
     mine = np.zeros(len(ids), bool)
     mine[local_all[:n_own]] = True
     local = local_all[n_own:].astype(cell_dtype(len(ids)))
-    return Metacell(ids.astype(np.int64), np.ascontiguousarray(xyzs[:, :3]), np.ascontiguousarray(xyzs[:, 3]),
-                    _sort_rows(local.reshape(-1, 4)), mine)
+    return ids.astype(np.int64), _sort_rows(local.reshape(-1, 4)), mine
 
 
 def _metacell_groups(records: Iterator[np.ndarray], n_cells: int) -> Iterator[np.ndarray]:
@@ -375,6 +414,85 @@ def _file_chunks(path: Path, dtype: np.dtype, n: int, chunk: int) -> Iterator[np
             yield np.fromfile(f, dtype, count=min(chunk, n - start))
 
 
+# ---------------------------------------------------------------- 4. the stored vertices' values
+def _slots(groups: Iterator[np.ndarray], n_cells: int, topo: Path, shapes: list[tuple[int, int]],
+           plan: _Plan) -> Iterator[np.ndarray]:
+    """Each metacell's topology into ``topo`` (ids, cells, owned; its ``(nv, nc)`` appended to
+    ``shapes``), yielding its ``(vertex, slot)`` records: slots are the stored vertices in file order."""
+    first = 0
+    with open_exclusive(topo) as f:
+        for rec in groups:
+            ids, cells, owned = _topology(rec, n_cells)
+            for part in (ids, cells, owned.view(np.uint8)):
+                write_array(f, part, plan.tmpdir, temporary=True)
+            shapes.append((len(ids), len(cells)))
+            slot = np.empty(len(ids), SLOT)
+            slot["vertex"], slot["slot"] = ids, np.arange(first, first + len(ids), dtype=np.uint64)
+            first += len(ids)
+            yield slot
+
+
+def _by_slot(by_vertex: Iterator[np.ndarray], gather: SortedGather, plan: _Plan, record: np.dtype,
+             keep: Path | None) -> Iterator[np.ndarray]:
+    """The gathered values of vertex-sorted slots, sorted back into slot order; ``keep``: the
+    vertex-sorted slots written there too (for the other fields and steps)."""
+    def values() -> Iterator[np.ndarray]:
+        f = open_exclusive(keep) if keep is not None else None
+        try:
+            for chunk in by_vertex:
+                if f is not None:
+                    write_array(f, chunk, plan.tmpdir, temporary=True)
+                got = gather(chunk["vertex"])
+                rec = np.empty(len(chunk), record)
+                rec["slot"] = chunk["slot"]
+                if record == XYZS:
+                    rec["xyzs"][:, :3], rec["xyzs"][:, 3] = got
+                else:
+                    rec["value"] = got[0]
+                yield rec
+        finally:
+            if f is not None:
+                f.close()
+
+    return plan.sort(background(values()), lambda r: r["slot"], "")
+
+
+class _Rows:
+    """Consecutive rows of a stream of arrays, ``take(k)`` at a time."""
+
+    def __init__(self, chunks: Iterator[np.ndarray]) -> None:
+        self.chunks = chunks
+        self.head: np.ndarray | None = None
+        self.at = 0
+
+    def prime(self) -> None:
+        """Fetch the first chunk (every pass before it runs now); nothing if there is none."""
+        if self.head is None:
+            self.head = next(self.chunks, None)
+
+    def take(self, k: int) -> np.ndarray:
+        parts: list[np.ndarray] = []
+        while k:
+            if self.head is None or self.at == len(self.head):  # (a missing row: StopIteration)
+                self.head, self.at = next(self.chunks), 0
+            head = self.head
+            got = min(k, len(head) - self.at)
+            parts.append(head[self.at:self.at + got])
+            self.at += got
+            k -= got
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
+def _topologies(topo: Path, shapes: list[tuple[int, int]]) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The metacells' ``(ids, cells, owned)`` back from the topology file, in order."""
+    if not shapes:
+        return
+    with open(topo, "rb") as f:
+        for nv, nc in shapes:
+            yield (np.fromfile(f, np.int64, nv), np.fromfile(f, cell_dtype(nv), 4 * nc).reshape(nc, 4),
+                   np.fromfile(f, np.uint8, nv).view(np.bool_))
+
+
 class _Selected(MeshSource):
     """A source whose scalar (and first stored field) is ``field`` at ``step`` of another."""
 
@@ -432,34 +550,35 @@ def build_metacells(mesh: str | Path | TetMesh, out_path: str | Path,
         src = whole if (names[0], steps[0]) == (whole.scalar_name, 0) else _Selected(whole, names[0], steps[0])
         if progress:
             announce(f"building the metacells of {_name(mesh)} ({src.n_cells:,} cells) in {out_path}")
-        vfile = Path(tmp) / "vertices"
-        s = _partition(src, plan, m, vfile)
-        fetch, fh = _vertex_file_reader(vfile, src.n_points)
+        ofile = Path(tmp) / "owners"
+        s, owner = _partition(src, plan, m, ofile)
+        fetch, close = _owner_reader(owner, ofile, src.n_points)
         try:
-            return _write(src, plan, fetch, out_path, m, s, Path(tmp), (names, steps, times))
+            return _write(src, plan, fetch, owner, out_path, m, s, Path(tmp), (names, steps, times))
         finally:
-            fh.close()
+            close()
 
 
-def _write(src: MeshSource, plan: _Plan, fetch: Fetch, out_path: Path, m: int, s: int, tmp: Path,
-           stored: tuple[list[str], list[int], list[float]]) -> int:
-    """Pass 2 and 3 and the values: ``stored`` names the fields, the source's steps and their times."""
+def _write(src: MeshSource, plan: _Plan, fetch: Fetch, owner: np.ndarray | None, out_path: Path, m: int,
+           s: int, tmp: Path, stored: tuple[list[str], list[int], list[float]]) -> int:
+    """Passes 2 to 4 and the values: ``stored`` names the fields, the source's steps and their times."""
     t = src.n_cells
-    gather = SortedGather(fetch, src.n_points, plan.window)
-    corners = plan.sort(background(_counted(corner_records(src, plan.chunk), "read cells", 4 * t, plan)),
-                        lambda r: r["vertex"],
-                        "sort corners by vertex")
-    # each stage's producer (a merge and what follows it) on a worker thread, its consumer (the
-    # next sort's runs, the distribution, the encoding) on this one: two cores
-    cells = _cell_order(background(_corner_values(corners, gather)), 4 * t, plan)
+    cells = _cells_direct(src, owner, plan.chunk * 2) if owner is not None else _cells_sorted(src, plan, fetch)
 
     def records() -> Iterator[np.ndarray]:
-        yield from _membership(_whole_cells(cells), t)
+        yield from _membership(cells, t)
         yield from _owned_records(fetch, src.n_points, t, plan.chunk)
 
+    # each stage's producer on a worker thread, its consumer on the next: two cores
     grouped = _by_metacell(background(records()), t, s ** 3, plan)
+    groups = background(_metacell_groups(grouped, t))
     names, steps, times = stored
     arrays = [(k, j) for j in range(len(steps)) for k in range(len(names)) if (k, j) != (0, 0)]
+    topo, shapes = tmp / "topology", list[tuple[int, int]]()
+    by_vertex = plan.sort(_slots(groups, t, topo, shapes, plan), lambda r: r["vertex"], "stored vertices by id")
+    kept = tmp / "slots-by-vertex" if arrays else None
+    gather = SortedGather(src.read_vertices, src.n_points, plan.window)
+    xyzs = _Rows(c["xyzs"] for c in _by_slot(by_vertex, gather, plan, XYZS, kept))
     meta = {"n_vertices": src.n_points, "n_cells": t, "scalar_name": names[0], "fields": names,
             "times": times, "vertices_per_metacell": m, "slabs": s, "source_content_hash": src.content_hash}
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
@@ -468,16 +587,13 @@ def _write(src: MeshSource, plan: _Plan, fetch: Fetch, out_path: Path, m: int, s
 
     box = source_bounds(src, plan.chunk)   # the window's GPU preview, resampled from the metacells
     preview = Resampler(box, preview_max_dim(t, box, 4 * plan.sort_mem))  # (the budget)
-    slots_path = tmp / "slots"  # (vertex, slot) of every stored vertex: where other fields' values go
-    groups = background(_metacell_groups(grouped, t))
-    head = next(groups, None)  # every pass before the first metacell runs here, each with its bars
+    xyzs.prime()  # every pass before the metacells runs here, each with its bars
     pending: collections.deque[Future] = collections.deque()
-    with UgcWriter(out_path, meta) as w, open_exclusive(slots_path) as slots_file, \
-            ThreadPoolExecutor(1, thread_name_prefix="ugview-preview") as resampling:
-        with maybe_bar("metacells: write" if plan.progress else None, s ** 3, unit="metacell") as pb:
-            for rec in itertools.chain([] if head is None else [head], groups):
-                mc = _encode_metacell(rec, t)
-                first = w.n_slots
+    with UgcWriter(out_path, meta) as w, ThreadPoolExecutor(1, thread_name_prefix="ugview-preview") as resampling:
+        with maybe_bar("metacells: write" if plan.progress else None, len(shapes), unit="metacell") as pb:
+            for ids, cellrows, owned in _topologies(topo, shapes):
+                x = xyzs.take(len(ids))
+                mc = Metacell(ids, np.ascontiguousarray(x[:, :3]), np.ascontiguousarray(x[:, 3]), cellrows, owned)
                 blo, bhi = w.add(mc)
                 lo, hi = np.minimum(lo, blo), np.maximum(hi, bhi)
                 # each cell once: in the metacell owning its first (smallest id) vertex; on a
@@ -486,17 +602,13 @@ def _write(src: MeshSource, plan: _Plan, fetch: Fetch, out_path: Path, m: int, s
                     pending.popleft().result()
                 pending.append(resampling.submit(preview.add, mc.points, mc.scalar,
                                                  mc.cells[mc.owned[mc.cells[:, 0]]]))
-                if arrays:
-                    slot = np.empty(len(mc.ids), SLOT)
-                    slot["vertex"], slot["slot"] = mc.ids, np.arange(first, first + len(mc.ids))
-                    write_array(slots_file, slot, plan.tmpdir, temporary=True)
                 count += 1
                 pb.update(1)
-        slots_file.close()
         for job in pending:
             job.result()
         if arrays:
-            _values(src, plan, w, [(k, j, names[k], steps[j]) for k, j in arrays], slots_path, tmp)
+            assert kept is not None
+            _values(src, plan, w, [(k, j, names[k], steps[j]) for k, j in arrays], kept)
         empty = count == 0
         w.update_meta(bounds=[0.0] * 6 if empty else [float(v) for k in range(3) for v in (lo[k], hi[k])],
                       scalar_range=[0.0, 0.0] if empty else w.scalar_range)
@@ -505,37 +617,19 @@ def _write(src: MeshSource, plan: _Plan, fetch: Fetch, out_path: Path, m: int, s
     return count
 
 
-SLOT = np.dtype([("vertex", "<i8"), ("slot", "<u8")])
-VALUE = np.dtype([("slot", "<u8"), ("value", "<f4")])
-
-
 def _values(src: MeshSource, plan: _Plan, w: UgcWriter, arrays: list[tuple[int, int, str, int]],
-            slots_path: Path, tmp: Path) -> None:
-    """Every other field and step's values in slot order, one array at a time: the slots sorted by
-    vertex once, then per field and step a synchronous scan of its values and a sort back by slot."""
+            by_vertex: Path) -> None:
+    """Every other field and step's values in slot order, one array at a time: per field and step a
+    synchronous scan of its values along the vertex-sorted slots and a sort back by slot."""
     n = w.n_slots
-    by_vertex = tmp / "slots-by-vertex"
-    with open_exclusive(by_vertex) as f:
-        for chunk in external_sort(_file_chunks(slots_path, SLOT, n, plan.chunk * 4), lambda r: r["vertex"],
-                                   plan.sort_mem, plan.tmpdir, out_records=plan.chunk * 4,
-                                   progress="metacells: stored vertices by id" if plan.progress else None):
-            write_array(f, chunk, plan.tmpdir, temporary=True)
-    slots_path.unlink()
     with maybe_bar("metacells: fields and steps" if plan.progress else None, len(arrays), unit="array") as pb:
         for k, j, name, step in arrays:  # stored as field k at step j: the source's ``name`` at ``step``
             def fetch(a: int, b: int, name: str = name, step: int = step) -> tuple[np.ndarray, ...]:
                 return (src.read_field(name, step, a, min(b, src.n_points)),)
 
             gather = SortedGather(fetch, src.n_points, plan.window)
-
-            def values(gather: SortedGather = gather) -> Iterator[np.ndarray]:
-                for chunk in _file_chunks(by_vertex, SLOT, n, plan.chunk * 4):
-                    rec = np.empty(len(chunk), VALUE)
-                    rec["slot"], rec["value"] = chunk["slot"], gather(chunk["vertex"])[0]
-                    yield rec
-
-            w.add_values(k, j, (c["value"] for c in plan.sort(background(values()), lambda r: r["slot"],
-                                                                 "")))
+            sorted_slots = _file_chunks(by_vertex, SLOT, n, plan.chunk * 4)
+            w.add_values(k, j, (c["value"] for c in _by_slot(sorted_slots, gather, plan, VALUE, None)))
             pb.update(1)
 
 
