@@ -155,3 +155,18 @@ __kernel void mir_composite_fields_resident(__global const mir_record *rec, __gl
     ray = mir_ray_composite_fields(rec, aux, vals, first[p], first[p + 1], p, W, H, cam, tf, ntf, ray);
     state[k] = (float4)(ray.rgb, ray.T);
 }
+
+// One band of the banded build (viewer/render/mir_band.py): the band's records sorted, first[k]
+// the first record of pixel pix0 + k (first[npix]: their count); rgba[k] = (rgb, 1 - T) of a ray
+// starting clear, as the host turns the state of mir_composite into the image.
+__kernel void mir_composite_band(__global const mir_record *rec, __global const uint *first, uint pix0, int npix,
+                                 int W, int H, float4 cam, __global const float8 *tf, int ntf,
+                                 __global float4 *rgba) {
+    int k = get_global_id(0);
+    if (k >= npix) return;
+    ug_ray ray;
+    ray.rgb = (float3)(0.0f, 0.0f, 0.0f);
+    ray.T = 1.0f;
+    ray = mir_ray_composite(rec, first[k], first[k + 1], pix0 + (uint)k, W, H, cam, tf, ntf, ray);
+    rgba[k] = (float4)(ray.rgb, 1.0f - ray.T);
+}

@@ -140,6 +140,22 @@ UG_INLINE void mir_ray(const float *cam, int i, int j, int W, int H, float3 *o, 
 // batch. Cells reaching behind the eye or far off screen get their (clamped) pixel box,
 // negated: the host packs by the magnitude but leaves them out of its records-per-area
 // correction, which such loose upper bounds would skew.
+UG_INLINE float mir_area_of(const mir_footprint *f) {
+    float box = (float)ug_max(0, f->box.y - f->box.x + 1) * (float)ug_max(0, f->box.w - f->box.z + 1);
+    float a = -box;
+    if (!f->full && !f->wide && box > 0.0f) {
+        float2 p0 = f->p[0], p1 = f->p[1], p2 = f->p[2], p3 = f->p[3];
+        float2 a1 = p1 - p0, a2 = p2 - p0, a3 = p3 - p0, b2 = p2 - p1, b3 = p3 - p1;
+        float hull = 0.25f * (ug_fabs(a1.x * a2.y - a1.y * a2.x) + ug_fabs(a1.x * a3.y - a1.y * a3.x) +
+                              ug_fabs(a2.x * a3.y - a2.y * a3.x) + ug_fabs(b2.x * b3.y - b2.y * b3.x));
+        float lx = ug_fmin(ug_fmin(p0.x, p1.x), ug_fmin(p2.x, p3.x)), hx = ug_fmax(ug_fmax(p0.x, p1.x), ug_fmax(p2.x, p3.x));
+        float ly = ug_fmin(ug_fmin(p0.y, p1.y), ug_fmin(p2.y, p3.y)), hy = ug_fmax(ug_fmax(p0.y, p1.y), ug_fmax(p2.y, p3.y));
+        float whole = (ug_ceil(hx - 0.5f) - ug_floor(lx - 0.5f) + 3.0f) * (ug_ceil(hy - 0.5f) - ug_floor(ly - 0.5f) + 3.0f);
+        a = ug_fmin(hull * ug_fmin(1.0f, box / whole), box);
+    }
+    return a;
+}
+
 __kernel void mir_area(__global const float4 *cells, int first, int n, __constant float *camera, int W, int H,
                        __global float *area) {
     int c = first + get_global_id(0);
@@ -150,19 +166,23 @@ __kernel void mir_area(__global const float4 *cells, int first, int n, __constan
     for (int k = 0; k < 4; k++) v[k] = mir_to_eye(cam, cells[4 * c + k]);
     mir_footprint f;
     mir_footprint_of(v, cam, W, H, &f);
-    float box = (float)ug_max(0, f.box.y - f.box.x + 1) * (float)ug_max(0, f.box.w - f.box.z + 1);
-    float a = -box;
-    if (!f.full && !f.wide && box > 0.0f) {
-        float2 p0 = f.p[0], p1 = f.p[1], p2 = f.p[2], p3 = f.p[3];
-        float2 a1 = p1 - p0, a2 = p2 - p0, a3 = p3 - p0, b2 = p2 - p1, b3 = p3 - p1;
-        float hull = 0.25f * (ug_fabs(a1.x * a2.y - a1.y * a2.x) + ug_fabs(a1.x * a3.y - a1.y * a3.x) +
-                              ug_fabs(a2.x * a3.y - a2.y * a3.x) + ug_fabs(b2.x * b3.y - b2.y * b3.x));
-        float lx = ug_fmin(ug_fmin(p0.x, p1.x), ug_fmin(p2.x, p3.x)), hx = ug_fmax(ug_fmax(p0.x, p1.x), ug_fmax(p2.x, p3.x));
-        float ly = ug_fmin(ug_fmin(p0.y, p1.y), ug_fmin(p2.y, p3.y)), hy = ug_fmax(ug_fmax(p0.y, p1.y), ug_fmax(p2.y, p3.y));
-        float whole = (ug_ceil(hx - 0.5f) - ug_floor(lx - 0.5f) + 3.0f) * (ug_ceil(hy - 0.5f) - ug_floor(ly - 0.5f) + 3.0f);
-        a = ug_fmin(hull * ug_fmin(1.0f, box / whole), box);
-    }
-    area[c - first] = a;
+    area[c - first] = mir_area_of(&f);
+}
+
+// mir_area and each cell's rows: rows[c] = (first row, last row) of its pixel box (empty: first > last).
+// The banded build (viewer/render/mir_band.py) lists the cells of a band of rows by them.
+__kernel void mir_footprints(__global const float4 *cells, int n, __constant float *camera, int W, int H,
+                             __global float *area, __global int2 *rows) {
+    int c = get_global_id(0);
+    if (c >= n) return;
+    float cam[16];
+    for (int k = 0; k < 16; k++) cam[k] = camera[k];
+    float3 v[4];
+    for (int k = 0; k < 4; k++) v[k] = mir_to_eye(cam, cells[4 * c + k]);
+    mir_footprint f;
+    mir_footprint_of(v, cam, W, H, &f);
+    area[c] = mir_area_of(&f);
+    rows[c] = f.box.x > f.box.y ? (int2)(1, 0) : (int2)(f.box.z, f.box.w);
 }
 
 __kernel void mir_count(__global const float4 *cells, int first, int n, __constant float *camera, int W, int H,
@@ -189,20 +209,15 @@ __kernel void mir_count(__global const float4 *cells, int first, int n, __consta
     counts[c] = m;
 }
 
-// One pass: every hit takes the next slot of `out` from the batch's atomic counter. Once a
-// work item draws a slot past `cap` the batch has overflowed (the host re-runs it in pieces
-// and keeps nothing of it): it stops, so the wasted pass is short and the counter, raised at
-// most once more per work item, cannot wrap.
-__kernel void mir_append(__global const float4 *cells, int first, int n, __constant float *camera, int W,
-                         int H, int row_lo, int row_hi, __global mir_record *out, uint cap,
-                         volatile __global uint *counter) {
-    int c = first + get_global_id(0);
-    if (c >= first + n) return;
-    float cam[16];
-    for (int k = 0; k < 16; k++) cam[k] = camera[k];
+// Append cell c's records within rows [row_lo, row_hi); counts (when not null) gets one more for
+// each record's pixel - p0 (the banded build's per-pixel histogram). Returns 0 once the batch
+// overflowed.
+UG_INLINE int mir_append_cell(__global const float4 *cells, int c, const float *cam, int W, int H, int row_lo,
+                              int row_hi, __global mir_record *out, uint cap, volatile __global uint *counter,
+                              volatile __global uint *counts, uint p0) {
     ug_tet t;
     mir_footprint f;
-    if (!mir_setup(cells, c, cam, W, H, &t, &f)) return;
+    if (!mir_setup(cells, c, cam, W, H, &t, &f)) return 1;
     int j0 = ug_max(f.box.z, row_lo), j1 = ug_min(f.box.w, row_hi - 1);
     for (int j = j0; j <= j1; j++) {
         int2 span = mir_row_span(&f, j);
@@ -215,11 +230,41 @@ __kernel void mir_append(__global const float4 *cells, int first, int n, __const
                 r.zkey = mir_sortable(zf);
                 r.pixel = (uint)j * (uint)W + (uint)i;  // up to 2^32 - 1 pixels
                 uint at = atomic_inc(counter);
-                if (at >= cap) return;
+                if (at >= cap) return 0;
                 out[at] = r;
+                if (counts) atomic_inc(&counts[r.pixel - p0]);
             }
         }
     }
+    return 1;
+}
+
+// One pass: every hit takes the next slot of `out` from the batch's atomic counter. Once a
+// work item draws a slot past `cap` the batch has overflowed (the host re-runs it in pieces
+// and keeps nothing of it): it stops, so the wasted pass is short and the counter, raised at
+// most once more per work item, cannot wrap.
+__kernel void mir_append(__global const float4 *cells, int first, int n, __constant float *camera, int W,
+                         int H, int row_lo, int row_hi, __global mir_record *out, uint cap,
+                         volatile __global uint *counter) {
+    int c = first + get_global_id(0);
+    if (c >= first + n) return;
+    float cam[16];
+    for (int k = 0; k < 16; k++) cam[k] = camera[k];
+    mir_append_cell(cells, c, cam, W, H, row_lo, row_hi, out, cap, counter, 0, 0u);
+}
+
+// mir_append of the cells list[0 .. n) within rows [row_lo, row_hi) (a band of the banded build),
+// counting every record's pixel (counts[pixel - row_lo * W]) as it goes
+__kernel void mir_append_list(__global const float4 *cells, __global const uint *list, int n,
+                              __constant float *camera, int W, int H, int row_lo, int row_hi,
+                              __global mir_record *out, uint cap, volatile __global uint *counter,
+                              volatile __global uint *counts) {
+    int k = get_global_id(0);
+    if (k >= n) return;
+    float cam[16];
+    for (int q = 0; q < 16; q++) cam[q] = camera[q];
+    mir_append_cell(cells, (int)list[k], cam, W, H, row_lo, row_hi, out, cap, counter, counts,
+                    (uint)row_lo * (uint)W);
 }
 
 // ---- re-interpolation data (viewer/render/mir_fields.py): a mesh of several fields or steps.

@@ -141,3 +141,35 @@ __kernel void rs_ties(__global mir_record *recs, uint n, __global const uint *ru
         recs[i + b] = x;
     }
 }
+
+// ---- the banded build (viewer/render/mir_band.py): a band of rows' records, appended in any
+// order with every pixel's count (mir_append_list), are put in their pixel's slots by a counting
+// scatter and every pixel's few records then sorted by (z_front, z_back, s_front, s_back) bits:
+// the order of the host's sort and canonical_ties, so the entry is bitwise the same.
+//   px_scatter  cursor[q] (the first free slot of band pixel q, from the host's prefix sum of the
+//               counts) is only ever raised by atomic_inc: each record gets a slot of its own.
+//   px_order    work item q alone touches the records first[q] .. first[q + 1].
+
+__kernel void px_scatter(__global const mir_record *in, uint n, uint p0, volatile __global uint *cursor,
+                         __global mir_record *out) {
+    uint i = get_global_id(0);
+    if (i >= n) return;
+    mir_record r = in[i];
+    out[atomic_inc(&cursor[r.pixel - p0])] = r;
+}
+
+inline int px_less(mir_record a, mir_record b) {  // key (one pixel: z_front), then the tie order
+    return a.zkey < b.zkey || (a.zkey == b.zkey && rs_tie_less(a, b));
+}
+
+__kernel void px_order(__global mir_record *recs, __global const uint *first, uint npix) {
+    uint q = get_global_id(0);
+    if (q >= npix) return;
+    uint a = first[q], n = first[q + 1] - a;
+    for (uint c = 1; c < n; c++) {  // insertion sort (a pixel holds tens of records)
+        mir_record x = recs[a + c];
+        uint b = c;
+        while (b > 0 && px_less(x, recs[a + b - 1])) { recs[a + b] = recs[a + b - 1]; b--; }
+        recs[a + b] = x;
+    }
+}

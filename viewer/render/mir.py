@@ -477,6 +477,40 @@ class MirView:
 
 
 # ------------------------------------------------------------------ render
+def _render_banded(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, tf: TransferFunction, rt: Any,
+                   memory: int, sink: Sink | None, cancel: Any, progress: bool, on_progress: Progress,
+                   keep: dict[str, Any], interp: bool,
+                   select: tuple[str, int] | None) -> tuple[dict[str, float], np.ndarray | None] | None:
+    """The banded build (:mod:`viewer.render.mir_band`) where it applies: its phases and image (None
+    with a sink); None where the host path renders (nothing written then)."""
+    from viewer.io.ugn import UgnReader
+    from viewer.render import mir_band
+
+    if interp:
+        return None
+    with UgnReader(ugn) as r:
+        n_cells = r.n_cells
+    if not mir_band.usable(n_cells, memory, interp):
+        return None
+    out = sink if sink is not None else ArraySink(int(key["width"]), int(key["height"]))
+    info: dict[str, Any] = {}
+    try:
+        phases = mir_band.build_banded(ugn, key, path, camera, tf, rt, memory, out, cancel, progress, on_progress,
+                                       info, select)
+        out.close()
+    except mir_band.TooDeep:
+        out.abort()
+        with contextlib.suppress(OSError):
+            path.unlink()
+        return None
+    except BaseException:
+        out.abort()
+        raise
+    keep["sort"] = "band"
+    keep["band_splits"] = info.get("band_splits", 0)
+    return phases, (out.array if sink is None else None)  # type: ignore[attr-defined]
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -557,20 +591,31 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
     entry = find_entry(path, key)
     hit = entry is not None
     keep: dict[str, Any] = {}  # the device sort's buffer, which the view composites from
+    image: np.ndarray | None = None
     if entry is None:
         with contextlib.suppress(OSError):
             path.unlink()  # a stale or damaged entry under this name is rebuilt
-        phases.update(build_entry(ugn, key, path, camera, rt, memory, cancel, progress, on_progress, keep,
-                                  fields=fsrc, select=select))
+        banded = _render_banded(ugn, key, path, camera, tf, rt, memory, sink, cancel, progress, on_progress,
+                                keep, interp=fsrc is not None, select=select)
+        if banded is not None:
+            phases.update(banded[0])
+            image = banded[1]
+        else:
+            phases.update(build_entry(ugn, key, path, camera, rt, memory, cancel, progress, on_progress, keep,
+                                      fields=fsrc, select=select))
         prune_entries(cdir, keep=path)
         entry = MirEntry(path, expect=key)
     view = MirView(entry, runtime=rt, memory=memory, resident_bytes=resident_bytes,
                    fields_source=fsrc if fsrc is not None and fsrc.mesh is not None else None)
     if "resident" in keep:
         view.adopt(*keep["resident"])
-    cstats = RenderStats()
-    view.composite(tf, sink, cancel=cancel, on_progress=on_progress, progress=progress, stats=cstats)
-    phases["composite"] = cstats.composite
+    if "band_splits" in keep:  # composited band by band while building
+        view.image = image
+        view._calls = 1  # the next composite is the second: it may make the records resident
+    else:
+        cstats = RenderStats()
+        view.composite(tf, sink, cancel=cancel, on_progress=on_progress, progress=progress, stats=cstats)
+        phases["composite"] = cstats.composite
     if stats is not None:
         st = RenderStats.of(stats)
         st.method, st.seconds, st.phases, st.segments = "mir", time.perf_counter() - t0, phases, view.n_records
@@ -579,6 +624,8 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
         st.memory = int(memory)
         st.build_seconds += t_prep
         if "sort" in keep:
-            st["mir_sort"] = keep["sort"]  # where the records were sorted: "device" or "host"
+            st["mir_sort"] = keep["sort"]  # where the records were sorted: "device", "host" or "band"
+        if "band_splits" in keep:
+            st["band_splits"] = keep["band_splits"]  # banded build: bands run again in two halves
         note_device(st, rt, snap, LOCAL)
     return view

@@ -394,6 +394,21 @@ class EntryWriter:
         self._w.append(recs)
         self.n += len(recs)
 
+    def append_rows(self, recs: np.ndarray, row0: int, rows: np.ndarray) -> None:
+        """:meth:`append` of records whose per-row counts the caller knows: ``rows[i]`` records of
+        row ``row0 + i`` (the banded build's; no pass over the keys to count them)."""
+        if not len(recs):
+            return
+        if self._aux is not None:
+            raise RuntimeError("internal error: counted rows of wide records")
+        first = int(recs["key"][0])
+        if first < self._last or int(rows.sum()) != len(recs):
+            raise RuntimeError("internal error: intersection records out of order")
+        self._last = int(recs["key"][-1])
+        self._rows[row0:row0 + len(rows)] += rows
+        self._w.append(recs)
+        self.n += len(recs)
+
     def __exit__(self, et: Any, ev: Any, tb: Any) -> None:
         try:
             if et is None:

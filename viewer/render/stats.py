@@ -77,7 +77,7 @@ class RenderStats:
     cache_entry: str | None = None   # the .mir file ``ugview composite`` re-composites
     composite: float = 0.0           # seconds of the last composite (MirView.composite)
     resident: bool | None = None     # the records were resident on the device
-    mir_sort: str = ""               # where the records were sorted: 'device' or 'host'
+    mir_sort: str = ""               # where the records were sorted: 'device', 'host' or 'band'
     # ---- derived files and the cache (MIR entries, metacells, normalized meshes)
     cache_hit: bool | None = None    # the derived file this render needed was already there
     build_seconds: float = 0.0       # time building derived files, apart from ``seconds``
