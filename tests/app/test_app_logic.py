@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from pathlib import Path
@@ -314,6 +315,7 @@ def _recompositing_backend(levels, reqs, bands=4):
             rows = max(1, req.height // bands)
             for y0 in range(0, req.height, rows):
                 sink.put(0, y0, img[y0:y0 + rows])
+                on_progress(min(req.height, y0 + rows), req.height)
             stats.method = "mir re-composite"
             sink.close()
             return None
@@ -344,7 +346,7 @@ def test_a_tf_edit_at_rest_is_one_full_recomposite_shown_whole(tiny_scene):
         msgs = _wait(sched, lambda: sched.shown_full == b)
         assert levels[n:] == [FULL]                      # no coarse composite before it
         kinds = [m.kind for m in msgs]
-        assert kinds.count("tile") == 4 and kinds[-1] == "done"
+        assert kinds == ["image", "done"]                # the four bands as one image, then its end
         assert sched.recomposite_s is not None
         # a slow re-composite (a big mesh): a coarse one shows first, then the full one tile by tile
         sched.recomposite_s = 5.0
@@ -357,25 +359,52 @@ def test_a_tf_edit_at_rest_is_one_full_recomposite_shown_whole(tiny_scene):
 
 
 def test_held_tiles_of_an_aborted_render_are_never_posted(tiny_scene):
-    import queue
+    from concurrent.futures import ThreadPoolExecutor
 
-    from viewer.app.scheduler import FULL, QueueSink, RenderRequest, ViewState
+    from viewer.app.scheduler import FULL, QueueSink, RenderRequest, ViewState, display_rgba8
 
     cam = default_camera(tiny_scene.bounds)
     tf = TransferFunction.default(tiny_scene.scalar_range, tiny_scene.bounds)
     req = RenderRequest(1, ViewState.of(cam, tf, "auto", 4, 4), FULL, 4, 4, progressive=False)
     out: queue.Queue = queue.Queue()
-    sink = QueueSink(out, req, (0.0, 0.0, 0.0))
-    sink.put(0, 0, np.zeros((2, 4, 4), np.float32))
-    assert out.empty()
-    sink.abort()
-    sink.close()
-    assert out.empty()
-    sink = QueueSink(out, req, (0.0, 0.0, 0.0))
-    sink.put(0, 0, np.zeros((2, 4, 4), np.float32))
-    sink.put(0, 2, np.zeros((2, 4, 4), np.float32))
-    sink.close()
-    assert out.qsize() == 2
+    with ThreadPoolExecutor(1) as converter:
+        for conv in (None, converter):
+            sink = QueueSink(out, req, (0.0, 0.0, 0.0), conv)
+            sink.put(0, 0, np.zeros((2, 4, 4), np.float32))
+            assert out.empty()
+            sink.abort()
+            sink.close()
+            sink.flush()
+            assert out.empty()
+            sink = QueueSink(out, req, (0.0, 0.0, 0.0), conv)
+            band = np.random.default_rng(1).random((2, 4, 4), dtype=np.float32)
+            sink.put(0, 0, np.zeros((2, 4, 4), np.float32))
+            sink.put(0, 2, band)
+            sink.close()
+            assert out.empty()                       # held until the worker's flush, just before 'done'
+            sink.flush()
+            assert out.qsize() == 1                  # one image: no frame shows some bands only
+            m = out.get_nowait()
+            assert m.kind == "image" and m.data.shape == (4, 4, 4)
+            assert np.array_equal(m.data[2:], display_rgba8(band, (0.0, 0.0, 0.0)))
+            assert np.array_equal(m.data[:2], display_rgba8(np.zeros((2, 4, 4), np.float32), (0.0, 0.0, 0.0)))
+
+
+def test_the_display_conversion_is_the_png_writers():
+    """The window's bytes equal `ugview render`'s: display_rgba8 is to_rgb8's arithmetic, alpha 255
+    (values out of [0, 1], a background of each channel, odd sizes)."""
+    from viewer.app.scheduler import display_rgba8
+    from viewer.render.image import to_rgb8
+
+    rng = np.random.default_rng(3)
+    img = rng.random((37, 53, 4), dtype=np.float32)
+    img[..., :3] *= img[..., 3:4]
+    img[::5] *= 1.7
+    img[::7, ::3] -= 0.2
+    for bg in ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (0.32, 0.34, 0.43)):
+        out = display_rgba8(img, bg)
+        assert out.dtype == np.uint8 and out.shape == (37, 53, 4)
+        assert np.array_equal(out[..., :3], to_rgb8(img, bg)) and (out[..., 3] == 255).all()
 
 
 def test_a_view_waiting_to_settle_says_when_it_is_due(tiny_scene):
@@ -437,4 +466,83 @@ def test_a_tf_edit_cancels_a_stale_render_that_builds_nothing_it_reuses(tiny_sce
             _wait(sched, lambda: not sched.busy)
     finally:
         gate.set()
+        sched.close()
+
+
+def test_a_job_ended_but_not_drained_is_not_rendered_again(tiny_scene):
+    """The worker returns between a frame's drain and its tick: the tick must not start the same
+    view again (its 'done' is still in the queue); it did, a second full re-composite an edit."""
+    from viewer.app.scheduler import FULL, Scheduler, ViewState
+
+    calls = []
+
+    def backend(req, sink, cancel, stats, on_progress):
+        calls.append(req.level)
+        return None if sink is not None else np.zeros((req.height, req.width, 4), np.float32)
+
+    sched = Scheduler(backend, settle=0.0)
+    try:
+        cam = default_camera(tiny_scene.bounds)
+        tf = TransferFunction.default(tiny_scene.scalar_range, tiny_scene.bounds)
+        a = ViewState.of(cam, tf, "auto", 8, 8)
+        sched.set_view(a)
+        sched.tick()
+        assert sched.job is not None and sched.job[1].level == FULL
+        sched.job[0].result(timeout=10)                  # ended, its messages not drained
+        gen = sched.generation
+        assert sched.busy
+        sched.tick()
+        assert sched.generation == gen and calls == [FULL]
+        _wait(sched, lambda: sched.shown_full == a and not sched.busy)
+        sched.tick()
+        assert sched.generation == gen and calls == [FULL]
+    finally:
+        sched.close()
+
+
+def test_a_recomposite_shown_whole_posts_no_progress(tiny_scene):
+    """Each message wakes the GL thread for a frame: a re-composite shown whole (not progressive)
+    posts its tiles and its end only, not a progress message a band."""
+    from viewer.app.scheduler import FULL, Scheduler, ViewState
+
+    sched = Scheduler(_recompositing_backend([], []), settle=0.0)
+    try:
+        cam = default_camera(tiny_scene.bounds)
+        tf = TransferFunction.default(tiny_scene.scalar_range, tiny_scene.bounds)
+        a = ViewState.of(cam, tf, "auto", 8, 8)
+        sched.set_view(a)
+        _wait(sched, lambda: sched.shown_full == a)
+        b = ViewState.of(cam, tf_edit.set_unit_distance(tf, 3.0), "auto", 8, 8)
+        sched.set_view(b)
+        sched.tick()
+        assert sched.job is not None and sched.job[1].level == FULL and not sched.job[1].progressive
+        msgs = _wait(sched, lambda: sched.shown_full == b)
+        assert "progress" not in [m.kind for m in msgs]
+    finally:
+        sched.close()
+
+
+def test_drain_takes_uploads_up_to_its_budget_and_keeps_the_rest_in_order(tiny_scene):
+    from viewer.app.scheduler import FULL, Message, Scheduler, ViewState
+
+    sched = Scheduler(lambda *a: None, settle=0.0)
+    try:
+        cam = default_camera(tiny_scene.bounds)
+        tf = TransferFunction.default(tiny_scene.scalar_range, tiny_scene.bounds)
+        sched.set_view(ViewState.of(cam, tf, "auto", 8, 8))
+        sched.tick()
+        sched.job[0].result(timeout=10)
+        gen = sched.generation
+        while not sched.messages.empty():            # the backend's own end: not this test's
+            sched.messages.get_nowait()
+        tile = np.zeros((100, 100, 4), np.uint8)     # 40 kB
+        for k in range(3):
+            sched.messages.put(Message("tile", gen, FULL, 0, 100 * k, tile))
+        sched.messages.put(Message("done", gen, FULL))
+        first = sched.drain(budget_bytes=50_000)
+        assert [m.kind for m in first] == ["tile"] and sched.has_messages and sched.busy
+        rest = sched.drain(budget_bytes=100_000)
+        assert [(m.kind, m.y0) for m in rest] == [("tile", 100), ("tile", 200), ("done", 0)]
+        assert not sched.has_messages and not sched.busy
+    finally:
         sched.close()

@@ -223,6 +223,41 @@ def test_edits_with_a_still_camera_never_reproject(app):
     assert not app._coarse_follows_tf_drag(vs)
 
 
+def test_a_fast_recomposite_keeps_the_previous_exact_image_until_the_new_one(app):
+    """An edit with the camera still whose re-composite is expected fast (the last one's time): the
+    previous exact image stays on screen, the panel says so, no GPU preview is drawn (its CPU goes to
+    the composite), and the next image on screen is the new exact one. A slow one shows the edit at once."""
+    import time
+
+    from viewer.app import tf_edit
+    from viewer.app.window import HOLD_S
+
+    before = settle(app)
+    editor = app.panels.tf_editor
+    n = len(app.tf.opacity) - 1
+    app.scheduler.recomposite_s = 0.0                 # the last re-composite was fast
+    renders = app.preview.renders if app.preview is not None else 0
+    editor.set_tf(tf_edit.move_opacity_point(app.tf, n, 0, 0.45))
+    held, late = [], False
+    while not app.full_done:
+        shot = app.view_pixels(app.step(capture=True)).astype(int)
+        late |= time.perf_counter() - app.scheduler.changed_at >= HOLD_S
+        if app.holding_previous:
+            assert app.screen_status().showing == "previous" and not app.showing_preview
+            held.append(np.abs(shot - before).max())
+    assert held and max(held) == 0                   # the previous exact image, unchanged
+    if not late:                                     # (a loaded machine may run past the hold)
+        assert app.preview is None or app.preview.renders == renders
+    after = settle(app)
+    assert np.abs(after - offline(app)).max() <= 1 and np.abs(after - before).max() > 0
+    # the last re-composite was slow: no hold, the edit shows at once (preview or coarse)
+    app.scheduler.recomposite_s = 10.0
+    editor.set_tf(tf_edit.move_opacity_point(app.tf, n, 0, 0.65))
+    app.step()
+    assert not app.holding_previous
+    settle(app)
+
+
 def test_resizing_the_window_renders_at_the_new_size(app):
     import glfw
 

@@ -20,6 +20,7 @@ import queue
 import threading
 import time
 import traceback
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -39,6 +40,7 @@ COARSE = "coarse"
 FULL = "full"
 PREPARE = "prepare-"   # + level: build what a transfer-function edit re-composites, no image
 TF_SETTLE = 0.0        # a transfer-function edit, the camera still: its full image (a re-composite) at once
+UPLOAD_BUDGET = 8 << 20   # pixel bytes uploaded a frame at most (the window's whole image is 2.5 MB)
 COARSE_FIRST_S = 0.3   # a full re-composite slower than this is preceded by a coarse one (big meshes)
 
 
@@ -118,14 +120,21 @@ class Message:
 def display_rgba8(image: np.ndarray, background: tuple[float, ...]) -> np.ndarray:
     """Premultiplied float RGBA -> what the window shows: 8-bit RGB over the background, alpha 255.
 
-    The same arithmetic as the PNG writer (:func:`viewer.render.image.to_rgb8`), done on the
-    worker, so the window's pixels equal ``ugview render``'s and GL only copies bytes.
+    The same arithmetic as the PNG writer (:func:`viewer.render.image.to_rgb8`), element by element
+    (``(1 - a) * bg + c``, clipped, ``* 255 + 0.5``, truncated), done on the worker, so the window's
+    pixels equal ``ugview render``'s and GL only copies bytes. It runs on all four channels at once
+    (the alpha channel's result is overwritten): contiguous passes, about two thirds of the time of
+    three strided channels (880 x 720: 9-12 ms instead of 14-15 ms).
     """
-    from viewer.render.image import to_rgb8
-
-    rgb = to_rgb8(np.asarray(image, np.float32), background)
-    out = np.empty(rgb.shape[:2] + (4,), np.uint8)
-    out[..., :3] = rgb
+    band = np.asarray(image, np.float32)
+    bg4 = np.zeros(4, np.float32)
+    bg4[:3] = np.asarray(background, np.float32).reshape(-1)[:3]
+    rgba = np.subtract(np.float32(1.0), band[..., 3:4], dtype=np.float32) * bg4
+    rgba += band
+    np.clip(rgba, 0.0, 1.0, out=rgba)
+    rgba *= np.float32(255.0)
+    rgba += np.float32(0.5)
+    out = rgba.astype(np.uint8)
     out[..., 3] = 255
     return out
 
@@ -149,32 +158,60 @@ def lower_thread_priority(nice: int = WORKER_NICE) -> None:
 
 class QueueSink:
     """A tile sink (:class:`viewer.render.image.Sink`) posting each tile, ready to upload, to the GL
-    thread's queue. After :meth:`abort` (a cancelled or failed render) it posts nothing more."""
+    thread's queue. After :meth:`abort` (a cancelled or failed render) it posts nothing more.
 
-    def __init__(self, out: queue.Queue, request: RenderRequest, background: tuple[float, ...]) -> None:
+    A request that is not progressive (a fast re-composite, shown whole) holds its tiles until
+    :meth:`flush`, which the worker calls just before its 'done': the GL thread then uploads the
+    image and marks it exact in one frame instead of two. Its tiles' display conversion runs on
+    ``converter`` (a thread) when given, overlapping the next band's composite.
+    """
+
+    def __init__(self, out: queue.Queue, request: RenderRequest, background: tuple[float, ...],
+                 converter: ThreadPoolExecutor | None = None) -> None:
         self.out, self.request, self.background = out, request, background
+        self.converter = converter if not request.progressive else None
         self.tiles = 0
         self.aborted = False
-        self.held: list[Message] = []   # a request that is not progressive: its tiles, until close
+        self.held: list[Future | Message] = []   # a request that is not progressive: its tiles, until flush
+
+    def _message(self, x0: int, y0: int, tile: np.ndarray) -> Message:
+        return Message("tile", self.request.generation, self.request.level, x0, y0,
+                       display_rgba8(tile, self.background))
 
     def put(self, x0: int, y0: int, tile: np.ndarray) -> None:
         if self.aborted:
             return
-        m = Message("tile", self.request.generation, self.request.level, x0, y0,
-                    display_rgba8(tile, self.background))
         if self.request.progressive:
-            self.out.put(m)
+            self.out.put(self._message(x0, y0, tile))
+        elif self.converter is not None:
+            self.held.append(self.converter.submit(self._message, x0, y0, tile))
         else:
-            self.held.append(m)
+            self.held.append(self._message(x0, y0, tile))
         self.tiles += 1
 
     def close(self) -> None:
-        """Post the held tiles (a fast re-composite: each band a frame of uploads and drawing on
-        the GL thread would only slow the render down)."""
+        """The renderer's last tile is in (held tiles wait for :meth:`flush`)."""
+
+    def flush(self) -> None:
+        """Post the held tiles as one image (a fast re-composite shown whole: each band a frame of
+        uploads and drawing on the GL thread would only slow the render down, and a frame that
+        uploaded some bands only would show a half-new image)."""
         held, self.held = self.held, []
-        for m in held:
-            if not self.aborted:
-                self.out.put(m)
+        if not held:
+            return
+        tiles = [m.result() if isinstance(m, Future) else m for m in held]
+        if self.aborted:
+            return
+        req = self.request
+        if len(tiles) == 1 and (tiles[0].x0, tiles[0].y0) == (0, 0):
+            image = tiles[0].data
+        else:
+            image = np.zeros((req.height, req.width, 4), np.uint8)
+            for m in tiles:
+                assert m.data is not None
+                th, tw = m.data.shape[:2]
+                image[m.y0:m.y0 + th, m.x0:m.x0 + tw] = m.data[:req.height - m.y0, :req.width - m.x0]
+        self.out.put(Message("image", req.generation, req.level, data=image))
 
     def abort(self) -> None:
         self.aborted = True
@@ -196,13 +233,18 @@ class Scheduler:
         self.settle = settle
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ugview-render",
                                        initializer=lower_thread_priority)
+        # a re-composite's display conversion, band by band beside the composite of the next band
+        self.converter = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ugview-convert",
+                                            initializer=lower_thread_priority)
         self.messages: queue.Queue[Message] = queue.Queue()
+        self._pending: deque[Message] = deque()   # drained from the queue, left for the next frame (budget)
         self.generation = 0
         self.target: ViewState | None = None      # the latest view asked for
         self.changed_at = 0.0
         self.shown_full: ViewState | None = None  # the view whose full image is complete
         self.shown_coarse: ViewState | None = None
         self.job: tuple[Future, RenderRequest, threading.Event] | None = None
+        self.ended = 0   # the generation of the last job whose final message (done, failed, cancelled) was drained
         self.progress = (0, 0)                   # tiles done / expected for the running full job
         self.last_done: Message | None = None
         self.last_error = ""
@@ -248,7 +290,15 @@ class Scheduler:
 
     @property
     def busy(self) -> bool:
-        return self.job is not None and not self.job[0].done()
+        """A job runs, or has ended but its results are not drained yet: a job whose worker
+        returned between a frame's :meth:`drain` and its :meth:`tick` is not over (starting the
+        next job then re-rendered the same view: its 'done' was still in the queue)."""
+        job = self.job
+        if job is None:
+            return False
+        if not job[0].done():
+            return True
+        return self.ended != job[1].generation and job[0].exception() is None
 
     def tick(self) -> None:
         """Start the next job if the worker is free (call once a frame)."""
@@ -319,16 +369,22 @@ class Scheduler:
             if cancel.is_set():
                 raise Cancelled()
             background = tuple(req.state.tf_obj().background)
-            sink = QueueSink(self.messages, req, background) if req.level == FULL else None
+            sink = QueueSink(self.messages, req, background, self.converter) if req.level == FULL else None
 
             def on_progress(done: int, total: int) -> None:
-                self.messages.put(Message("progress", req.generation, req.level, done, total))
+                # a progressive full render's tiles (the status line's fraction); a re-composite shown
+                # whole posts none: each message wakes the GL thread for a frame (10-15 ms of llvmpipe
+                # CPU) that the composite needs
+                if req.level == FULL and req.progressive:
+                    self.messages.put(Message("progress", req.generation, req.level, done, total))
 
             self._log(f"start {req.level} {req.generation}")
             image = self.backend(req, sink, cancel, stats, on_progress)
             self._log(f"rendered {req.level} {req.generation}")
             if cancel.is_set():
                 raise Cancelled()
+            if sink is not None:
+                sink.flush()   # held tiles (a re-composite shown whole) just before its 'done'
             if image is not None:
                 self.messages.put(Message("image", req.generation, req.level,
                                           data=display_rgba8(image, background)))
@@ -343,23 +399,41 @@ class Scheduler:
                                       stats={"traceback": traceback.format_exc()}))
 
     # ------------------------------------------------------------ GL side
-    def drain(self, budget_s: float = 0.008) -> list[Message]:
-        """Messages of live jobs, up to a time budget (tile uploads must not stall the frame).
+    @property
+    def has_messages(self) -> bool:
+        """Messages wait to be drained (in the queue, or left over by the last drain's budget)."""
+        return bool(self._pending) or not self.messages.empty()
+
+    def drain(self, budget_bytes: int = UPLOAD_BUDGET) -> list[Message]:
+        """Messages of live jobs, up to a budget of pixel bytes to upload (tile uploads must not
+        stall the frame; the GL thread uploads what this returns): once it is spent, the next tile
+        or image waits for the next frame, and so does everything after it; other messages cost
+        nothing to take. The first upload is always taken.
 
         'done' updates what is shown; stale generations are dropped here.
         """
         out: list[Message] = []
-        t_end = time.perf_counter() + budget_s
-        while time.perf_counter() < t_end or not out:
-            try:
-                m = self.messages.get_nowait()
-            except queue.Empty:
-                break
+        uploads = 0   # bytes
+        while True:
+            if self._pending:
+                m = self._pending.popleft()
+            else:
+                try:
+                    m = self.messages.get_nowait()
+                except queue.Empty:
+                    break
             if not self.job or m.generation != self.job[1].generation:
                 continue
             if self.job[2].is_set() and m.kind in ("tile", "image"):
                 continue  # cancelled: tiles still in flight belong to a camera no longer shown
+            if m.kind in ("tile", "image") and m.data is not None:
+                if uploads and uploads + m.data.nbytes > budget_bytes:
+                    self._pending.appendleft(m)
+                    break
+                uploads += m.data.nbytes
             req = self.job[1]
+            if m.kind in ("done", "failed", "cancelled"):
+                self.ended = m.generation
             if m.level.startswith(PREPARE):
                 if m.kind == "failed":
                     self.last_error = m.text
@@ -386,3 +460,4 @@ class Scheduler:
         if self.job:
             self.job[2].set()
         self.pool.shutdown(wait=True, cancel_futures=True)
+        self.converter.shutdown(wait=True, cancel_futures=True)

@@ -281,8 +281,9 @@ class Player:
 
 @dataclass(frozen=True)
 class ScreenStatus:
-    """What the view shows now, for its status line: ``showing`` is 'exact', 'preview', 'coarse' or
-    'nothing yet'; ``running`` the level being rendered ('' when idle); ``fraction`` the exact image's
+    """What the view shows now, for its status line: ``showing`` is 'exact', 'previous' (the exact
+    image before a transfer-function edit, until its fast re-composite replaces it), 'preview',
+    'coarse' or 'nothing yet'; ``running`` the level being rendered ('' when idle); ``fraction`` the exact image's
     progress; ``note`` a line on what the first image waits for."""
 
     showing: str
@@ -293,7 +294,7 @@ class ScreenStatus:
     def line(self) -> str:
         if self.showing == "exact":
             return "exact image"
-        text = self.showing if self.showing != "coarse" else "coarse image"
+        text = {"coarse": "coarse image", "previous": "previous image"}.get(self.showing, self.showing)
         if self.running == "full" or 0 < self.fraction < 1:
             text += f", exact {100 * self.fraction:.0f}%"
         elif self.running:

@@ -52,6 +52,11 @@ if TYPE_CHECKING:
 
 __all__ = ["PANEL_WIDTH", "ViewerApp"]
 UI_BACKGROUND = (0.11, 0.11, 0.12)
+# a transfer-function edit with the camera still whose re-composite is expected within this (the
+# last one's time): the previous exact image stays on screen until the new one replaces it, with
+# no GPU preview in between (on llvmpipe a preview costs 10-15 ms of the CPU the composite needs)
+HOLD_RECOMPOSITE_S = 0.15
+HOLD_S = 0.25   # the longest the previous image stays for an edit; then the preview shows it
 FONT_SIZE = 15.0
 
 
@@ -104,6 +109,7 @@ class ViewerApp:
         self.status = ""
         self.preview: GLPreview | None = None     # the GPU preview (once the grid is loaded)
         self.showing_preview = False
+        self.holding_previous = False   # the previous exact image stays until a fast re-composite replaces it
         self.coarse_state: ViewState | None = None  # the view the coarse CPU image shows
         self.show_help = False
         self.opened_at = time.perf_counter()
@@ -342,8 +348,9 @@ class ViewerApp:
         st = self.model.state
         under = None
         vs = self.view_state()
+        self.holding_previous = self._holds_previous(vs)
         if self.preview is not None and self.preview_shows_state and self.full_state is not None \
-                and self.full_state != vs:
+                and self.full_state != vs and not self.holding_previous:
             self.image.clear_full()   # the full image shows another view: the preview of this one instead
             self.full_state = None
         if self.preview is not None and self.preview_shows_state and not self.image.complete \
@@ -357,6 +364,16 @@ class ViewerApp:
         self.image.draw(vp, tuple(st.tf.background), under=under)
         self.overlays.draw(st.camera, vp, box=st.overlays.bounding_box, wireframe=st.overlays.wireframe)
         self.ui.render(imgui.get_draw_data())
+
+    def _holds_previous(self, vs: ViewState) -> bool:
+        """The transfer function changed with the camera still and the last re-composite took at
+        most :data:`HOLD_RECOMPOSITE_S`: the exact image of the previous one stays on screen (for
+        at most :data:`HOLD_S`) until the new exact one replaces it, without a preview between."""
+        sched, full = self.scheduler, self.full_state
+        if full is None or full == vs or not vs.same_geometry(full) or not self.image.complete:
+            return False
+        fast = sched.recomposite_s is not None and sched.recomposite_s <= HOLD_RECOMPOSITE_S
+        return fast and time.perf_counter() - sched.changed_at < HOLD_S and sched._recomposites(vs, FULL)
 
     def _coarse_follows_tf_drag(self, vs: ViewState) -> bool:
         """A transfer-function widget is dragged with the camera still and coarse re-composites of
@@ -446,6 +463,8 @@ class ViewerApp:
         fraction = 1.0 if full else (done / total if total and running == FULL else 0.0)
         if full:
             showing = "exact"
+        elif self.holding_previous:
+            showing = "previous"
         elif self.showing_preview:
             showing = "preview"
         elif self.image.has_coarse:
@@ -483,7 +502,7 @@ class ViewerApp:
     @property
     def full_done(self) -> bool:
         """The full-resolution image of the current view is on screen."""
-        return self.scheduler.shown_full == self.view_state() and not self.scheduler.messages.qsize()
+        return self.scheduler.shown_full == self.view_state() and not self.scheduler.has_messages
 
     def run_until(self, condition, timeout: float = 60.0, capture: bool = False):  # noqa: ANN001, ANN201
         """Step frames until ``condition()`` holds (tests, snapshots); returns the last capture."""
@@ -520,12 +539,14 @@ class ViewerApp:
         (``Scheduler.wake_at``).
         """
         sched = self.scheduler
-        if not sched.messages.empty():
+        if sched.has_messages:
             return 0.0
         if self.exporter.running or self.model.state.playing:
             return 0.01
         if sched.wake_at is not None:
             return min(0.1, max(0.0, sched.wake_at - time.perf_counter()))
+        if self.holding_previous:   # the preview shows the edit if its re-composite runs late
+            return min(0.1, max(0.0, sched.changed_at + HOLD_S - time.perf_counter()))
         if self._prep is not None or (sched.shown_full != sched.target and not sched.busy):
             return 0.1
         return 1.0 if sched.busy else 0.5   # a job always ends with a message (done, failed, cancelled)
