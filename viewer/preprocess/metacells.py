@@ -75,7 +75,6 @@ HOLD_OWNERS = True  # False: the owner file and the corner sort whatever the siz
 VREC = np.dtype([("vertex", "<i8"), ("xyzs", "<f4", (4,)), ("group", "<u4")])
 VOWN = np.dtype([("vertex", "<i8"), ("owner", "<u4")])
 CREC = np.dtype([("position", "<u8"), ("vertex", "<i8"), ("owner", "<u4")])
-MREC = np.dtype([("key", "<u8"), ("vertex", "<i8")])
 SLOT = np.dtype([("vertex", "<i8"), ("slot", "<u8")])
 XYZS = np.dtype([("slot", "<u8"), ("xyzs", "<f4", (4,))])
 VALUE = np.dtype([("slot", "<u8"), ("value", "<f4")])
@@ -225,35 +224,132 @@ def _whole_cells(values: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
     assert not len(carry), "corner stream lost records"
 
 
-# ---------------------------------------------------------------- 3. (metacell, cell, slot) records
-def _membership(cells: Iterator[tuple[int, np.ndarray, np.ndarray]], n_cells: int) -> Iterator[np.ndarray]:
-    """Each cell once per distinct owner among its corners, as 4 records keyed (metacell, cell, slot)."""
-    stride = np.uint64(4 * (n_cells + 1))
-    slots = np.arange(4, dtype=np.uint64)
-    for start, vertex, owner in cells:
-        o0, o1, o2, o3 = owner[:, 0], owner[:, 1], owner[:, 2], owner[:, 3]
-        first = np.empty(owner.shape, bool)  # corner j's owner is none of corners 0..j-1's
-        first[:, 0] = True
-        first[:, 1] = o1 != o0
-        first[:, 2] = (o2 != o0) & (o2 != o1)
-        first[:, 3] = (o3 != o0) & (o3 != o1) & (o3 != o2)
-        ci, cj = np.nonzero(first)
-        rec = np.empty((len(ci), 4), MREC)
-        rec["vertex"] = np.take(vertex, ci, axis=0)
-        cell = ci.astype(np.uint64) + np.uint64(start)
-        rec["key"] = (owner[ci, cj].astype(np.uint64) * stride + np.uint64(4) * cell)[:, None] + slots
-        yield rec.reshape(-1)
+# ---------------------------------------------------------------- 3. each metacell's cells and owned vertices
+class _Buckets:
+    """Records appended to one temporary file per bucket, buffered (``buffer`` bytes pending a file)."""
+
+    def __init__(self, folder: Path, tag: str, files: int, buffer: int, plan: _Plan) -> None:
+        self.paths = [folder / f"{tag}{b:04d}" for b in range(files)]
+        self.outs = [open_exclusive(p) for p in self.paths]
+        self.counts = [0] * files
+        self.pending: list[list[np.ndarray]] = [[] for _ in range(files)]
+        self.held = [0] * files
+        self.buffer, self.plan = buffer, plan
+        self.dtype: np.dtype | None = None
+
+    def add(self, rec: np.ndarray, bucket: np.ndarray) -> None:
+        """``rec[i]`` to bucket ``bucket[i]``, each bucket's records in their order here (stable)."""
+        if not len(rec):
+            return
+        self.dtype = rec.dtype
+        order = stable_argsort(bucket)
+        rec = _take(rec, order)
+        edges = np.searchsorted(bucket[order], np.arange(len(self.paths) + 1, dtype=bucket.dtype))
+        for b in np.flatnonzero(np.diff(edges)).tolist():
+            part = rec[edges[b]:edges[b + 1]].copy()  # a view would hold the whole chunk
+            self.pending[b].append(part)
+            self.held[b] += part.nbytes
+            self.counts[b] += len(part)
+            if self.held[b] >= self.buffer:
+                self._flush(b)
+
+    def _flush(self, b: int) -> None:
+        if self.pending[b]:
+            write_array(self.outs[b], np.concatenate(self.pending[b]), self.plan.tmpdir, temporary=True)
+            self.pending[b], self.held[b] = [], 0
+
+    def close(self) -> None:
+        try:
+            for b in range(len(self.paths)):
+                self._flush(b)
+        finally:
+            for f in self.outs:
+                f.close()
+
+    def sorted_chunks(self, b: int, dtype: np.dtype, per: int) -> Iterator[np.ndarray]:
+        """Bucket ``b``'s records stably by ``mc`` (in memory where it fits 1.25 sort shares, else an
+        external sort); the file is removed when read."""
+        n, path, plan = self.counts[b], self.paths[b], self.plan
+        try:
+            if not n:
+                return
+            if n * dtype.itemsize <= plan.sort_mem * 5 // 8:
+                rec = np.fromfile(path, dtype, count=n)
+                if per > 1:  # (one metacell a file is in order already: a stable distribution)
+                    rec = _take(rec, np.argsort(rec["mc"], kind="stable"))
+                yield rec
+            else:
+                yield from external_sort(_file_chunks(path, dtype, n, plan.chunk * 4), lambda r: r["mc"],
+                                         plan.sort_mem, plan.tmpdir, out_records=plan.chunk * 4)
+        finally:
+            path.unlink()
 
 
-def _owned_records(fetch: Fetch, n: int, n_cells: int, chunk: int) -> Iterator[np.ndarray]:
-    """One record per vertex, keyed after all cells of its owner (cell id = n_cells)."""
-    stride = np.uint64(4 * (n_cells + 1))
-    for start in range(0, n, chunk):
-        (owner,) = fetch(start, start + chunk)
-        rec = np.empty(len(owner), MREC)
-        rec["key"] = owner.astype(np.uint64) * stride + np.uint64(4 * n_cells)
-        rec["vertex"] = np.arange(start, start + len(owner))
-        yield rec
+def _first_owners(owner: np.ndarray) -> np.ndarray:
+    """(k, 4) bool: corner j's owner is none of corners 0..j-1's (each cell once per distinct owner)."""
+    o0, o1, o2, o3 = owner[:, 0], owner[:, 1], owner[:, 2], owner[:, 3]
+    first = np.empty(owner.shape, bool)
+    first[:, 0] = True
+    first[:, 1] = o1 != o0
+    first[:, 2] = (o2 != o0) & (o2 != o1)
+    first[:, 3] = (o3 != o0) & (o3 != o1) & (o3 != o2)
+    return first
+
+
+def _by_metacell(cells: Iterator[tuple[int, np.ndarray, np.ndarray]], fetch: Fetch, n: int, t: int,
+                 n_metacells: int, plan: _Plan, most_files: int = 512) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Each non-empty metacell in order: its cells ``(nc, 4)`` (vertex ids, in cell order) and its
+    owned vertices (increasing), as a sort of ``(metacell, cell)`` would give them.
+
+    A cell goes to every distinct owner of its corners. The cells arrive in cell order, so a
+    stable distribution by metacell is that sort: one row a cell and metacell (its metacell within
+    its file, 2 bytes, and its 4 vertex ids: 18 bytes where ids fit 32 bits) appended to one
+    temporary file per range of metacells, the owned vertices likewise, then each file read back
+    and ordered by metacell (stably: in memory, or by an external sort if it is bigger than a
+    sort's share); the counts per metacell cut them. Blunt Fin x64: 14.6 M rows, 262 MB written
+    and read once (the former 36-byte record per corner: 2.2 GB).
+    """
+    files = max(1, min(n_metacells, most_files))
+    per = -(-n_metacells // files)  # metacells a file
+    vdt = np.dtype("<u4") if n <= 1 << 32 else np.dtype("<i8")
+    mdt = np.dtype("<u2") if per <= 1 << 16 else np.dtype("<u4")
+    cell_rec = np.dtype([("mc", mdt), ("v", vdt, (4,))])
+    own_rec = np.dtype([("mc", mdt), ("v", vdt)])
+    n_cells = np.zeros(n_metacells, np.int64)
+    n_owned = np.zeros(n_metacells, np.int64)
+    buffer = max(1 << 15, plan.sort_mem // 2 // (2 * files))  # (two files a bucket)
+    with private_folder(plan.tmpdir, "mcb") as tmp:
+        cell_files = _Buckets(tmp, "cells", files, buffer, plan)
+        own_files = _Buckets(tmp, "owned", files, buffer, plan)
+        try:
+            with maybe_bar("metacells: cells by metacell" if plan.progress else None, t, unit="cell") as pb:
+                for _, vertex, owner in cells:
+                    ci, cj = np.nonzero(_first_owners(owner))
+                    mc = owner[ci, cj]
+                    n_cells += np.bincount(mc, minlength=n_metacells)
+                    rec = np.empty(len(ci), cell_rec)
+                    rec["mc"] = mc % per
+                    rec["v"] = np.take(vertex, ci, axis=0)
+                    cell_files.add(rec, mc // per)
+                    pb.update(len(owner))
+                for start in range(0, n, plan.chunk * 4):
+                    (mc,) = fetch(start, start + plan.chunk * 4)
+                    n_owned += np.bincount(mc, minlength=n_metacells)
+                    rec = np.empty(len(mc), own_rec)
+                    rec["mc"], rec["v"] = mc % per, np.arange(start, start + len(mc))
+                    own_files.add(rec, mc // per)
+        finally:
+            cell_files.close()
+            own_files.close()
+        empty_cells, empty_owned = np.empty(0, cell_rec), np.empty(0, own_rec)
+        for b in range(files):
+            cell_rows = _Rows(cell_files.sorted_chunks(b, cell_rec, per), empty_cells)
+            own_rows = _Rows(own_files.sorted_chunks(b, own_rec, per), empty_owned)
+            for k in range(b * per, min(n_metacells, (b + 1) * per)):
+                if n_owned[k] or n_cells[k]:
+                    yield cell_rows.take(int(n_cells[k]))["v"], own_rows.take(int(n_owned[k]))["v"]
+            for rows in (cell_rows, own_rows):
+                rows.close()
 
 
 def _sort_rows(cells: np.ndarray) -> np.ndarray:
@@ -265,12 +361,10 @@ def _sort_rows(cells: np.ndarray) -> np.ndarray:
     return np.stack(k, axis=1)
 
 
-def _topology(rec: np.ndarray, n_cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _topology(corners: np.ndarray, owned: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One metacell's vertices (increasing global id), local cells (rows increasing, compact
-    indices) and owned mask, from its records (cells' corners, then its owned vertices)."""
-    stride = 4 * (n_cells + 1)
-    is_owned_rec = (rec["key"] % np.uint64(stride)) >= np.uint64(4 * n_cells)
-    corners, owned = rec["vertex"][~is_owned_rec], rec["vertex"][is_owned_rec]
+    indices) and owned mask, from its cells' vertex ids ``(nc, 4)`` and its owned vertex ids."""
+    corners = corners.reshape(-1)
     # one sort of every owned and corner vertex id gives the vertices in increasing global id and
     # each corner's local index (a run of equal ids is one vertex): no search per corner
     n_own = len(owned)
@@ -288,50 +382,6 @@ def _topology(rec: np.ndarray, n_cells: int) -> tuple[np.ndarray, np.ndarray, np
     mine[local_all[:n_own]] = True
     local = local_all[n_own:].astype(cell_dtype(len(ids)))
     return ids.astype(np.int64), _sort_rows(local.reshape(-1, 4)), mine
-
-
-def _metacell_groups(records: Iterator[np.ndarray], n_cells: int) -> Iterator[np.ndarray]:
-    """Split a key-sorted record stream into one array per metacell (a loop per metacell, not per record).
-
-    A metacell may span many sorted chunks: its pieces are collected and joined once.
-    """
-    stride = np.uint64(4 * (n_cells + 1))
-    pieces: list[np.ndarray] = []
-    current = None
-    for chunk in records:
-        mc = chunk["key"] // stride
-        starts = [0, *(np.flatnonzero(mc[1:] != mc[:-1]) + 1).tolist()]
-        for a, b in zip(starts, [*starts[1:], len(chunk)], strict=True):
-            if mc[a] != current and pieces:
-                yield _joined(pieces)
-                pieces = []
-            current = mc[a]
-            pieces.append(chunk if b - a == len(chunk) else chunk[a:b])
-    if pieces:
-        yield _joined(pieces)
-
-
-def _joined(pieces: list[np.ndarray]) -> np.ndarray:
-    """One array of the pieces: a whole chunk as it is, a part of one copied (a view would keep the
-    whole chunk alive while the metacell waits in a queue)."""
-    return np.concatenate(pieces) if len(pieces) > 1 else pieces[0] if pieces[0].base is None \
-        or pieces[0].size == pieces[0].base.size else pieces[0].copy()
-
-
-def _by_metacell(records: Iterator[np.ndarray], n_cells: int, n_metacells: int,
-                 plan: _Plan) -> Iterator[np.ndarray]:
-    """The records in (metacell, cell, slot) order, as the sort by ``key`` would give them.
-
-    The stream already comes in (cell, slot) order, owned vertices after all cells, so a stable
-    distribution by metacell is that sort: records are appended to one temporary file per range of
-    metacells (buffered, a share of the budget for all the buffers), then each file is read back
-    and ordered by metacell in memory, stably, or by an external sort if it is bigger than a sort's
-    share. One write and one read of the records instead of a merge sort's runs and passes (the
-    former sort of Blunt Fin x64's 2.2 GB of records was most of its build).
-    """
-    stride = np.uint64(4 * (n_cells + 1))
-    yield from _distributed(records, lambda r: r["key"] // stride, n_metacells, plan, "group by metacell",
-                            dense=False, most_files=512)  # (x64: one metacell a file, read as it is)
 
 
 def _cell_order(records: Iterator[np.ndarray], n_corners: int, plan: _Plan) -> Iterator[np.ndarray]:
@@ -415,14 +465,14 @@ def _file_chunks(path: Path, dtype: np.dtype, n: int, chunk: int) -> Iterator[np
 
 
 # ---------------------------------------------------------------- 4. the stored vertices' values
-def _slots(groups: Iterator[np.ndarray], n_cells: int, topo: Path, shapes: list[tuple[int, int]],
+def _slots(groups: Iterator[tuple[np.ndarray, np.ndarray]], topo: Path, shapes: list[tuple[int, int]],
            plan: _Plan) -> Iterator[np.ndarray]:
     """Each metacell's topology into ``topo`` (ids, cells, owned; its ``(nv, nc)`` appended to
     ``shapes``), yielding its ``(vertex, slot)`` records: slots are the stored vertices in file order."""
     first = 0
     with open_exclusive(topo) as f:
-        for rec in groups:
-            ids, cells, owned = _topology(rec, n_cells)
+        for corners, owned_ids in groups:
+            ids, cells, owned = _topology(corners, owned_ids)
             for part in (ids, cells, owned.view(np.uint8)):
                 write_array(f, part, plan.tmpdir, temporary=True)
             shapes.append((len(ids), len(cells)))
@@ -458,12 +508,13 @@ def _by_slot(by_vertex: Iterator[np.ndarray], gather: SortedGather, plan: _Plan,
 
 
 class _Rows:
-    """Consecutive rows of a stream of arrays, ``take(k)`` at a time."""
+    """Consecutive rows of a stream of arrays, ``take(k)`` at a time (``empty``: what ``take(0)`` gives)."""
 
-    def __init__(self, chunks: Iterator[np.ndarray]) -> None:
+    def __init__(self, chunks: Iterator[np.ndarray], empty: np.ndarray | None = None) -> None:
         self.chunks = chunks
         self.head: np.ndarray | None = None
         self.at = 0
+        self.empty = empty
 
     def prime(self) -> None:
         """Fetch the first chunk (every pass before it runs now); nothing if there is none."""
@@ -480,7 +531,19 @@ class _Rows:
             parts.append(head[self.at:self.at + got])
             self.at += got
             k -= got
+        if not parts:
+            assert self.empty is not None
+            return self.empty
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def close(self) -> None:
+        """The rest of the stream must be empty (a lost record is an internal error); closed."""
+        rest = (0 if self.head is None else len(self.head) - self.at) + sum(len(c) for c in self.chunks)
+        close = getattr(self.chunks, "close", None)
+        if close is not None:
+            close()
+        if rest:
+            raise AssertionError(f"{rest} records left over")
 
 
 def _topologies(topo: Path, shapes: list[tuple[int, int]]) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -564,18 +627,12 @@ def _write(src: MeshSource, plan: _Plan, fetch: Fetch, owner: np.ndarray | None,
     """Passes 2 to 4 and the values: ``stored`` names the fields, the source's steps and their times."""
     t = src.n_cells
     cells = _cells_direct(src, owner, plan.chunk * 2) if owner is not None else _cells_sorted(src, plan, fetch)
-
-    def records() -> Iterator[np.ndarray]:
-        yield from _membership(cells, t)
-        yield from _owned_records(fetch, src.n_points, t, plan.chunk)
-
     # each stage's producer on a worker thread, its consumer on the next: two cores
-    grouped = _by_metacell(background(records()), t, s ** 3, plan)
-    groups = background(_metacell_groups(grouped, t))
+    groups = background(_by_metacell(background(cells), fetch, src.n_points, t, s ** 3, plan))
     names, steps, times = stored
     arrays = [(k, j) for j in range(len(steps)) for k in range(len(names)) if (k, j) != (0, 0)]
     topo, shapes = tmp / "topology", list[tuple[int, int]]()
-    by_vertex = plan.sort(_slots(groups, t, topo, shapes, plan), lambda r: r["vertex"], "stored vertices by id")
+    by_vertex = plan.sort(_slots(groups, topo, shapes, plan), lambda r: r["vertex"], "stored vertices by id")
     kept = tmp / "slots-by-vertex" if arrays else None
     gather = SortedGather(src.read_vertices, src.n_points, plan.window)
     xyzs = _Rows(c["xyzs"] for c in _by_slot(by_vertex, gather, plan, XYZS, kept))
