@@ -51,3 +51,18 @@ def test_sort_through_background_stages_is_stable(tmp_path):
     chunks = background(iter(np.array_split(rec, 17)))
     out = np.concatenate(list(external_sort(chunks, lambda r: r["k"], 64 << 10, tmp_path)))
     assert np.array_equal(out, rec[np.argsort(rec["k"], kind="stable")])
+
+
+@pytest.mark.parametrize("n, memory", [(1000, 1 << 20), (50_000, 64 << 10), (200_000, 16 << 10)])
+def test_plain_values_sort_as_they_are(tmp_path, n, memory):
+    """key=None: integers sorted in place, one run in memory, several runs, and several merge
+    passes (a run of 2048 values, fan-in 2 at 16 KiB); runs removed afterwards."""
+    rng = np.random.default_rng(3)
+    values = rng.integers(0, 1 << 50, n, dtype=np.uint64)
+    values[::7] = values[0]  # ties
+    chunks = np.array_split(values, 13)
+    out = list(external_sort(iter(chunks), None, memory, tmp_path, out_records=3000))
+    assert np.array_equal(np.concatenate(out), np.sort(values))
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(TypeError, match="plain integers"):
+        list(external_sort([np.zeros(3, [("a", "<u4")])], None, memory, tmp_path))

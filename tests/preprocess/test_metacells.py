@@ -241,10 +241,10 @@ def test_field_or_step_stores_only_that(tmp_path, field, step):
 @pytest.mark.parametrize("dense", [True, False])
 @pytest.mark.parametrize("n_keys", [3, 40_000])  # files far over a sort's share (external sorts), and small
 def test_distribution_is_the_stable_sort(tmp_path, dense, n_keys):
-    from viewer.preprocess.metacells import CREC, _distributed, _Plan
+    from viewer.preprocess.metacells import _distributed, _Plan
 
     rng = np.random.default_rng(5)
-    rec = np.zeros(40_000, CREC)
+    rec = np.zeros(40_000, [("position", "<u8"), ("vertex", "<i8")])
     rec["position"] = rng.permutation(40_000) if dense else rng.integers(0, n_keys, 40_000)
     rec["vertex"] = np.arange(40_000)  # the input order, to check stability
     plan = _Plan(96 << 10, tmp_path, False)
@@ -257,11 +257,10 @@ def test_distribution_is_the_stable_sort(tmp_path, dense, n_keys):
 @pytest.mark.parametrize("memory", [96 << 10, 1 << 30])
 def test_owners_in_memory_or_through_the_corner_sort_give_the_same_file(tmp_path, monkeypatch, memory):
     """Owners held whole (cells read once) and owners from the owner file in step with the
-    vertex-sorted corners (cell order by distribution) write the same bytes, a field and a step
-    more than the default included."""
-    from viewer.preprocess import metacells
-
+    vertex-sorted corners (cell order by distribution; corners packed or as records) write the
+    same bytes, fields and steps beyond the default included."""
     from viewer.io.ugm import write_ugm as write_series
+    from viewer.preprocess import metacells
 
     mesh = _series(8_000)
     write_series(tmp_path / "d.ugm", mesh)
@@ -269,6 +268,9 @@ def test_owners_in_memory_or_through_the_corner_sort_give_the_same_file(tmp_path
     monkeypatch.setattr(metacells, "HOLD_OWNERS", False)
     build_metacells(tmp_path / "d.ugm", tmp_path / "sorted.ugc", 200, memory=memory, progress=False)
     assert (tmp_path / "held.ugc").read_bytes() == (tmp_path / "sorted.ugc").read_bytes()
+    monkeypatch.setattr(metacells, "PACKED_BITS", 0)  # corners sorted as records, not packed values
+    build_metacells(tmp_path / "d.ugm", tmp_path / "records.ugc", 200, memory=memory, progress=False)
+    assert (tmp_path / "held.ugc").read_bytes() == (tmp_path / "records.ugc").read_bytes()
     with MetacellFile(tmp_path / "sorted.ugc") as f:
         assert f.fields == ["A", "B", "C"] and f.times == [0.0, 0.5, 1.0]
         check_invariants(mesh, f, 200)

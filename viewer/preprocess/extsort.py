@@ -202,7 +202,10 @@ def private_folder(base: str | Path, tag: str) -> Iterator[Path]:
 
 
 def _record_cost(dtype: np.dtype, key_bytes: int) -> int:
-    # one copy in a buffer, one in the sorted output, its key and its argsort index
+    # one copy in a buffer, one in the sorted output, its key and its argsort index; plain values
+    # sorted as they are (key_bytes 0): a merge block and its batch, sorted in place
+    if not key_bytes:
+        return 2 * dtype.itemsize
     return 2 * dtype.itemsize + key_bytes + _INDEX_BYTES
 
 
@@ -251,7 +254,10 @@ def stable_argsort(keys: np.ndarray) -> np.ndarray:
     return packed.view(np.int64)
 
 
-def _sort_run(buf: np.ndarray, key: KeyFunc) -> np.ndarray:
+def _sort_run(buf: np.ndarray, key: KeyFunc | None) -> np.ndarray:
+    if key is None:
+        buf.sort()
+        return buf
     order = stable_argsort(np.asarray(key(buf)))
     return _take(buf, order)
 
@@ -259,7 +265,7 @@ def _sort_run(buf: np.ndarray, key: KeyFunc) -> np.ndarray:
 class _RunReader:
     """Reads one sorted run file block by block (plain reads, no mmap)."""
 
-    def __init__(self, path: Path, dtype: np.dtype, n: int, block: int, key: KeyFunc) -> None:
+    def __init__(self, path: Path, dtype: np.dtype, n: int, block: int, key: KeyFunc | None) -> None:
         self.f = open(path, "rb")
         self.dtype, self.left, self.block, self.key = dtype, n, block, key
         self.recs = np.empty(0, dtype)
@@ -276,7 +282,7 @@ class _RunReader:
             raise UgviewError(f"{self.f.name}: temporary sort run is truncated (removed or overwritten "
                               "while the sort ran)")
         self.left -= take
-        self.keys = self.key(self.recs)
+        self.keys = self.recs if self.key is None else self.key(self.recs)
 
     @property
     def done(self) -> bool:
@@ -291,7 +297,7 @@ class _RunReader:
         self.f.close()
 
 
-def _merge_runs(paths: list[tuple[Path, int]], dtype: np.dtype, key: KeyFunc, memory: int,
+def _merge_runs(paths: list[tuple[Path, int]], dtype: np.dtype, key: KeyFunc | None, memory: int,
                 key_bytes: int) -> Iterator[np.ndarray]:
     """k-way merge of sorted runs (in input order, for stability), one vectorized batch at a time."""
     k = len(paths)
@@ -302,7 +308,7 @@ def _merge_runs(paths: list[tuple[Path, int]], dtype: np.dtype, key: KeyFunc, me
             live = [r for r in readers if not r.done]
             if not live:
                 return
-            yield _merge_batch(live)
+            yield _merge_batch(live, key is None)
             for r in live:
                 r.refill()
     finally:
@@ -310,7 +316,7 @@ def _merge_runs(paths: list[tuple[Path, int]], dtype: np.dtype, key: KeyFunc, me
             r.close()
 
 
-def _merge_batch(live: list[_RunReader]) -> np.ndarray:
+def _merge_batch(live: list[_RunReader], plain: bool = False) -> np.ndarray:
     """All records that can be emitted now, sorted.
 
     ``bound`` is the smallest last key among blocks whose run continues on disk.
@@ -332,6 +338,9 @@ def _merge_batch(live: list[_RunReader]) -> np.ndarray:
     recs = np.concatenate([p[0] for p in parts]) if len(parts) > 1 else parts[0][0]
     if len(parts) == 1:
         return recs.copy()
+    if plain:  # the values are the keys: one in-place sort of the fresh concatenation
+        recs.sort()
+        return recs
     keys = np.concatenate([p[1] for p in parts])
     return _take(recs, stable_argsort(keys))
 
@@ -375,10 +384,12 @@ def _drain(buf: list[np.ndarray]) -> np.ndarray:
     return arr
 
 
-def _form_runs(chunks: Iterable[np.ndarray], key: KeyFunc, run_len: int,
+def _form_runs(chunks: Iterable[np.ndarray], key: KeyFunc | None, run_len: int,
                store_factory: Callable[[], _RunStore]) -> tuple[list[tuple[Path, int]], np.ndarray | None,
                                                                   _RunStore | None, np.dtype | None]:
     """Cut the input into sorted runs; a single run stays in memory (no temp files)."""
+    if key is None:
+        return _form_plain_runs(chunks, run_len, store_factory)
     buf: list[np.ndarray] = []
     filled = 0
     runs: list[tuple[Path, int]] = []
@@ -406,14 +417,48 @@ def _form_runs(chunks: Iterable[np.ndarray], key: KeyFunc, run_len: int,
     return runs, tail, store, dtype
 
 
-def external_sort(chunks: Iterable[np.ndarray], key: KeyFunc, memory: int, tmpdir: str | Path | None = None,
+def _form_plain_runs(chunks: Iterable[np.ndarray], run_len: int, store_factory: Callable[[], _RunStore]
+                     ) -> tuple[list[tuple[Path, int]], np.ndarray | None, _RunStore | None, np.dtype | None]:
+    """:func:`_form_runs` of plain values: chunks copied into one run buffer, reused run after run
+    (no fresh allocation to fault in), sorted in place."""
+    buf: np.ndarray | None = None
+    filled = 0
+    runs: list[tuple[Path, int]] = []
+    store: _RunStore | None = None
+    for chunk in chunks:
+        chunk = np.asarray(chunk).reshape(-1)
+        if buf is None:
+            buf = np.empty(run_len, chunk.dtype)
+        while len(chunk):
+            take = min(len(chunk), run_len - filled)
+            buf[filled:filled + take] = chunk[:take]
+            filled += take
+            chunk = chunk[take:]
+            if filled == run_len:
+                buf.sort()
+                store = store or store_factory()
+                runs.append(store.write(buf))
+                filled = 0
+    if buf is None:
+        return runs, None, store, None
+    tail = buf[:filled]
+    tail.sort()
+    if runs and filled:
+        assert store is not None
+        runs.append(store.write(tail))
+    return runs, (None if runs else tail), store, buf.dtype
+
+
+def external_sort(chunks: Iterable[np.ndarray], key: KeyFunc | None, memory: int, tmpdir: str | Path | None = None,
                   progress: str | None = None, out_records: int | None = None) -> Iterator[np.ndarray]:
     """Sort structured records that need not fit in memory; yield them in sorted chunks.
 
     Parameters
     ----------
     chunks : iterable of structured (or plain) 1-D arrays, all of one dtype
-    key : maps a chunk of records to a 1-D sortable key array (same length)
+    key : maps a chunk of records to a 1-D sortable key array (same length); None: plain integer
+        values sorted as they are, in place (``np.sort``, no argsort or gather; equal
+        values are alike, so the order is the stable one), a run a budget's worth of them
     memory : budget in bytes for the sort's buffers (runs, merge blocks, keys, indices)
     tmpdir : folder for the temporary run files (a private sub-folder is made and always removed)
     progress : description for a progress bar over the merged records, or None
@@ -430,8 +475,10 @@ def external_sort(chunks: Iterable[np.ndarray], key: KeyFunc, memory: int, tmpdi
         first = next(it, None)
     if first is None:
         return
-    key_bytes = np.asarray(key(first[:1])).dtype.itemsize
-    run_len = max(1, memory // _record_cost(first.dtype, key_bytes))
+    if key is None and first.dtype.kind not in "ui":
+        raise TypeError("key=None sorts plain integers, not structured records or floats")
+    key_bytes = 0 if key is None else np.asarray(key(first[:1])).dtype.itemsize
+    run_len = max(1, memory // (first.dtype.itemsize if key is None else _record_cost(first.dtype, key_bytes)))
     store: _RunStore | None = None
 
     def factory() -> _RunStore:
@@ -458,7 +505,7 @@ def _chain(first: np.ndarray, rest: Iterator[np.ndarray]) -> Iterator[np.ndarray
     yield from rest
 
 
-def _merge_all(runs: list[tuple[Path, int]], store: _RunStore, dtype: np.dtype, key: KeyFunc,
+def _merge_all(runs: list[tuple[Path, int]], store: _RunStore, dtype: np.dtype, key: KeyFunc | None,
                memory: int, key_bytes: int, progress: str | None) -> Iterator[np.ndarray]:
     """Merge passes of at most ``fan_in`` runs until one pass can stream the result."""
     fan_in = max(2, min(MAX_FAN_IN, memory // (_record_cost(dtype, key_bytes) * MIN_BLOCK) - 2))
@@ -476,7 +523,7 @@ def _merge_all(runs: list[tuple[Path, int]], store: _RunStore, dtype: np.dtype, 
             yield out
 
 
-def _merge_to_file(group: list[tuple[Path, int]], store: _RunStore, dtype: np.dtype, key: KeyFunc,
+def _merge_to_file(group: list[tuple[Path, int]], store: _RunStore, dtype: np.dtype, key: KeyFunc | None,
                    memory: int, key_bytes: int) -> tuple[Path, int]:
     path = store.dir / f"run{store.count:06d}"
     store.count += 1

@@ -72,9 +72,10 @@ from viewer.progress import maybe_bar
 Fetch = Callable[[int, int], tuple[np.ndarray, ...]]
 DEFAULT_VERTICES_PER_METACELL = 4096
 HOLD_OWNERS = True  # False: the owner file and the corner sort whatever the size (the tests' other path)
+PACKED_BITS = 64  # corners sorted as packed uint64 where vertex and position bits fit this (tests: 0)
 VREC = np.dtype([("vertex", "<i8"), ("xyzs", "<f4", (4,)), ("group", "<u4")])
 VOWN = np.dtype([("vertex", "<i8"), ("owner", "<u4")])
-CREC = np.dtype([("position", "<u8"), ("vertex", "<i8"), ("owner", "<u4")])
+CREC = np.dtype([("position", "<u8"), ("owner", "<u4")])
 SLOT = np.dtype([("vertex", "<i8"), ("slot", "<u8")])
 XYZS = np.dtype([("slot", "<u8"), ("xyzs", "<f4", (4,))])
 VALUE = np.dtype([("slot", "<u8"), ("value", "<f4")])
@@ -92,7 +93,7 @@ class _Plan:
         self.owner_bytes = self.sort_mem if HOLD_OWNERS else 0  # every vertex's owner in memory up to this
         self.tmpdir, self.progress = tmpdir, progress
 
-    def sort(self, chunks: Iterator[np.ndarray], key: KeyFunc, desc: str) -> Iterator[np.ndarray]:
+    def sort(self, chunks: Iterator[np.ndarray], key: KeyFunc | None, desc: str) -> Iterator[np.ndarray]:
         return external_sort(chunks, key, self.sort_mem, self.tmpdir,
                              progress=f"metacells: {desc}" if self.progress and desc else None,
                              out_records=self.chunk * 2)
@@ -194,34 +195,47 @@ def _cells_direct(src: MeshSource, owner: np.ndarray, chunk: int) -> Iterator[tu
         yield start, cells, np.take(owner, cells)
 
 
-def _corner_owners(corners: Iterator[np.ndarray], gather: SortedGather) -> Iterator[np.ndarray]:
-    for chunk in corners:
-        rec = np.empty(len(chunk), CREC)
-        rec["position"], rec["vertex"], rec["owner"] = chunk["position"], chunk["vertex"], gather(chunk["vertex"])[0]
+def _corners_by_vertex(src: MeshSource, plan: _Plan) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Every cell corner as ``(vertex ids, positions = 4 * cell + slot)``, sorted by vertex (stably):
+    packed into one uint64 ``vertex << b | position`` sorted as plain values where both fit."""
+    t, n = src.n_cells, src.n_points
+    pb, vb = max(1, (4 * t - 1).bit_length()), max(1, (n - 1).bit_length())
+    if pb + vb > PACKED_BITS:
+        corners = _counted(corner_records(src, plan.chunk), "read cells", 4 * t, plan)
+        for c in plan.sort(background(corners), lambda r: r["vertex"], "sort corners by vertex"):
+            yield c["vertex"], c["position"]
+        return
+    shift, mask = np.uint64(pb), np.uint64((1 << pb) - 1)
+
+    def packed() -> Iterator[np.ndarray]:
+        for start, cells in src.iter_cells(plan.chunk):
+            v = cells.reshape(-1).astype(np.uint64)
+            np.left_shift(v, shift, out=v)
+            v |= np.arange(4 * start, 4 * start + v.size, dtype=np.uint64)
+            yield v
+
+    for p in plan.sort(background(_counted(packed(), "read cells", 4 * t, plan)), None, "sort corners by vertex"):
+        yield (p >> shift).astype(np.int64), p & mask
+
+
+def _corner_owners(corners: Iterator[tuple[np.ndarray, np.ndarray]], gather: SortedGather) -> Iterator[np.ndarray]:
+    for vertex, position in corners:
+        rec = np.empty(len(vertex), CREC)
+        rec["position"], rec["owner"] = position, gather(vertex)[0]
         yield rec
 
 
 def _cells_sorted(src: MeshSource, plan: _Plan, fetch: Fetch) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
-    """As :func:`_cells_direct`, the owners read from the owner file in step with the vertex-sorted corners."""
+    """As :func:`_cells_direct`, the owners read from the owner file in step with the vertex-sorted
+    corners and put back in cell order (by distribution), the cells read again beside them."""
     t = src.n_cells
     gather = SortedGather(fetch, src.n_points, plan.window)
-    corners = plan.sort(background(_counted(corner_records(src, plan.chunk), "read cells", 4 * t, plan)),
-                        lambda r: r["vertex"], "sort corners by vertex")
     # the merge and the gather on a worker thread, the distribution on this one: two cores
-    for c in _whole_cells(_cell_order(background(_corner_owners(corners, gather)), 4 * t, plan)):
-        yield int(c["position"][0, 0]) // 4, c["vertex"], c["owner"]
-
-
-def _whole_cells(values: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
-    """Regroup a position-sorted corner stream into (k, 4) records, one row per cell."""
-    carry = np.empty(0, CREC)
-    for chunk in values:
-        rec = np.concatenate([carry, chunk]) if len(carry) else chunk
-        whole = len(rec) // 4 * 4
-        carry = rec[whole:].copy()
-        if whole:
-            yield rec[:whole].reshape(-1, 4)
-    assert not len(carry), "corner stream lost records"
+    placed = _cell_order(background(_corner_owners(_corners_by_vertex(src, plan), gather)), 4 * t, plan)
+    owners = _Rows((c["owner"] for c in placed), np.empty(0, np.uint32))
+    for start, cells in src.iter_cells(plan.chunk * 2):
+        yield start, cells, owners.take(cells.size).reshape(-1, 4)
+    owners.close()
 
 
 # ---------------------------------------------------------------- 3. each metacell's cells and owned vertices
