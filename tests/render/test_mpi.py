@@ -514,3 +514,94 @@ def test_auto_picks_mir_for_a_ugn_under_mpi(inputs, tmp_path):
     st = json.loads(stats.read_text())
     assert st["method"] == "mir" and len(st["ranks"]) == 2
     assert np.array_equal(np.load(out), mir_reference(ugn, tmp_path / "ref"))
+
+
+def test_mir_rounds_group_stably_and_reuse_their_buffers():
+    """The rounds' grouping by destination equals the stable sort by owning rank (one compress a
+    destination up to PARTITION_MAX ranks, the argsort beyond); a receive buffer is used again only
+    once no view of it is left (the sort may still hold the records of a round); the records staged
+    for a round are the pending ones in order, whether views of one batch or copied from several."""
+    from collections import deque
+
+    from viewer.render.mir_cache import RECORD
+    from viewer.render.mpi_mir import Rounds
+
+    class Comm:
+        def __init__(self, n):
+            self.n = n
+
+        def Get_size(self):  # noqa: N802 - mpi4py's name
+            return self.n
+
+    rng = np.random.default_rng(3)
+    n, W, H = 5000, 64, 64
+    recs = np.zeros(n, RECORD)
+    recs["key"] = (rng.integers(0, W * H, n).astype(np.uint64) << np.uint64(32)) | np.arange(n, dtype=np.uint64)
+    for size in (1, 2, 3, 17):
+        cuts = np.linspace(0, H, size + 1).astype(np.uint64) * np.uint64(W)
+        r = Rounds(Comm(size), cuts, 1000)
+        send, counts = r._group(recs)
+        dest = np.searchsorted(cuts[1:-1], recs["key"] >> np.uint64(32), side="right")
+        assert (send == recs[np.argsort(dest, kind="stable")]).all()
+        assert (counts == np.bincount(dest, minlength=size)).all()
+    r = Rounds(Comm(2), np.array([0, 8, 16], np.uint64), 100)
+    a = r._receive_buffer(50, 5)
+    held = a.view(RECORD).reshape(50)[:10]  # what the sort keeps of a round
+    del a
+    b = r._receive_buffer(60, 5)
+    assert not np.shares_memory(held, b) and r.new_buffers == 2
+    del held
+    c = r._receive_buffer(70, 5)  # the first buffer is free again
+    assert r.new_buffers == 2 and not np.shares_memory(b, c)
+    pending = deque([recs[:30], recs[30:100], recs[100:400]])
+    first = r._take(pending, 20, RECORD)
+    assert np.shares_memory(first, recs) and (first == recs[:20]).all()
+    got = r._take(pending, 150, RECORD)  # across three batches: copied
+    assert not np.shares_memory(got, recs) and (got == recs[20:170]).all()
+    assert (np.concatenate(list(pending)) == recs[170:400]).all()
+    r.release()
+    assert r._pool == []
+
+
+@needs_mpi
+@pytest.mark.parametrize("victim", [1, 0])
+def test_mir_killed_rank_ends_the_job_and_leaves_nothing(inputs, tmp_path, victim):
+    """Distributed MIR: a rank killed outright while the ranks build their parts (records in the
+    rounds, sort runs on disk, part entries being written) ends the job non-zero within a minute,
+    and no temporary is left, in the cache (each rank's watcher) or beside the output (rank 0's)."""
+    pytest.importorskip("psutil")
+    from viewer.io.atomic import TMP_TAG
+    from viewer.render.mir_cache import prepare_ugn
+
+    name = "bluntfin" if "bluntfin" in inputs else "demo"
+    src, cache, outdir = inputs[name] / f"{name}.ugm", tmp_path / "cache", tmp_path / "out"
+    cache.mkdir()
+    outdir.mkdir()
+    prepare_ugn(src, cache, 64 << 20, progress=False)  # normalized before: the job's temporaries are its build's
+    before = sorted(p.name for p in cache.iterdir())
+    proc = subprocess.Popen([MPIEXEC, "-n", "2", *ugview(), "render", str(src), "--method", "mir", "--size",
+                             "1024x1024", "--memory", "8M", "--cache", str(cache), "-o", str(outdir / "o.png"),
+                             "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env())
+    t0 = time.monotonic()
+    try:
+        while not any(TMP_TAG in p.name for p in cache.iterdir()):  # the build has begun
+            assert proc.poll() is None and time.monotonic() - t0 < 90, proc.communicate()
+            time.sleep(0.02)
+        time.sleep(0.2)
+        pids = _rank_pids(proc.pid)
+        os.kill(pids[victim], signal.SIGKILL)
+        rc = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+    assert rc != 0
+
+    def left() -> list[str]:
+        return [p.name for p in [*cache.iterdir(), *outdir.iterdir()] if TMP_TAG in p.name or p.parent == outdir]
+
+    deadline = time.monotonic() + 10  # the watchers remove the temporaries once their rank is gone
+    while left() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert left() == []
+    assert not [n for n in os.listdir(cache) if n not in before and not n.endswith(".mir")]

@@ -1036,7 +1036,7 @@ def render_array(comm: Any, source: Any, view: Callable[[Any, Any], tuple[Any, A
 
 # --------------------------------------------------------- killed outright
 WATCHER = r"""
-import os, sys, time
+import os, shutil, sys, time
 sys.stdin.buffer.read()            # returns when the rank ends, however it ends
 pid, tag = int(sys.argv[1]), sys.argv[2] + sys.argv[1] + "."
 for _ in range(600):
@@ -1056,8 +1056,12 @@ for d in sys.argv[3:]:
         continue
     for n in names:
         if tag in n:
+            p = os.path.join(d, n)
             try:
-                os.unlink(os.path.join(d, n))
+                if os.path.isdir(p) and not os.path.islink(p):
+                    shutil.rmtree(p, ignore_errors=True)  # an external sort's runs
+                else:
+                    os.unlink(p)
             except OSError:
                 pass
 """

@@ -15,9 +15,11 @@ As the Design of issue 14 (docs/distributed.md):
    ``Alltoallv`` (numpy buffers, no pickling) of at most ``memory / 16 / N`` bytes sent per
    rank, so no rank receives more than ``memory / 16`` in a round; a round's header (an
    ``Alltoall``) carries the counts and the flags ``done`` and ``failed``, so the ranks end the
-   rounds together, and an error on one rank ends them on every rank at the next round.
+   rounds together, and an error on one rank ends them on every rank at the next round. The
+   rounds run on a thread of their own, up to ``memory / 4`` of received records ahead of the
+   sort, and reuse their buffers (:class:`Rounds`).
 4. **Sort**: each rank feeds what it receives to the project's external sort
-   (:func:`viewer.preprocess.extsort.external_sort`, within ``memory / 2``), puts the ties in
+   (:func:`viewer.preprocess.extsort.external_sort`, within ``memory / 4``), puts the ties in
    the canonical order (:func:`viewer.render.mir_build.canonical_ties`) and writes its part of
    the cache entry. The single process's sorted stream restricted to a rank's rows is exactly
    what that rank writes, so the image is bit for bit the single process's.
@@ -38,6 +40,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import socket
+import sys
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
@@ -51,7 +54,9 @@ from viewer.render.stats import RenderStats
 DONE, FAILED = 1, 2           # round flags
 TAG_BAND, TAG_CDONE, TAG_STOP = 21, 22, 23
 BOX_STRIDE = 4                # the row estimate takes every 4th cell (systematic, not clustered)
-EXCHANGE_AHEAD = 2            # rounds received ahead of the sort (on the exchange thread)
+EXCHANGE_SHARE = 4            # 1/4 of --memory: rounds received ahead of the sort (on the exchange
+                              # thread), taken from the sort's half, so a rank sorting a run keeps
+                              # taking part in the rounds instead of holding up every other rank
 PIXEL_WEIGHT = 1 / 8          # a pixel's compositing cost in records (for the row cuts)
 
 
@@ -94,7 +99,15 @@ def cell_range(n: int, rank: int, size: int) -> tuple[int, int]:
 
 # ------------------------------------------------------------------ rounds
 class Rounds:
-    """The collective rounds that move records to the rank owning their pixel."""
+    """The collective rounds that move records to the rank owning their pixel.
+
+    Every buffer a round needs is kept from round to round: the records staged for sending, their
+    pixels and destinations, the send buffer grouped by destination, and a pool of receive buffers,
+    each used again once nothing refers to it any more (the sort lets go of a round's records when it
+    has sorted their run). Fresh arrays a round (above the process's 1 MiB mmap threshold, so fresh
+    pages every time) cost Blunt Fin x8's 2 ranks 0.9 M more page faults than one process."""
+
+    PARTITION_MAX = 16  # up to this many ranks, records are grouped by one compress a destination
 
     def __init__(self, comm: Any, bounds: np.ndarray, round_records: int) -> None:
         self.comm, self.size = comm, comm.Get_size()
@@ -105,7 +118,70 @@ class Rounds:
         self.sent = self.received = 0
         self.waited = 0.0
         self._send: np.ndarray | None = None
-        self.head_wait = self.data_seconds = self.batch_wait = 0.0  # where a round's time goes
+        self._stage: np.ndarray | None = None
+        self._pix = np.empty(0, np.uint64)
+        self._mask = np.empty(0, bool)
+        self._mask2 = np.empty(0, bool)
+        self._pool: list[np.ndarray] = []
+        self.new_buffers = 0
+        # where a round's time goes: grouping its records, waiting for every rank's header, the data
+        self.prep_seconds = self.head_wait = self.data_seconds = self.batch_wait = 0.0
+
+    def _ensure(self, n: int, dtype: np.dtype) -> None:
+        if self._send is None or len(self._send) < n or self._send.dtype != dtype:
+            cap = max(n, self.round_records)
+            self._send = np.empty(cap, dtype)
+            self._pix = np.empty(cap, np.uint64)
+            self._mask = np.empty(cap, bool)
+            self._mask2 = np.empty(cap, bool)
+
+    def _receive_buffer(self, n: int, words: int) -> np.ndarray:
+        """``(n, words)`` uint32: a pool buffer that nothing else refers to (views of it hold it), or a new one."""
+        for buf in self._pool:
+            # references: the pool's list, this loop's name and getrefcount's argument
+            if len(buf) >= n and buf.shape[1] == words and sys.getrefcount(buf) <= 3:
+                return buf[:n]
+        buf = np.empty((max(n, self.round_records * min(self.size, 2)), words), np.uint32)
+        self._pool.append(buf)
+        self.new_buffers += 1
+        return buf[:n]
+
+    def release(self) -> None:
+        """Drop the buffers (the records the sort still holds stay alive through their views)."""
+        self._pool, self._send, self._stage = [], None, None
+        self._pix = self._mask = self._mask2 = np.empty(0, bool)
+
+    def _group(self, recs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``recs`` grouped by destination rank, in their order within each (stable), and the counts."""
+        n = len(recs)
+        self._ensure(n, recs.dtype)
+        assert self._send is not None
+        send, pix = self._send[:n], self._pix[:n]
+        np.right_shift(recs["key"], np.uint64(32), out=pix)
+        counts = np.zeros(self.size, np.int64)
+        if self.size > self.PARTITION_MAX:
+            # small unsigned destinations: NumPy's stable sort of them is a radix sort (linear)
+            dest = np.searchsorted(self.bounds[1:-1], pix, side="right").astype(np.uint32)
+            np.take(recs, np.argsort(dest, kind="stable"), out=send)
+            counts[:] = np.bincount(dest, minlength=self.size)
+            return send, counts
+        mask, tmp = self._mask[:n], self._mask2[:n]
+        off = 0
+        for d in range(self.size):  # rank d owns the pixels [bounds[d], bounds[d + 1])
+            if d == 0:
+                np.less(pix, self.bounds[1], out=mask)
+            elif d == self.size - 1:
+                np.greater_equal(pix, self.bounds[d], out=mask)
+            else:
+                np.greater_equal(pix, self.bounds[d], out=mask)
+                np.less(pix, self.bounds[d + 1], out=tmp)
+                mask &= tmp
+            c = int(np.count_nonzero(mask))
+            if c:
+                np.compress(mask, recs, out=send[off:off + c])
+            counts[d] = c
+            off += c
+        return send, counts
 
     def exchange(self, recs: np.ndarray, done: bool, failed: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """One round: send ``recs`` (RECORD) to their owners; returns (received records, every rank's flags)."""
@@ -116,15 +192,8 @@ class Rounds:
         t0 = time.perf_counter()
         words = RECORD.itemsize // 4
         if len(recs):
-            # small unsigned destinations: NumPy's stable sort of them is a radix sort (linear)
-            dest = np.searchsorted(self.bounds[1:-1], recs["key"] >> np.uint64(32),
-                                   side="right").astype(np.uint16 if self.size < 1 << 16 else np.uint32)
-            order = np.argsort(dest, kind="stable")
-            if self._send is None or len(self._send) < len(recs):  # reused: no fresh pages a round
-                self._send = np.empty(max(len(recs), self.round_records), recs.dtype)
-            np.take(recs, order, out=self._send[:len(recs)])
-            rows = self._send[:len(recs)].view(np.uint32).reshape(len(recs), words)
-            counts = np.bincount(dest, minlength=self.size).astype(np.int64)
+            send, counts = self._group(recs)
+            rows = send.view(np.uint32).reshape(len(recs), words)
         else:
             rows = np.zeros((0, words), np.uint32)
             counts = np.zeros(self.size, np.int64)
@@ -132,11 +201,13 @@ class Rounds:
         head = np.empty((self.size, 2), np.int64)
         head[:, 0], head[:, 1] = counts, flags
         got = np.empty_like(head)
+        tp = time.perf_counter()
+        self.prep_seconds += tp - t0
         _wait(self.comm.Ialltoall(head, got))
         t1 = time.perf_counter()
-        self.head_wait += t1 - t0
+        self.head_wait += t1 - tp
         rcounts = got[:, 0]
-        recv = np.empty((int(rcounts.sum()), words), np.uint32)
+        recv = self._receive_buffer(int(rcounts.sum()), words)
         sc, rc = (counts * words).astype(np.int64), (rcounts * words).astype(np.int64)
         sd = np.concatenate([[0], np.cumsum(sc)[:-1]]).astype(np.int64)
         rd = np.concatenate([[0], np.cumsum(rc)[:-1]]).astype(np.int64)
@@ -159,31 +230,53 @@ class Rounds:
         this rank's projected records."""
         from viewer.render.mir_cache import RECORD
 
-        pending: list[np.ndarray] = []
+        R = self.round_records
+        pending: deque[np.ndarray] = deque()
         npend, exhausted = 0, False
-        while True:
-            while not exhausted and npend < self.round_records:
-                tb = time.perf_counter()
-                b = next(batches, None)
-                self.batch_wait += time.perf_counter() - tb
-                if b is None:
-                    exhausted = True
-                elif len(b):
-                    pending.append(b)
-                    npend += len(b)
-            take = np.concatenate(pending) if len(pending) > 1 else (pending[0] if pending else
-                                                                      np.zeros(0, RECORD))
-            pending, npend = [], 0
-            if len(take) > self.round_records:
-                pending, npend = [take[self.round_records:]], len(take) - self.round_records
-                take = take[:self.round_records]
-            recv, flags = self.exchange(take, exhausted and npend == 0)
-            if (flags & FAILED).any():
-                raise PeerFailed()
-            if len(recv):
-                yield recv
-            if (flags & DONE).all():
-                return
+        try:
+            while True:
+                while not exhausted and npend < R:
+                    tb = time.perf_counter()
+                    b = next(batches, None)
+                    self.batch_wait += time.perf_counter() - tb
+                    if b is None:
+                        exhausted = True
+                    elif len(b):
+                        pending.append(b)
+                        npend += len(b)
+                take = self._take(pending, min(R, npend), RECORD)
+                npend -= len(take)
+                recv, flags = self.exchange(take, exhausted and npend == 0)
+                if (flags & FAILED).any():
+                    raise PeerFailed()
+                if len(recv):
+                    yield recv
+                if (flags & DONE).all():
+                    return
+        finally:
+            self.release()
+
+    def _take(self, pending: deque[np.ndarray], n: int, dtype: np.dtype) -> np.ndarray:
+        """The first ``n`` pending records: a view of the first batch where it holds them, else
+        copied into the kept staging buffer (never a view of it left pending)."""
+        if n == 0:
+            return np.zeros(0, dtype)
+        if len(pending[0]) >= n:
+            first = pending.popleft()
+            if len(first) > n:
+                pending.appendleft(first[n:])
+            return first[:n]
+        if self._stage is None or len(self._stage) < n or self._stage.dtype != pending[0].dtype:
+            self._stage = np.empty(max(n, self.round_records), pending[0].dtype)
+        out, k = self._stage[:n], 0
+        while k < n:
+            piece = pending.popleft()
+            m = min(len(piece), n - k)
+            out[k:k + m] = piece[:m]
+            k += m
+            if m < len(piece):
+                pending.appendleft(piece[m:])
+        return out
 
     def fail(self) -> None:
         """After an error on this rank: the one round that tells every rank (if the rounds run)."""
@@ -213,6 +306,10 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
     out_records = max(1024, memory // 16 // RECORD.itemsize)
     rounds = Rounds(comm, np.asarray(cuts, np.uint64) * np.uint64(W),
                     max(4096, memory // 16 // RECORD.itemsize // size))
+    # a round brings a rank about round_records records; the rounds queued ahead of the sort hold
+    # up to memory / EXCHANGE_SHARE of them, and the sort's runs get the rest of its half
+    ahead = max(2, memory // EXCHANGE_SHARE // (rounds.round_records * RECORD.itemsize))
+    sort_memory = max(1 << 20, memory // 2 - memory // EXCHANGE_SHARE)
     t0 = time.perf_counter()
     projected = [t0]
     try:
@@ -232,11 +329,11 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
 
             # the rounds run on their own thread, ahead of the sort: a rank sorting a run does not
             # hold up the others' rounds (its projection runs on a third thread)
-            received = in_background(incoming(), EXCHANGE_AHEAD)
+            received = in_background(incoming(), ahead)
 
             key = part_key(base, rank, size)
             try:
-                ordered = external_sort(received, _sort_key, max(1 << 20, memory // 2),
+                ordered = external_sort(received, _sort_key, sort_memory,
                                         tmpdir=paths[rank].parent, out_records=out_records)
                 with EntryWriter(paths[rank], key, meta) as w:
                     for piece in canonical_ties(ordered):
@@ -254,7 +351,8 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
     end = time.perf_counter()
     st.update(project=projected[0] - t0, sort=end - projected[0], cells=hi - lo, records_projected=proj.records,
               records=w.n, rounds=rounds.count, round_wait=rounds.waited, records_sent=rounds.sent,
-              head_wait=rounds.head_wait, data_seconds=rounds.data_seconds, batch_wait=rounds.batch_wait)
+              head_wait=rounds.head_wait, data_seconds=rounds.data_seconds, batch_wait=rounds.batch_wait,
+              prep_seconds=rounds.prep_seconds, receive_buffers=rounds.new_buffers, rounds_ahead=ahead)
 
 
 # ------------------------------------------------------------------ the composite
@@ -520,12 +618,17 @@ def render_mir_parallel(comm: Any, source: Any, camera: Any, tf: Any, width: int
 
         M.phase(comm, build, everywhere)
         error: BaseException | None = None
+        # a rank killed outright (mpiexec then kills the others) leaves its part's temporary and
+        # its sort's runs in the cache: its watcher removes them once it is gone
+        watcher = M.watch_temporaries([cdir])
         try:
             build_part(comm, ugn, base, paths, cuts, proj, memory, meta, cancel, bst)
         except PeerFailed:
             pass
         except Exception as e:  # noqa: BLE001 - agreed below
             error = e
+        finally:
+            M.stop_watching(watcher)
         M.raise_agreed(comm, M.agree(comm, error), everywhere)
         if rank == 0:
             with contextlib.suppress(OSError):
@@ -557,6 +660,8 @@ def render_mir_parallel(comm: Any, source: Any, camera: Any, tf: Any, width: int
              "records_projected": int(bst.get("records_projected", 0)), "rounds": int(bst.get("rounds", 0)),
              "round_wait_seconds": round(float(bst.get("round_wait", 0.0)), 4),
              "round_header_wait_seconds": round(float(bst.get("head_wait", 0.0)), 4),
+             "round_prep_seconds": round(float(bst.get("prep_seconds", 0.0)), 4),
+             "receive_buffers": int(bst.get("receive_buffers", 0)), "rounds_ahead": int(bst.get("rounds_ahead", 0)),
              "round_data_seconds": round(float(bst.get("data_seconds", 0.0)), 4),
              "projection_wait_seconds": round(float(bst.get("batch_wait", 0.0)), 4),
              "project_seconds": round(float(bst.get("project", 0.0)), 4),
