@@ -170,3 +170,20 @@ __kernel void mir_composite_band(__global const mir_record *rec, __global const 
     ray = mir_ray_composite(rec, first[k], first[k + 1], pix0 + (uint)k, W, H, cam, tf, ntf, ray);
     rgba[k] = (float4)(ray.rgb, 1.0f - ray.T);
 }
+
+// A piece of whole rows streamed from the cache file (MirView's streamed composite): the records
+// of pixels pix0 .. pix0 + npix, no pixel's segments in another piece; rgba[obase + k] = (rgb, 1 - T)
+// of pixel pix0 + k's ray, starting clear.
+__kernel void mir_composite_piece(__global const mir_record *rec, ulong n, uint pix0, int npix, int W, int H,
+                                  float4 cam, __global const float8 *tf, int ntf, __global float4 *rgba,
+                                  int obase) {
+    int k = get_global_id(0);
+    if (k >= npix) return;
+    uint p = pix0 + (uint)k;
+    ug_ray ray;
+    ray.rgb = (float3)(0.0f, 0.0f, 0.0f);
+    ray.T = 1.0f;
+    ulong r = mir_lower_bound(rec, n, p);
+    if (r < n && rec[r].pixel == p) ray = mir_ray_composite(rec, r, n, p, W, H, cam, tf, ntf, ray);
+    rgba[obase + k] = (float4)(ray.rgb, 1.0f - ray.T);
+}

@@ -209,12 +209,12 @@ __kernel void mir_count(__global const float4 *cells, int first, int n, __consta
     counts[c] = m;
 }
 
-// Append cell c's records within rows [row_lo, row_hi); counts (when not null) gets one more for
-// each record's pixel - p0 (the banded build's per-pixel histogram). Returns 0 once the batch
-// overflowed.
+// Append cell c's records within rows [row_lo, row_hi); with `counting`, counts gets one more for
+// each record's pixel - p0 (the banded build's per-pixel histogram; otherwise it is not touched).
+// Returns 0 once the batch overflowed.
 UG_INLINE int mir_append_cell(__global const float4 *cells, int c, const float *cam, int W, int H, int row_lo,
                               int row_hi, __global mir_record *out, uint cap, volatile __global uint *counter,
-                              volatile __global uint *counts, uint p0) {
+                              volatile __global uint *counts, uint p0, int counting) {
     ug_tet t;
     mir_footprint f;
     if (!mir_setup(cells, c, cam, W, H, &t, &f)) return 1;
@@ -232,7 +232,7 @@ UG_INLINE int mir_append_cell(__global const float4 *cells, int c, const float *
                 uint at = atomic_inc(counter);
                 if (at >= cap) return 0;
                 out[at] = r;
-                if (counts) atomic_inc(&counts[r.pixel - p0]);
+                if (counting) atomic_inc(&counts[r.pixel - p0]);
             }
         }
     }
@@ -250,7 +250,7 @@ __kernel void mir_append(__global const float4 *cells, int first, int n, __const
     if (c >= first + n) return;
     float cam[16];
     for (int k = 0; k < 16; k++) cam[k] = camera[k];
-    mir_append_cell(cells, c, cam, W, H, row_lo, row_hi, out, cap, counter, 0, 0u);
+    mir_append_cell(cells, c, cam, W, H, row_lo, row_hi, out, cap, counter, counter, 0u, 0);
 }
 
 // mir_append of the cells list[0 .. n) within rows [row_lo, row_hi) (a band of the banded build),
@@ -264,7 +264,7 @@ __kernel void mir_append_list(__global const float4 *cells, __global const uint 
     float cam[16];
     for (int q = 0; q < 16; q++) cam[q] = camera[q];
     mir_append_cell(cells, (int)list[k], cam, W, H, row_lo, row_hi, out, cap, counter, counts,
-                    (uint)row_lo * (uint)W);
+                    (uint)row_lo * (uint)W, 1);
 }
 
 // ---- re-interpolation data (viewer/render/mir_fields.py): a mesh of several fields or steps.

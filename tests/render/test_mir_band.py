@@ -75,3 +75,45 @@ def test_row_estimate_spreads_areas_over_rows():
     rows = np.array([[0, 2], [1, 2], [3, 2]], np.int32)  # the third cell is empty
     est = mir_band.row_estimate(area, rows, 4)
     assert np.allclose(est, [2.0, 4.0, 4.0, 0.0])
+
+
+def test_streamed_composite_of_a_trusted_entry(tmp_path, monkeypatch):
+    """A verified entry composites in pieces of whole rows read straight into mapped buffers (no
+    CRC); the image is the full render's and the checked path's, however small the pieces."""
+    from viewer.render.mir import MirView
+    from viewer.render.mir_cache import _memo_get, forget_verified, touch_entry
+
+    mesh = gen.demo_mesh(3000)
+    cam, tf = _view(mesh, False)
+    tf2 = tf.with_colormap("Viridis")
+    with render_mir(mesh, cam, tf, 96, 80, cache_dir=tmp_path, fields=None) as v:
+        path = v.path
+        img = v.image.copy()
+    touch_entry(path)  # as 'ugview render' does: it stays verified
+    assert _memo_get(path.parent, path) is not None
+    streamed = []
+    band_streamed = MirView._band_streamed
+
+    def spy(self, *a):
+        img = band_streamed(self, *a)
+        streamed.append(img is not None)
+        return img
+
+    monkeypatch.setattr(MirView, "_band_streamed", spy)
+    outs = []
+    for memory in (64 << 20, 1 << 18):  # one piece; bands of 10 rows in pieces of 1638 records
+        with MirView(path, memory=memory, resident_bytes=0) as view:
+            assert view._is_trusted()
+            outs.append(view.composite(tf).copy())
+            outs.append(view.composite(tf2).copy())
+    forget_verified(path.parent, path)
+    import os
+
+    os.utime(path)  # its memo no longer matches: read and checked block by block
+    with MirView(path, memory=1 << 14, resident_bytes=0) as view:
+        assert not view._is_trusted()
+        checked = view.composite(tf2).copy()
+    assert streamed and all(streamed)
+    assert np.array_equal(outs[0], img) and np.array_equal(outs[2], img)
+    assert np.array_equal(outs[1], checked) and np.array_equal(outs[3], checked)
+    assert not np.array_equal(checked, img)

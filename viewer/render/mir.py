@@ -322,10 +322,76 @@ class MirView:
             b = self._bufs[name] = self.rt.buffer(max(64, nbytes))
         return b
 
+    def _is_trusted(self) -> bool:
+        """The entry was verified whole in its present state (the cache's memo): no CRC per read."""
+        from viewer.render.mir_cache import _memo_get, key_digest
+
+        if self._trusted is None:
+            self._trusted = _memo_get(self.path.parent, self.path) == "mir:" + key_digest(self.entry.key)
+        return self._trusted
+
+    def _piece_buffers(self, records: int) -> list[Any]:
+        """Two device buffers of ``records`` records the host can map (ALLOC_HOST_PTR: the CPU
+        device's own memory, no copy), kept for reuse."""
+        bufs = self._bufs.get("pieces")
+        if bufs is None or bufs[0].size < records * RECORD.itemsize:
+            mf = opencl().mem_flags
+            bufs = self._bufs["pieces"] = [self.rt.buffer(records * RECORD.itemsize, mf.READ_ONLY | mf.ALLOC_HOST_PTR)
+                                           for _ in range(2)]
+        return bufs
+
+    def _band_streamed(self, r0: int, r1: int, tf_buf: Any, ntf: int) -> np.ndarray | None:
+        """:meth:`_band` streamed from a trusted entry in pieces of whole rows, each read straight
+        into a mapped device buffer while the other piece composites; None where a row's records
+        outgrow a piece (then :meth:`_band` pieces them)."""
+        cl = opencl()
+        W, ro = self.width, self.entry.row_offsets
+        piece = max(1024, self.memory // 8 // RECORD.itemsize)
+        if int(np.diff(ro[r0:r1 + 1]).max(initial=0)) > piece:
+            return None
+        npix = (r1 - r0) * W
+        rgba = self._buffer("rgba", 16 * npix)
+        bufs = self._piece_buffers(min(piece, max(1, int(ro[r1] - ro[r0]))))
+        cap = bufs[0].size // RECORD.itemsize
+        k = self.rt.kernel("mir_composite", "mir_composite_piece")
+        cam = self._cam4.view(cl.cltypes.float4)[0]
+        q = self.rt.copy_queue  # maps and unmaps beside the kernels of the main queue
+        done: list[Any] = [None, None]
+        a, slot = r0, 0
+        while a < r1:
+            b = min(r1, max(a + 1, int(np.searchsorted(ro, ro[a] + cap, side="right")) - 1))
+            s, e = int(ro[a]), int(ro[b])
+            wait = []
+            if e > s:
+                arr, _ = cl.enqueue_map_buffer(q, bufs[slot], cl.map_flags.WRITE_INVALIDATE_REGION, 0, (e - s,),
+                                               RECORD, wait_for=[done[slot]] if done[slot] is not None else None,
+                                               is_blocking=True)
+                try:
+                    self.entry.read_into(s, e, arr)
+                finally:
+                    wait = [arr.base.release(q)]
+                    del arr
+                q.flush()
+                self.rt.counters.bytes_to_device += (e - s) * RECORD.itemsize
+            with self.rt.launch_lock:
+                done[slot] = self.rt.launch(k, global_size((b - a) * W), (LOCAL,), bufs[slot], np.uint64(e - s),
+                                            np.uint32(a * W), np.int32((b - a) * W), np.int32(W),
+                                            np.int32(self.height), cam, tf_buf, np.int32(ntf), rgba,
+                                            np.int32((a - r0) * W), wait_for=wait or None)
+            self.rt.queue.flush()
+            a, slot = b, slot ^ 1
+        img = np.empty((r1 - r0, W, 4), np.float32)
+        self.rt.read(img, rgba)
+        return img
+
     def _band(self, r0: int, r1: int, tf_buf: Any, ntf: int, sel: tuple[str, int] | None = None) -> np.ndarray:
         W = self.width
         if sel is not None:
             return self._band_fields(r0, r1, tf_buf, ntf, sel)
+        if self._resident is None and self._is_trusted():
+            img = self._band_streamed(r0, r1, tf_buf, ntf)
+            if img is not None:
+                return img
         npix = (r1 - r0) * W
         st = np.zeros((npix, 4), np.float32)
         st[:, 3] = 1.0

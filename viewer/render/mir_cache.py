@@ -509,6 +509,22 @@ class MirEntry:
     def read(self, start: int, stop: int) -> np.ndarray:
         return self._r.read_rows("records", start, stop)
 
+    def read_into(self, start: int, stop: int, out: np.ndarray) -> None:
+        """Records ``[start, stop)`` read straight into ``out`` (RECORD, at least that long), their
+        CRCs **not** checked: only for an entry verified whole in its present state (the cache's
+        memo), like :meth:`viewer.render.mir.MirView._blocks`."""
+        a = self._r.arrays["records"]
+        nbytes = (stop - start) * RECORD.itemsize
+        f = self._r._f
+        f.seek(int(a["offset"]) + start * RECORD.itemsize)
+        mv = out.reshape(-1).view(np.uint8).data[:nbytes]
+        got = 0
+        while got < nbytes:
+            k = f.readinto(mv[got:])
+            if not k:
+                raise FormatError(self.path, "truncated while reading")
+            got += k
+
     @property
     def has_interp(self) -> bool:
         """Whether the entry keeps what re-interpolates another field or step (mir_fields)."""
@@ -576,6 +592,17 @@ def find_entry(path: Path, key: dict[str, Any]) -> MirEntry | None:
         os.utime(path)
         remember_verified(path.parent, path, want)  # utime changed its mtime
     return entry
+
+
+def touch_entry(path: Path) -> None:
+    """Mark an entry used now (its mtime: ``composite --last``, :func:`prune_entries`), keeping it
+    verified if it was (the memo is keyed by the mtime too: a later composite streams it unchecked)."""
+    path = Path(path)
+    was = _memo_get(path.parent, path)
+    with contextlib.suppress(OSError):
+        os.utime(path)
+        if was is not None:
+            remember_verified(path.parent, path, was)
 
 
 def cache_limit() -> int:

@@ -270,18 +270,15 @@ class MirRenderer:
     def render_view(self, request: RenderRequest, sink: Sink | None, cancel: Event | None = None,
                     stats: RenderStats | dict | None = None) -> Recompositable:
         """Render, and return the open view (``.image``: the array when ``sink`` is None); close it."""
-        import contextlib
-        import os
-
         from viewer.render.mir import render_mir
+        from viewer.render.mir_cache import touch_entry
 
         view = render_mir(request.input, request.camera, request.tf, request.width, request.height,
                           memory=request.memory, cache_dir=request.cache_dir, sink=sink, stats=stats,
                           cancel=cancel, on_progress=request.on_progress, runtime=request.runtime,
                           progress=request.progress, field=request.field, step=request.step,
                           fields="auto" if request.keep_fields else "select")
-        with contextlib.suppress(OSError):  # used now: the newest entry ('composite --last'), pruned last
-            os.utime(view.path)
+        touch_entry(view.path)  # used now: the newest entry ('composite --last'), pruned last; still verified
         return view
 
     def render(self, request: RenderRequest, sink: Sink, cancel: Event | None = None,
