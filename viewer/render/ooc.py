@@ -87,10 +87,13 @@ CAPACITY = 128
 TAKE, MIN_TAKE = 1 << 16, 2048  # cells packed and handed to the sweeper per step (bounds the copies)
 ALL = 1 << 62  # a take without a batch bound (the cells tied at the bound)
 STEP_BYTES_PER_CELL = 400  # packed (64) x 3 copies, work items (~5 x 16), row temporaries (~128)
-STEP_SHARE = 32  # a sweep step's cells take at most 1 / STEP_SHARE of the budget: smaller steps let
-#                 metacells join a tile's pool later (a smaller pool, more room for the cache). Blunt Fin
-#                 x64 at 1024 x 1024, 64 MB, loaded machine: 8 -> 821-831 metacell reads, 16 -> 714-768,
-#                 32 -> 669-742 (launches 892, 1347, 2119), the same CPU time within noise
+STEP_SHARE = 16  # a sweep step's cells take at most 1 / STEP_SHARE of the budget: smaller steps let
+#                 metacells join a tile's pool later (a smaller pool, more room for the cache), larger ones
+#                 launch less often (each launch is a gap in the device's work and a kernel prologue
+#                 over every pixel of the strip). Blunt Fin x64 at 1024 x 1024, 64 MB, shared machine
+#                 (load 6-13), 2 runs each: 32 -> 930 reads, 3026 launches, 13,925 batches, CPU 20.1-20.6 s
+#                 (main thread 5.5 s); 16 -> 953-956, 1620, 11,435, 18.1-18.7 s (main 4.1-4.2 s);
+#                 8 -> 1034, 915, 10,262, 19.3 s; 4 -> 1281 reads, 20.8 s
 PREPARE_FACTOR = 6  # raw bytes + id gathers and sorts while a metacell is prepared
 HEAP_SLACK = 0.2  # of the budget: freed blocks the C heap keeps, the driver's upload buffers (measured
 #                  13 MB over the accounted bytes at the peak of Blunt Fin x64, 1024 x 1024, 64 MB)
@@ -191,25 +194,34 @@ def metacell_screen(index: np.ndarray, camera: Camera, tile: int, width: int,
 
 
 _M_MMAP_THRESHOLD, _M_ARENA_MAX = -3, -8  # glibc malloc.h
+MMAP_THRESHOLD = 1 << 20        # out of core, in-core ZSweep, auto: blocks of 1 MiB and more are mmapped
+MIR_MMAP_THRESHOLD = 64 << 20   # --method mir: its big temporaries stay in the heap between rounds
 
 
-def limit_allocator_slack() -> bool:
+def limit_allocator_slack(method: str | None = None) -> bool:
     """Keep freed metacell arrays from lingering in the C heap (glibc only; once per process).
 
     glibc raises its mmap threshold each time a big block is freed, after which
     big NumPy arrays come from the heap and, freed, stay in the process; every
     thread also gets its own heap. A fixed 1 MiB threshold and two heaps took the
     peak RSS of Blunt Fin x64 at 1024 x 1024 (``--memory 64M``) from 217 to 183
-    MB for about 7 % more CPU time (benchmarks/results.md). Returns whether it applied.
+    MB for about 7 % more CPU time (benchmarks/results.md). ``method`` (the command's
+    ``--method``): ``'mir'`` gets a 64 MiB threshold instead (:data:`MIR_MMAP_THRESHOLD`): it
+    allocates and frees arrays of several MiB per projection round, each a fresh mmap whose pages
+    the kernel zeroes at the first touch, 1-2 s of system time per 1024 x 1024 render at 1 MiB
+    (benchmarks/allocator.py); its peak grows by what the heap keeps, not by the mesh. Every
+    other method (and ``auto``, which may pick out-of-core) keeps 1 MiB, whose bound out of core
+    needs. Returns whether it applied.
     """
     global _ALLOCATOR_SET
     if _ALLOCATOR_SET is not None:
         return _ALLOCATOR_SET
+    threshold = MIR_MMAP_THRESHOLD if method == "mir" else MMAP_THRESHOLD
     try:
         import ctypes
 
         libc = ctypes.CDLL("libc.so.6")
-        _ALLOCATOR_SET = bool(libc.mallopt(_M_MMAP_THRESHOLD, 1 << 20)) and bool(libc.mallopt(_M_ARENA_MAX, 2))
+        _ALLOCATOR_SET = bool(libc.mallopt(_M_MMAP_THRESHOLD, threshold)) and bool(libc.mallopt(_M_ARENA_MAX, 2))
     except (OSError, AttributeError):
         _ALLOCATOR_SET = False
     return _ALLOCATOR_SET
