@@ -154,9 +154,9 @@ def _process_settings(args: argparse.Namespace) -> None:
     Python, leaves the process as it finds it): the quiet flag of the progress bars; glibc's
     allocator (a fixed mmap threshold, so freed buffers go back to the system and the RSS stays
     near the memory budget: 1 MiB and one heap for the external sorts of preprocessing, 1 MiB and two heaps
-    for rendering, see ``viewer.render.ooc.limit_allocator_slack``); and for the window a 1 ms GIL
-    switch interval (render workers run Python between kernel launches; with the default 5 ms a
-    frame could wait several intervals for the GIL)."""
+    for rendering, 64 MiB for ``--method mir``, see ``viewer.render.ooc.limit_allocator_slack``); and for
+    the window a 1 ms GIL switch interval (render workers run Python between kernel launches; with the
+    default 5 ms a frame could wait several intervals for the GIL)."""
     from viewer.progress import set_quiet
 
     set_quiet(bool(getattr(args, "quiet", False)))
@@ -168,7 +168,7 @@ def _process_settings(args: argparse.Namespace) -> None:
     elif command in RENDER_COMMANDS:
         from viewer.render.ooc import limit_allocator_slack
 
-        limit_allocator_slack()
+        limit_allocator_slack(getattr(args, "method", None))  # per method: see its docstring
     if command == "view":
         sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
 
