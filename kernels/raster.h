@@ -26,19 +26,23 @@
 #define UG_EA(e) ((e) < 3 ? 0 : ((e) < 5 ? 1 : 2))
 #define UG_EB(e) ((e) < 3 ? (e) + 1 : ((e) < 5 ? (e) - 1 : 3))
 
+// Per-face terms are float4 lanes (face f in lane f) and faces are picked by selects, never by
+// a computed index: a computed index into a private array keeps the array in stack memory
+// (PoCL: the row's terms stored and re-loaded per pixel, a store-forwarding stall per row).
 typedef struct {
     float px[4], py[4];  // projected vertices
     float slope[6];      // dx / dy of each edge (0 for a horizontal one, never crossed)
-    int front[4];        // 1: front face, 0: back face, -1: edge-on (never chosen)
+    int4 isfront, isback;  // -1 in lane f: face f is a front face / a back face (neither: edge-on)
+    float4 h, nx, ny, nz;  // the face planes (lane f: face f)
     float3 g;            // scalar s(p) = c - ug_dot(g, p) in eye space, clamped to [smin, smax]
     float c, smin, smax;
 } ug_raster;
 
 typedef struct {
-    float lo[4], hi[4];      // span [lo, hi) of each face on the row (lo > hi: none)
-    float P[4], Q[4], A[4], B[4];  // depth through face f: (P - Q X) / (A X + B), X the NDC x
-    float GA, GB, GC, GD;          // ug_dot(g, p) = GA X + GB + z (GC X + GD)
-    float xlo, xhi;                // union of the spans
+    float4 lo, hi;       // span [lo, hi) of each face on the row (lo > hi: none)
+    float4 P, Q, A, B;   // depth through face f: (P - Q X) / (A X + B), X the NDC x
+    float GA, GB, GC, GD;  // ug_dot(g, p) = GA X + GB + z (GC X + GD)
+    float xlo, xhi;      // union of the spans
 } ug_row;
 
 UG_INLINE void ug_raster_setup(const ug_tet *t, const float px[4], const float py[4], int parallel,
@@ -52,15 +56,22 @@ UG_INLINE void ug_raster_setup(const ug_tet *t, const float px[4], const float p
     float3 g = (float3)(0.0f);
     float c = 0.0f;
     r->smin = INFINITY; r->smax = -INFINITY;
+    float side[4];
     for (int f = 0; f < 4; f++) {
-        float side = parallel ? t->n[f].z : t->h[f];
-        r->front[f] = side < 0.0f ? 1 : (side > 0.0f ? 0 : -1);
+        side[f] = parallel ? t->n[f].z : t->h[f];
         float sw = t->s[f] * t->w[f];
         g += sw * t->n[f];
         c += sw * t->h[f];
         r->smin = ug_fmin(r->smin, t->s[f]);
         r->smax = ug_fmax(r->smax, t->s[f]);
     }
+    float4 sd = (float4)(side[0], side[1], side[2], side[3]);
+    r->isfront = sd < 0.0f;
+    r->isback = sd > 0.0f;
+    r->h = (float4)(t->h[0], t->h[1], t->h[2], t->h[3]);
+    r->nx = (float4)(t->n[0].x, t->n[1].x, t->n[2].x, t->n[3].x);
+    r->ny = (float4)(t->n[0].y, t->n[1].y, t->n[2].y, t->n[3].y);
+    r->nz = (float4)(t->n[0].z, t->n[1].z, t->n[2].z, t->n[3].z);
     r->g = g;
     r->c = c;
 }
@@ -72,20 +83,17 @@ UG_INLINE void ug_raster_setup(const ug_tet *t, const float px[4], const float p
     float l##e = c##e ? x##e : INFINITY, h##e = c##e ? x##e : -INFINITY;
 
 // Row centre y (pixel coordinates) and Y (its NDC y, as zs_ray computes it).
-UG_INLINE void ug_raster_row(const ug_tet *t, const ug_raster *r, int parallel, float y, float Y, ug_row *w) {
+UG_INLINE void ug_raster_row(const ug_raster *r, int parallel, float y, float Y, ug_row *w) {
     UG_CROSS(0, 0, 1) UG_CROSS(1, 0, 2) UG_CROSS(2, 0, 3) UG_CROSS(3, 1, 2) UG_CROSS(4, 1, 3) UG_CROSS(5, 2, 3)
     // face f is opposite vertex f: the edges not touching it
-    w->lo[0] = ug_fmin(ug_fmin(l3, l4), l5); w->hi[0] = ug_fmax(ug_fmax(h3, h4), h5);
-    w->lo[1] = ug_fmin(ug_fmin(l1, l2), l5); w->hi[1] = ug_fmax(ug_fmax(h1, h2), h5);
-    w->lo[2] = ug_fmin(ug_fmin(l0, l2), l4); w->hi[2] = ug_fmax(ug_fmax(h0, h2), h4);
-    w->lo[3] = ug_fmin(ug_fmin(l0, l1), l3); w->hi[3] = ug_fmax(ug_fmax(h0, h1), h3);
+    w->lo = (float4)(ug_fmin(ug_fmin(l3, l4), l5), ug_fmin(ug_fmin(l1, l2), l5),
+                     ug_fmin(ug_fmin(l0, l2), l4), ug_fmin(ug_fmin(l0, l1), l3));
+    w->hi = (float4)(ug_fmax(ug_fmax(h3, h4), h5), ug_fmax(ug_fmax(h1, h2), h5),
+                     ug_fmax(ug_fmax(h0, h2), h4), ug_fmax(ug_fmax(h0, h1), h3));
     w->xlo = ug_fmin(ug_fmin(l0, l1), ug_fmin(ug_fmin(l2, l3), ug_fmin(l4, l5)));
     w->xhi = ug_fmax(ug_fmax(h0, h1), ug_fmax(ug_fmax(h2, h3), ug_fmax(h4, h5)));
-    for (int f = 0; f < 4; f++) {
-        float3 n = t->n[f];
-        if (parallel) { w->P[f] = t->h[f] - n.y * Y; w->Q[f] = n.x; w->A[f] = 0.0f; w->B[f] = n.z; }
-        else { w->P[f] = t->h[f]; w->Q[f] = 0.0f; w->A[f] = n.x; w->B[f] = n.y * Y + n.z; }
-    }
+    if (parallel) { w->P = r->h - r->ny * Y; w->Q = r->nx; w->A = (float4)(0.0f); w->B = r->nz; }
+    else { w->P = r->h; w->Q = (float4)(0.0f); w->A = r->nx; w->B = r->ny * Y + r->nz; }
     float3 g = r->g;
     if (parallel) { w->GA = g.x; w->GB = g.y * Y; w->GC = 0.0f; w->GD = g.z; }
     else { w->GA = 0.0f; w->GB = 0.0f; w->GC = g.x; w->GD = g.y * Y + g.z; }
@@ -98,23 +106,20 @@ UG_INLINE int2 ug_raster_cols(const ug_row *w) {
     return (int2)((int)a, (int)b);
 }
 
+// Lane f of v where lane f of the mask m is set, for a mask with exactly one lane set (else lane 3).
+UG_INLINE float ug_pick(int4 m, float4 v) { return m.x ? v.x : (m.y ? v.y : (m.z ? v.z : v.w)); }
+
 // Pixel centre x (pixel coordinates) and X (NDC). Returns 1 with the segment, 0 for a miss,
 // -1 when the caller must use the 3D ray test.
 UG_INLINE int ug_raster_pixel(const ug_raster *r, const ug_row *w, float x, float X,
                            float *zf, float *zb, float *sf, float *sb) {
-    int in0 = w->lo[0] <= x && x < w->hi[0], in1 = w->lo[1] <= x && x < w->hi[1];
-    int in2 = w->lo[2] <= x && x < w->hi[2], in3 = w->lo[3] <= x && x < w->hi[3];
-    int f0 = in0 & (r->front[0] == 1), f1 = in1 & (r->front[1] == 1);
-    int f2 = in2 & (r->front[2] == 1), f3 = in3 & (r->front[3] == 1);
-    int b0 = in0 & (r->front[0] == 0), b1 = in1 & (r->front[1] == 0);
-    int b2 = in2 & (r->front[2] == 0), b3 = in3 & (r->front[3] == 0);
-    int nin = in0 + in1 + in2 + in3;
+    int4 in = (w->lo <= x) & (x < w->hi);  // -1 in the lanes of the faces containing the pixel
+    int4 fm = in & r->isfront, bm = in & r->isback;
+    int nin = -(in.x + in.y + in.z + in.w);
     if (nin == 0) return 0;
-    if (nin != 2 || f0 + f1 + f2 + f3 != 1 || b0 + b1 + b2 + b3 != 1) return -1;
-    int ff = f0 ? 0 : (f1 ? 1 : (f2 ? 2 : 3));
-    int fb = b0 ? 0 : (b1 ? 1 : (b2 ? 2 : 3));
-    float a = (w->P[ff] - w->Q[ff] * X) / (w->A[ff] * X + w->B[ff]);
-    float b = (w->P[fb] - w->Q[fb] * X) / (w->A[fb] * X + w->B[fb]);
+    if (nin != 2 || fm.x + fm.y + fm.z + fm.w != -1 || bm.x + bm.y + bm.z + bm.w != -1) return -1;
+    float4 z = (w->P - w->Q * X) / (w->A * X + w->B);
+    float a = ug_pick(fm, z), b = ug_pick(bm, z);
     if (!(a >= 0.0f && a <= b && b < INFINITY)) return -1;
     float base = w->GA * X + w->GB, dz = w->GC * X + w->GD;
     *zf = a; *zb = b;

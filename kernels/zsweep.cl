@@ -7,7 +7,7 @@
 //
 // A job is a pixel rectangle (a tile, or a strip of one) and a range of packed cells sorted by
 // front-most vertex depth. Per pixel its state slot holds a pending list of at most K segments
-// (z_front, z_back, s_front, s_back) and the accumulated ray (premultiplied rgb, T). One
+// (z_front, z_back, s_front, s_back; stored as zs_seg) and the accumulated ray (premultiplied rgb, T). One
 // work-group sweeps a job's cells front to back in batches, without the host:
 //   intersect: a work item per batch cell rasterizes it (raster.h) and appends a segment to
 //              every pixel it covers; a full list sets the overflow flag, the counts are
@@ -91,6 +91,15 @@ UG_INLINE void zs_ray(const zs_view *v, int i, int j, float3 *o, float3 *d) {
     *d = v->parallel ? (float3)(0.0f, 0.0f, 1.0f) : (float3)(X, Y, 1.0f);
 }
 
+// A pending segment is float4 (z_back, z_front, s_front, s_back), both depths >= +0.0 (never -0.0:
+// zs_seg adds +0.0), so the 64 bits of .xy as an unsigned integer order segments by z_front, then
+// z_back, exactly as the float comparisons would: one integer comparison per step of the sort.
+UG_INLINE float4 zs_seg(float zf, float zb, float sf, float sb) {
+    return (float4)(zb + 0.0f, zf + 0.0f, sf, sb);
+}
+UG_INLINE ulong zs_key(float4 a) { return as_ulong(a.xy); }
+UG_INLINE int zs_less(float4 a, float4 b) { return zs_key(a) < zs_key(b); }  // by z_front, then z_back
+
 // Conservative pixel range [i0, i1] x [j0, j1] of a cell, clipped to the tile; the projected
 // vertices (continuous pixel coordinates) in px, py. Returns 0 if empty, 2 if a vertex is at or
 // behind the eye (then the range is the whole tile and px, py are not set).
@@ -146,7 +155,7 @@ UG_INLINE void zs_cell(const float4 p[4], const zs_view *vp, __global const floa
         ug_row row;
         if (!wide) {
             float Y = (1.0f - 2.0f * ((float)j + 0.5f) / (float)v.H) * v.sy;  // as zs_ray
-            ug_raster_row(&t, &r, v.parallel, (float)j + 0.5f, Y, &row);
+            ug_raster_row(&r, v.parallel, (float)j + 0.5f, Y, &row);
             int2 c = ug_raster_cols(&row);
             a0 = ug_max(a0, c.x); a1 = ug_min(a1, c.y);
         }
@@ -166,14 +175,10 @@ UG_INLINE void zs_cell(const float4 p[4], const zs_view *vp, __global const floa
             }
             if (!hit) continue;
             int slot = ZS_INC(count[px]);
-            if (slot < ZS_LCAP(px)) seg[ZS_LBASE(px) + slot] = (float4)(zf, zb, sf, sb);
+            if (slot < ZS_LCAP(px)) seg[ZS_LBASE(px) + slot] = zs_seg(zf, zb, sf, sb);
             else ZS_SET(flags[0]);
         }
     }
-}
-
-UG_INLINE int zs_less(float4 a, float4 b) {  // by z_front, then z_back (no branch)
-    return (a.x < b.x) | ((a.x == b.x) & (a.y < b.y));
 }
 
 // list[0, a) is sorted (kept from the last batch), list[a, n) is this batch's, unsorted.
@@ -210,18 +215,18 @@ UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global floa
     if (a == 0) {  // nothing kept from earlier batches (the usual case): one sorted run
         while (acc.T >= UG_T_MIN && j < n) {
             float4 g = list[j];
-            if (!(g.x < Z)) break;
+            if (!(g.y < Z)) break;
             j++;
-            ug_segment_from(&acc, tf, ntf, g.z, g.w, (g.y - g.x) * dl, &hint);
+            ug_segment_from(&acc, tf, ntf, g.z, g.w, (g.x - g.y) * dl, &hint);
         }
     } else {
         while (acc.T >= UG_T_MIN) {
             int from_new = i >= a || (j < n && zs_less(list[j], list[i]));
             if (from_new && j >= n) break;
             float4 g = from_new ? list[j] : list[i];
-            if (!(g.x < Z)) break;
+            if (!(g.y < Z)) break;
             if (from_new) j++; else i++;
-            ug_segment_from(&acc, tf, ntf, g.z, g.w, (g.y - g.x) * dl, &hint);
+            ug_segment_from(&acc, tf, ntf, g.z, g.w, (g.x - g.y) * dl, &hint);
         }
     }
     int keep = 0;
@@ -388,6 +393,17 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
             int per = (b + L - 1) / L, c0 = pos + lid * per, c1 = ug_min(c0 + per, pos + b);
             for (int c = c0; c < c1; c++) {
                 float4 p[4];
+#ifdef ZS_PREFETCH
+                // (ZS_INDEXED on PoCL's CPU driver) cells come in depth order, scattered in memory:
+                // prefetch the vertex ids two cells ahead and the vertices one cell ahead (a cache
+                // miss per cell was ~5 % of the kernel; Oclgrind has no prefetch)
+                if (c + 2 < c1) __builtin_prefetch(cellv + list[c + 2], 0, 3);
+                if (c + 1 < c1) {
+                    int4 id = cellv[list[c + 1]];
+                    __builtin_prefetch(verts + id.x, 0, 3); __builtin_prefetch(verts + id.y, 0, 3);
+                    __builtin_prefetch(verts + id.z, 0, 3); __builtin_prefetch(verts + id.w, 0, 3);
+                }
+#endif
                 zs_fetch(verts, cellv, list, c, p);
                 zs_cell(p, &v, ray, count, seg, K, base, flags);
             }

@@ -224,13 +224,24 @@ def _serial(runtime: Runtime) -> bool:
     return getattr(runtime, "variant", "cpu") == "cpu"
 
 
+def _pocl(runtime: Runtime) -> bool:
+    """The device is PoCL's (its CPU driver compiles ``__builtin_prefetch``; Oclgrind cannot)."""
+    try:
+        return "portable computing language" in str(runtime.device.platform.name).lower()
+    except AttributeError:  # a stand-in runtime (tests)
+        return False
+
+
 def sweep_kernel(runtime: Runtime, indexed: bool) -> tuple[str, str, dict | None]:
     """``(program, kernel, defines)`` of the sweep kernel on this runtime. CPU drivers get
     ZS_SERIAL: a work-group is one work item sweeping its tile sequentially (no atomics);
-    ZS_POOLED: see :func:`pooled_lists`."""
+    ZS_POOLED: see :func:`pooled_lists`; ZS_PREFETCH (in core, serial, on PoCL): software prefetch
+    of the next cells' vertices."""
     defines = {"ZS_SERIAL": 1} if _serial(runtime) else {}
     if indexed:
         defines["ZS_INDEXED"] = 1
+        if _serial(runtime) and _pocl(runtime):
+            defines["ZS_PREFETCH"] = 1
     if pooled_lists(runtime, indexed):
         defines["ZS_POOLED"] = 1
     return "zsweep", "zs_sweep", defines or None
