@@ -10,7 +10,9 @@ three mappers render the same mesh with the same camera and transfer function
 (benchmarks/vtk_peers.py); PSNR is against ugview's 8-bit PNG.
 
 ``python benchmarks/mir.py [--sizes 512,1024,2048] [--vtk-sizes 512] [--bf8]`` writes the
-"MIR (Table 2)" section of benchmarks/results.md.
+"MIR (Table 2)" section of benchmarks/results.md; ``python benchmarks/mir.py --speed [--repeats 4]
+[--big 8192]`` the "MIR speed (issue 12, part 6)" section (about 1 minute; ``--big 8192`` adds the
+demo mesh at 8192 x 8192, minutes and about 14 GB of cache entry).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import argparse
 import json
 import shutil
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -149,6 +152,119 @@ def _scaling(work: Path, levels: int, size: int) -> str:
         f"`python benchmarks/mir.py --scaling {levels} --scaling-size {size}`"])
 
 
+SPEED_TITLE = "MIR speed (issue 12, part 6)"
+
+
+def _cpu_children() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _measured(cmd: list, env: dict | None = None) -> tuple[float, float]:
+    """``run_measured(cmd)`` with ``env`` set: the child's peak RSS (MB) and CPU seconds (user + sys)."""
+    import os
+
+    saved = {k: os.environ.get(k) for k in (env or {})}
+    os.environ.update(env or {})
+    try:
+        c = _cpu_children()
+        m = run_measured(cmd)
+        return m.peak_mb, _cpu_children() - c
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _speed(work: Path, repeats: int, big: int) -> str:
+    """Blunt Fin 512 x 512: MIR banded (this session) and the host path (UGVIEW_MIR_BANDS=0), the
+    composite command of the entry and vtkProjectedTetrahedraMapper, interleaved, medians."""
+    ugm, ugn = _prepare("Blunt Fin", work)
+    cam, tf, _, _ = _view(ugn)
+    cam.save(work / "speed-cam.json")
+    tf.save(work / "speed-tf.json")
+    tf.with_colormap("Viridis").save(work / "speed-tf2.json")
+    cache = work / "speed-cache"
+    runs: dict[str, list[tuple[float, float, float]]] = {k: [] for k in ("band", "host", "composite", "pt")}
+    phases: dict[str, list[dict]] = {"band": [], "host": []}
+    render_speed = Path(__file__).with_name("render_speed.py")
+    for rep in range(repeats):
+        for kind in ("band", "host"):
+            shutil.rmtree(cache, ignore_errors=True)
+            st_path = work / f"speed-{kind}.json"
+            peak, cpu = _measured(ugview_cmd("render", ugn, "--method", "mir", "--size", "512x512", "--camera",
+                                             work / "speed-cam.json", "--tf", work / "speed-tf.json", "--memory",
+                                             "64M", "--cache", cache, "--stats", st_path, "--quiet", "-o",
+                                             work / f"speed-{kind}.png"),
+                                  {"UGVIEW_MIR_BANDS": "1" if kind == "band" else "0"})
+            st = json.loads(st_path.read_text())
+            runs[kind].append((st["seconds"], cpu, peak))
+            phases[kind].append(st["phases"])
+            if kind == "band":  # the composite command of the entry just made, streamed from the file
+                c_path = work / "speed-composite.json"
+                cpeak, ccpu = _measured(ugview_cmd("composite", st["cache_entry"], "--tf", work / "speed-tf2.json",
+                                                   "--stats", c_path, "--quiet", "-o", work / "speed-composite.png"))
+                runs["composite"].append((json.loads(c_path.read_text())["seconds"], ccpu, cpeak))
+        c = _cpu_children()
+        out = subprocess.run([sys.executable, str(render_speed), "--vtk-child", str(ugm), "512",
+                              str(work / "speed-cam.json"), str(work / "speed-tf.json")],
+                             capture_output=True, text=True, check=True)
+        pt = json.loads(out.stdout.strip().splitlines()[-1])
+        runs["pt"].append((min(pt["first"], pt["warm"]), _cpu_children() - c, pt["peak_mb"]))
+        print(rep, {k: v[-1] for k, v in runs.items()}, flush=True)
+    shutil.rmtree(cache, ignore_errors=True)
+    med = {k: [statistics.median(r[i] for r in v) for i in range(3)] for k, v in runs.items()}
+    ph = {k: {p: statistics.median(d[p] for d in v) for p in ("project", "sort", "composite")}
+          for k, v in phases.items()}
+    names = {"band": "MIR full render, banded (`ugview render --method mir`)",
+             "host": "MIR full render, host path (`UGVIEW_MIR_BANDS=0`: external sort, then composite)",
+             "composite": "`ugview composite ENTRY` (streamed from the cache file)",
+             "pt": "vtkProjectedTetrahedraMapper (faster of first / second Render())"}
+    rows = [[names[k], med[k][0], med[k][1], med[k][2],
+             (f"{ph[k]['project']:.3f} / {ph[k]['sort']:.3f} / {ph[k]['composite']:.3f}" if k in ph else "")]
+            for k in names]
+    band, pt, comp = med["band"][0], med["pt"][0], med["composite"][0]
+    parts = [markdown_table(["Blunt Fin 512 x 512", "seconds (median)", "CPU s (child, median)", "peak (MB)",
+                             "project / sort / composite (s)"], rows),
+             f"MIR total {band:.3f} s = {band / pt:.2f} x PT ({'met' if band <= 5 * pt else 'MISSED'}: <= 5 x); "
+             f"host path {med['host'][0]:.3f} s ({med['host'][0] / band:.2f} x the banded); composite "
+             f"{comp:.3f} s = {comp / band:.2f} x the full render ({'met' if comp <= 0.1 * band else 'MISSED'}: "
+             f"<= 0.1 x). Seconds are each command's own `--stats` (no interpreter start-up; device set-up "
+             f"and kernel builds included), PT's its Render(); {repeats} interleaved repeats. Machine: {machine()}."]
+    if big:
+        parts.append(_big(work, big))
+    parts.append(f"`python benchmarks/mir.py --speed --repeats {repeats}" + (f" --big {big}`" if big else "`"))
+    return "\n\n".join(parts)
+
+
+def _big(work: Path, size: int) -> str:
+    """The demo mesh of about 8,750 cells at ``size`` and at 512 x 512 with ``--memory 64M``."""
+    demo = work / "demo8750.ugm"
+    if not demo.exists():
+        run_measured(ugview_cmd("generate", "demo", "--cells", "8750", "-o", demo, "--quiet"))
+    rows = []
+    for s in (512, size):
+        cache = work / "big-cache"
+        shutil.rmtree(cache, ignore_errors=True)
+        st_path = work / f"big-{s}.json"
+        peak, cpu = _measured(ugview_cmd("render", demo, "--method", "mir", "--size", f"{s}x{s}", "--memory", "64M",
+                                         "--cache", cache, "--stats", st_path, "--quiet", "-o", work / f"big-{s}.png"))
+        st = json.loads(st_path.read_text())
+        rows.append([f"{s}x{s}", st["segments"], st["seconds"], cpu, peak, st.get("mir_sort"),
+                     st["disk_bytes"] / (1 << 20)])
+        print(rows[-1], flush=True)
+        shutil.rmtree(cache, ignore_errors=True)
+    return "\n\n".join([
+        markdown_table(["demo mesh (8,820 cells), --memory 64M", "segments", "seconds", "CPU s", "peak (MB)", "sort",
+                        "entry (MB)"], rows),
+        f"Target: {size} x {size} in <= 30 s with a peak within 64 MB of the 512 x 512 one "
+        f"(here {rows[1][4] - rows[0][4]:.0f} MB above it)."])
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="512,1024,2048")
@@ -159,9 +275,18 @@ def main() -> int:
                     help="instead: Blunt Fin x1 .. x8^K memory scaling (2 = up to x64)")
     ap.add_argument("--scaling-size", type=int, default=1024)
     ap.add_argument("--work", type=Path, default=WORK / "mir", help="scratch folder (default benchmarks/_work/mir)")
+    ap.add_argument("--speed", action="store_true",
+                    help="instead: issue 12 part 6 (Blunt Fin 512: banded vs host path, composite, PT)")
+    ap.add_argument("--repeats", type=int, default=4, help="--speed: interleaved repeats")
+    ap.add_argument("--big", type=int, default=0, metavar="SIZE",
+                    help="--speed: also the demo mesh at SIZE x SIZE (8192: about 14 GB of cache entry)")
     args = ap.parse_args()
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
+    if args.speed:
+        body = _speed(work, args.repeats, args.big)
+        print(body) if args.no_write else write_section(SPEED_TITLE, body)
+        return 0
     if args.scaling:
         body = _scaling(work, args.scaling, args.scaling_size)
         print(body) if args.no_write else write_section("MIR memory scaling", body)

@@ -248,7 +248,7 @@ def build_banded(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, tf:
         from viewer.render.mir_build import Projector
 
         expected = estimate_records(r, Projector(runtime, camera, W, H, 1024))
-        check_disk(path.parent, expected)
+        check_disk(path.parent, expected, factor=1.1)  # the entry only: no sort runs
         b.load(r, max(256, min(1 << 16, memory // 16 // 64)))
         meta = {"source": str(Path(ugn).resolve()), "n_cells": r.n_cells,
                 "bounds": r.meta.get("bounds"), "scalar_range": r.meta.get("scalar_range")}

@@ -231,9 +231,10 @@ def _fmt_bytes(n: float) -> str:
     return str(n)
 
 
-def check_disk(folder: Path, records: int, record_bytes: int = RECORD.itemsize) -> int:
-    """Raise UgviewError unless ``folder`` has room for the entry and the sort runs beside it."""
-    need = int(records * record_bytes * 2.2) + (1 << 20)  # runs and the entry coexist at the end
+def check_disk(folder: Path, records: int, record_bytes: int = RECORD.itemsize, factor: float = 2.2) -> int:
+    """Raise UgviewError unless ``folder`` has room for the entry and the sort runs beside it
+    (``factor``: the bytes needed per byte of records; 2.2: runs and the entry coexist at the end)."""
+    need = int(records * record_bytes * factor) + (1 << 20)
     free = shutil.disk_usage(folder).free
     if need > free:
         raise UgviewError(f"{folder}: not enough free disk for the MIR intersection file: need about "
