@@ -126,6 +126,7 @@ class Rounds:
         self.new_buffers = 0
         # where a round's time goes: grouping its records, waiting for every rank's header, the data
         self.prep_seconds = self.head_wait = self.data_seconds = self.batch_wait = 0.0
+        self.queue_wait = 0.0  # the exchange thread held up by the sort (the queue ahead of it full)
 
     def _ensure(self, n: int, dtype: np.dtype) -> None:
         if self._send is None or len(self._send) < n or self._send.dtype != dtype:
@@ -324,7 +325,10 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
             source = in_background(batches(), PREFETCH)
 
             def incoming() -> Iterator[np.ndarray]:
-                yield from rounds.received_records(source)
+                for recs in rounds.received_records(source):
+                    tq = time.perf_counter()
+                    yield recs  # back when the queue ahead of the sort had room: a full one holds the rounds up
+                    rounds.queue_wait += time.perf_counter() - tq
                 projected[0] = time.perf_counter()
 
             # the rounds run on their own thread, ahead of the sort: a rank sorting a run does not
@@ -352,7 +356,8 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
     st.update(project=projected[0] - t0, sort=end - projected[0], cells=hi - lo, records_projected=proj.records,
               records=w.n, rounds=rounds.count, round_wait=rounds.waited, records_sent=rounds.sent,
               head_wait=rounds.head_wait, data_seconds=rounds.data_seconds, batch_wait=rounds.batch_wait,
-              prep_seconds=rounds.prep_seconds, receive_buffers=rounds.new_buffers, rounds_ahead=ahead)
+              prep_seconds=rounds.prep_seconds, receive_buffers=rounds.new_buffers, rounds_ahead=ahead,
+              queue_wait=rounds.queue_wait)
 
 
 # ------------------------------------------------------------------ the composite
@@ -662,6 +667,7 @@ def render_mir_parallel(comm: Any, source: Any, camera: Any, tf: Any, width: int
              "round_header_wait_seconds": round(float(bst.get("head_wait", 0.0)), 4),
              "round_prep_seconds": round(float(bst.get("prep_seconds", 0.0)), 4),
              "receive_buffers": int(bst.get("receive_buffers", 0)), "rounds_ahead": int(bst.get("rounds_ahead", 0)),
+             "sort_held_rounds_seconds": round(float(bst.get("queue_wait", 0.0)), 4),
              "round_data_seconds": round(float(bst.get("data_seconds", 0.0)), 4),
              "projection_wait_seconds": round(float(bst.get("batch_wait", 0.0)), 4),
              "project_seconds": round(float(bst.get("project", 0.0)), 4),
