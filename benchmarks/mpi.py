@@ -19,8 +19,8 @@ efficiency at 16, 64 and 256 ranks.
   the reads of the metacells its tiles meet beyond what one process reads; x64 and x512 scale the
   costs by their cell count over x8's. Its 2-rank prediction is printed beside the measurement.
 
-``python benchmarks/mpi.py [--sets x8] [--x64] [--methods zsweep,ooc,mir] [--size 1024] [--repeats 3]``
-writes the "MPI (issue 14)" section of benchmarks/results.md. MIR is measured like the others (every
+``python benchmarks/mpi.py [--sets x8] [--x64 | --x64-ooc] [--methods zsweep,ooc,mir] [--size 1024]
+[--repeats 3] [--no-model]`` writes the "MPI (issue 14)" section of benchmarks/results.md. MIR is measured like the others (every
 run without its cache entry) and modelled from its phases (:func:`mir_model`).
 """
 
@@ -362,6 +362,36 @@ def mir_model(one: list[dict], two: list[dict], level: str, ugm: Path, work: Pat
 RECORD_BYTES = 20
 
 
+def per_rank_rows(level: str, method: str, runs: dict[int, list[dict]]) -> list[list]:
+    """Rows of the per-rank table: the median 1-rank run, then each rank of the median 2-rank run."""
+    def f(x: float | None) -> str:
+        return "-" if x is None else f"{x:.2f}"
+
+    one = sorted(runs[1], key=lambda r: r["seconds"])[len(runs[1]) // 2]
+    two = sorted(runs[2], key=lambda r: r["seconds"])[len(runs[2]) // 2]
+    if method == "mir":
+        ph = one.get("phases", {})
+        rows = [[level, method, "one process", f(one["seconds"]), f(one["seconds"]), "0.00",
+                 f(one.get("cpu_seconds") or one.get("cpu_all")), f"{one.get('segments', 0):,}", f"project {f(ph.get('project'))} / sort {f(ph.get('sort'))} / "
+                 f"composite {f(ph.get('composite'))}"]]
+        for e in two["ranks"]:
+            rows.append([level, method, str(e["rank"]), f(e["seconds"]), f(e["busy_seconds"]),
+                         f(e["seconds"] - e["busy_seconds"]), f(e.get("cpu_seconds")), f"{e.get('records', 0):,}",
+                         f"project {f(e.get('project_seconds'))} / sort {f(e.get('sort_seconds'))} / composite "
+                         f"{f(e.get('composite_seconds'))}; {e.get('rounds', 0)} rounds: prep "
+                         f"{f(e.get('round_prep_seconds'))} / header {f(e.get('round_header_wait_seconds'))} / data "
+                         f"{f(e.get('round_data_seconds'))} / sort-held {f(e.get('sort_held_rounds_seconds'))}"])
+        return rows
+    rows = [[level, method, "one process", f(one["seconds"]), f(one["seconds"]), "0.00", f(one.get("cpu_seconds")),
+             str(one.get("tiles", "-")), f"kernel {f(one.get('kernel_seconds'))}"]]
+    for e in two["ranks"]:
+        rows.append([level, method, str(e["rank"]), f(e["seconds"]), f(e["busy_seconds"]),
+                     f(e.get("wait_seconds", e["seconds"] - e["busy_seconds"])), f(e.get("cpu_seconds")),
+                     str(e["tiles"]), f"set-up {f(e.get('setup_seconds'))} / list {f(e.get('list_seconds'))} / "
+                     f"kernel {f(e.get('kernel_seconds'))}"])
+    return rows
+
+
 def _readable_ugc(ugc: Path) -> bool:
     from viewer.errors import UgviewError
     from viewer.io.ugc import MetacellFile
@@ -386,7 +416,17 @@ def main() -> None:
                     "tables' way: a 1-rank run's helper threads then use the second core)")
     ap.add_argument("--note", default="", help="a sentence added under the measured table")
     ap.add_argument("--model-only", action="store_true", help="keep the saved runs of the sets, redo the model")
+    ap.add_argument("--no-model", action="store_true", help="measure only: no per-tile costs for the model (its "
+                    "saved rows are kept)")
+    ap.add_argument("--x64-ooc", action="store_true", help="the cheap x64 check: Blunt Fin x64 out of core only, "
+                    "1 repeat unless --repeats is given, no model (about 1 minute on 2 quiet cores)")
+    ap.add_argument("--shared", action="store_true", help="say in the section that other work shared the machine")
     args = ap.parse_args()
+    load0 = os.getloadavg()[0]
+    if args.x64_ooc:
+        args.sets, args.methods, args.no_model = "x64", "ooc", True
+        if "--repeats" not in sys.argv:
+            args.repeats = 1
     global PIN
     PIN = not args.no_pin
     from zsweep import prepare
@@ -397,7 +437,7 @@ def main() -> None:
     rows_by_set = json.loads(saved.read_text()) if saved.exists() else {}
     levels = [x for x in args.sets.split(",") if x] + (["x64"] if args.x64 and "x64" not in args.sets else [])
     for level in levels:  # --sets '': the table of the saved rows
-        measured, model_rows = [], []
+        measured, model_rows, rank_rows = [], [], []
         ugm, ugc = prepare(work, level)
         if not _readable_ugc(ugc):  # made by an older ugview: build it again
             ugc.unlink()
@@ -438,6 +478,9 @@ def main() -> None:
                              f"{one_read:.1f}",
                              " / ".join(f"{b:.1f}" for b in per_rank), " / ".join(f"{m:.0f}" for m in rss),
                              two["mpi"].get("chunks", two["mpi"].get("rounds"))])
+            rank_rows += per_rank_rows(level, method, runs)
+            if args.no_model:
+                continue
             if method == "mir":
                 model_rows += mir_model(runs[1], runs[2], level, ugm, work, args.size)
                 continue
@@ -448,15 +491,22 @@ def main() -> None:
         done = set(args.methods.split(","))  # the rows of the methods not run this time are kept
         old = rows_by_set.get(level, {})
         measured = [r for r in old.get("measured", []) if r[1] not in done] + measured
-        model_rows = [r for r in old.get("model", []) if r[2] not in done] + model_rows
-        rows_by_set[level] = {"measured": measured, "model": model_rows, "repeats": args.repeats}
+        remodelled = set() if args.no_model else done
+        model_rows = [r for r in old.get("model", []) if r[2] not in remodelled] + model_rows
+        rank_rows = [r for r in old.get("ranks", []) if r[1] not in done] + rank_rows
+        rows_by_set[level] = {"measured": measured, "model": model_rows, "ranks": rank_rows,
+                              "repeats": args.repeats}
         saved.write_text(json.dumps(rows_by_set, indent=1))
     measured = [r for v in rows_by_set.values() for r in v["measured"]]
     model_rows = [r for v in rows_by_set.values() for r in v["model"]]
+    rank_rows = [r for v in rows_by_set.values() for r in v.get("ranks", [])]
     repeats = ", ".join(f"{k}: {v['repeats']}" for k, v in rows_by_set.items())
     pinning = (", **each rank on one core** (1 rank: `taskset -c 0`; 2 ranks: `mpiexec -bind-to core`), so the "
                "1-rank run's helper threads share its core" if PIN else ", not pinned to cores")
-    body = f"""Machine: {machine()}; **shared with 5 other agents** (2 cores), so every time is noisy:
+    load = f"load average {load0:.1f} at the start of this run, {os.getloadavg()[0]:.1f} at its end"
+    shared = ("**shared with other agents** (2 cores), so every time is noisy" if args.shared
+              else "nothing else running")
+    body = f"""Machine: {machine()}; {shared} ({load}):
 medians of interleaved runs ({repeats}), 1 and 2 ranks measured in the same run. 1 rank = plain
 `ugview render` (no MPI), 2 ranks = `mpiexec -n 2 ugview render` (MPICH 5 from the `mpich` wheel),
 both at one PoCL thread a rank (`POCL_MAX_PTHREAD_COUNT=1`){pinning}, {args.size} x {args.size}, `--memory`
@@ -479,6 +529,19 @@ projects (MIR, 64 bytes a cell). The last column: chunks (ZSweep), exchange roun
                  "MB read per rank (2)", "peak RSS MB per rank", "chunks"], measured)}
 
 {args.note}
+
+**Where each rank's time goes** (the median 2-rank run of each row above, from `--stats`; the
+1-rank run above it as "one process"; its MIR CPU is the whole command's): seconds = the render's wall time, busy = less the waits
+(ZSweep: for a chunk; MIR: in the rounds' collectives and for rank 0 to take the rows), CPU =
+the rank's process CPU time over the render (its threads and the driver's). ZSweep: set-up (eye
+space, depth sort, binning, weights), listing the chunks' cells, the host waiting on the device
+(kernel). MIR: project / sort / composite phases; in the rounds: grouping the records by
+destination (prep), waiting for every rank's header, moving the data, the exchange held up by
+this rank's sort (queue ahead of the sort full). On the shared machine the waits include the
+other agents' use of the cores, so compare CPU and busy first.
+
+{markdown_table(["set", "method", "rank", "seconds", "busy s", "wait s", "CPU s", "tiles / records", "details"],
+                rank_rows)}
 
 **Model** (built on the per-tile costs measured at one thread in the same runs, `benchmarks/mpi.py`),
 predicted efficiency beside the paper's parallel ZSweep ({PAPER}). Assumptions: (1) every rank
@@ -536,8 +599,9 @@ x64 and x512 scale P with the cells, S, C and X with the records (x 2 a level), 
 modelled: the sort's log factor, the rounds' coupling of the ranks (a rank's exchange runs on its
 own thread, ahead of its sort).
 
-Commands: `python benchmarks/mpi.py` (x8, every method, 3 repeats), `python benchmarks/mpi.py --x64
---repeats 1` (x8, then x64: long); each set's and method's rows are kept in
+Commands: `python benchmarks/mpi.py` (x8, every method, 3 repeats), `python benchmarks/mpi.py --x64-ooc`
+(x64 out of core only, 1 repeat, no model: about a minute), `python benchmarks/mpi.py --x64
+--repeats 1` (x8, then x64 every method: long); each set's and method's rows are kept in
 benchmarks/_work/zsweep/mpi-rows.json (`--methods mir` reruns one method; `--sets ''` writes the
 section from the kept rows)."""
     print(body)
