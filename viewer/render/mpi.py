@@ -690,6 +690,20 @@ class ChunkLists:
             sel = np.union1d(sel, more)
         return sel
 
+    def _one_band(self, sel: np.ndarray, tx0: np.ndarray, tx1: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
+        """The chunk's tiles are consecutive columns of one band: the (cell, column) pairs of one
+        expansion, one stable sort by column, and the columns' runs are the tiles' lists in order
+        (what :func:`viewer.render.sweep.tile_lists` gives, without its rows' expansion and copies)."""
+        wx = (tx1 - tx0 + 1).astype(np.int32)
+        item = np.repeat(np.arange(len(wx), dtype=np.int32), wx)
+        col = np.arange(len(item), dtype=np.int32)
+        col -= (np.cumsum(wx, dtype=np.int32) - wx)[item]
+        col += np.take(tx0, item)
+        by = np.argsort(col.astype(np.uint16) if w < 2**16 else col, kind="stable")
+        offsets = np.zeros(w + 1, np.int64)
+        np.cumsum(np.bincount(col, minlength=w), out=offsets[1:])
+        return np.take(self.order, np.take(sel, np.take(item, by))), offsets
+
     def __call__(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
         """(cells, offsets) of tiles ``a`` to ``b - 1``, offsets relative to the chunk."""
         from viewer.render.sweep import tile_lists
@@ -709,8 +723,8 @@ class ChunkLists:
         np.clip(tx1, c0, c1, out=tx1)
         tx0 -= c0
         tx1 -= c0
-        if r0 == r1:  # one band: every cell here spans its only row
-            ty0 = ty1 = np.zeros(len(sel), tx0.dtype)
+        if r0 == r1:  # one band (every chunk but where a band's width is no multiple of the chunk's)
+            return self._one_band(sel, tx0, tx1, w)
         else:
             ty0, ty1 = np.take(S[2], sel), np.take(S[3], sel)
             np.clip(ty0, r0, r1, out=ty0)
