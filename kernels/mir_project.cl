@@ -169,10 +169,12 @@ __kernel void mir_area(__global const float4 *cells, int first, int n, __constan
     area[c - first] = mir_area_of(&f);
 }
 
-// mir_area and each cell's rows: rows[c] = (first row, last row) of its pixel box (empty: first > last).
-// The banded build (viewer/render/mir_band.py) lists the cells of a band of rows by them.
+// mir_area and each cell's rows: rows[c] = (first row, last row) of its pixel box (empty: first > last),
+// and depth[c] its nearest vertex's eye depth. The banded build (viewer/render/mir_band.py) lists the
+// cells of a band of rows by their rows, nearest first: a pixel's records then come roughly front to
+// back, which its insertion sort (px_order) finishes cheaply.
 __kernel void mir_footprints(__global const float4 *cells, int n, __constant float *camera, int W, int H,
-                             __global float *area, __global int2 *rows) {
+                             __global float *area, __global int2 *rows, __global float *depth) {
     int c = get_global_id(0);
     if (c >= n) return;
     float cam[16];
@@ -183,6 +185,7 @@ __kernel void mir_footprints(__global const float4 *cells, int n, __constant flo
     mir_footprint_of(v, cam, W, H, &f);
     area[c] = mir_area_of(&f);
     rows[c] = f.box.x > f.box.y ? (int2)(1, 0) : (int2)(f.box.z, f.box.w);
+    depth[c] = ug_fmin(ug_fmin(v[0].z, v[1].z), ug_fmin(v[2].z, v[3].z));
 }
 
 __kernel void mir_count(__global const float4 *cells, int first, int n, __constant float *camera, int W, int H,

@@ -129,21 +129,23 @@ class BandBuilder:
         for part in reader.iter_chunks(chunk):
             self.rt.write(self.cells, np.ascontiguousarray(part, np.float32), dst_offset=done * 64)
             done += len(part)
-        area_buf, rows_buf = self.rt.buffer(4 * n), self.rt.buffer(8 * n)
+        area_buf, rows_buf, depth_buf = self.rt.buffer(4 * n), self.rt.buffer(8 * n), self.rt.buffer(4 * n)
         k = self.rt.kernel("mir_project", "mir_footprints")
         self.area, self.rows = np.empty(n, np.float32), np.empty((n, 2), np.int32)
+        depth = np.empty(n, np.float32)
         with self.rt.launch_lock:
             self.rt.launch(k, global_size(n), (LOCAL,), self.cells, np.int32(n), self.cam, np.int32(self.W),
-                           np.int32(self.H), area_buf, rows_buf)
+                           np.int32(self.H), area_buf, rows_buf, depth_buf)
             self.rt.read(self.area, area_buf)
             self.rt.read(self.rows, rows_buf)
+            self.rt.read(depth, depth_buf)
         self.per_row = row_estimate(self.area, self.rows, self.H)
         self.cum = np.concatenate([[0.0], np.cumsum(self.per_row)])
-        # cells by first row: a band's cells are those begun by its last row and not ended before it
+        # the cells on screen, nearest first (a pixel's records then come about front to back)
         live = np.flatnonzero(self.rows[:, 0] <= self.rows[:, 1])
-        self.by_top = live[np.argsort(self.rows[live, 0], kind="stable")].astype(np.uint32)
-        self.tops = self.rows[self.by_top, 0]
-        self.list_buf = self.rt.buffer(4 * max(1, len(self.by_top)), opencl().mem_flags.READ_ONLY)
+        self.near = live[np.argsort(depth[live], kind="stable")].astype(np.uint32)
+        self.near_rows = self.rows[self.near]
+        self.list_buf = self.rt.buffer(4 * max(1, len(self.near)), opencl().mem_flags.READ_ONLY)
         self.seconds["project"] += time.perf_counter() - t0
 
     def band_end(self, r0: int) -> int:
@@ -153,10 +155,9 @@ class BandBuilder:
         return max(r0 + 1, min(self.H, r1, r0 + self.max_rows))
 
     def cells_of(self, r0: int, r1: int) -> np.ndarray:
-        """The cells whose pixel box meets rows ``[r0, r1)``."""
-        top = int(np.searchsorted(self.tops, r1 - 1, side="right"))
-        cand = self.by_top[:top]
-        return cand[self.rows[cand, 1] >= r0]
+        """The cells whose pixel box meets rows ``[r0, r1)``, nearest first."""
+        rows = self.near_rows
+        return self.near[(rows[:, 0] < r1) & (rows[:, 1] >= r0)]
 
     def project(self, r0: int, r1: int) -> int | None:
         """Append rows ``[r0, r1)``'s records into ``raw`` and count them per pixel; their number,
