@@ -260,7 +260,7 @@ def test_owners_in_memory_or_through_the_corner_sort_give_the_same_file(tmp_path
     vertex-sorted corners (cell order by distribution; corners packed or as records) write the
     same bytes, fields and steps beyond the default included."""
     from viewer.io.ugm import write_ugm as write_series
-    from viewer.preprocess import metacells
+    from viewer.preprocess import metacells, normalize
 
     mesh = _series(8_000)
     write_series(tmp_path / "d.ugm", mesh)
@@ -268,7 +268,7 @@ def test_owners_in_memory_or_through_the_corner_sort_give_the_same_file(tmp_path
     monkeypatch.setattr(metacells, "HOLD_OWNERS", False)
     build_metacells(tmp_path / "d.ugm", tmp_path / "sorted.ugc", 200, memory=memory, progress=False)
     assert (tmp_path / "held.ugc").read_bytes() == (tmp_path / "sorted.ugc").read_bytes()
-    monkeypatch.setattr(metacells, "PACKED_BITS", 0)  # corners sorted as records, not packed values
+    monkeypatch.setattr(normalize, "PACKED_BITS", 0)  # corners sorted as records, not packed values
     build_metacells(tmp_path / "d.ugm", tmp_path / "records.ugc", 200, memory=memory, progress=False)
     assert (tmp_path / "held.ugc").read_bytes() == (tmp_path / "records.ugc").read_bytes()
     with MetacellFile(tmp_path / "sorted.ugc") as f:

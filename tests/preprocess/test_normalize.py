@@ -38,6 +38,28 @@ def test_normalize_ugm_matches_gather(tmp_path, memory):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.ugm", "m.ugn"]  # no stray temporaries
 
 
+@pytest.mark.parametrize("memory", [64 << 20, 16 << 10])  # values gathered directly / by the kept corners
+def test_packed_and_record_corner_sorts_write_the_same_file(tmp_path, monkeypatch, memory):
+    """Corners sorted as packed vertex<<b|position values or as (vertex, position) records: the same
+    bytes, fields and steps beyond the default included (their values through the kept corners)."""
+    from viewer.io.ugm import write_ugm as write_series
+    from viewer.model.mesh import TetMesh
+    from viewer.preprocess import normalize as nz
+
+    m = g.demo_mesh(6_000)
+    perm = np.random.default_rng(2).permutation(m.n_points)
+    pts, cells, s = m.points[perm], np.argsort(perm)[m.cells], m.scalar[perm]
+    steps = [{"A": s + k, "B": (pts[:, 0] * (k + 1)).astype(np.float32)} for k in range(2)]
+    steps[0]["A"] = s
+    mesh = TetMesh(pts, cells, s, "A", fields=steps[0], times=[0.0, 1.0], step_fields_of=lambda k: steps[k])
+    write_series(tmp_path / "m.ugm", mesh)
+    normalize(tmp_path / "m.ugm", tmp_path / "packed.ugn", memory=memory, progress=False)
+    monkeypatch.setattr(nz, "PACKED_BITS", 0)
+    normalize(tmp_path / "m.ugm", tmp_path / "records.ugn", memory=memory, progress=False)
+    assert (tmp_path / "packed.ugn").read_bytes() == (tmp_path / "records.ugn").read_bytes()
+    assert np.array_equal(_read_all(tmp_path / "records.ugn"), np.concatenate([pts, s[:, None]], axis=1)[cells])
+
+
 def test_normalize_meta_and_describe(tmp_path):
     m = g.holed_mesh()
     write_ugm(m, tmp_path / "h.ugm")

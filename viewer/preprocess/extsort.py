@@ -203,9 +203,10 @@ def private_folder(base: str | Path, tag: str) -> Iterator[Path]:
 
 def _record_cost(dtype: np.dtype, key_bytes: int) -> int:
     # one copy in a buffer, one in the sorted output, its key and its argsort index; plain values
-    # sorted as they are (key_bytes 0): a merge block and its batch, sorted in place
+    # sorted as they are (key_bytes 0): a merge block and its batch, sorted in place, within half
+    # the budget (what the records' merge holds of them: the rest is the stages around a merge)
     if not key_bytes:
-        return 2 * dtype.itemsize
+        return 4 * dtype.itemsize
     return 2 * dtype.itemsize + key_bytes + _INDEX_BYTES
 
 
@@ -462,7 +463,8 @@ def external_sort(chunks: Iterable[np.ndarray], key: KeyFunc | None, memory: int
     memory : budget in bytes for the sort's buffers (runs, merge blocks, keys, indices)
     tmpdir : folder for the temporary run files (a private sub-folder is made and always removed)
     progress : description for a progress bar over the merged records, or None
-    out_records : largest chunk yielded when everything fits one run (default: the run length)
+    out_records : largest chunk yielded when everything fits one run (default: the run length),
+        and with ``key=None`` by the merge too
 
     Yields
     ------
@@ -494,7 +496,13 @@ def external_sort(chunks: Iterable[np.ndarray], key: KeyFunc | None, memory: int
                 yield tail[i:i + step]
             return
         assert store is not None and dtype is not None
-        yield from _merge_all(runs, store, dtype, key, memory, key_bytes, progress)
+        merged = _merge_all(runs, store, dtype, key, memory, key_bytes, progress)
+        if key is None and out_records:  # a batch of small values is many records downstream
+            for out in merged:
+                for i in range(0, len(out), out_records):
+                    yield out[i:i + out_records]
+        else:
+            yield from merged
     finally:
         if store is not None:
             store.close()

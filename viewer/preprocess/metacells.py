@@ -65,14 +65,13 @@ from viewer.preprocess.extsort import (
     work_folder,
 )
 from viewer.preprocess.extsort import source_name as _name
-from viewer.preprocess.normalize import corner_records
+from viewer.preprocess.normalize import corners_by_vertex
 from viewer.preprocess.source import MeshSource, SortedGather, open_source
 from viewer.progress import maybe_bar
 
 Fetch = Callable[[int, int], tuple[np.ndarray, ...]]
 DEFAULT_VERTICES_PER_METACELL = 4096
 HOLD_OWNERS = True  # False: the owner file and the corner sort whatever the size (the tests' other path)
-PACKED_BITS = 64  # corners sorted as packed uint64 where vertex and position bits fit this (tests: 0)
 VREC = np.dtype([("vertex", "<i8"), ("xyzs", "<f4", (4,)), ("group", "<u4")])
 VOWN = np.dtype([("vertex", "<i8"), ("owner", "<u4")])
 CREC = np.dtype([("position", "<u8"), ("owner", "<u4")])
@@ -195,29 +194,6 @@ def _cells_direct(src: MeshSource, owner: np.ndarray, chunk: int) -> Iterator[tu
         yield start, cells, np.take(owner, cells)
 
 
-def _corners_by_vertex(src: MeshSource, plan: _Plan) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """Every cell corner as ``(vertex ids, positions = 4 * cell + slot)``, sorted by vertex (stably):
-    packed into one uint64 ``vertex << b | position`` sorted as plain values where both fit."""
-    t, n = src.n_cells, src.n_points
-    pb, vb = max(1, (4 * t - 1).bit_length()), max(1, (n - 1).bit_length())
-    if pb + vb > PACKED_BITS:
-        corners = _counted(corner_records(src, plan.chunk), "read cells", 4 * t, plan)
-        for c in plan.sort(background(corners), lambda r: r["vertex"], "sort corners by vertex"):
-            yield c["vertex"], c["position"]
-        return
-    shift, mask = np.uint64(pb), np.uint64((1 << pb) - 1)
-
-    def packed() -> Iterator[np.ndarray]:
-        for start, cells in src.iter_cells(plan.chunk):
-            v = cells.reshape(-1).astype(np.uint64)
-            np.left_shift(v, shift, out=v)
-            v |= np.arange(4 * start, 4 * start + v.size, dtype=np.uint64)
-            yield v
-
-    for p in plan.sort(background(_counted(packed(), "read cells", 4 * t, plan)), None, "sort corners by vertex"):
-        yield (p >> shift).astype(np.int64), p & mask
-
-
 def _corner_owners(corners: Iterator[tuple[np.ndarray, np.ndarray]], gather: SortedGather) -> Iterator[np.ndarray]:
     for vertex, position in corners:
         rec = np.empty(len(vertex), CREC)
@@ -231,7 +207,10 @@ def _cells_sorted(src: MeshSource, plan: _Plan, fetch: Fetch) -> Iterator[tuple[
     t = src.n_cells
     gather = SortedGather(fetch, src.n_points, plan.window)
     # the merge and the gather on a worker thread, the distribution on this one: two cores
-    placed = _cell_order(background(_corner_owners(_corners_by_vertex(src, plan), gather)), 4 * t, plan)
+    corners = corners_by_vertex(src, plan.chunk, plan.sort_mem, plan.tmpdir, "metacells: sort corners by vertex"
+                                if plan.progress else None, plan.chunk * 2,
+                                lambda it: _counted(it, "read cells", 4 * t, plan))
+    placed = _cell_order(background(_corner_owners(corners, gather)), 4 * t, plan)
     owners = _Rows((c["owner"] for c in placed), np.empty(0, np.uint32))
     for start, cells in src.iter_cells(plan.chunk * 2):
         yield start, cells, owners.take(cells.size).reshape(-1, 4)

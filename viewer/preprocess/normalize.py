@@ -28,7 +28,7 @@ scanned in step with the field, and the values sorted back to cell order.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +36,13 @@ import numpy as np
 from viewer.errors import FormatError, UgviewError
 from viewer.io.ugn import UgnWriter
 from viewer.model.mesh import TetMesh
-from viewer.preprocess.extsort import announce, external_sort, private_folder, work_folder
+from viewer.preprocess.extsort import (
+    announce,
+    background,
+    external_sort,
+    private_folder,
+    work_folder,
+)
 from viewer.preprocess.extsort import source_name as _name
 from viewer.preprocess.source import MeshSource, SortedGather, open_source
 from viewer.progress import maybe_bar
@@ -55,12 +61,47 @@ def corner_records(src: MeshSource, chunk_cells: int) -> Iterator[np.ndarray]:
         yield rec
 
 
-def _vertex_values(corners: Iterator[np.ndarray], gather: SortedGather) -> Iterator[np.ndarray]:
+PACKED_BITS = 64  # corners sorted as packed uint64 where vertex and position bits fit this (tests: 0)
+
+
+def corners_by_vertex(src: MeshSource, chunk_cells: int, memory: int, tmpdir: Path, progress: str | None = None,
+                      out_records: int | None = None,
+                      counted: Callable[[Iterator[np.ndarray]], Iterator[np.ndarray]] | None = None
+                      ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Every cell corner as ``(vertex ids int64, positions = 4 * cell + slot uint64)``, sorted by
+    vertex, stably (ties by position), in an external sort of ``memory``: where both fit 64 bits,
+    as one packed uint64 ``vertex << b | position`` sorted as plain values (8 bytes a corner
+    instead of a 16-byte record, no argsort or gather). The cells are read on a worker thread;
+    ``counted`` wraps their stream (a progress bar)."""
+    t, n = src.n_cells, src.n_points
+    pb, vb = max(1, (4 * t - 1).bit_length()), max(1, (n - 1).bit_length())
+    wrap = counted or (lambda it: it)
+    if pb + vb > PACKED_BITS:
+        sort = external_sort(background(wrap(corner_records(src, chunk_cells))), lambda r: r["vertex"], memory,
+                             tmpdir, progress=progress, out_records=out_records)
+        for c in sort:
+            yield c["vertex"], c["position"]
+        return
+    shift, mask = np.uint64(pb), np.uint64((1 << pb) - 1)
+
+    def packed() -> Iterator[np.ndarray]:
+        for start, cells in src.iter_cells(chunk_cells):
+            v = cells.reshape(-1).astype(np.uint64)
+            np.left_shift(v, shift, out=v)
+            v |= np.arange(4 * start, 4 * start + v.size, dtype=np.uint64)
+            yield v
+
+    for p in external_sort(background(wrap(packed())), None, memory, tmpdir, progress=progress,
+                           out_records=out_records):
+        yield (p >> shift).astype(np.int64), p & mask
+
+
+def _vertex_values(corners: Iterator[tuple[np.ndarray, np.ndarray]], gather: SortedGather) -> Iterator[np.ndarray]:
     """The synchronous scan: sorted corners in, (position, x, y, z, s) out."""
-    for chunk in corners:
-        points, scalar = gather(chunk["vertex"])
-        rec = np.empty(len(chunk), VALUE)
-        rec["position"] = chunk["position"]
+    for vertex, position in corners:
+        points, scalar = gather(vertex)
+        rec = np.empty(len(vertex), VALUE)
+        rec["position"] = position
         rec["xyzs"][:, :3] = points
         rec["xyzs"][:, 3] = scalar
         yield rec
@@ -119,12 +160,14 @@ def normalize(mesh: str | Path | TetMesh, out_path: str | Path, memory: int = DE
                 UgnWriter(out_path, names[0], content_hash, fields=names, times=times) as w:
             keep = work / "corners.bin" if len(plan) > 1 and not direct else None
             gather = SortedGather(fetch, src.n_points, window)
-            corners = external_sort(corner_records(src, chunk), lambda r: r["vertex"], sort_mem, tmpdir,
-                                    progress="normalize: sort by vertex" if progress else None,
-                                    out_records=chunk * 4)
+            corners = corners_by_vertex(src, chunk, sort_mem, tmpdir, "normalize: sort by vertex" if progress
+                                        else None, out_records=chunk)  # (three queued: 4.7 MB of values)
             if keep is not None:
                 corners = _kept(corners, keep)
-            values = external_sort(_vertex_values(corners, gather), lambda r: r["position"], sort_mem, tmpdir,
+            # the merge by vertex and the scan on a worker thread, the runs by position and the
+            # writes on this one: two cores
+            values = external_sort(background(_vertex_values(corners, gather)), lambda r: r["position"], sort_mem,
+                                   tmpdir,
                                    progress="normalize: restore cell order" if progress else None,
                                    out_records=chunk * 4)
             n = _write_cells(values, w, src.n_cells, out_path, progress)
@@ -167,12 +210,14 @@ def _plan(src: MeshSource, field: str | None, step: int | None, mesh: object
     return fields, steps, (times if step is None else []), hashlib.sha256(h.encode()).hexdigest()
 
 
-def _kept(corners: Iterator[np.ndarray], path: Path) -> Iterator[np.ndarray]:
+def _kept(corners: Iterator[tuple[np.ndarray, np.ndarray]], path: Path) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """Pass the vertex-sorted corners on, writing them to ``path`` for the other fields and steps."""
     with open(path, "wb") as f:
-        for chunk in corners:
-            chunk.tofile(f)
-            yield chunk
+        for vertex, position in corners:
+            rec = np.empty(len(vertex), CORNER)
+            rec["vertex"], rec["position"] = vertex, position
+            rec.tofile(f)
+            yield vertex, position
 
 
 def _read_kept(path: Path, chunk_records: int) -> Iterator[np.ndarray]:
