@@ -35,6 +35,16 @@
    composites another field or step from them (``mir_composite_fields``): the
    full render's image of it without projecting or sorting.
 
+**Banded build** (:mod:`viewer.render.mir_band`, the usual case): when the mesh's cells fit a
+quarter of the budget and the entry keeps no re-interpolation data, steps 1-3 run band by
+band of rows instead: each band's cells (listed nearest first) are projected within the band's
+rows, their records put in pixel order by a counting scatter and a per-pixel sort on the device
+(the order above, ties included: the entry is byte for byte the same), composited from there and
+written to the entry on a writer thread: no external sort, and the entry is not read back to
+composite. A row deeper than a band's buffer, or cells beyond the quarter, take the path above.
+A streamed composite of an entry the cache memo has verified reads pieces of whole rows straight
+into mapped device buffers (no per-block CRC, no copies), one piece read while the other composites.
+
 Memory: a 4 MB chunk of cells, up to 3 projection batches of ``memory/16``
 (two queued, one being written) plus their device buffer, the sort's
 ``memory/2``, composite pieces of ``memory/8`` (host and device) and one band
@@ -43,7 +53,9 @@ buffers are allocated once and reused (PoCL does not give freed buffers back
 promptly). Measured peak RSS: Blunt Fin x1 vs x8 at 1024 x 1024 differ by
 5-35 MB; single tetrahedron at 512 vs 4096 by a few MB (tests/render/test_mir_memory.py).
 
-Speed (benchmarks/results.md, "MIR (Table 2)", PoCL on 2 shared CPU cores):
+Speed (benchmarks/results.md, "MIR speed (issue 12, part 6)" and "MIR (Table 2)", PoCL on 2 shared
+CPU cores): the banded build renders Blunt Fin 512 x 512 in about 0.6 of the host path's time
+(1.4 against 2.1 CPU seconds, interleaved runs on a loaded machine). Before it:
 Blunt Fin 512 x 512 renders in about 3 to 4.6 s wall (about 3.2 s of CPU time,
 so about 1.6 to 2.3 s on two idle cores) with the former two ray-test passes;
 one pass (hull-area packing, atomic append) cut a render's CPU time by about
