@@ -51,7 +51,6 @@ from viewer.render.image import Sink
 from viewer.render.mir_build import (
     LOCAL,
     check_disk,
-    estimate_records,
     global_size,
     projection_params,
 )
@@ -246,11 +245,9 @@ def build_banded(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, tf:
     table = np.ascontiguousarray(tf.table())
     tf_buf = runtime.resident("tf", table)
     with UgnReader(ugn, *(select or (None, None))) as r:
-        from viewer.render.mir_build import Projector
-
-        expected = estimate_records(r, Projector(runtime, camera, W, H, 1024))
-        check_disk(path.parent, expected, factor=1.1)  # the entry only: no sort runs
         b.load(r, max(256, min(1 << 16, memory // 16 // 64)))
+        # the hull areas (Blunt Fin: within 0.02 % of the records): room for the entry only, no sort runs
+        check_disk(path.parent, int(b.cum[-1]), factor=1.1)
         meta = {"source": str(Path(ugn).resolve()), "n_cells": r.n_cells,
                 "bounds": r.meta.get("bounds"), "scalar_range": r.meta.get("scalar_range")}
     if len(b.per_row) and float(b.per_row.max()) > TOO_DEEP * b.cap:
