@@ -635,10 +635,10 @@ def render_mir_parallel(comm: Any, source: Any, camera: Any, tf: Any, width: int
         finally:
             M.stop_watching(watcher)
         M.raise_agreed(comm, M.agree(comm, error), everywhere)
-        if rank == 0:
+        if rank == 0:  # the parts are the newest entries (just written): pruned last
+            # (no touch of the other ranks' parts: a new mtime made each rank check every CRC of
+            # its part again in the composite, its verification being remembered by mtime)
             with contextlib.suppress(OSError):
-                for p in paths:
-                    p.touch()
                 prune_entries(cdir, keep=paths[0])
     t_built = time.perf_counter()
     parts = [(paths[k], (int(cuts[k]), int(cuts[k + 1]))) for k in range(size)]
