@@ -125,10 +125,12 @@ class Resampler:
             self._add_cells(np.asarray(points), np.asarray(scalar), cells[c0:c0 + step])
 
     def _add_cells(self, points: np.ndarray, scalar: np.ndarray, cells: np.ndarray) -> None:
-        P = points[cells].astype(np.float64)                 # (c, 4, 3)
-        # the box corner by corner (NumPy reduces a short middle axis slowly: 2x the whole pass)
-        lo4 = np.minimum(np.minimum(P[:, 0], P[:, 1]), np.minimum(P[:, 2], P[:, 3]))
-        hi4 = np.maximum(np.maximum(P[:, 0], P[:, 1]), np.maximum(P[:, 2], P[:, 3]))
+        P = np.take(points, cells, axis=0)                   # (c, 4, 3), as stored (float32)
+        # the box corner by corner (NumPy reduces a short middle axis slowly: 2x the whole pass), in
+        # the points' own type: a min or max is one of the values, so it equals the float64 one;
+        # only the few cells that hold grid points are taken on in float64
+        lo4 = np.minimum(np.minimum(P[:, 0], P[:, 1]), np.minimum(P[:, 2], P[:, 3])).astype(np.float64)
+        hi4 = np.maximum(np.maximum(P[:, 0], P[:, 1]), np.maximum(P[:, 2], P[:, 3])).astype(np.float64)
         g0 = np.ceil((lo4 - self.lo) / self.h - 1e-9).astype(np.int64)
         g1 = np.floor((hi4 - self.lo) / self.h + 1e-9).astype(np.int64)
         hi = np.asarray(self.shape, np.int64) - 1
@@ -138,7 +140,7 @@ class Resampler:
         keep = np.nonzero(counts > 0)[0]
         if keep.size == 0:
             return
-        P, g0, dims, counts = P[keep], g0[keep], dims[keep], counts[keep]
+        P, g0, dims, counts = P[keep].astype(np.float64), g0[keep], dims[keep], counts[keep]
         S = scalar[cells[keep]].astype(np.float64)           # (c, 4)
         M = np.transpose(P[:, 1:] - P[:, :1], (0, 2, 1))     # columns: the three edges from vertex 0
         det = np.linalg.det(M)
