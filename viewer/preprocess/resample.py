@@ -120,27 +120,35 @@ class Resampler:
     def add(self, points: np.ndarray, scalar: np.ndarray, cells: np.ndarray) -> None:
         """Cells ``(c, 4)`` indexing ``points`` ``(n, 3)`` and ``scalar`` ``(n,)`` (any batch of the mesh)."""
         cells = np.asarray(cells)
+        points = np.asarray(points)
+        axes = [np.ascontiguousarray(points[:, k]) for k in range(3)]  # (np.take copies a strided array)
         step = max(1, self.batch_points // 4)
         for c0 in range(0, len(cells), step):
-            self._add_cells(np.asarray(points), np.asarray(scalar), cells[c0:c0 + step])
+            self._add_cells(points, axes, np.asarray(scalar), cells[c0:c0 + step])
 
-    def _add_cells(self, points: np.ndarray, scalar: np.ndarray, cells: np.ndarray) -> None:
-        P = np.take(points, cells, axis=0)                   # (c, 4, 3), as stored (float32)
-        # the box corner by corner (NumPy reduces a short middle axis slowly: 2x the whole pass), in
-        # the points' own type: a min or max is one of the values, so it equals the float64 one;
-        # only the few cells that hold grid points are taken on in float64
-        lo4 = np.minimum(np.minimum(P[:, 0], P[:, 1]), np.minimum(P[:, 2], P[:, 3])).astype(np.float64)
-        hi4 = np.maximum(np.maximum(P[:, 0], P[:, 1]), np.maximum(P[:, 2], P[:, 3])).astype(np.float64)
-        g0 = np.ceil((lo4 - self.lo) / self.h - 1e-9).astype(np.int64)
-        g1 = np.floor((hi4 - self.lo) / self.h + 1e-9).astype(np.int64)
-        hi = np.asarray(self.shape, np.int64) - 1
-        g0, g1 = np.maximum(g0, 0), np.minimum(g1, hi)
-        dims = np.maximum(g1 - g0 + 1, 0)
+    def _add_cells(self, points: np.ndarray, axes: list[np.ndarray], scalar: np.ndarray, cells: np.ndarray) -> None:
+        # the grid points in each cell's box, axis by axis: most cells span no grid plane along x,
+        # so y and z are computed for the rest only (each axis's bounds are the same float64
+        # arithmetic on the same corner values as all three at once; a min or max of float32 values
+        # is one of them, so it is taken before the conversion)
+        top = np.asarray(self.shape, np.int64) - 1
+        keep = np.arange(len(cells))
+        bounds: list[tuple[np.ndarray, np.ndarray]] = []
+        for ax in range(3):
+            c = np.take(axes[ax], cells if ax == 0 else cells[keep])        # (k, 4) of this axis
+            lo = np.minimum(np.minimum(c[:, 0], c[:, 1]), np.minimum(c[:, 2], c[:, 3])).astype(np.float64)
+            hi = np.maximum(np.maximum(c[:, 0], c[:, 1]), np.maximum(c[:, 2], c[:, 3])).astype(np.float64)
+            a = np.maximum(np.ceil((lo - self.lo[ax]) / self.h - 1e-9).astype(np.int64), 0)
+            b = np.minimum(np.floor((hi - self.lo[ax]) / self.h + 1e-9).astype(np.int64), top[ax])
+            spans = np.nonzero(a <= b)[0]
+            keep = keep[spans]
+            bounds = [(g0[spans], g1[spans]) for g0, g1 in bounds] + [(a[spans], b[spans])]
+            if keep.size == 0:
+                return
+        g0 = np.stack([g for g, _ in bounds], axis=1)
+        dims = np.stack([h - g + 1 for g, h in bounds], axis=1)
         counts = dims.prod(axis=1)
-        keep = np.nonzero(counts > 0)[0]
-        if keep.size == 0:
-            return
-        P, g0, dims, counts = P[keep].astype(np.float64), g0[keep], dims[keep], counts[keep]
+        P = np.take(points, cells[keep], axis=0).astype(np.float64)  # (c, 4, 3)
         S = scalar[cells[keep]].astype(np.float64)           # (c, 4)
         M = np.transpose(P[:, 1:] - P[:, :1], (0, 2, 1))     # columns: the three edges from vertex 0
         det = np.linalg.det(M)
