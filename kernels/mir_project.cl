@@ -213,11 +213,13 @@ __kernel void mir_count(__global const float4 *cells, int first, int n, __consta
 }
 
 // Append cell c's records within rows [row_lo, row_hi); with `counting`, counts gets one more for
-// each record's pixel - p0 (the banded build's per-pixel histogram; otherwise it is not touched).
+// each record's pixel - p0 (the banded build's per-pixel histogram) and ranks[slot] the record's
+// place among its pixel's (the count before it); otherwise neither is touched.
 // Returns 0 once the batch overflowed.
 UG_INLINE int mir_append_cell(__global const float4 *cells, int c, const float *cam, int W, int H, int row_lo,
                               int row_hi, __global mir_record *out, uint cap, volatile __global uint *counter,
-                              volatile __global uint *counts, uint p0, int counting) {
+                              volatile __global uint *counts, __global uint *ranks, uint p0,
+                              int counting) {
     ug_tet t;
     mir_footprint f;
     if (!mir_setup(cells, c, cam, W, H, &t, &f)) return 1;
@@ -235,7 +237,7 @@ UG_INLINE int mir_append_cell(__global const float4 *cells, int c, const float *
                 uint at = atomic_inc(counter);
                 if (at >= cap) return 0;
                 out[at] = r;
-                if (counting) atomic_inc(&counts[r.pixel - p0]);
+                if (counting) ranks[at] = atomic_inc(&counts[r.pixel - p0]);
             }
         }
     }
@@ -253,20 +255,22 @@ __kernel void mir_append(__global const float4 *cells, int first, int n, __const
     if (c >= first + n) return;
     float cam[16];
     for (int k = 0; k < 16; k++) cam[k] = camera[k];
-    mir_append_cell(cells, c, cam, W, H, row_lo, row_hi, out, cap, counter, counter, 0u, 0);
+    mir_append_cell(cells, c, cam, W, H, row_lo, row_hi, out, cap, counter, counter, (__global uint *)counter, 0u,
+                    0);  // not counting: counts and ranks are not touched
 }
 
 // mir_append of the cells list[0 .. n) within rows [row_lo, row_hi) (a band of the banded build),
-// counting every record's pixel (counts[pixel - row_lo * W]) as it goes
+// counting every record's pixel (counts[pixel - row_lo * W]) and its place among them (ranks[slot])
+// as it goes
 __kernel void mir_append_list(__global const float4 *cells, __global const uint *list, int n,
                               __constant float *camera, int W, int H, int row_lo, int row_hi,
                               __global mir_record *out, uint cap, volatile __global uint *counter,
-                              volatile __global uint *counts) {
+                              volatile __global uint *counts, __global uint *ranks) {
     int k = get_global_id(0);
     if (k >= n) return;
     float cam[16];
     for (int q = 0; q < 16; q++) cam[q] = camera[q];
-    mir_append_cell(cells, (int)list[k], cam, W, H, row_lo, row_hi, out, cap, counter, counts,
+    mir_append_cell(cells, (int)list[k], cam, W, H, row_lo, row_hi, out, cap, counter, counts, ranks,
                     (uint)row_lo * (uint)W, 1);
 }
 

@@ -146,16 +146,17 @@ __kernel void rs_ties(__global mir_record *recs, uint n, __global const uint *ru
 // order with every pixel's count (mir_append_list), are put in their pixel's slots by a counting
 // scatter and every pixel's few records then sorted by (z_front, z_back, s_front, s_back) bits:
 // the order of the host's sort and canonical_ties, so the entry is bitwise the same.
-//   px_scatter  cursor[q] (the first free slot of band pixel q, from the host's prefix sum of the
-//               counts) is only ever raised by atomic_inc: each record gets a slot of its own.
+//   px_scatter  reads only: record i goes to first[q] + ranks[i], its pixel q's first slot and its
+//               place among that pixel's records (mir_append_list drew it from the pixel's count),
+//               every slot written by one record.
 //   px_order    work item q alone touches the records first[q] .. first[q + 1].
 
-__kernel void px_scatter(__global const mir_record *in, uint n, uint p0, volatile __global uint *cursor,
-                         __global mir_record *out) {
+__kernel void px_scatter(__global const mir_record *in, uint n, uint p0, __global const uint *first,
+                         __global const uint *ranks, __global mir_record *out) {
     uint i = get_global_id(0);
     if (i >= n) return;
     mir_record r = in[i];
-    out[atomic_inc(&cursor[r.pixel - p0])] = r;
+    out[first[r.pixel - p0] + ranks[i]] = r;
 }
 
 inline int px_less(mir_record a, mir_record b) {  // key (one pixel: z_front), then the tie order

@@ -108,7 +108,7 @@ class BandBuilder:
         npx = self.max_rows * self.W
         self.counts = runtime.buffer(4 * npx)
         self.first = runtime.buffer(4 * (npx + 1))
-        self.cursor = runtime.buffer(4 * npx)
+        self.ranks = runtime.buffer(4 * self.cap)
         self.rgba = runtime.buffer(16 * npx)
         self.counter = runtime.buffer(4)
         self.list_buf: Any = None
@@ -174,7 +174,7 @@ class BandBuilder:
                 rt.write(self.counter, self._zero, is_blocking=False)
                 rt.launch(k, global_size(len(cells)), (LOCAL,), self.cells, self.list_buf, np.int32(len(cells)),
                           self.cam, np.int32(self.W), np.int32(self.H), np.int32(r0), np.int32(r1), self.raw,
-                          np.uint32(self.cap), self.counter, self.counts)
+                          np.uint32(self.cap), self.counter, self.counts, self.ranks)
                 rt.read(total, self.counter)
         self.seconds["project"] += time.perf_counter() - t0
         n = int(total[0])
@@ -200,10 +200,9 @@ class BandBuilder:
                 counts[:] = 0
             rt.write(self.first, first, is_blocking=False)
             if n:
-                rt.write(self.cursor, first[:-1], is_blocking=False)
                 p0 = np.uint32(r0 * self.W)
                 rt.launch(rt.kernel("mir_sort", "px_scatter"), global_size(n), (LOCAL,), self.raw, np.uint32(n), p0,
-                          self.cursor, self.sorted)
+                          self.first, self.ranks, self.sorted)
                 rt.launch(rt.kernel("mir_sort", "px_order"), global_size(npix), (LOCAL,), self.sorted, self.first,
                           np.uint32(npix))
             rt.queue.finish()  # (its time is the sort's)
