@@ -298,6 +298,9 @@ class MetacellFile(FieldSteps):
         self._fd = os.open(self.path, os.O_RDONLY)
         self._lock = threading.Lock()  # only guards close(); reads use pread, safe from many threads
         self._local = threading.local()  # each thread's reusable read buffer
+        # blocks whose checksum and ids were verified by an earlier read through this descriptor (a
+        # renderer reads a metacell again after evicting it: the check is of the bytes, once is enough)
+        self._verified: set[tuple[int, int, int]] = set()
 
     def _check_index(self) -> None:
         ix = self.index
@@ -369,7 +372,8 @@ class MetacellFile(FieldSteps):
             raise FormatError(self.path, f"metacell {k} truncated")
 
     def read(self, k: int, reuse: bool = False) -> Metacell:
-        """Metacell ``k``, its checksums verified (FormatError names the metacell).
+        """Metacell ``k``, its checksums verified (FormatError names the metacell) the first time
+        this file object reads it (a renderer reads an evicted metacell again: the same bytes).
 
         ``reuse``: its arrays are views of this thread's read buffer, valid until the thread's
         next ``reuse`` read (a renderer that derives new arrays from them at once); otherwise
@@ -382,19 +386,25 @@ class MetacellFile(FieldSteps):
         buf = self._buffer(total)[:total] if reuse else np.empty(total, np.uint8)
         geo = buf[:nbytes]
         self._pread(k, geo, self._data_offset + int(row["offset"]))
-        if zlib.crc32(geo.data) != int(row["crc32"]):
+        seen = (k, -1, -1) in self._verified
+        if not seen and zlib.crc32(geo.data) != int(row["crc32"]):
             raise FormatError(self.path, f"metacell {k} checksum mismatch")
         mc = decode(geo, nv, nc)
         if other:
             name = values_name(self._k, self._step)
             vals = buf[nbytes:]
             self._pread(k, vals, int(self._arrays[name]["offset"]) + 4 * int(row["first_value"]))
-            if zlib.crc32(vals.data) != int(self._crcs[f"crc.{self._k}.{self._step}"][k]):
-                raise FormatError(self.path, f"metacell {k}: values of field {self.scalar_name!r} at step "
-                                  f"{self._step} checksum mismatch")
+            key = (k, self._k, self._step)
+            if key not in self._verified:
+                if zlib.crc32(vals.data) != int(self._crcs[f"crc.{self._k}.{self._step}"][k]):
+                    raise FormatError(self.path, f"metacell {k}: values of field {self.scalar_name!r} at step "
+                                      f"{self._step} checksum mismatch")
+                self._verified.add(key)
             mc.scalar = vals.view("<f4")
-        if nc and int(mc.cells.max()) >= nv:
-            raise FormatError(self.path, f"metacell {k} has cell indices out of range")
+        if not seen:
+            if nc and int(mc.cells.max()) >= nv:
+                raise FormatError(self.path, f"metacell {k} has cell indices out of range")
+            self._verified.add((k, -1, -1))
         return mc
 
     def read_bytes(self, k: int) -> int:

@@ -1,0 +1,54 @@
+"""Per-read work of out-of-core ZSweep: a metacell's checksum is verified the first time a file
+object reads it (not again after an eviction)."""
+
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+import pytest
+
+import viewer.io.ugc as ugc
+from viewer.errors import FormatError
+from viewer.io.ugc import MetacellFile
+from viewer.preprocess import generate
+from viewer.preprocess.metacells import build_metacells
+
+
+@pytest.fixture(scope="module")
+def ugc_path(tmp_path_factory):
+    mesh = generate.holed_mesh(6)
+    path = tmp_path_factory.mktemp("prep") / "h.ugc"
+    build_metacells(mesh, path, vertices_per_metacell=12, progress=False)
+    return mesh, path
+
+
+def test_checksum_verified_once_per_file_object(ugc_path, monkeypatch):
+    _, path = ugc_path
+    calls = []
+    crc32 = zlib.crc32
+    monkeypatch.setattr(ugc.zlib, "crc32", lambda b: calls.append(1) or crc32(b))
+    with MetacellFile(path) as f:
+        calls.clear()  # (opening checks the header's arrays)
+        first = f.read(1, reuse=True).cells.copy()
+        again = f.read(1, reuse=True).cells
+        assert np.array_equal(first, again) and len(calls) == 1
+        f.read(2)
+        assert len(calls) == 2
+    with MetacellFile(path) as f:  # a new file object verifies again
+        calls.clear()
+        f.read(1)
+        assert len(calls) == 1
+
+
+def test_a_corrupt_metacell_is_still_named_on_its_first_read(ugc_path, tmp_path):
+    _, src = ugc_path
+    path = tmp_path / "bad.ugc"
+    path.write_bytes(src.read_bytes())
+    with MetacellFile(path) as f:
+        at = f._data_offset + int(f.index["offset"][3]) + 5
+    data = bytearray(path.read_bytes())
+    data[at] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with MetacellFile(path) as f, pytest.raises(FormatError, match="metacell 3 "):
+        f.read(3)
