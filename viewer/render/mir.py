@@ -616,7 +616,8 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
     which is normalized into the cache first. The sorted intersection file is
     reused when the cache holds one for the same mesh content, camera and size.
     ``on_progress(done, total)`` counts cells while projecting (called from the
-    projection worker thread), then rows while compositing. ``stats`` gets
+    projection worker thread), then rows while compositing; in the banded build
+    (:mod:`viewer.render.mir_band`) rows done, from this thread. ``stats`` gets
     ``seconds``, ``phases`` {project, sort, composite}, ``segments``, ``peak_rss_mb``,
     ``disk_bytes``, ``device``, ``cache_entry``, ``cache_hit`` (the entry was there),
     ``build_seconds`` (normalizing the mesh into the cache, apart from ``seconds``).
