@@ -180,28 +180,28 @@ def cell_tiles(vpix: tuple[np.ndarray, ...], cells: np.ndarray, tile: int, width
 def tile_lists(ranges: tuple[np.ndarray, ...], order: np.ndarray, ntx: int, nty: int
                ) -> tuple[np.ndarray, np.ndarray]:
     """Every tile's cells in sweep order, concatenated tile after tile (row-band order), and the
-    offsets (ntx * nty + 1) of each tile's run: the (cell, tile) pairs from two expansions (cells
-    over their tile rows, then rows over their columns, int32 throughout) and one stable sort by
-    tile, no loop over tiles."""
-    tx0, tx1, ty0, ty1 = (r[order] for r in ranges)
-    wx = np.maximum(tx1 - tx0 + 1, 0).astype(np.int32)
-    wy = np.where(wx > 0, np.maximum(ty1 - ty0 + 1, 0), 0).astype(np.int32)
-
-    def expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """For each repeat of item i (counts[i] times): i, and the repeat's rank 0 .. counts[i] - 1."""
-        item = np.repeat(np.arange(len(counts), dtype=np.int32), counts)
-        rank = np.arange(len(item), dtype=np.int32)
-        rank -= (np.cumsum(counts, dtype=np.int32) - counts)[item]
-        return item, rank
-
-    cell_of_row, dy = expand(wy)   # (cell, tile row) pairs
-    row_of_pair, dx = expand(wx[cell_of_row])  # (cell, tile row, tile column) triples
-    pos = cell_of_row[row_of_pair]  # index into `order`, ascending
-    tid = (ty0[pos] + dy[row_of_pair]) * ntx + tx0[pos] + dx
+    offsets (ntx * nty + 1) of each tile's run: the (cell, tile) pairs from one expansion of each
+    cell over the w = wx * wy tiles of its range (int32 throughout, gathers by ``np.take``) and one
+    stable sort by tile, no loop over tiles."""
+    tx0, tx1, ty0, ty1 = (np.take(r, order).astype(np.int32, copy=False) for r in ranges)
+    wx = tx1 - tx0 + 1
+    np.maximum(wx, 0, out=wx)
+    wy = ty1 - ty0 + 1
+    np.maximum(wy, 0, out=wy)
+    w = wx * wy
+    starts = np.cumsum(w, dtype=np.int32) - w
+    pos = np.repeat(np.arange(len(w), dtype=np.int32), w)  # index into `order` of every pair, ascending
+    rank = np.arange(len(pos), dtype=np.int32)  # the pair's rank in its cell's range, row by row
+    rank -= np.take(starts, pos)
+    wxp = np.take(wx, pos)
+    dy = rank // wxp
+    # tile (ty0 + dy) ntx + tx0 + dx with dx = rank - dy wx
+    tid = np.take(ty0 * ntx + tx0, pos)
+    tid += dy * (ntx - wxp) + rank
     by_tile = np.argsort(tid.astype(np.int16) if ntx * nty < 2**15 else tid, kind="stable")
     offsets = np.zeros(ntx * nty + 1, np.int64)
     np.cumsum(np.bincount(tid, minlength=ntx * nty), out=offsets[1:])
-    return order[pos[by_tile]], offsets
+    return np.take(order, np.take(pos, by_tile)), offsets
 
 
 def tiles_of(width: int, height: int, tile: int):
