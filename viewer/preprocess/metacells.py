@@ -174,24 +174,38 @@ def _partition(src: MeshSource, plan: _Plan, m: int, ofile: Path) -> tuple[int, 
     return s, None
 
 
-def _owner_reader(owner: np.ndarray | None, ofile: Path, n: int) -> tuple[Fetch, Callable[[], None]]:
-    """``fetch(start, stop) -> (owners,)`` of vertices ``[start, stop)``, and its closer."""
-    if owner is not None:
-        held = owner
-        return (lambda a, b: (held[a:min(b, n)],)), (lambda: None)
-    f = open(ofile, "rb")
+class _Owners:
+    """Every vertex's owner: the array in memory (``held``, None once released) or the owner file."""
 
-    def fetch(start: int, stop: int) -> tuple[np.ndarray, ...]:
-        f.seek(start * 4)
-        return (np.fromfile(f, np.uint32, count=max(0, min(stop, n) - start)),)
-    return fetch, f.close
+    def __init__(self, held: np.ndarray | None, ofile: Path, n: int) -> None:
+        self.held, self.n = held, n
+        self.in_memory = held is not None
+        self._f = None if self.in_memory else open(ofile, "rb")
+
+    def fetch(self, start: int, stop: int) -> tuple[np.ndarray, ...]:
+        """``(owners,)`` of vertices ``[start, stop)``."""
+        stop = min(stop, self.n)
+        if self._f is None:
+            assert self.held is not None, "owners read after their release"
+            return (self.held[start:stop],)
+        self._f.seek(start * 4)
+        return (np.fromfile(self._f, np.uint32, count=max(0, stop - start)),)
+
+    def release(self) -> None:
+        """The owners are used no more: the array freed (its share of the budget for the later passes)."""
+        self.held = None
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
 
 
 # ---------------------------------------------------------------- 2. cells with their corners' owners
-def _cells_direct(src: MeshSource, owner: np.ndarray, chunk: int) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+def _cells_direct(src: MeshSource, owners: _Owners, chunk: int) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
     """``(first cell, (k, 4) vertex ids, (k, 4) owners)`` in cell order, the owners held whole."""
     for start, cells in src.iter_cells(chunk):
-        yield start, cells, np.take(owner, cells)
+        assert owners.held is not None
+        yield start, cells, np.take(owners.held, cells)
 
 
 def _corner_owners(corners: Iterator[tuple[np.ndarray, np.ndarray]], gather: SortedGather) -> Iterator[np.ndarray]:
@@ -289,7 +303,7 @@ def _first_owners(owner: np.ndarray) -> np.ndarray:
     return first
 
 
-def _by_metacell(cells: Iterator[tuple[int, np.ndarray, np.ndarray]], fetch: Fetch, n: int, t: int,
+def _by_metacell(cells: Iterator[tuple[int, np.ndarray, np.ndarray]], owners: _Owners, n: int, t: int,
                  n_metacells: int, plan: _Plan, most_files: int = 512) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """Each non-empty metacell in order: its cells ``(nc, 4)`` (vertex ids, in cell order) and its
     owned vertices (increasing), as a sort of ``(metacell, cell)`` would give them.
@@ -326,7 +340,7 @@ def _by_metacell(cells: Iterator[tuple[int, np.ndarray, np.ndarray]], fetch: Fet
                     cell_files.add(rec, mc // per)
                     pb.update(len(owner))
                 for start in range(0, n, plan.chunk * 4):
-                    (mc,) = fetch(start, start + plan.chunk * 4)
+                    (mc,) = owners.fetch(start, start + plan.chunk * 4)
                     n_owned += np.bincount(mc, minlength=n_metacells)
                     rec = np.empty(len(mc), own_rec)
                     rec["mc"], rec["v"] = mc % per, np.arange(start, start + len(mc))
@@ -334,6 +348,7 @@ def _by_metacell(cells: Iterator[tuple[int, np.ndarray, np.ndarray]], fetch: Fet
         finally:
             cell_files.close()
             own_files.close()
+        owners.release()
         empty_cells, empty_owned = np.empty(0, cell_rec), np.empty(0, own_rec)
         for b in range(files):
             cell_rows = _Rows(cell_files.sorted_chunks(b, cell_rec, per), empty_cells)
@@ -608,20 +623,22 @@ def build_metacells(mesh: str | Path | TetMesh, out_path: str | Path,
             announce(f"building the metacells of {_name(mesh)} ({src.n_cells:,} cells) in {out_path}")
         ofile = Path(tmp) / "owners"
         s, owner = _partition(src, plan, m, ofile)
-        fetch, close = _owner_reader(owner, ofile, src.n_points)
+        owners = _Owners(owner, ofile, src.n_points)
+        del owner  # (held by ``owners`` alone, which releases it after the distribution)
         try:
-            return _write(src, plan, fetch, owner, out_path, m, s, Path(tmp), (names, steps, times))
+            return _write(src, plan, owners, out_path, m, s, Path(tmp), (names, steps, times))
         finally:
-            close()
+            owners.close()
 
 
-def _write(src: MeshSource, plan: _Plan, fetch: Fetch, owner: np.ndarray | None, out_path: Path, m: int,
-           s: int, tmp: Path, stored: tuple[list[str], list[int], list[float]]) -> int:
+def _write(src: MeshSource, plan: _Plan, owners: _Owners, out_path: Path, m: int, s: int, tmp: Path,
+           stored: tuple[list[str], list[int], list[float]]) -> int:
     """Passes 2 to 4 and the values: ``stored`` names the fields, the source's steps and their times."""
     t = src.n_cells
-    cells = _cells_direct(src, owner, plan.chunk * 2) if owner is not None else _cells_sorted(src, plan, fetch)
+    cells = _cells_direct(src, owners, plan.chunk * 2) if owners.in_memory else \
+        _cells_sorted(src, plan, owners.fetch)
     # each stage's producer on a worker thread, its consumer on the next: two cores
-    groups = background(_by_metacell(background(cells), fetch, src.n_points, t, s ** 3, plan))
+    groups = background(_by_metacell(background(cells), owners, src.n_points, t, s ** 3, plan))
     names, steps, times = stored
     arrays = [(k, j) for j in range(len(steps)) for k in range(len(names)) if (k, j) != (0, 0)]
     topo, shapes = tmp / "topology", list[tuple[int, int]]()
