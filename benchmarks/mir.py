@@ -153,6 +153,23 @@ def _scaling(work: Path, levels: int, size: int) -> str:
 
 
 SPEED_TITLE = "MIR speed (issue 12, part 6)"
+SPEED_FINDINGS = """\
+**What changed** (viewer/render/mir_band.py): where the cells fit a quarter of the budget, MIR no
+longer sorts all records on the host. Bands of rows, each expected to fill a `memory / 8` buffer,
+are projected in turn (the band's cells nearest first, with every pixel's count and each record's
+place among its pixel's), counting-scattered and per-pixel insertion-sorted on the device (the
+external sort's order and tie rule: the entry is byte for byte the host path's), composited there
+and written to the entry on a writer thread; the entry is not read back. Kernel CPU seconds per
+Blunt Fin 512 render, measured alone on the shared machine: projection 0.55, scatter 0.115, per-pixel
+sort 0.11 (0.235 before the nearest-first lists), composite 0.10-0.15, read-back 0.03, entry CRC 0.06.
+A streamed `composite` of an entry the cache memo has verified reads pieces of whole rows straight
+into mapped device buffers (no CRC per read, no copies; 0.36 -> 0.15 CPU s in process); `ugview
+render` had dropped its own entry's memo by touching it, so every composite after a render checked
+the whole file. What the composite command's `seconds` still hold beyond the compositing: importing
+pyopencl, PoCL's start and the kernel build (about 0.4 CPU s for a 16 x 16 entry on the shared
+machine), which is why it misses 0.1 x a render that itself got faster. The 8192 x 8192 demo render
+keeps its peak flat (4096 x 4096: 142.7 MB against 128.2 MB at 512) but costs about 150 ns of CPU a
+segment (0.70 G segments at 8192: about 100 CPU s), so it cannot meet 30 s on 2 cores."""
 
 
 def _cpu_children() -> float:
@@ -237,6 +254,7 @@ def _speed(work: Path, repeats: int, big: int) -> str:
              f"and kernel builds included), PT's its Render(); {repeats} interleaved repeats. Machine: {machine()}."]
     if big:
         parts.append(_big(work, big))
+    parts.append(SPEED_FINDINGS)
     parts.append(f"`python benchmarks/mir.py --speed --repeats {repeats}" + (f" --big {big}`" if big else "`"))
     return "\n\n".join(parts)
 
