@@ -13,6 +13,8 @@ its own child process; its peak RSS is that child's ``ru_maxrss``.
 from __future__ import annotations
 
 import argparse
+import resource
+import statistics
 import sys
 from pathlib import Path
 
@@ -22,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from common import (  # noqa: E402
     DATA,
     WORK,
+    Measurement,
     machine,
     markdown_table,
     median_of,
@@ -30,9 +33,9 @@ from common import (  # noqa: E402
     write_section,
 )
 
-HEADERS = ["data set", "vertices", "cells", ".ugm (MB)", "subdivide (s)", "normalize (s)", "normalized (MB)",
-           "metacells (s)", "M cells/s", "metacells", "index (KB)", "metacell data (MB)", "peak normalize (MB)",
-           "peak metacells (MB)"]
+HEADERS = ["data set", "vertices", "cells", ".ugm (MB)", "subdivide (s)", "normalize (s)", "normalize CPU (s)",
+           "normalized (MB)", "metacells (s)", "metacells CPU (s)", "M cells/s", "metacells", "index (KB)",
+           "metacell data (MB)", "peak normalize (MB)", "peak metacells (MB)"]
 TARGET_RATE = 0.5  # M cells/s on 2 cores within --memory 64M (issue 12 part 3)
 
 
@@ -62,23 +65,37 @@ def _meshes(work: Path, quick: bool, x512: bool, memory: str) -> list[tuple[str,
     return out
 
 
+def _with_cpu(cmd: list[str], repeats: int) -> tuple[Measurement, float]:
+    """Median wall time (largest peak) of ``repeats`` runs and their median CPU seconds (user + sys
+    of the child and its children: the steady figure on a shared machine)."""
+    cpus: list[float] = []
+
+    def one() -> Measurement:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        m = run_measured(cmd)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+        return m
+
+    m = median_of(one, repeats)
+    return m, statistics.median(cpus)
+
+
 def _row(name: str, ugm: Path, sub_s: float | None, memory: str, repeats: int, metacells_only: bool) -> list:
     from viewer.io.ugc import describe as ugc_describe
     from viewer.io.ugm import UgmReader
 
     ugn, ugc = ugm.with_suffix(".ugn"), ugm.with_suffix(".ugc")
-    norm = None
+    norm, norm_cpu = None, 0.0
     if not metacells_only:
-        norm = median_of(lambda: run_measured(ugview_cmd("normalize", ugm, "-o", ugn, "--memory", memory,
-                                                         "--quiet")), repeats)
-    meta = median_of(lambda: run_measured(ugview_cmd("metacells", ugm, "-o", ugc, "--memory", memory,
-                                                     "--quiet")), repeats)
+        norm, norm_cpu = _with_cpu(ugview_cmd("normalize", ugm, "-o", ugn, "--memory", memory, "--quiet"), repeats)
+    meta, meta_cpu = _with_cpu(ugview_cmd("metacells", ugm, "-o", ugc, "--memory", memory, "--quiet"), repeats)
     with UgmReader(ugm) as r:
         nv, nc = r.n_points, r.n_cells
     d = ugc_describe(ugc, verify=False)
     row = [name, nv, nc, ugm.stat().st_size / (1 << 20), sub_s if sub_s is not None else "-",
-           norm.seconds if norm else "-", ugn.stat().st_size / (1 << 20) if norm else "-", meta.seconds,
-           nc / meta.seconds / 1e6, d["metacells"], d["index_bytes"] / 1024, d["data_bytes"] / (1 << 20),
+           norm.seconds if norm else "-", norm_cpu if norm else "-", ugn.stat().st_size / (1 << 20) if norm else "-",
+           meta.seconds, meta_cpu, nc / meta.seconds / 1e6, d["metacells"], d["index_bytes"] / 1024, d["data_bytes"] / (1 << 20),
            norm.peak_mb if norm else "-", meta.peak_mb]
     if norm:
         ugn.unlink()
@@ -103,14 +120,18 @@ def main() -> int:
     rows = []
     for name, ugm, sub_s in _meshes(WORK, args.quick, args.x512, args.memory):
         rows.append(_row(name, ugm, sub_s, args.memory, args.repeats, args.metacells_only))
-        print(f"  {name}: metacells {rows[-1][7]:.1f} s ({rows[-1][8]:.2f} M cells/s), peak "
-              f"{rows[-1][13]:.0f} MB", flush=True)
+        r = dict(zip(HEADERS, rows[-1], strict=True))
+        norm = "" if args.metacells_only else \
+            f"normalize {r['normalize (s)']:.1f} s (CPU {r['normalize CPU (s)']:.1f} s), "
+        print(f"  {name}: {norm}metacells {r['metacells (s)']:.1f} s (CPU {r['metacells CPU (s)']:.1f} s, "
+              f"{r['M cells/s']:.2f} M cells/s), peak {r['peak metacells (MB)']:.0f} MB", flush=True)
     table = markdown_table(HEADERS, rows)
     print(table)
-    peaks = [r[13] for r in rows]
+    peaks = [r[HEADERS.index("peak metacells (MB)")] for r in rows]
     notes = (f"Budget `--memory {args.memory}` for every command; median of {args.repeats} run(s); peak = "
              f"each command's own ru_maxrss (the interpreter with NumPy and ugview imported alone is "
-             f"{baseline.peak_mb:.0f} MB); metacell peaks {min(peaks):.0f}-{max(peaks):.0f} MB from x1 to the "
+             f"{baseline.peak_mb:.0f} MB); CPU = user + sys seconds of the command (the steady figure on a "
+             f"shared machine); metacell peaks {min(peaks):.0f}-{max(peaks):.0f} MB from x1 to the "
              f"largest mesh. Target: metacells at {TARGET_RATE} M cells/s or more on 2 cores (issue 12). "
              f".ugc version 2: every field and step, uint16 local ids, stored ready for the renderer. "
              f"Subdivide (s): the `generate subdivide --levels 1` that made the mesh from the row above "
