@@ -58,15 +58,25 @@ def test_overflowing_bands_are_split(tmp_path, monkeypatch):
     assert recs2 == recs and np.array_equal(img2, img)
 
 
-def test_too_deep_row_goes_to_the_host_path(tmp_path, monkeypatch):
+def test_too_deep_rows_go_to_the_host_path(tmp_path, monkeypatch):
     mesh = gen.demo_mesh(3000)
     cam, tf = _view(mesh, False)
     monkeypatch.setattr(mir_band, "band_records", lambda memory: 64)  # fewer than a row holds
-    monkeypatch.setattr(mir_band, "TOO_DEEP", 1e9)  # not foreseen: found by the overflow of one row
     st, img, recs, _, _ = _render(mesh, cam, tf, 96, 80, tmp_path / "a", memory=1 << 20)
-    assert st["mir_sort"] == "host"
+    assert st["mir_sort"] == "host"  # foreseen from the estimate: nothing banded was written
     monkeypatch.setenv("UGVIEW_MIR_BANDS", "0")
     _, img0, recs0, _, _ = _render(mesh, cam, tf, 96, 80, tmp_path / "b", memory=1 << 20)
+    assert recs == recs0 and np.array_equal(img, img0)
+
+
+def test_a_row_deeper_than_foreseen_grows_the_buffer(tmp_path, monkeypatch):
+    mesh = gen.demo_mesh(3000)
+    cam, tf = _view(mesh, False)
+    _, img0, recs0, _, _ = _render(mesh, cam, tf, 96, 80, tmp_path / "a", memory=1 << 20)
+    monkeypatch.setattr(mir_band, "band_records", lambda memory: 64)
+    monkeypatch.setattr(mir_band, "TOO_DEEP", 1e9)  # not foreseen: found by the overflow of one row
+    st, img, recs, _, _ = _render(mesh, cam, tf, 96, 80, tmp_path / "b", memory=1 << 20)
+    assert st["mir_sort"] == "band" and st["band_grown"] > 0
     assert recs == recs0 and np.array_equal(img, img0)
 
 

@@ -586,6 +586,7 @@ def _render_banded(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, t
         raise
     keep["sort"] = "band"
     keep["band_splits"] = info.get("band_splits", 0)
+    keep["band_grown"] = info.get("band_grown", 0)
     return phases, (out.array if sink is None else None)  # type: ignore[attr-defined]
 
 
@@ -706,5 +707,6 @@ def render_mir(source: str | Path | TetMesh, camera: Camera, tf: TransferFunctio
             st["mir_sort"] = keep["sort"]  # where the records were sorted: "device", "host" or "band"
         if "band_splits" in keep:
             st["band_splits"] = keep["band_splits"]  # banded build: bands run again in two halves
+            st["band_grown"] = keep["band_grown"]  # ... and rows deeper than a band (buffer doubled)
         note_device(st, rt, snap, LOCAL)
     return view

@@ -23,9 +23,10 @@ buffer of ``memory / 8``, and for each band, in row order,
 The entry is byte for byte the host path's, and so is the image. Bands are
 sized from each cell's projected hull area spread over its rows (corrected by
 the records-per-area ratio seen so far); a band that overflows anyway is split
-in two and run again; a single row whose records overflow the buffer, or cells
-beyond the quarter of the budget, leave the render to the host path
-(:func:`usable`, :class:`TooDeep`). Memory: the cells and their footprints,
+in two and run again. A row expected to fill more than ``TOO_DEEP`` of the buffer, or
+cells beyond the quarter of the budget, leave the render to the host path
+(:func:`usable`, :class:`TooDeep`) before anything is written; a single row that overflows
+anyway gets a buffer twice the size (over the budget, the price of a wrong estimate). Memory: the cells and their footprints,
 two record buffers of ``memory / 8`` on the device and two on the host, one
 band's pixel tables and image (at most ``memory / 16``): independent of the
 image size.
@@ -57,7 +58,7 @@ from viewer.render.mir_build import (
 from viewer.render.mir_cache import RECORD, EntryWriter
 
 FILL = 0.85  # a band's expected records / the buffer: headroom for the hull areas' error
-TOO_DEEP = 0.85  # a row expected to fill more than this of a band's buffer: the host path renders
+TOO_DEEP = 0.6  # a row expected to fill more than this of a band's buffer: the host path renders
 CELL_BYTES = 64 + 4 + 8 + 4  # a cell's corners, its area, its rows and its place in a band's list
 Progress = Callable[[int, int], None] | None
 
@@ -103,20 +104,32 @@ class BandBuilder:
         sx, sy = camera.screen_scale(width, height)
         self.cam4 = np.array([sx, sy, float(camera.parallel_projection), 0], np.float32) \
             .view(opencl().cltypes.float4)[0]
-        self.raw = runtime.buffer(self.cap * RECORD.itemsize)
-        self.sorted = runtime.buffer(self.cap * RECORD.itemsize)
+        self._records_buffers()
         npx = self.max_rows * self.W
         self.counts = runtime.buffer(4 * npx)
         self.first = runtime.buffer(4 * (npx + 1))
-        self.ranks = runtime.buffer(4 * self.cap)
         self.rgba = runtime.buffer(16 * npx)
         self.counter = runtime.buffer(4)
         self.list_buf: Any = None
-        self.host = [np.empty(self.cap, RECORD) for _ in range(2)]  # read-back buffers, reused
         self._zero = np.zeros(1, np.uint32)
         self.seconds = {"project": 0.0, "sort": 0.0, "composite": 0.0}
-        self.records, self.expected, self.splits = 0, 0.0, 0
+        self.records, self.expected, self.splits, self.grown = 0, 0.0, 0, 0
         self.ratio = 1.0
+
+    def _records_buffers(self) -> None:
+        """The band's record buffers for ``cap`` records: appended, sorted, ranks; two host copies."""
+        self.raw = self.rt.buffer(self.cap * RECORD.itemsize)
+        self.sorted = self.rt.buffer(self.cap * RECORD.itemsize)
+        self.ranks = self.rt.buffer(4 * self.cap)
+        self.host = [np.empty(self.cap, RECORD) for _ in range(2)]  # read-back buffers, reused
+
+    def grow(self) -> None:
+        """Twice the records a band holds: for one row deeper than the estimate foresaw (the rows
+        are checked against the estimate first, so this is rare; a write in flight keeps its own
+        host buffer)."""
+        self.cap *= 2
+        self.grown += 1
+        self._records_buffers()
 
     def load(self, reader: UgnReader, chunk: int) -> None:
         """Upload the cells and get every cell's hull area and rows."""
@@ -237,7 +250,8 @@ def build_banded(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, tf:
                  on_progress: Progress = None, info: dict[str, Any] | None = None,
                  select: tuple[str, int] | None = None) -> dict[str, float]:
     """Render ``ugn`` band by band into ``sink`` and write its cache entry ``path``; the phases'
-    seconds. Raises :class:`TooDeep` (nothing written) when a row's records overflow a band."""
+    seconds. Raises :class:`TooDeep` (before anything is written) when a row's expected records
+    pass ``TOO_DEEP`` of a band's buffer: the host path renders that view within the budget."""
     t0 = time.perf_counter()
     W, H = int(key["width"]), int(key["height"])
     b = BandBuilder(runtime, camera, W, H, memory)
@@ -262,11 +276,12 @@ def build_banded(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, tf:
                 check_cancel(cancel)
                 r1 = b.band_end(r0)
                 n = b.project(r0, r1)
-                while n is None:  # more records than the estimate: half the band
+                while n is None:  # more records than the estimate: half the band (a row: a bigger buffer)
                     if r1 - r0 == 1:
-                        raise TooDeep(f"row {r0} holds more than {b.cap} records")
-                    b.splits += 1
-                    r1 = r0 + (r1 - r0) // 2
+                        b.grow()
+                    else:
+                        b.splits += 1
+                        r1 = r0 + (r1 - r0) // 2
                     n = b.project(r0, r1)
                 counts = b.order(r0, r1, n)
                 sink.put(0, r0, b.composite(r0, r1, tf_buf, len(table)))
@@ -300,5 +315,5 @@ def build_banded(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, tf:
     # the loop's own work (band lists, the sink) counts as projection: the phases sum to the build
     phases["project"] += max(0.0, time.perf_counter() - t0 - sum(phases.values()))
     if info is not None:
-        info.update({"band_splits": b.splits, "bands_records": b.cap})
+        info.update({"band_splits": b.splits, "band_grown": b.grown})
     return phases
