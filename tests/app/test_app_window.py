@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from xdisplay import gl_unavailable
 
 pytestmark = [pytest.mark.gl, pytest.mark.usefixtures("x_display")]
 
@@ -28,7 +29,7 @@ def app(tmp_path_factory, x_display):
     old = {k: os.environ.get(k) for k in ("XDG_CACHE_HOME", "UGVIEW_CACHE")}
     os.environ["XDG_CACHE_HOME"] = os.environ["UGVIEW_CACHE"] = str(cache)
     if not glfw.init():
-        pytest.skip(f"gl: GLFW cannot use the display {x_display}")
+        gl_unavailable(f"GLFW cannot use the display {x_display}")
     from viewer.app.interaction import default_camera
     from viewer.app.scene import open_scene
     from viewer.app.window import ViewerApp
