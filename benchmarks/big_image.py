@@ -8,8 +8,9 @@ benchmarks/zsweep.py makes it), out of core from their ``.ugc`` (built once, not
 reports per render: seconds (wall of the child, and its ``--stats`` render seconds), CPU seconds
 (user + system of the child, ``os.wait4``), its peak RSS, and the peak above the same command at
 512 x 512. Target: some method at 8192 x 8192 within the budget (peak <= peak at 512^2 + 64 MB)
-in at most 30 s. A render over ``--mir-timeout`` seconds (MIR's external sort at 8192^2) is
-stopped and reported as such. About 4 minutes on a quiet 2-core machine with MIR left out
+in at most 30 s. A MIR render over ``--mir-timeout`` seconds (its external sort at 8192^2), or
+any other over ``--timeout``, is stopped and reported as such; ``--demo-cells 8750`` gives the
+smaller demo mesh of the issue's 8192^2 figures. About 4 minutes on a quiet 2-core machine with MIR left out
 (``--methods zsweep,ooc``); MIR at 8192^2 adds its own minutes.
 """
 
@@ -35,12 +36,12 @@ BUDGET = "64M"
 TARGET_S, TARGET_MB = 30.0, 64.0
 
 
-def inputs() -> dict[str, tuple[Path, Path]]:
+def inputs(demo_cells: int) -> dict[str, tuple[Path, Path]]:
     """Per mesh its .ugm and .ugc (built when missing)."""
     BIG.mkdir(parents=True, exist_ok=True)
-    demo = BIG / "demo.ugm"
+    demo = BIG / f"demo-{demo_cells}.ugm"
     if not demo.exists():
-        subprocess.run(ugview_cmd("generate", "demo", "-o", demo, "--quiet"), check=True)
+        subprocess.run(ugview_cmd("generate", "demo", "--cells", demo_cells, "-o", demo, "--quiet"), check=True)
     fin = WORK / "zsweep" / "bluntfin-x1.ugm"
     if not fin.exists():
         from zsweep import prepare
@@ -88,11 +89,13 @@ def main() -> int:
     ap.add_argument("--sizes", default="512,4096,8192", help="image sides (512 first: the reference peak)")
     ap.add_argument("--methods", default="zsweep,ooc,mir")
     ap.add_argument("--meshes", default="demo,Blunt Fin")
-    ap.add_argument("--mir-timeout", type=float, default=240.0, help="stop a render after this long (s)")
+    ap.add_argument("--mir-timeout", type=float, default=240.0, help="stop a MIR render after this long (s)")
+    ap.add_argument("--timeout", type=float, default=600.0, help="stop any other render after this long (s)")
+    ap.add_argument("--demo-cells", type=int, default=200_000, help="the demo mesh's --cells (default 200,000)")
     ap.add_argument("--json", type=Path, help="also write the rows here")
     args = ap.parse_args()
     sizes = sorted(int(s) for s in args.sizes.split(","))
-    meshes = inputs()
+    meshes = inputs(args.demo_cells)
     rows, raw = [], []
     with tempfile.TemporaryDirectory(dir=WORK) as d:
         tmp = Path(d)
@@ -102,7 +105,7 @@ def main() -> int:
                 src = ugc if method == "ooc" else ugm
                 ref = None
                 for size in sizes:
-                    r = render(src, method, size, tmp, args.mir_timeout)
+                    r = render(src, method, size, tmp, args.mir_timeout if method == "mir" else args.timeout)
                     raw.append({"mesh": name, "method": method, "size": size, **r})
                     print(name, method, size, {k: round(v, 2) if isinstance(v, float) else v for k, v in r.items()},
                           flush=True)
