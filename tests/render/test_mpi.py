@@ -605,3 +605,23 @@ def test_mir_killed_rank_ends_the_job_and_leaves_nothing(inputs, tmp_path, victi
         time.sleep(0.05)
     assert left() == []
     assert not [n for n in os.listdir(cache) if n not in before and not n.endswith(".mir")]
+
+
+def test_mir_cell_cuts_balance_the_estimated_cost():
+    """The ranks' cell ranges: whole blocks, every cell once, about equal estimated cost (records
+    plus CELL_COST a cell) where the records crowd into a few blocks."""
+    from viewer.render.mpi_mir import CELL_BLOCK, CELL_COST, cell_cuts
+
+    n = 40 * CELL_BLOCK + 123
+    rec = np.zeros(41)
+    rec[5:9] = 1e6  # four heavy blocks
+    for parts in (1, 2, 3, 7):
+        cuts = cell_cuts(rec, n, CELL_BLOCK, parts)
+        assert cuts[0] == 0 and cuts[-1] == n and (np.diff(cuts) >= 0).all()
+        assert all(c % CELL_BLOCK == 0 for c in cuts[:-1])
+        cost = [rec[a // CELL_BLOCK:-(-b // CELL_BLOCK)].sum() + CELL_COST * (b - a)
+                for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+        heaviest = 1e6 + CELL_COST * CELL_BLOCK  # one block: the grain
+        assert max(cost) - min(cost) <= 2 * heaviest + 1e-6 or parts == 1
+    two = cell_cuts(rec, n, CELL_BLOCK, 2)
+    assert two[1] <= 9 * CELL_BLOCK  # not n / 2: the heavy blocks are near the start

@@ -2,8 +2,10 @@
 
 As the Design of issue 14 (docs/distributed.md):
 
-1. **Cells**: rank ``r`` of ``N`` projects the normalized cells ``[r n / N, (r + 1) n / N)`` of the
-   shared ``.ugn`` with the single process's :class:`~viewer.render.mir_build.Projector`.
+1. **Cells**: rank ``r`` of ``N`` projects a range of the normalized cells of the shared ``.ugn``
+   with the single process's :class:`~viewer.render.mir_build.Projector`: whole blocks of
+   :data:`CELL_BLOCK` cells, cut so that the ranges cost about the same by the estimate of 2.
+   (:func:`cell_cuts`: the expected records, plus a little a cell).
 2. **Pixel ranges**: every rank first estimates the records of each image row from the screen
    boxes of its cells (:func:`screen_rows` of every 4th cell, on the host, no projection; within 1 %
    of the true total on Blunt Fin, the 2-rank cut within 3 % of even, where a sample of 16 K
@@ -58,6 +60,9 @@ EXCHANGE_SHARE = 4            # 1/4 of --memory: rounds received ahead of the so
                               # thread), taken from the sort's half, so a rank sorting a run keeps
                               # taking part in the rounds instead of holding up every other rank
 PIXEL_WEIGHT = 1 / 8          # a pixel's compositing cost in records (for the row cuts)
+CELL_BLOCK = 4096             # cells are split among the ranks in whole blocks (a multiple of BOX_STRIDE)
+CELL_COST = 4                 # a cell's projection cost in records besides its records (assumed: the
+                              # projector tests about twice a record's pixels in a cell's box)
 
 
 class PeerFailed(Exception):
@@ -95,6 +100,31 @@ def row_cuts(hist: np.ndarray, width: int, parts: int) -> np.ndarray:
 
 def cell_range(n: int, rank: int, size: int) -> tuple[int, int]:
     return n * rank // size, n * (rank + 1) // size
+
+
+def cell_cuts(block_records: np.ndarray, n: int, block: int, parts: int) -> np.ndarray:
+    """Cells ``[cuts[k], cuts[k + 1])`` for each of ``parts`` ranks to project, whole blocks of
+    ``block`` cells of about equal cost: the expected records of each block (its cells' screen
+    boxes) plus :data:`CELL_COST` a cell. An equal number of cells a rank gave one of Blunt Fin x8's
+    2 ranks 21 % more records to project than the other, and the rounds go at the slower one's pace.
+
+    >>> cell_cuts(np.array([0, 0, 4096 * 12, 0.]), 4 * 4096, 4096, 2).tolist()
+    [0, 8192, 16384]
+    >>> cell_cuts(np.zeros(3), 10000, 4096, 4).tolist()
+    [0, 4096, 4096, 8192, 10000]
+    """
+    nb = len(block_records)
+    counts = np.full(nb, float(block))
+    if nb:
+        counts[-1] = n - block * (nb - 1)
+    cum = np.concatenate([[0.0], np.cumsum(np.asarray(block_records, np.float64) + CELL_COST * counts)])
+    targets = cum[-1] * np.arange(1, parts) / parts
+    inner = np.searchsorted(cum, targets, side="left")
+    # the block boundary nearer the target
+    inner = np.where((inner > 0) & (targets - cum[np.maximum(inner - 1, 0)] < cum[np.minimum(inner, nb)] - targets),
+                     inner - 1, inner)
+    bounds = np.maximum.accumulate(np.clip(np.concatenate([[0], inner, [nb]]), 0, nb))
+    return np.minimum(bounds * block, n).astype(np.int64)
 
 
 # ------------------------------------------------------------------ rounds
@@ -292,9 +322,10 @@ def part_key(base: dict[str, Any], part: int, parts: int) -> dict[str, Any]:
     return {**base, "part": int(part), "parts": int(parts)}
 
 
-def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cuts: np.ndarray, proj: Any,
-               memory: int, meta: dict[str, Any], cancel: Any, st: dict[str, Any]) -> None:
-    """Collective: project this rank's cells, exchange, sort and write this rank's part."""
+def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cuts: np.ndarray,
+               cells: tuple[int, int], proj: Any, memory: int, meta: dict[str, Any], cancel: Any,
+               st: dict[str, Any]) -> None:
+    """Collective: project this rank's ``cells`` (a range), exchange, sort and write this rank's part."""
     from viewer.io.ugn import UgnReader
     from viewer.preprocess.extsort import external_sort
     from viewer.render import check_cancel
@@ -315,7 +346,7 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
     projected = [t0]
     try:
         with UgnReader(ugn) as r:
-            lo, hi = cell_range(r.n_cells, rank, size)
+            lo, hi = cells
 
             def batches() -> Iterator[np.ndarray]:
                 for s in range(lo, hi, chunk_cells):
@@ -588,18 +619,27 @@ def render_mir_parallel(comm: Any, source: Any, camera: Any, tf: Any, width: int
             n = r.n_cells
             meta = {"source": str(Path(ugn).resolve()), "n_cells": n, "bounds": r.meta.get("bounds"),
                     "scalar_range": r.meta.get("scalar_range")}
-            lo, hi = cell_range(n, rank, size)
+            # the estimate: this rank's share of whole blocks, every BOX_STRIDE-th cell of the mesh
+            # (the same cells whatever N: reads start on blocks, which are multiples of the stride)
+            b0, b1 = cell_range(-(-n // CELL_BLOCK), rank, size)
+            lo, hi = b0 * CELL_BLOCK, min(n, b1 * CELL_BLOCK)
             proj = Projector(rt, camera, width, height, memory // 16 // RECORD.itemsize)
             hist = np.zeros(height, np.float64)  # the cells' screen boxes: the expected records per row
-            step = max(1024, memory // 8 // 64)
-            for s in range(lo, hi, step):  # every BOX_STRIDE-th cell: neighbours are alike
-                hist += BOX_STRIDE * screen_rows(r.read(s, min(hi, s + step))[::BOX_STRIDE], camera, width, height)
-        return base, meta, n, hist, proj
+            blocks = np.zeros(b1 - b0, np.float64)  # and per block of cells
+            step = max(1, max(1024, memory // 8 // 64) // CELL_BLOCK) * CELL_BLOCK
+            for s in range(lo, hi, step):  # neighbours are alike
+                r0, r1, w = screen_boxes(r.read(s, min(hi, s + step))[::BOX_STRIDE], camera, width, height)
+                hist += BOX_STRIDE * rows_of_boxes(r0, r1, w, height)
+                blk = (s - lo + BOX_STRIDE * np.arange(len(w))) // CELL_BLOCK
+                blocks += np.bincount(blk, BOX_STRIDE * w * (r1 - r0), minlength=len(blocks))
+        return base, meta, n, hist, blocks, proj
 
-    base, meta, n, hist, proj = M.phase(comm, setup, everywhere)
+    base, meta, n, hist, blocks, proj = M.phase(comm, setup, everywhere)
     tot = np.zeros_like(hist)
     _wait(comm.Iallreduce(hist, tot))
     cuts = row_cuts(tot, width, size)
+    split = cell_cuts(np.concatenate(comm.allgather(blocks)), n, CELL_BLOCK, size)
+    lo, hi = int(split[rank]), int(split[rank + 1])
     paths = [entry_path(cdir, part_key(base, k, size)) for k in range(size)]
     meta = {**meta, "rows": [int(cuts[rank]), int(cuts[rank + 1])], "row_cuts": [int(c) for c in cuts],
             "part_files": [p.name for p in paths]}
@@ -627,7 +667,7 @@ def render_mir_parallel(comm: Any, source: Any, camera: Any, tf: Any, width: int
         # its sort's runs in the cache: its watcher removes them once it is gone
         watcher = M.watch_temporaries([cdir])
         try:
-            build_part(comm, ugn, base, paths, cuts, proj, memory, meta, cancel, bst)
+            build_part(comm, ugn, base, paths, cuts, (lo, hi), proj, memory, meta, cancel, bst)
         except PeerFailed:
             pass
         except Exception as e:  # noqa: BLE001 - agreed below
@@ -725,9 +765,16 @@ def screen_rows(cells: np.ndarray, camera: Any, width: int, height: int) -> np.n
     >>> bool(h[:32].sum() > 0), float(h[33:].sum())
     (True, 0.0)
     """
+    return rows_of_boxes(*screen_boxes(cells, camera, width, height), height)
+
+
+def screen_boxes(cells: np.ndarray, camera: Any, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each cell's rows ``[r0, r1)`` (int64) and expected records a row ``w`` (float64; 0 for a
+    cell off screen or behind the eye: then ``r1 == r0``), as :func:`screen_rows` counts them."""
     k = len(cells)
     if k == 0:
-        return np.zeros(height, np.float64)
+        z = np.zeros(0, np.int64)
+        return z, z, np.zeros(0, np.float64)
     right, up, fwd = (np.asarray(v, np.float32) for v in camera.basis())
     pos = np.asarray(camera.position, np.float32)
     c = np.asarray(cells, np.float32)
@@ -757,6 +804,11 @@ def screen_rows(cells: np.ndarray, camera: Any, width: int, height: int) -> np.n
     r0 = np.clip(np.floor(ya + 0.5), 0, height).astype(np.int64)  # rows whose centres it spans
     r1 = np.clip(np.floor(yb + 0.5), 0, height).astype(np.int64)
     keep = valid & (r1 > r0) & (x1 > x0)
-    w = 0.5 * (x1 - x0)[keep].astype(np.float64)
-    hist = np.bincount(r0[keep], w, minlength=height + 1) - np.bincount(r1[keep], w, minlength=height + 1)
+    w = np.where(keep, 0.5 * (x1 - x0), 0).astype(np.float64)
+    return r0, np.where(keep, r1, r0), w
+
+
+def rows_of_boxes(r0: np.ndarray, r1: np.ndarray, w: np.ndarray, height: int) -> np.ndarray:
+    """The expected records per row of :func:`screen_boxes`: ``w`` on every row of ``[r0, r1)``."""
+    hist = np.bincount(r0, w, minlength=height + 1) - np.bincount(r1, w, minlength=height + 1)
     return np.cumsum(hist)[:height]
