@@ -19,9 +19,12 @@ The whole indexed mesh is in memory. Per view:
 The only Python loops are over launches, never over cells or batches.
 
 Defaults, as measured on PoCL with 2 cores (``benchmarks/results.md``, ZSweep
-section, has the profile): tiles of 32 pixels on a CPU, 128 pending segments a pixel
+section, has the profile): tiles of 32 pixels on a CPU, 192 pending segments a pixel
 to start with (64 made Blunt Fin grow the lists once, and in core a growth
-re-runs the tile). ``memory`` bounds the pending lists only (the mesh is in
+re-runs the tile; with 128 a batch that overflows is retried at half its size
+and the device splits more tiles into several batches: Blunt Fin 512 x 512 took
+about 290 batches and 1 retry for 256 tiles, with 192 about 130 and none, 3 %
+less CPU; 256 was slower). ``memory`` bounds the pending lists only (the mesh is in
 memory anyway): a list growth that would exceed it is a
 :class:`~viewer.errors.UgviewError` asking for a smaller ``--tile``.
 """
@@ -53,7 +56,7 @@ from viewer.render.sweep import (
 )
 
 CHUNK = 1 << 20  # cells per vectorized pass (bounds the temporaries)
-CAPACITY = 128  # pending segments per pixel before a batch is split (grows if one cell overflows)
+CAPACITY = 192  # pending segments per pixel before a batch is split (grows if one cell overflows)
 LAUNCH_CELLS = 1 << 20  # listed cells per kernel launch (whole row bands; bounds the list and the output)
 
 
