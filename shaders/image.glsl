@@ -16,10 +16,11 @@ uniform sampler2D full;      // RGBA8, row 0 = top; alpha = 1 where a tile has a
 uniform sampler2D coarse;    // RGB8 at a fraction of the resolution
 uniform vec3 background;
 uniform float use_coarse;    // 0 while no coarse image exists
+uniform float use_full;      // 0 while the full texture holds none of this image (cleared lazily)
 in vec2 uv;
 out vec4 frag;
 void main() {
-    vec4 f = texture(full, uv);
+    vec4 f = texture(full, uv) * use_full;
     vec3 c = mix(background, texture(coarse, uv).rgb, use_coarse);
     frag = vec4(mix(c, f.rgb, f.a), 1.0);
 }

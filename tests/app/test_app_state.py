@@ -170,3 +170,16 @@ def test_player_advances_at_the_speed_and_drops_steps_rather_than_lag():
     m.play(False)
     p.tick(110.0, shown=True)
     assert m.step_index == 8
+
+
+def test_a_frozen_values_key_is_made_once_and_a_mutable_ones_follows_changes():
+    """The window compares view states every frame: a frozen TF's key (its colour map's points as
+    tuples) is kept; a mutable one's is made anew, so a change shows in its equality."""
+    from viewer.model.transfer import TransferFunction
+
+    tf = TransferFunction.default((0.0, 1.0))
+    f = tf.frozen()
+    assert f._key() is f._key() and f == tf
+    tf.unit_distance = 7.0
+    assert tf != f and tf._key() is not tf._key()
+    assert tf.frozen() == tf and tf.frozen() != f

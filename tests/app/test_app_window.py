@@ -259,6 +259,47 @@ def test_a_fast_recomposite_keeps_the_previous_exact_image_until_the_new_one(app
     settle(app)
 
 
+def test_the_colour_map_combo_follows_a_change_made_elsewhere(app):
+    """A colour map set by a script or a session (not the combo) shows as that preset in the combo;
+    a colour point edited shows 'custom' (and the preset it came from stays what new fields fit)."""
+    from viewer.app import tf_edit
+
+    editor = app.panels.tf_editor
+    lo, hi = tf_edit.scalar_span(app.tf)
+    name = next(n for n in editor.presets if n != editor.preset_shown)
+    editor.set_tf(app.tf.with_colormap(name, (lo, hi)))
+    frames(app)
+    assert editor.preset_shown == name and editor.preset == name
+    app.model.set_tf(tf_edit.set_color(app.tf, 1, (1.0, 0.0, 0.5)))
+    frames(app)
+    assert editor.preset_shown == "custom" and editor.preset == name
+    settle(app)
+
+
+def test_a_cleared_full_image_is_zeroed_by_its_first_partial_tile_only(app):
+    """clear_full writes nothing (it was a whole-texture upload in the frame of every camera move):
+    a partial first tile zeroes the rest (not covered: the coarse image or preview shows there), a
+    whole image replaces it all."""
+    from viewer.app.gl_image import GLImage
+
+    img = GLImage(app.ctx)
+    try:
+        img.resize(6, 4)
+        full = np.full((4, 6, 4), 200, np.uint8)
+        img.put_tile(0, 0, full)
+        assert img.complete and not img.stale
+        img.clear_full()
+        assert img.stale and not img.complete
+        img.put_tile(2, 1, np.full((2, 3, 4), 7, np.uint8))
+        tex = np.frombuffer(img.full.read(), np.uint8).reshape(4, 6, 4)
+        assert (tex[1:3, 2:5] == 7).all() and tex.sum() == 7 * 4 * 6   # the rest zeroed: alpha 0
+        img.clear_full()
+        img.put_tile(0, 0, full)
+        assert img.complete and (np.frombuffer(img.full.read(), np.uint8) == 200).all()
+    finally:
+        img.release()
+
+
 def test_resizing_the_window_renders_at_the_new_size(app):
     import glfw
 

@@ -33,6 +33,7 @@ class GLImage:
         self.covered = 0   # pixels of the full image uploaded since the last clear
         self.has_coarse = False
         self.tiles = 0
+        self.stale = True   # the full texture holds no tile of the current image (see clear_full)
 
     def resize(self, width: int, height: int) -> None:
         """New full-resolution textures (cleared); the coarse image is kept, it is stretched."""
@@ -49,10 +50,13 @@ class GLImage:
         self.clear_full()
 
     def clear_full(self) -> None:
-        """Forget the full-resolution tiles (a new camera): the coarse image shows again."""
-        w, h = self.size
-        if w and h and self.full is not None:
-            self.full.write(bytes(w * h * 4))
+        """Forget the full-resolution tiles (a new camera): the coarse image shows again.
+
+        Nothing is written now: the texture is ignored while ``stale`` and zeroed by the first tile
+        after, unless that tile is the whole image (a re-composite's); a 880 x 720 clear was a
+        2.5 MB upload (3-4 ms) in the very frame of a camera move or an edit.
+        """
+        self.stale = True
         self.tiles = 0
         self.covered = 0
 
@@ -70,6 +74,9 @@ class GLImage:
             return
         block = np.ascontiguousarray(tile[:th, :tw], dtype=np.uint8)
         assert self.full is not None  # sized (resize) before any tile
+        if self.stale and (x0, y0, tw, th) != (0, 0, w, h):
+            self.full.write(bytes(w * h * 4))   # a first tile of a new image: the rest not covered
+        self.stale = False
         self.full.write(block.tobytes(), viewport=(x0, y0, tw, th))
         self.tiles += 1
         self.covered += tw * th
@@ -103,6 +110,7 @@ class GLImage:
         uniform(self.program, "coarse").value = 1
         uniform(self.program, "background").value = tuple(float(c) for c in background)
         uniform(self.program, "use_coarse").value = 1.0 if (self.has_coarse or under is not None) else 0.0
+        uniform(self.program, "use_full").value = 0.0 if self.stale else 1.0
         self.vao.render(moderngl.TRIANGLE_STRIP)
 
     def _blit(self, viewport: tuple[int, int, int, int]) -> None:

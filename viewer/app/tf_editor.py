@@ -28,6 +28,7 @@ if TYPE_CHECKING:
 
 PLOT_HEIGHT = 190
 BAR_HEIGHT = 14
+BAR_STEPS = 64   # the colour bar's linear pieces
 POINT_RADIUS = 6.0
 
 
@@ -40,14 +41,19 @@ class TFEditor:
         self.fields = fields   # the histogram follows the field and step shown
         self.log_histogram = True
         self.selected_color = 0
-        self.presets = list(load_colormaps())
+        self._maps = load_colormaps()   # name -> ParaView RGBPoints (k, 4), s in [0, 1]
+        self.presets = list(self._maps)
+        # the last preset the colour map was (what another field's fitted TF starts from)
         self.preset = "Cool to Warm" if "Cool to Warm" in self.presets else self.presets[0]
+        self.preset_shown = self.preset   # the combo's label: the preset the colour map is now, or 'custom'
+        self._preset_key: tuple | None = None
         self.path = "transfer_function.json"
         self.message = ""
         self.point_pixels: list[tuple[float, float]] = []  # opacity points on screen (tests drive drags)
         self.plot_rect = (0.0, 0.0, 0.0, 0.0)
         self.edits = 0
         self.hovered = False   # the pointer was over the plot in the last frame
+        self._colour_cache: tuple[TransferFunction, np.ndarray, list[int]] | None = None
 
     @property
     def tf(self) -> TransferFunction:
@@ -111,11 +117,26 @@ class TFEditor:
         self.plot_rect = (pos.x, pos.y, size.x, size.y)
         implot.end_plot()
 
+    def _colours(self, tf: TransferFunction) -> tuple[np.ndarray, list[int]]:
+        """The opacity points' colours and the colour bar's 65 (packed), made once a transfer
+        function (each ``tf.rgb`` call converts its whole colour map: a frame made one a point)."""
+        if self._colour_cache is not None and self._colour_cache[0] is tf:
+            return self._colour_cache[1], self._colour_cache[2]
+        lo, hi = tf_edit.scalar_span(tf)
+        pts = np.asarray(tf.opacity, dtype=np.float64)
+        rgb = tf.rgb(np.concatenate([pts[:, 0], np.linspace(lo, hi, BAR_STEPS + 1)]))
+        points, bar = rgb[:len(pts)], rgb[len(pts):]
+        cols = [imgui.color_convert_float4_to_u32(imgui.ImVec4(float(c[0]), float(c[1]), float(c[2]), 1.0))
+                for c in bar]
+        self._colour_cache = (tf, points, cols)
+        return points, cols
+
     def _drag_points(self, tf: TransferFunction, pts: np.ndarray) -> None:
         new, any_hovered, remove = tf, False, None
         self.point_pixels = []
+        colours = self._colours(tf)[0]
         for i, (s, a) in enumerate(pts):
-            cr, cg, cb = (float(c) for c in tf.rgb(s))
+            cr, cg, cb = (float(c) for c in colours[i])
             col = imgui.ImVec4(cr, cg, cb, 1.0)
             changed, s2, a2, _, hovered, _ = implot.drag_point(i, float(s), float(a), col, POINT_RADIUS)
             px = implot.plot_to_pixels(float(s), float(a))
@@ -142,9 +163,8 @@ class TFEditor:
         tf = self.tf
         lo, hi = tf_edit.scalar_span(tf)
         pad = (hi - lo) * 0.02
-        xs = np.linspace(lo, hi, 65)
-        cols = [imgui.color_convert_float4_to_u32(imgui.ImVec4(float(c[0]), float(c[1]), float(c[2]), 1.0))
-                for c in tf.rgb(xs)]
+        xs = np.linspace(lo, hi, BAR_STEPS + 1)
+        cols = self._colours(tf)[1]
         dl = imgui.get_window_draw_list()
         to_px = lambda s: x + (s - (lo - pad)) / ((hi + pad) - (lo - pad)) * w  # noqa: E731
         for k in range(len(xs) - 1):
@@ -155,11 +175,37 @@ class TFEditor:
         dl.add_triangle_filled(imgui.ImVec2(to_px(s), y + BAR_HEIGHT - 5), imgui.ImVec2(to_px(s) - 5, y + BAR_HEIGHT + 4),
                                imgui.ImVec2(to_px(s) + 5, y + BAR_HEIGHT + 4), 0xFFFFFFFF)
 
+    def preset_of(self, tf: TransferFunction) -> str:
+        """The preset whose colour map ``tf`` has (its colours, at its points rescaled to the scalar
+        span, as ``with_colormap`` places them), else 'custom'; the combo follows every change of
+        the colour map, the combo's own or not (a session, a script, ``set_tf``, a colour point
+        edited). Worked out once a colour map, without building transfer functions."""
+        span = tf_edit.scalar_span(tf)
+        key = (tf.color, span)
+        if key != self._preset_key:
+            self._preset_key = key
+            c = np.asarray(tf.color, np.float64)
+            lo, hi = span
+            found = None
+            for name in dict.fromkeys([self.preset, *self.presets]):
+                pts = self._maps.get(name)
+                if pts is None or pts.shape != c.shape or not np.array_equal(pts[:, 1:], c[:, 1:]):
+                    continue
+                x0, x1 = pts[0, 0], pts[-1, 0]
+                at = lo + (pts[:, 0] - x0) / ((x1 - x0) or 1.0) * (hi - lo)
+                if np.allclose(at, c[:, 0], rtol=1e-9, atol=1e-12 * max(abs(lo), abs(hi), 1e-300)):
+                    found = name
+                    break
+            if found is not None:
+                self.preset = found
+            self.preset_shown = found or "custom"
+        return self.preset_shown
+
     def _presets(self) -> None:
         imgui.set_next_item_width(200)
-        if imgui.begin_combo("colour map", self.preset):
+        if imgui.begin_combo("colour map", self.preset_of(self.tf)):
             for name in self.presets:
-                if imgui.selectable(name, name == self.preset)[0]:
+                if imgui.selectable(name, name == self.preset_shown)[0]:
                     self.preset = name
                     lo, hi = tf_edit.scalar_span(self.tf)
                     self.set_tf(self.tf.with_colormap(name, (lo, hi)))

@@ -545,8 +545,8 @@ class ViewerApp:
             return 0.01
         if sched.wake_at is not None:
             return min(0.1, max(0.0, sched.wake_at - time.perf_counter()))
-        if self.holding_previous:   # the preview shows the edit if its re-composite runs late
-            return min(0.1, max(0.0, sched.changed_at + HOLD_S - time.perf_counter()))
+        if self.holding_previous:   # then the preview shows the edit, if its re-composite runs late
+            return max(0.0, sched.changed_at + HOLD_S - time.perf_counter())
         if self._prep is not None or (sched.shown_full != sched.target and not sched.busy):
             return 0.1
         return 1.0 if sched.busy else 0.5   # a job always ends with a message (done, failed, cancelled)

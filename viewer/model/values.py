@@ -47,7 +47,13 @@ class Value:
     """Mixin for a dataclass declared with ``eq=False``: value equality, ``frozen()``, ``replace()``."""
 
     def _key(self) -> tuple:
-        return tuple(_deep_tuple(getattr(self, f.name)) for f in dataclasses.fields(self))  # type: ignore[arg-type]
+        k = self.__dict__.get("_key_cache")   # a frozen value's, made once (the window compares
+        if k is not None:                     # views every frame: a colour map's 256 points each time)
+            return k
+        k = tuple(_deep_tuple(getattr(self, f.name)) for f in dataclasses.fields(self))  # type: ignore[arg-type]
+        if self.is_frozen:
+            object.__setattr__(self, "_key_cache", k)
+        return k
 
     def __eq__(self, other: object) -> bool:
         if other is self:
