@@ -52,7 +52,17 @@ linear. (5) In core the kernel **gathers cells by index** from the eye vertices 
 tile lists come from one expansion and one stable sort, and OpenCL start-up and the kernel build
 overlap reading the input. (6) 32-pixel tiles in core on a CPU (5-10 % over 64; 24-48 are within
 noise). (7) Host setup: depths sorted by a radix argsort (two stable 16-bit passes, 4x NumPy's
-stable float sort) and tile lists from two int32 expansions: 32 -> 20 ms. Now, single threaded:
+stable float sort) and tile lists from two int32 expansions: 32 -> 20 ms. (8) Session 3 (perf
+annotate of the kernel object): a face picked by a computed index into the row's private arrays
+kept them on the stack (a store-forwarding stall per row, 10 % of the kernel): the per-face terms are
+float4 lanes picked by selects; pending segments are stored (z_back, z_front, ...) so the sort
+compares one 64-bit integer; in core the next cells' vertex ids and vertices are prefetched (a cache
+miss per cell-tile pair was ~5 %); lists start at 192 segments a pixel; tile lists from one
+expansion (16 ms). 20 % less CPU for in-core Blunt Fin 512, 14 % out of core, images bit-identical.
+Tried and dropped then: a table of the columns' NDC x, float8 edge crossings per row, a bit-mask face
+test, prefetching the next pixel's list, padding the list stride, 48- and 64-pixel tiles, breaking
+depth ties by the second vertex (25 % fewer sort moves, but the host's extra sort costs as much).
+Before (8), single threaded:
 intersection ~0.10 s (of which the cells' setup ~0.03 s: 344 k cell-tile pairs), segment
 integral ~0.08 s, pending lists (append, sort, merge) ~0.15 s, host setup ~0.02 s, PNG ~0.01 s;
 two cores give 1.7-1.9x on the kernel. Tried and dropped: k-major list
@@ -66,8 +76,9 @@ queue), which limits that overlap. At x64 the 64 MB budget holds few metacells b
 pool of loaded cells (up to 1.3 M cells for the densest tile), so metacells are re-read (see the MB
 read column) and the prefetch waits dominate; with 256 MB out of core is close to in core.
 **Depth of the pending lists**: Blunt Fin's boundary-layer cells are long and thin, so many segments
-stay pending. In core (per-pixel lists) the capacity starts at 128 and grows to 256 (x8) and 512
-(x64). Out of core on CPU drivers, where device buffers are process memory, a strip's lists are one
+stay pending. In core (per-pixel lists) the capacity starts at 192 (it started at 128 before, and
+grew to 256 on x8 and 512 on x64; at 128 Blunt Fin x8 at 512 x 512 took ~3,000 batches and ~90
+overflow retries, at 192 ~710 and ~11, 15 % less CPU), doubling where one cell overflows. Out of core on CPU drivers, where device buffers are process memory, a strip's lists are one
 pool re-laid in place when a pixel's region runs short (`ZS_POOLED`): it follows the mean depth (at
 most 83 segments a pixel over a strip of x64) instead of the deepest pixel's, so x64 keeps 8 MB of
 lists instead of growing to 32 MB. No segment is ever dropped. **Out-of-core memory** (x64 at 1024,
