@@ -625,3 +625,65 @@ def test_mir_cell_cuts_balance_the_estimated_cost():
         assert max(cost) - min(cost) <= 2 * heaviest + 1e-6 or parts == 1
     two = cell_cuts(rec, n, CELL_BLOCK, 2)
     assert two[1] <= 9 * CELL_BLOCK  # not n / 2: the heavy blocks are near the start
+
+
+ZS_FAULT_SCRIPT = """
+import sys
+from mpi4py import MPI
+from viewer.errors import UgviewError
+from viewer.io import load
+from viewer.model import Camera, TransferFunction
+from viewer.render import mpi as M
+from viewer.render.dispatch import input_summary
+from viewer.render.image import ArraySink
+from viewer.render.stats import RenderStats
+
+comm = MPI.COMM_WORLD
+rank = comm.Get_rank()
+path, where, who = sys.argv[1], sys.argv[2], int(sys.argv[3])
+if rank == who and where == "setup":  # before this rank's share of the tile estimates
+    import viewer.render.zsweep as Z
+
+    def sweep_order(*a, **k):
+        raise UgviewError("injected failure in the set-up")
+
+    Z.sweep_order = sweep_order
+elif rank == who == 0:  # at its first chunk: its serving thread is answering the others by then
+    def chunk_lists(self, a, b):
+        raise UgviewError("injected failure while listing")
+
+    M.ChunkLists.__call__ = chunk_lists
+elif rank == who:  # once its estimates are sent: rank 0 dispatches (a worker may get no chunk at all)
+    def chunk_lists_init(self, *a):
+        raise UgviewError("injected failure while listing")
+
+    M.ChunkLists.__init__ = chunk_lists_init
+info = input_summary(path)
+cam, tf = Camera.reset_to(info["bounds"]), TransferFunction.default(info["scalar_range"], info["bounds"])
+mesh = load(path)
+M.hosts(comm)
+try:
+    M.render_parallel(comm, "zsweep", mesh, cam, tf, 256, 256, tile=8, sink=ArraySink(256, 256) if rank == 0 else None,
+                      stats=RenderStats())
+except UgviewError as e:
+    sys.stderr.write(f"ugview: error: {e}\\n")
+    sys.exit(2)
+except M.RankFailed:
+    sys.exit(2)
+"""
+
+
+@needs_mpi
+@pytest.mark.parametrize("where,who,n", [("setup", 1, 2), ("list", 1, 2), ("list", 0, 2), ("list", 2, 3)])
+def test_zsweep_error_mid_render_ends_every_rank(inputs, tmp_path, where, who, n):
+    """In-core ZSweep with rank 0's serving thread: an error on one rank before its share of the
+    tile estimates reaches rank 0, or while the chunks go round (on a worker, or on rank 0 itself
+    while its thread serves), ends every rank with exit 2 and one error line; no rank hangs."""
+    script = tmp_path / "fault.py"
+    script.write_text(ZS_FAULT_SCRIPT)
+    r = subprocess.run([MPIEXEC, "-n", str(n), sys.executable, str(script), str(inputs["demo"] / "demo.ugm"), where,
+                        str(who)], capture_output=True, text=True, timeout=120, env=_env())
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    line = _one_error_line(r.stderr)
+    assert ("injected failure in the set-up" if where == "setup" else "injected failure while listing") in line
+    assert (f"rank {who} on " in line) == (who != 0)
