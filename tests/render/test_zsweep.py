@@ -210,3 +210,20 @@ def test_argsort_stable_matches_numpy():
         a[4::13] = np.float32(3.0e38)
         a[6::17] = -np.inf
         np.testing.assert_array_equal(argsort_stable(a), np.argsort(a, kind="stable"))
+
+
+def test_prefetch_only_where_the_driver_compiles_it():
+    """ZS_PREFETCH (software prefetch, which Oclgrind cannot run) is built for the in-core cpu variant
+    on PoCL only: not out of core, not in the gpu variant, not on another platform."""
+    from types import SimpleNamespace
+
+    from viewer.render.sweep import sweep_kernel
+
+    def runtime(variant, platform):
+        return SimpleNamespace(variant=variant, device=SimpleNamespace(platform=SimpleNamespace(name=platform)))
+
+    pocl, grind = "Portable Computing Language", "Oclgrind"
+    assert sweep_kernel(runtime("cpu", pocl), indexed=True)[2] == {"ZS_SERIAL": 1, "ZS_INDEXED": 1, "ZS_PREFETCH": 1}
+    assert "ZS_PREFETCH" not in sweep_kernel(runtime("cpu", pocl), indexed=False)[2]
+    assert "ZS_PREFETCH" not in sweep_kernel(runtime("cpu", grind), indexed=True)[2]
+    assert sweep_kernel(runtime("gpu", pocl), indexed=True)[2] == {"ZS_INDEXED": 1}
