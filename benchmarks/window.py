@@ -32,7 +32,8 @@ imported, x8 and x64 by ``ugview generate subdivide --levels 1`` / ``2``, and x6
 ``ugview metacells`` (x64 is opened as its ``.ugc``, out of core: transfer-function edits re-render
 it; x1 and x8 open the ``.ugm``, whose edits re-composite MIR views built when the pointer reaches
 the editor). Building x64 and its metacells the first time takes minutes; then the whole run
-takes about 5 minutes on 2 idle cores. ``--only x1,x8`` runs a subset, ``--quick`` fewer events.
+takes about 5 minutes on 2 idle cores. ``--only x1,x8`` runs a subset, ``--quick`` fewer events,
+``--tf-only`` the transfer-function gestures alone (``--only x1 --quick --tf-only``: about a minute).
 """
 
 from __future__ import annotations
@@ -70,19 +71,34 @@ SIZE = (880, 720)
 
 
 def ensure_display() -> subprocess.Popen | None:
-    """Start Xvfb when there is no DISPLAY (as tests/conftest.py does)."""
+    """Start Xvfb when there is no DISPLAY (as tests/app/xdisplay.py does): it has 30, 60 then
+    120 s to report its display number, else it is killed and started again."""
+    import select
+
     if os.environ.get("DISPLAY"):
         return None
     xvfb = shutil.which("Xvfb")
     if xvfb is None:
         sys.exit("benchmarks/window.py: no DISPLAY and no Xvfb")
-    r, w = os.pipe()
-    proc = subprocess.Popen([xvfb, "-displayfd", str(w), "-screen", "0", "1400x900x24", "-nolisten", "tcp"],
-                            pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    os.close(w)
-    with os.fdopen(r) as f:
-        os.environ["DISPLAY"] = ":" + f.readline().strip()
-    return proc
+    for wait in (30.0, 60.0, 120.0):
+        r, w = os.pipe()
+        proc = subprocess.Popen([xvfb, "-displayfd", str(w), "-screen", "0", "1400x900x24", "-nolisten", "tcp"],
+                                pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        os.close(w)
+        text, t_end = b"", time.monotonic() + wait
+        while not text.endswith(b"\n") and time.monotonic() < t_end:
+            if select.select([r], [], [], max(0.0, t_end - time.monotonic()))[0]:
+                chunk = os.read(r, 64)
+                if not chunk:
+                    break   # it exited
+                text += chunk
+        os.close(r)
+        if text.strip().isdigit():
+            os.environ["DISPLAY"] = ":" + text.strip().decode()
+            return proc
+        proc.kill()
+        proc.wait()
+    sys.exit("benchmarks/window.py: Xvfb did not start (3 tries)")
 
 
 def ensure_bluntfin(work: Path) -> Path:
@@ -246,7 +262,7 @@ def _split(trace: list[tuple[float, str]], t_event: float, t_exact: float) -> tu
 
 
 def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0,
-          shot: Path | None = None) -> tuple[list[list], str]:
+          shot: Path | None = None, tf_only: bool = False) -> tuple[list[list], str]:
     import glfw
 
     from viewer.app import tf_edit
@@ -274,15 +290,16 @@ def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0,
         n = 6 if quick else 20
         n1 = 3 if quick else (6 if each else 4)
         p.shown.clear()
-        r = gesture_drag(p, (x0 + w / 2, y0 + h / 2), (4, 0), n, glfw.MOUSE_BUTTON_LEFT)
-        rows.append(["camera drag", r | {"shown": list(p.shown)}])
-        p.shown.clear()
+        if not tf_only:
+            r = gesture_drag(p, (x0 + w / 2, y0 + h / 2), (4, 0), n, glfw.MOUSE_BUTTON_LEFT)
+            rows.append(["camera drag", r | {"shown": list(p.shown)}])
+            p.shown.clear()
 
-        def wheel(k: int) -> float:
-            p.inject(app.on_cursor_pos, x0 + w / 2, y0 + h / 2)
-            return p.inject(app.on_scroll, 0, 1 if k % 2 == 0 else -1)
+            def wheel(k: int) -> float:
+                p.inject(app.on_cursor_pos, x0 + w / 2, y0 + h / 2)
+                return p.inject(app.on_scroll, 0, 1 if k % 2 == 0 else -1)
 
-        rows.append(["wheel zoom", gesture_repeat(p, wheel, n1, each) | {"shown": list(p.shown)}])
+            rows.append(["wheel zoom", gesture_repeat(p, wheel, n1, each) | {"shown": list(p.shown)}])
         ed = app.panels.tf_editor
         px, py, pw, ph = ed.plot_rect
         p.inject(app.on_cursor_pos, px + pw / 2, py + ph / 2)      # the pointer reaches the editor first
@@ -378,6 +395,7 @@ def main() -> int:
     ap.add_argument("--only", default="x1,x8,x64", help="meshes, comma-separated: x1 (Blunt Fin), x8, x64")
     ap.add_argument("--work", type=Path, default=Path("/tmp/ugview-bench-window"))
     ap.add_argument("--no-write", action="store_true", help="print, do not write results.md")
+    ap.add_argument("--tf-only", action="store_true", help="the transfer-function gestures only (no camera drag, wheel)")
     args = ap.parse_args()
     t_start = time.perf_counter()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -393,7 +411,8 @@ def main() -> int:
     loads = [os.getloadavg()[0]]
     try:
         for label, path in inputs:
-            r, note = bench(path, args.quick, label, shot=args.work / f"window-{label.replace(' ', '-')}.png")
+            r, note = bench(path, args.quick, label, shot=args.work / f"window-{label.replace(' ', '-')}.png",
+                            tf_only=args.tf_only)
             rows += r
             notes.append(note)
             print("\n".join(map(str, r)), note, sep="\n", file=sys.stderr, flush=True)   # as each mesh ends
@@ -404,7 +423,7 @@ def main() -> int:
             xvfb.wait()
     head = ["mesh", "gesture", "events", "first shown", "latency median ms", "latency p95 ms", "UI frame median ms",
             "UI frame p95 ms", "UI frame max ms", "frames > 33 ms", "frames", "to exact ms"]
-    cmd = "python benchmarks/window.py" + (" --quick" if args.quick else "") + \
+    cmd = "python benchmarks/window.py" + (" --quick" if args.quick else "") + (" --tf-only" if args.tf_only else "") + \
         (f" --only {args.only}" if args.only != "x1,x8,x64" else "")
     text = "\n".join([
         f"Window {SIZE[0] + 380}x{SIZE[1]} ({SIZE[0]}x{SIZE[1]} view) under Xvfb (Mesa llvmpipe), events injected "
