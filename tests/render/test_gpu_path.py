@@ -160,6 +160,7 @@ def test_mir_sorted_on_the_device_writes_the_host_entry(headroom, tmp_path, monk
     from viewer.render.mir_cache import MirEntry
 
     monkeypatch.setattr(mir_sort, "HEADROOM", headroom)
+    monkeypatch.setenv("UGVIEW_MIR_BANDS", "0")  # the sort paths; the banded build is tested below
     m = demo_mesh(4000)
     cam = Camera.reset_to(m.bounds).azimuth(30).elevation(20)
     tf = TransferFunction.default(m.scalar_range, m.bounds)
@@ -175,6 +176,28 @@ def test_mir_sorted_on_the_device_writes_the_host_entry(headroom, tmp_path, monk
     assert out["gpu"][2] == ("device" if headroom > 1 else "host")
     assert np.array_equal(out["cpu"][1], out["gpu"][1])  # the same entry, bit for bit
     assert np.array_equal(out["cpu"][0], out["gpu"][0])
+
+
+def test_mir_banded_build_writes_the_host_entry_on_both_variants(tmp_path, monkeypatch):
+    from viewer.render.mir import render_mir
+    from viewer.render.mir_cache import MirEntry
+
+    m = demo_mesh(4000)
+    cam = Camera.reset_to(m.bounds).azimuth(30).elevation(20)
+    tf = TransferFunction.default(m.scalar_range, m.bounds)
+    out = {}
+    for name, variant, bands in (("host", "cpu", "0"), ("cpu", "cpu", "1"), ("gpu", "gpu", "1")):
+        monkeypatch.setenv("UGVIEW_MIR_BANDS", bands)
+        st: dict = {}
+        view = render_mir(m, cam, tf, 80, 64, cache_dir=tmp_path / name, stats=st, progress=False,
+                          runtime=clmod.get_runtime(variant=variant))
+        with MirEntry(view.path) as e:
+            out[name] = (view.image.copy(), e.read(0, e.n_records), st["mir_sort"])
+        view.close()
+    assert out["host"][2] == "host" and out["cpu"][2] == "band" and out["gpu"][2] == "band"
+    for name in ("cpu", "gpu"):
+        assert np.array_equal(out[name][1], out["host"][1])  # the same entry, bit for bit
+        assert np.array_equal(out[name][0], out["host"][0])
 
 
 def test_auto_goes_out_of_core_when_the_mesh_does_not_fit_the_gpu():
