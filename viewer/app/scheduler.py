@@ -298,7 +298,9 @@ class Scheduler:
             return False
         if not job[0].done():
             return True
-        return self.ended != job[1].generation and job[0].exception() is None
+        if job[0].cancelled() or job[0].exception() is not None:
+            return False   # never ran (closed), or died without its final message
+        return self.ended != job[1].generation
 
     def tick(self) -> None:
         """Start the next job if the worker is free (call once a frame)."""
