@@ -52,3 +52,39 @@ def test_a_corrupt_metacell_is_still_named_on_its_first_read(ugc_path, tmp_path)
     path.write_bytes(bytes(data))
     with MetacellFile(path) as f, pytest.raises(FormatError, match="metacell 3 "):
         f.read(3)
+
+
+def _mapped(a: np.ndarray) -> bool:
+    import mmap
+
+    while isinstance(a, np.ndarray):
+        a = a.base
+    if isinstance(a, memoryview):
+        a = a.obj
+    return isinstance(a, mmap.mmap)
+
+
+def test_mapped_copies_equal_aligned_and_unshared():
+    from viewer.render.ooc import mapped_copies
+
+    src = [np.arange(13, dtype=np.float32).reshape(13, 1), np.arange(7, dtype=np.uint16),
+           np.zeros((0, 4), np.int32), np.arange(5, dtype=np.int64)]
+    out = mapped_copies(*src)
+    for a, b in zip(src, out, strict=True):
+        assert b.dtype == a.dtype and b.shape == a.shape and np.array_equal(a, b)
+        assert b.ctypes.data % 16 == 0 and _mapped(b)
+    out[1][0] = 99
+    assert src[1][0] == 0
+
+
+def test_prepared_metacells_live_in_maps_of_their_own(ugc_path):
+    from viewer.model import Camera
+    from viewer.render.ooc import prepare, trim_heap
+
+    mesh, path = ugc_path
+    with MetacellFile(path) as f:
+        p = prepare(f, 1, Camera.reset_to(mesh.bounds), 8, 40, 30)
+    assert all(_mapped(a) for a in (p.eye, p.cells, p.by_tile, p.offsets))
+    # the eye vertices apart: a tile's run may keep them while the rest is evicted
+    assert not np.may_share_memory(p.eye, p.cells)
+    trim_heap()  # callable everywhere (a no-op without glibc)

@@ -35,19 +35,24 @@ tile's metacells by nearest corner) is known from the index before the first
 read, so the cache evicts the prepared metacell needed farthest in the future
 (Belady), and adjacent tiles do not re-read what they share; a finished read lands in the
 cache on its thread and the next starts, so read-ahead goes as deep as the budget allows. A
-sweep step takes at most 1/32 of the budget's cells (:data:`STEP_SHARE`): runs join a tile's
+sweep step takes at most 1/16 of the budget's cells (:data:`STEP_SHARE`): runs join a tile's
 pool later, the pool stays small and the cache keeps the room. Memory: the budget covers the
 resident metacells, the metacells being prepared, the tile's pool of loaded cells,
 one band of finished tiles (a right-to-left band's, held for the sink),
 its pending lists (on CPU drivers one pool per strip that follows the mean list
 depth, see :func:`viewer.render.sweep.pooled_lists`) and a share for what the C
 heap keeps (:data:`HEAP_SLACK`); it does not depend on the image size or on the
-mesh size (only on the metacell size and the tile's depth).
+mesh size (only on the metacell size and the tile's depth). A prepared metacell lives in
+anonymous memory maps of its own (:func:`mapped_copies`), so an evicted one gives its pages
+back at once whatever the order of evictions, and the heap's free pages (the swept pools')
+are returned every few steps (:func:`trim_heap`): the holes that metacells read again and
+again left in the heap grew with the number of metacells read.
 """
 
 from __future__ import annotations
 
 import math
+import mmap
 import threading
 import time
 from collections.abc import Callable
@@ -95,6 +100,7 @@ STEP_SHARE = 16  # a sweep step's cells take at most 1 / STEP_SHARE of the budge
 #                 (main thread 5.5 s); 16 -> 953-956, 1620, 11,435, 18.1-18.7 s (main 4.1-4.2 s);
 #                 8 -> 1034, 915, 10,262, 19.3 s; 4 -> 1281 reads, 20.8 s
 PREPARE_FACTOR = 6  # raw bytes + id gathers and sorts while a metacell is prepared
+TRIM_STEPS = 8  # the heap's free pages go back to the system every this many sweep steps (and per tile)
 HEAP_SLACK = 0.2  # of the budget: freed blocks the C heap keeps, the driver's upload buffers (measured
 #                  13 MB over the accounted bytes at the peak of Blunt Fin x64, 1024 x 1024, 64 MB)
 
@@ -152,6 +158,22 @@ def tile_runs(ranges: tuple[np.ndarray, ...], rect: tuple[int, int, int, int]) -
     return (np.concatenate(parts) if parts else np.zeros(0, np.int32)), offsets
 
 
+def mapped_copies(*arrays: np.ndarray) -> list[np.ndarray]:
+    """Copies of ``arrays`` in one anonymous memory map (each 16-byte aligned), unmapped when the
+    last of them is freed. A prepared metacell lives in the cache for a while and is evicted in
+    no particular order; as heap blocks (50-500 KB, below the mmap threshold) its holes stayed
+    resident, as a map its pages go back to the system at once."""
+    sizes = [(a.nbytes + 15) & ~15 for a in arrays]
+    raw = np.frombuffer(mmap.mmap(-1, max(1, sum(sizes))), np.uint8)
+    out, at = [], 0
+    for a, n in zip(arrays, sizes, strict=True):
+        view = raw[at:at + a.nbytes].view(a.dtype).reshape(a.shape)
+        view[...] = a
+        out.append(view)
+        at += n
+    return out
+
+
 def prepare(f: MetacellFile, k: int, camera: Camera, tile: int, width: int, height: int) -> Prepared:
     """Read metacell ``k`` and prepare it for this view (runs on a prefetch thread). The file
     stores it ready: local vertices in increasing global id (local order is the global one: the
@@ -173,7 +195,11 @@ def prepare(f: MetacellFile, k: int, camera: Camera, tile: int, width: int, heig
     # each tile's cells as a slice, so the sweep of a tile only slices (on this prefetch thread
     # instead of the main one)
     by_tile, offsets = tile_runs((tx0, tx1, ty0, ty1), rect)
-    return Prepared(ev, np.take(cells, order, axis=0), rect, by_tile.astype(index_dtype(len(order))), offsets)
+    # the eye vertices in a map of their own: a tile's run may keep them after the cache evicts the rest
+    (eye,) = mapped_copies(ev)
+    cells, by_tile, offsets = mapped_copies(np.take(cells, order, axis=0), by_tile.astype(index_dtype(len(order))),
+                                            offsets)
+    return Prepared(eye, cells, rect, by_tile, offsets)
 
 
 def metacell_screen(index: np.ndarray, camera: Camera, tile: int, width: int,
@@ -228,6 +254,25 @@ def limit_allocator_slack(method: str | None = None) -> bool:
 
 
 _ALLOCATOR_SET: bool | None = None
+
+
+def _heap_trimmer() -> Callable[[], None]:
+    """glibc's ``malloc_trim(0)``: the whole free pages inside the heaps go back to the system
+    (``free`` returns only the top of a heap). The renderer's metacells and pools are many
+    blocks of 50-500 KB, below the mmap threshold; evicted and swept at random they leave holes
+    that stay resident: at the peak of Blunt Fin x512 at 1024 x 1024, ``--memory 256M``, 56 MB of
+    free heap (x64: 22 MB). A no-op where the C library has none."""
+    try:
+        import ctypes
+
+        trim = ctypes.CDLL("libc.so.6").malloc_trim
+        trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    except (OSError, AttributeError):
+        return lambda: None
+    return lambda: None if trim(0) else None
+
+
+trim_heap = _heap_trimmer()
 
 
 def render_ooc(metacells_path: str | Path, camera: Camera, tf: TransferFunction, width: int, height: int, *,
@@ -446,6 +491,7 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
             sweep_one_tile(sweeper, pf, lists[t], near, (x0 // tile, y0 // tile), plan[1], st, cancel, live)
             sweeper.finish()  # the next tile's first step is prepared while the device finishes this one
             pf.release_all()
+            trim_heap()  # the tile's pool is freed: its holes (and the evicted metacells') go back
             for tx0, ty0, img in sweeper.completed() + (sweeper.flush() if n == len(order) - 1 else []):
                 held[position[(tx0, ty0)]] = img
                 done += 1
@@ -603,7 +649,7 @@ def sweep_one_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: 
     cache while it holds the metacell), so the budget counts each array once.
     """
     runs: list[Run] = []
-    i = 0
+    i = steps = 0
     while not sweeper.done:
         # load every metacell whose nearest corner this step's sweep will reach; the step's k-th
         # front only drops as runs join, so the k smallest fronts are merged in, run by run
@@ -642,6 +688,9 @@ def sweep_one_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: 
             pf.poke()  # the pool shrank: reads ahead that fit now start while this step sweeps
         st.max_pool_bytes = max(st.max_pool_bytes, st.pool_bytes)
         sweeper.sweep(packed, front, z, cancel, final=not runs and i >= len(mcs))
+        steps += 1
+        if steps % TRIM_STEPS == 0:
+            trim_heap()  # swept runs and evicted metacells leave holes in the heap as the tile goes
     st.pool_bytes = 0
     if live is not None:
         with pf.lock:
