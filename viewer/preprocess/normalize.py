@@ -6,7 +6,8 @@ index by the vertex's ``(x, y, z, s)``. We do the same work with two sorts of
 the same size in total:
 
 1. one record ``(vertex id, position = 4 * cell + slot)`` per cell corner
-   (4t records) is sorted externally by vertex id;
+   (4t records) is sorted externally by vertex id (packed into one uint64
+   ``vertex << b | position`` where both fit, :func:`corners_by_vertex`);
 2. the sorted stream is scanned in step with the vertex file
    (:class:`~viewer.preprocess.source.SortedGather`), giving
    ``(position, x, y, z, s)``;
@@ -15,7 +16,8 @@ the same size in total:
 
 It is the same O(t log t), bounded-memory structure (sort by vertex, synchronous
 scan, sort back), with fewer passes over the data than four slot-wise sorts
-plus a final sort by cell id.
+plus a final sort by cell id. The merge by vertex and the scan run on a worker
+thread beside the runs by position and the writes: two cores.
 
 Every other field and step of the mesh is stored beside the cells, the geometry
 once (``.ugn`` version 2, :mod:`viewer.io.ugn`): 16 bytes a cell per field and
