@@ -350,14 +350,17 @@ def _by_metacell(cells: Iterator[tuple[int, np.ndarray, np.ndarray]], owners: _O
             own_files.close()
         owners.release()
         empty_cells, empty_owned = np.empty(0, cell_rec), np.empty(0, own_rec)
-        for b in range(files):
-            cell_rows = _Rows(cell_files.sorted_chunks(b, cell_rec, per), empty_cells)
-            own_rows = _Rows(own_files.sorted_chunks(b, own_rec, per), empty_owned)
-            for k in range(b * per, min(n_metacells, (b + 1) * per)):
-                if n_owned[k] or n_cells[k]:
-                    yield cell_rows.take(int(n_cells[k]))["v"], own_rows.take(int(n_owned[k]))["v"]
-            for rows in (cell_rows, own_rows):
-                rows.close()
+        with maybe_bar("metacells: each metacell's vertices" if plan.progress else None,
+                       int(np.count_nonzero(n_owned | n_cells)), unit="metacell") as pb:
+            for b in range(files):
+                cell_rows = _Rows(cell_files.sorted_chunks(b, cell_rec, per), empty_cells)
+                own_rows = _Rows(own_files.sorted_chunks(b, own_rec, per), empty_owned)
+                for k in range(b * per, min(n_metacells, (b + 1) * per)):
+                    if n_owned[k] or n_cells[k]:
+                        yield cell_rows.take(int(n_cells[k]))["v"], own_rows.take(int(n_owned[k]))["v"]
+                        pb.update(1)
+                for rows in (cell_rows, own_rows):
+                    rows.close()
 
 
 def _sort_rows(cells: np.ndarray) -> np.ndarray:
