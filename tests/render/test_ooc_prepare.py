@@ -88,3 +88,17 @@ def test_prepared_metacells_live_in_maps_of_their_own(ugc_path):
     # the eye vertices apart: a tile's run may keep them while the rest is evicted
     assert not np.may_share_memory(p.eye, p.cells)
     trim_heap()  # callable everywhere (a no-op without glibc)
+
+
+def test_mapped_copies_fall_back_to_heap_copies_without_maps(monkeypatch):
+    import mmap
+
+    from viewer.render.ooc import mapped_copies
+
+    def refuse(*args, **kwargs):
+        raise OSError(12, "Cannot allocate memory")
+
+    monkeypatch.setattr(mmap, "mmap", refuse)
+    src = np.arange(10, dtype=np.uint16)
+    (out,) = mapped_copies(src)
+    assert np.array_equal(out, src) and not np.shares_memory(out, src) and out.base is None

@@ -164,7 +164,10 @@ def mapped_copies(*arrays: np.ndarray) -> list[np.ndarray]:
     no particular order; as heap blocks (50-500 KB, below the mmap threshold) its holes stayed
     resident, as a map its pages go back to the system at once."""
     sizes = [(a.nbytes + 15) & ~15 for a in arrays]
-    raw = np.frombuffer(mmap.mmap(-1, max(1, sum(sizes))), np.uint8)
+    try:
+        raw = np.frombuffer(mmap.mmap(-1, max(1, sum(sizes))), np.uint8)
+    except OSError:  # out of maps (vm.max_map_count: two a resident metacell): heap copies, as before
+        return [np.array(a, copy=True) for a in arrays]
     out, at = [], 0
     for a, n in zip(arrays, sizes, strict=True):
         view = raw[at:at + a.nbytes].view(a.dtype).reshape(a.shape)
