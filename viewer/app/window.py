@@ -373,7 +373,9 @@ class ViewerApp:
         if full is None or full == vs or not vs.same_geometry(full) or not self.image.complete:
             return False
         fast = sched.recomposite_s is not None and sched.recomposite_s <= HOLD_RECOMPOSITE_S
-        return fast and time.perf_counter() - sched.changed_at < HOLD_S and sched._recomposites(vs, FULL)
+        # a widget held (a drag): only where coarse re-composites follow it (they replace the image)
+        follows = not sched.hold_full or sched._recomposites(vs, COARSE)
+        return fast and follows and time.perf_counter() - sched.changed_at < HOLD_S and sched._recomposites(vs, FULL)
 
     def _coarse_follows_tf_drag(self, vs: ViewState) -> bool:
         """A transfer-function widget is dragged with the camera still and coarse re-composites of
