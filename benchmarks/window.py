@@ -162,6 +162,7 @@ class Probe:
         self.app.wait()
         shot = self.app.step(capture=True)
         self.frames.append(self.app.frame_times[-1])
+        self.t_frame = time.perf_counter()   # the end of the last frame
         return self.app.view_pixels(shot)
 
     def settle(self, timeout: float = 600.0) -> tuple[np.ndarray, float]:
@@ -186,7 +187,11 @@ class Probe:
                 return view, float("nan")
 
     def exact_after(self, t_event: float) -> float:
-        """Frames until the exact image; seconds from ``t_event`` to the end of the frame showing it."""
+        """Frames until the exact image; seconds from ``t_event`` to the end of the frame showing it
+        (the last frame's, when the exact image was the first change on screen: a frame more would
+        only wait for an event, up to half a second)."""
+        if self.app.full_done and getattr(self, "t_frame", 0.0) > t_event:
+            return self.t_frame - t_event
         self.frame()
         while not self.app.full_done:
             self.frame()
