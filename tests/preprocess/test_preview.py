@@ -7,16 +7,6 @@ import numpy as np
 
 from viewer.preprocess.resample import interpolate_at, preview_max_dim, resample_mesh
 
-PSNR_MIN_DB = 30.0   # over the mesh's pixels; measured 33.5 dB (demo mesh, 3000 cells), 45 dB (Blunt Fin)
-
-
-def _psnr(a: np.ndarray, b: np.ndarray) -> float:
-    a, b = a.astype(float), b.astype(float)
-    m = (a.sum(axis=-1) > 12) | (b.sum(axis=-1) > 12)     # the mesh, not the black around it
-    mse = ((a - b)[m] ** 2).mean()
-    return float("inf") if mse == 0 else 10 * np.log10(255 ** 2 / mse)
-
-
 def test_grid_values_are_the_linear_scalar_and_holes_stay_empty():
     from viewer.preprocess.generate import holed_mesh
 
