@@ -7,6 +7,7 @@ import numpy as np
 
 from viewer.preprocess.resample import interpolate_at, preview_max_dim, resample_mesh
 
+
 def test_grid_values_are_the_linear_scalar_and_holes_stay_empty():
     from viewer.preprocess.generate import holed_mesh
 
