@@ -69,6 +69,18 @@ def test_too_deep_rows_go_to_the_host_path(tmp_path, monkeypatch):
     assert recs == recs0 and np.array_equal(img, img0)
 
 
+def test_bands_start_small_and_grow_for_a_deep_row(tmp_path, monkeypatch):
+    mesh = gen.demo_mesh(3000)
+    cam, tf = _view(mesh, False)
+    assert mir_band.band_start(2 << 30) * mir_band.RECORD.itemsize <= mir_band.BAND_BYTES  # not 1/8 of 2G
+    assert mir_band.band_start(1 << 20) == mir_band.band_records(1 << 20)  # a small budget: its eighth
+    _, img0, recs0, _, _ = _render(mesh, cam, tf, 96, 80, tmp_path / "a", memory=1 << 20)
+    monkeypatch.setattr(mir_band, "band_start", lambda memory: 64)  # fewer than a row holds ...
+    st, img, recs, _, _ = _render(mesh, cam, tf, 96, 80, tmp_path / "b", memory=1 << 20)
+    assert st["mir_sort"] == "band"  # ... but the budget's eighth does: banded, not the host path
+    assert recs == recs0 and np.array_equal(img, img0)
+
+
 def test_a_row_deeper_than_foreseen_grows_the_buffer(tmp_path, monkeypatch):
     mesh = gen.demo_mesh(3000)
     cam, tf = _view(mesh, False)

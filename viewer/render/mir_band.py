@@ -75,9 +75,20 @@ def usable(n_cells: int, memory: int, interp: bool) -> bool:
     return not interp and n_cells > 0 and n_cells * CELL_BYTES <= memory // 4
 
 
+BAND_BYTES = 8 << 20  # a band's record buffer unless a row needs more: bigger bands only sort slower
+# (Blunt Fin 512, the ZSweep section's view: one 256 MB band at --memory 2G sorted in 0.95 s, 8 MB
+# bands in 0.19 s, the same entry)
+
+
 def band_records(memory: int) -> int:
-    """Records a band's buffer holds."""
+    """Records a band's buffer may hold: an eighth of the budget."""
     return max(4096, memory // 8 // RECORD.itemsize)
+
+
+def band_start(memory: int) -> int:
+    """Records a band's buffer holds at first: ``BAND_BYTES`` within :func:`band_records`."""
+    full = band_records(memory)
+    return min(full, max(4096, BAND_BYTES // RECORD.itemsize))
 
 
 def row_estimate(area: np.ndarray, rows: np.ndarray, height: int) -> np.ndarray:
@@ -96,7 +107,7 @@ class BandBuilder:
 
     def __init__(self, runtime: Any, camera: Camera, width: int, height: int, memory: int) -> None:
         self.rt, self.W, self.H = runtime, int(width), int(height)
-        self.cap = band_records(memory)
+        self.cap, self.cap_max = band_start(memory), band_records(memory)
         # a band's pixel tables (counts, first: 4 + 4 bytes) and image (16 bytes) within memory / 16
         self.max_rows = max(1, min(self.H, (memory // 16) // (24 * self.W)))
         mf = opencl().mem_flags
@@ -263,7 +274,13 @@ def build_banded(ugn: Path, key: dict[str, Any], path: Path, camera: Camera, tf:
         check_disk(path.parent, int(b.cum[-1]), factor=1.1)
         meta = {"source": str(Path(ugn).resolve()), "n_cells": r.n_cells,
                 "bounds": r.meta.get("bounds"), "scalar_range": r.meta.get("scalar_range")}
-    if len(b.per_row) and float(b.per_row.max()) > TOO_DEEP * b.cap:
+    deepest = float(b.per_row.max()) if len(b.per_row) else 0.0
+    if deepest > TOO_DEEP * b.cap and deepest <= TOO_DEEP * b.cap_max:  # a deep row: bigger bands
+        while deepest > TOO_DEEP * b.cap:
+            b.cap *= 2
+        b.cap = min(b.cap, b.cap_max)
+        b._records_buffers()
+    if deepest > TOO_DEEP * b.cap:
         raise TooDeep(f"a row expects {b.per_row.max():.0f} records, a band holds {b.cap}")
     writes: list[Future | None] = [None, None]
     wait = 0.0
