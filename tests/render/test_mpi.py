@@ -339,12 +339,19 @@ def test_chunk_lists_equal_the_whole_tile_lists(width, height, tile):
     mesh = demo_mesh(3000)
     cam = Camera.reset_to(mesh.bounds).azimuth(30)
     ev, c4 = eye_vertices(cam, mesh.points, mesh.scalar), mesh.cells.astype(np.int32)
-    ranges, order = Z.bin_cells(cam, ev, c4, tile, width, height), Z.sweep_order(ev, c4)[1]
+    ranges, (front, order) = Z.bin_cells(cam, ev, c4, tile, width, height), Z.sweep_order(ev, c4)
     ntx, nty = -(-width // tile), -(-height // tile)
     cells, offsets = tile_lists(ranges, order, ntx, nty)
     assert (M.tile_weights(ranges, ntx, nty) == np.diff(offsets)).all()
-    lists = M.ChunkLists(ranges, order, ntx)
+    assert np.array_equal(M.cell_fronts(ev, c4), front)
     for ranks in (1, 3, 7):
+        # the cells' bands as the ranks share them (shared_cells): each rank's 1/N, merged
+        cuts = [len(c4) * r // ranks for r in range(ranks + 1)]
+        parts = [M.band_groups(tuple(x[lo:hi] for x in ranges), nty, base=lo) for lo, hi in zip(cuts[:-1], cuts[1:], strict=True)]
+        bands = M.merge_bands(np.concatenate([p[0] for p in parts]), np.stack([p[1] for p in parts]))
+        whole = M.ChunkLists(ranges, front, ntx, nty)._bands()
+        assert all(np.array_equal(x, y) for x, y in zip(bands, whole, strict=True))
+        lists = M.ChunkLists(ranges, front, ntx, nty, bands)
         for a, b in M.chunks_of(ntx * nty, ntx, ranks):
             cc, oo = lists(a, b)
             assert (cc == cells[offsets[a]:offsets[b]]).all() and (oo == offsets[a:b + 1] - offsets[a]).all()
@@ -641,13 +648,11 @@ from viewer.render.stats import RenderStats
 comm = MPI.COMM_WORLD
 rank = comm.Get_rank()
 path, where, who = sys.argv[1], sys.argv[2], int(sys.argv[3])
-if rank == who and where == "setup":  # before this rank's share of the tile estimates
-    import viewer.render.zsweep as Z
-
-    def sweep_order(*a, **k):
+if rank == who and where == "setup":  # in this rank's share of the cells, before the exchange
+    def cell_fronts(*a, **k):
         raise UgviewError("injected failure in the set-up")
 
-    Z.sweep_order = sweep_order
+    M.cell_fronts = cell_fronts
 elif rank == who == 0:  # at its first chunk: its serving thread is answering the others by then
     def chunk_lists(self, a, b):
         raise UgviewError("injected failure while listing")

@@ -27,6 +27,12 @@ def cmd_render_parallel(args: argparse.Namespace, comm: Any) -> int:
     t0 = time.perf_counter()
     install_warning_printer()
     rank = comm.Get_rank()
+    if args.method in (None, "auto", "zsweep", "ooc"):  # as one process: OpenCL starts beside the reading
+        from viewer.render.cl import prewarm
+        from viewer.render.sweep import sweep_kernel
+
+        prewarm(lambda rt: [sweep_kernel(rt, indexed=args.method != "ooc"), sweep_kernel(rt, indexed=False)]
+                [:1 if args.method in ("zsweep", "ooc") else 2])
     M.hosts(comm)
     if rank != 0:
         args.quiet = True  # one progress bar, one summary and one copy of each warning: rank 0's

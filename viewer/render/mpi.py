@@ -23,7 +23,11 @@ many more than ranks, and the ranks take them dynamically:
   whole in memory where the sink streams;
 * every rank reads its input itself: the whole mesh in core (ZSweep), or the
   metacells its tiles need from the same ``.ugc`` (out-of-core ZSweep), on a
-  shared file system.
+  shared file system;
+* in core the set-up is shared, not repeated: each rank finds the fronts, tile ranges
+  and bands of ``1/N`` of the cells and an ``Iallgatherv`` gives every rank the whole
+  (:func:`shared_cells`); no rank sorts the whole mesh by depth, each sorts only the cells of
+  the chunks it gets, as it lists them (:class:`ChunkLists`).
 
 MIR is distributed by :mod:`viewer.render.mpi_mir` (cells split for the projection, rows of
 pixels for the sort and the composite); :func:`render_array` and ``ugview render`` call it.
@@ -650,33 +654,87 @@ def shared_tile_weights(src: Any, ranges: tuple[np.ndarray, ...], ntx: int, nty:
     return total
 
 
+def cell_fronts(eyev: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """Each cell's front-most vertex depth, bitwise as :func:`viewer.render.zsweep.sweep_order`
+    gives it (an exact minimum), without its sort."""
+    z = np.ascontiguousarray(eyev[:, 2])
+    return np.minimum(np.minimum(np.take(z, cells[:, 0]), np.take(z, cells[:, 1])),
+                      np.minimum(np.take(z, cells[:, 2]), np.take(z, cells[:, 3])))
+
+
+def band_groups(ranges: tuple[np.ndarray, ...], n_bands: int, base: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The cells of every band of tiles (ids ``base + i``, ascending), band after band, and the
+    cells of each band (``n_bands``): the (cell, band) pairs of one expansion and one stable sort
+    by band (an empty range meets no band).
+
+    >>> r = (np.array([0, 1, 0]), np.array([0, 0, 0]), np.array([1, 0, 0]), np.array([1, 0, 1]))
+    >>> items, counts = band_groups(r, 2, base=10)
+    >>> items.tolist(), counts.tolist()
+    ([12, 10, 12], [1, 2])
+    """
+    tx0, tx1, ty0, ty1 = ranges
+    span = np.where(tx0 <= tx1, np.maximum(ty1 - ty0 + 1, 0), 0).astype(np.int32)
+    item = np.repeat(np.arange(len(span), dtype=np.int32), span)
+    step = np.arange(len(item), dtype=np.int32)
+    step -= np.take(np.cumsum(span, dtype=np.int32) - span, item)
+    band = np.take(ty0, item) + step
+    by = np.argsort(band.astype(np.uint16) if n_bands < 2**16 else band, kind="stable")
+    items = np.take(item, by)
+    if base:
+        items += np.int32(base)
+    return items, np.bincount(band, minlength=n_bands)[:n_bands].astype(np.int64)
+
+
+def allgather_parts(comm: Any, parts: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
+    """Collective: every rank's 1-D arrays, each concatenated in rank order (``Allgatherv``); and
+    the lengths (ranks, parts). Call it once every rank is known to be there (after :func:`agree`):
+    blocking, so MPI moves the data at once (an ``Iallgatherv`` tested between sleeps took 130 ms
+    for Blunt Fin x8's 30 MB, against a few here), and nobody spins long waiting."""
+    size = comm.Get_size()
+    lens = np.zeros((size, len(parts)), np.int64)
+    comm.Allgather(np.array([len(p) for p in parts], np.int64), lens)
+    out = []
+    for j, p in enumerate(parts):
+        c = lens[:, j]
+        whole = np.empty(int(c.sum()), p.dtype)
+        comm.Allgatherv(np.ascontiguousarray(p), [whole, (c.tolist(), (np.cumsum(c) - c).tolist())])
+        out.append(whole)
+    return out, lens
+
+
+def merge_bands(items: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every rank's :func:`band_groups` (``items`` concatenated in rank order, ``counts`` (ranks,
+    bands)) as one: each band's cells from rank 0's on (ascending, as the ranks' cell ranges are),
+    and the offsets of each band's run."""
+    ends = np.cumsum(counts.ravel()).reshape(counts.shape)
+    starts = ends - counts
+    pieces = [items[starts[r, b]:ends[r, b]] for b in range(counts.shape[1]) for r in range(counts.shape[0])]
+    offsets = np.zeros(counts.shape[1] + 1, np.int64)
+    np.cumsum(counts.sum(axis=0), out=offsets[1:])
+    return (np.concatenate(pieces) if pieces else items[:0]), offsets
+
+
 class ChunkLists:
     """In core, the cells of a chunk's tiles in sweep order, listed when the chunk comes: a rank
-    lists only its own tiles (from the cells of the chunk's band: every band's cells are grouped
-    once, at the first chunk), not the whole image's tile lists that one process sorts. The same
-    cells in the same order as :func:`viewer.render.sweep.tile_lists` gives each tile."""
+    lists only its own tiles, from the cells of the chunk's band (every band's cells, in id order,
+    from :func:`band_groups`), and sorts only those by their fronts: no rank sorts the whole mesh,
+    nor lists the whole image as one process does. The same cells in the same order as
+    :func:`viewer.render.sweep.tile_lists` gives each tile (a stable sort of a band's cells by front,
+    in id order, keeps the whole mesh's sweep order among them)."""
 
-    def __init__(self, ranges: tuple[np.ndarray, ...], order: np.ndarray, ntx: int) -> None:
-        self.sorted = tuple(np.asarray(r)[order] for r in ranges)  # tx0, tx1, ty0, ty1 in sweep order
-        self.order, self.ntx = order, ntx
-        self._by_band: tuple[np.ndarray, np.ndarray] | None = None
+    def __init__(self, ranges: tuple[np.ndarray, ...], front: np.ndarray, ntx: int, nty: int,
+                 bands: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        self.ranges = tuple(np.asarray(r) for r in ranges)  # tx0, tx1, ty0, ty1 by cell id
+        self.front, self.ntx, self.nty = np.asarray(front, np.float32), ntx, nty
+        self._by_band = bands
 
     def _bands(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every band's cells (positions in sweep order, ascending), band after band, and the
-        offsets of each band's run: the (cell, band) pairs of one expansion and one stable sort by
-        band, once (a pass over every cell for each chunk cost more than the tiles' own lists)."""
+        """Every band's cells, band after band, and the offsets of each band's run (once)."""
         if self._by_band is None:
-            tx0, tx1, ty0, ty1 = self.sorted
-            span = np.where(tx0 <= tx1, np.maximum(ty1 - ty0 + 1, 0), 0).astype(np.int32)
-            item = np.repeat(np.arange(len(span), dtype=np.int32), span)
-            rank = np.arange(len(item), dtype=np.int32)
-            rank -= (np.cumsum(span, dtype=np.int32) - span)[item]
-            band = ty0[item] + rank
-            nb = int(band.max()) + 1 if len(band) else 1
-            by = np.argsort(band.astype(np.uint16) if nb < 2**16 else band, kind="stable")
-            offsets = np.zeros(nb + 1, np.int64)
-            np.cumsum(np.bincount(band, minlength=nb), out=offsets[1:])
-            self._by_band = (item[by], offsets)
+            items, counts = band_groups(self.ranges, self.nty)
+            offsets = np.zeros(self.nty + 1, np.int64)
+            np.cumsum(counts, out=offsets[1:])
+            self._by_band = (items, offsets)
         return self._by_band
 
     def _meeting_rows(self, r0: int, r1: int) -> np.ndarray:
@@ -690,7 +748,8 @@ class ChunkLists:
             sel = np.union1d(sel, more)
         return sel
 
-    def _one_band(self, sel: np.ndarray, tx0: np.ndarray, tx1: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
+    @staticmethod
+    def _one_band(sel: np.ndarray, tx0: np.ndarray, tx1: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
         """The chunk's tiles are consecutive columns of one band: the (cell, column) pairs of one
         expansion, one stable sort by column, and the columns' runs are the tiles' lists in order
         (what :func:`viewer.render.sweep.tile_lists` gives, without its rows' expansion and copies)."""
@@ -702,22 +761,25 @@ class ChunkLists:
         by = np.argsort(col.astype(np.uint16) if w < 2**16 else col, kind="stable")
         offsets = np.zeros(w + 1, np.int64)
         np.cumsum(np.bincount(col, minlength=w), out=offsets[1:])
-        return np.take(self.order, np.take(sel, np.take(item, by))), offsets
+        return np.take(sel, np.take(item, by)), offsets
 
     def __call__(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
         """(cells, offsets) of tiles ``a`` to ``b - 1``, offsets relative to the chunk."""
-        from viewer.render.sweep import tile_lists
+        from viewer.render.sweep import argsort_stable, tile_lists
 
         ntx = self.ntx
         r0, r1 = a // ntx, (b - 1) // ntx
         c0, c1 = (a % ntx, (b - 1) % ntx) if r0 == r1 else (0, ntx - 1)
         sel = self._meeting_rows(r0, r1)
-        S = self.sorted
+        R = self.ranges
         # np.take: several times fancy indexing's speed on these gathers; the columns first, the
         # rows only of the cells that meet the chunk's columns
-        tx0, tx1 = np.take(S[0], sel), np.take(S[1], sel)
+        tx0, tx1 = np.take(R[0], sel), np.take(R[1], sel)
         keep = np.flatnonzero((tx0 <= c1) & (tx1 >= c0))
-        sel, tx0, tx1 = np.take(sel, keep), np.take(tx0, keep), np.take(tx1, keep)
+        sel = np.take(sel, keep)
+        by_front = argsort_stable(np.take(self.front, sel))  # sweep order among the chunk's cells
+        keep = np.take(keep, by_front)
+        sel, tx0, tx1 = np.take(sel, by_front), np.take(tx0, keep), np.take(tx1, keep)
         w, h = c1 - c0 + 1, r1 - r0 + 1
         np.clip(tx0, c0, c1, out=tx0)
         np.clip(tx1, c0, c1, out=tx1)
@@ -725,14 +787,13 @@ class ChunkLists:
         tx1 -= c0
         if r0 == r1:  # one band (every chunk but where a band's width is no multiple of the chunk's)
             return self._one_band(sel, tx0, tx1, w)
-        else:
-            ty0, ty1 = np.take(S[2], sel), np.take(S[3], sel)
-            np.clip(ty0, r0, r1, out=ty0)
-            np.clip(ty1, r0, r1, out=ty1)
-            ty0 -= r0
-            ty1 -= r0
+        ty0, ty1 = np.take(R[2], sel), np.take(R[3], sel)
+        np.clip(ty0, r0, r1, out=ty0)
+        np.clip(ty1, r0, r1, out=ty1)
+        ty0 -= r0
+        ty1 -= r0
         lc, loff = tile_lists((tx0, tx1, ty0, ty1), np.arange(len(sel), dtype=np.int32), w, h)
-        cells = np.take(self.order, np.take(sel, lc))
+        cells = np.take(sel, lc)
         parts, offsets = [], [0]
         for t in range(a, b):
             lt = (t // ntx - r0) * w + (t % ntx - c0)
@@ -741,30 +802,71 @@ class ChunkLists:
         return (np.concatenate(parts) if parts else cells[:0]), np.asarray(offsets, np.int64)
 
 
+def shared_cells(src: Any, camera: Any, eyev: np.ndarray, cells4: np.ndarray, tile: int, width: int,
+                 height: int, st: RenderStats | None = None
+                 ) -> tuple[np.ndarray, tuple[np.ndarray, ...], tuple[np.ndarray, np.ndarray]]:
+    """In core, every cell's front, tile range and band, the cells shared among the ranks: each rank
+    computes those of ``1/N`` of the cells (by id) and :func:`allgather_parts` gives every rank the
+    whole (a rank repeating them for the whole mesh cost 2 ranks about 0.3 s each of Blunt Fin x8's
+    2 s). An error in a rank's share is agreed first (collective), so no rank waits in the exchange
+    for one that failed: every rank raises it. Returns (front, ranges, (band cells, band offsets))."""
+    from viewer.render import zsweep as Z
+
+    comm = getattr(src, "comm", None)
+    size = comm.Get_size() if comm is not None else 1
+    rank = comm.Get_rank() if comm is not None else 0
+    m = len(cells4)
+    nty = -(-height // tile)
+    lo, hi = m * rank // size, m * (rank + 1) // size
+    error: BaseException | None = None
+    try:
+        mine = cells4[lo:hi]
+        front = cell_fronts(eyev, mine)
+        ranges = Z.bin_cells(camera, eyev, mine, tile, width, height)
+        items, counts = band_groups(ranges, nty, base=lo)
+    except Exception as e:  # noqa: BLE001 - agreed below
+        if size == 1:
+            raise
+        error = e
+    if size == 1:
+        offsets = np.zeros(nty + 1, np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        return front, ranges, (items, offsets)
+    t0 = time.perf_counter()
+    msg = agree(comm, error)
+    if msg is not None:
+        raise UgviewError(msg)
+    parts, _ = allgather_parts(comm, [front, *ranges, items, np.ascontiguousarray(counts, np.int64)])
+    front, tx0, tx1, ty0, ty1, items, counts = parts
+    bands = merge_bands(items, counts.reshape(size, nty))
+    if st is not None:  # the exchange, waiting for the slowest rank's share included
+        st["exchange_seconds"] = time.perf_counter() - t0
+    return front, (tx0, tx1, ty0, ty1), bands
+
+
 def _zsweep_rank(mesh: Any, camera: Any, tf: Any, width: int, height: int, tile: int, memory: int,
                  src: _Source, st: RenderStats, cancel: Any, rt: Any) -> None:
-    """In-core ZSweep of the chunks this rank gets: render_zsweep's eye space, sweep order and
-    binning, then each chunk's tiles listed (:class:`ChunkLists`) and swept in one launch."""
-    from concurrent.futures import ThreadPoolExecutor
-
+    """In-core ZSweep of the chunks this rank gets: render_zsweep's eye space, the cells' fronts,
+    tile ranges and bands shared among the ranks (:func:`shared_cells`), then each chunk's tiles
+    listed in sweep order (:class:`ChunkLists`) and swept in one launch."""
     from viewer.render import zsweep as Z
     from viewer.render.sweep import eye_vertices, sweep_tiles
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     eyev = eye_vertices(camera, mesh.points, mesh.scalar)
     cells4 = mesh.cells if mesh.cells.dtype == np.int32 else mesh.cells.astype(np.int32)
-    with ThreadPoolExecutor(1) as pool:
-        binned = pool.submit(Z.bin_cells, camera, eyev, cells4, tile, width, height)
-        front, order = Z.sweep_order(eyev, cells4)
-        ranges = binned.result()
+    front, ranges, bands = shared_cells(src, camera, eyev, cells4, tile, width, height, st)
     ntx, nty = -(-width // tile), -(-height // tile)
+    tw = time.perf_counter()
     weights = shared_tile_weights(src, ranges, ntx, nty)
+    st["weights_seconds"] = time.perf_counter() - tw
     if src.master is not None and weights is not None:
         src.master.set_weights(weights)
-    lists = ChunkLists(ranges, order, ntx)
+    lists = ChunkLists(ranges, front, ntx, nty, bands)
     tiles = src.tiles
     listed = [0]
     st["setup_seconds"] = time.perf_counter() - t0
+    st["setup_cpu_seconds"] = time.process_time() - c0  # no kernel runs yet: this rank's set-up work
     st["list_seconds"] = 0.0
 
     def launches() -> Iterator[tuple]:
@@ -940,6 +1042,8 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
              "cpu_seconds": round(time.process_time() - cpu_render, 4), "tiles": src.count,
              "wait_seconds": round(src.waited[0], 4), "setup_seconds": round(float(st.get("setup_seconds", 0.0)), 4),
              "list_seconds": round(float(st.get("list_seconds", 0.0)), 4),
+             **{k: round(float(st[k]), 4) for k in ("setup_cpu_seconds", "exchange_seconds", "weights_seconds")
+                if k in st},
              "kernel_seconds": round(float(st.get("kernel_seconds", 0.0)), 4),
              "cells_read": int(st.get("cells_read", 0)), "bytes_read": int(st.bytes_read),
              "peak_rss_mb": round(peak_rss_mb(), 1)}
