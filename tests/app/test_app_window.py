@@ -192,6 +192,30 @@ def test_dragging_an_opacity_point_recomposites_the_cached_mir_view(app):
     assert ("coarse", "mir re-composite") in seen and seen[-1] == ("full", "mir re-composite")
 
 
+def test_a_double_click_adds_a_point_whose_full_image_starts_before_the_mouse_up(app):
+    """The second press of a double-click adds the point: one edit, not a drag, so its full
+    re-composite starts at once instead of coarse images held until the mouse-up."""
+    import glfw
+
+    settle(app)
+    editor = app.panels.tf_editor
+    x, y, w, h = editor.plot_rect
+    n0 = len(app.tf.opacity)
+    app.on_cursor_pos(None, x + 0.35 * w, y + 0.5 * h)
+    frames(app)
+    app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.PRESS, 0)
+    app.step()
+    app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.RELEASE, 0)
+    app.step()
+    app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.PRESS, 0)
+    app.step()                                       # the mouse is still down
+    assert len(app.tf.opacity) == n0 + 1
+    assert editor.discrete_edit and not app.scheduler.hold_full
+    app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.RELEASE, 0)
+    shot = settle(app)
+    assert np.abs(shot - offline(app)).max() <= 1
+
+
 def test_edits_with_a_still_camera_never_reproject(app):
     """Pointer on the TF editor: the MIR views are built ahead once; every edit after is a composite."""
     from viewer.app import tf_edit

@@ -36,6 +36,7 @@ class TFEditor:
     """State of the editor widgets; :meth:`draw` is called inside the side panel."""
 
     def __init__(self, model: ViewerModel, scene: Scene, fields: FieldCatalog | None = None) -> None:
+        self.discrete_edit = False  # a point added or removed this frame (not a drag); the window resets it
         self.model = model
         self.scene = scene
         self.fields = fields   # the histogram follows the field and step shown
@@ -148,9 +149,11 @@ class TFEditor:
                 remove = i
         if remove is not None:
             new = tf_edit.remove_opacity_point(new, remove)
+            self.discrete_edit = True
         elif implot.is_plot_hovered() and not any_hovered and imgui.is_mouse_double_clicked(0):
             m = implot.get_plot_mouse_pos()
             new = tf_edit.add_opacity_point(new, m.x, m.y)
+            self.discrete_edit = True
         self.set_tf(new)
 
     def _colour_bar(self) -> None:

@@ -329,10 +329,13 @@ class ViewerApp:
         io.delta_time = max(now - getattr(self, "_t_last", now - 1 / 60), 1e-4)
         self._t_last = now
         imgui.new_frame()
+        self.panels.tf_editor.discrete_edit = False
         self.panels.draw()
         # a widget being dragged (an opacity point, a slider): coarse images follow, the full one
-        # waits for the mouse-up (a full composite cannot be interrupted half-way)
-        self.scheduler.hold_full = imgui.is_any_item_active() and imgui.is_mouse_down(0)
+        # waits for the mouse-up (a full composite cannot be interrupted half-way); a point added or
+        # removed this frame (a double-click's second press) is one edit: its full image at once
+        self.scheduler.hold_full = imgui.is_any_item_active() and imgui.is_mouse_down(0) \
+            and not self.panels.tf_editor.discrete_edit
         # an edit made by a widget in this frame (a TF point released, a preset picked) starts its
         # render now, not a frame later
         self.scheduler.set_view(self.view_state())
