@@ -153,25 +153,30 @@ def test_device_radix_sort_is_the_host_order_ties_included():
     assert not dev.append(r[:200])  # over its capacity: refused, nothing added
 
 
+def _mir_entry(mesh, cam, tf, cache, variant):  # noqa: ANN001, ANN202
+    """(image, the entry's records, where they were sorted) of an 80 x 64 MIR render on ``variant``."""
+    from viewer.render.mir import render_mir
+    from viewer.render.mir_cache import MirEntry
+
+    st: dict = {}
+    view = render_mir(mesh, cam, tf, 80, 64, cache_dir=cache, stats=st, progress=False,
+                      runtime=clmod.get_runtime(variant=variant))
+    with MirEntry(view.path) as e:
+        out = (view.image.copy(), e.read(0, e.n_records), st["mir_sort"])
+    view.close()
+    return out
+
+
 @pytest.mark.parametrize("headroom", [1.3, 0.2], ids=["fits", "outgrows-the-estimate"])
 def test_mir_sorted_on_the_device_writes_the_host_entry(headroom, tmp_path, monkeypatch):
     from viewer.render import mir_sort
-    from viewer.render.mir import render_mir
-    from viewer.render.mir_cache import MirEntry
 
     monkeypatch.setattr(mir_sort, "HEADROOM", headroom)
     monkeypatch.setenv("UGVIEW_MIR_BANDS", "0")  # the sort paths; the banded build is tested below
     m = demo_mesh(4000)
     cam = Camera.reset_to(m.bounds).azimuth(30).elevation(20)
     tf = TransferFunction.default(m.scalar_range, m.bounds)
-    out = {}
-    for variant in ("cpu", "gpu"):
-        st: dict = {}
-        view = render_mir(m, cam, tf, 80, 64, cache_dir=tmp_path / variant, stats=st, progress=False,
-                          runtime=clmod.get_runtime(variant=variant))
-        with MirEntry(view.path) as e:
-            out[variant] = (view.image.copy(), e.read(0, e.n_records), st["mir_sort"])
-        view.close()
+    out = {variant: _mir_entry(m, cam, tf, tmp_path / variant, variant) for variant in ("cpu", "gpu")}
     assert out["cpu"][2] == "host"
     assert out["gpu"][2] == ("device" if headroom > 1 else "host")
     assert np.array_equal(out["cpu"][1], out["gpu"][1])  # the same entry, bit for bit
@@ -179,21 +184,13 @@ def test_mir_sorted_on_the_device_writes_the_host_entry(headroom, tmp_path, monk
 
 
 def test_mir_banded_build_writes_the_host_entry_on_both_variants(tmp_path, monkeypatch):
-    from viewer.render.mir import render_mir
-    from viewer.render.mir_cache import MirEntry
-
     m = demo_mesh(4000)
     cam = Camera.reset_to(m.bounds).azimuth(30).elevation(20)
     tf = TransferFunction.default(m.scalar_range, m.bounds)
     out = {}
     for name, variant, bands in (("host", "cpu", "0"), ("cpu", "cpu", "1"), ("gpu", "gpu", "1")):
         monkeypatch.setenv("UGVIEW_MIR_BANDS", bands)
-        st: dict = {}
-        view = render_mir(m, cam, tf, 80, 64, cache_dir=tmp_path / name, stats=st, progress=False,
-                          runtime=clmod.get_runtime(variant=variant))
-        with MirEntry(view.path) as e:
-            out[name] = (view.image.copy(), e.read(0, e.n_records), st["mir_sort"])
-        view.close()
+        out[name] = _mir_entry(m, cam, tf, tmp_path / name, variant)
     assert out["host"][2] == "host" and out["cpu"][2] == "band" and out["gpu"][2] == "band"
     for name in ("cpu", "gpu"):
         assert np.array_equal(out[name][1], out["host"][1])  # the same entry, bit for bit

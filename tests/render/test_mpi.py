@@ -215,6 +215,24 @@ def _rank_pids(root: int) -> dict[int, int]:
     return out
 
 
+def _kill_rank_once(proc: subprocess.Popen, folder: Path, tag: str, victim: int, timeout: float,
+                    after: float = 0.0) -> int:
+    """SIGKILL rank ``victim`` of the job ``proc`` once a file named with ``tag`` shows in ``folder``
+    (``after`` seconds later); the job's exit status."""
+    t0 = time.monotonic()
+    try:
+        while not any(tag in p.name for p in folder.iterdir()):
+            assert proc.poll() is None and time.monotonic() - t0 < timeout, proc.communicate()
+            time.sleep(0.02)
+        time.sleep(after)
+        os.kill(_rank_pids(proc.pid)[victim], signal.SIGKILL)
+        return proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+
+
 @needs_mpi
 @pytest.mark.parametrize("victim", [1, 0])
 def test_killed_rank_ends_the_job_and_leaves_nothing(inputs, tmp_path, victim):
@@ -224,18 +242,7 @@ def test_killed_rank_ends_the_job_and_leaves_nothing(inputs, tmp_path, victim):
     proc = subprocess.Popen([MPIEXEC, "-n", "2", *ugview(), "render", str(inputs[name] / f"{name}.ugm"),
                              "--method", "zsweep", "--size", "1024x1024", "--tile", "8", "-o", str(out),
                              "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env())
-    t0 = time.monotonic()
-    try:
-        while not any(".ugtmp-" in p.name for p in tmp_path.iterdir()):  # the render has begun
-            assert proc.poll() is None and time.monotonic() - t0 < 60, proc.communicate()
-            time.sleep(0.02)
-        pids = _rank_pids(proc.pid)
-        os.kill(pids[victim], signal.SIGKILL)
-        rc = proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.communicate()
+    rc = _kill_rank_once(proc, tmp_path, ".ugtmp-", victim, timeout=60)  # once the render has begun
     assert rc != 0
     deadline = time.monotonic() + 10  # the watcher removes rank 0's temporary once rank 0 is gone
     while list(tmp_path.iterdir()) and time.monotonic() < deadline:
@@ -589,19 +596,7 @@ def test_mir_killed_rank_ends_the_job_and_leaves_nothing(inputs, tmp_path, victi
     proc = subprocess.Popen([MPIEXEC, "-n", "2", *ugview(), "render", str(src), "--method", "mir", "--size",
                              "1024x1024", "--memory", "8M", "--cache", str(cache), "-o", str(outdir / "o.png"),
                              "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env())
-    t0 = time.monotonic()
-    try:
-        while not any(TMP_TAG in p.name for p in cache.iterdir()):  # the build has begun
-            assert proc.poll() is None and time.monotonic() - t0 < 90, proc.communicate()
-            time.sleep(0.02)
-        time.sleep(0.2)
-        pids = _rank_pids(proc.pid)
-        os.kill(pids[victim], signal.SIGKILL)
-        rc = proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.communicate()
+    rc = _kill_rank_once(proc, cache, TMP_TAG, victim, timeout=90, after=0.2)  # once the build has begun
     assert rc != 0
 
     def left() -> list[str]:
