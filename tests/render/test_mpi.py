@@ -359,9 +359,14 @@ def test_chunk_lists_equal_the_whole_tile_lists(width, height, tile):
         whole = M.ChunkLists(ranges, front, ntx, nty)._bands()
         assert all(np.array_equal(x, y) for x, y in zip(bands, whole, strict=True))
         lists = M.ChunkLists(ranges, front, ntx, nty, bands)
-        for a, b in M.chunks_of(ntx * nty, ntx, ranks):
-            cc, oo = lists(a, b)
+        for a, b in M.chunks_of(ntx * nty, ntx, ranks) + [(r * ntx, min((r + 1) * ntx, ntx * nty)) for r in range(nty)]:
+            cc, oo = lists(a, b)  # the chunks of tiles within bands, and whole bands (band_chunks)
             assert (cc == cells[offsets[a]:offsets[b]]).all() and (oo == offsets[a:b + 1] - offsets[a]).all()
+        # the whole-band dispatch's estimate: each rank's cells listed per band, summed
+        per_band = sum(M.band_weights(tuple(x[lo:hi] for x in ranges), nty) for lo, hi in zip(cuts[:-1], cuts[1:], strict=True))
+        assert (per_band == np.diff(offsets[::ntx])).all()
+    whole_bands = M.band_chunks(ntx * nty, ntx, 1)
+    assert whole_bands is None or whole_bands == [(r * ntx, (r + 1) * ntx) for r in range(nty)]
 
 
 # -------------------------------------------------------------------- MIR

@@ -80,6 +80,7 @@ from viewer.render.stats import RenderStats
 MAX_CHUNK = 16        # tiles in a chunk at most
 CHUNKS_PER_RANK = 8   # chunks a rank at least (dynamic balance near the end of the image)
 REQUESTS_AHEAD = 2    # requests a worker keeps in flight
+BANDS_PER_RANK = 8    # in core: whole bands are the chunks while there are at least this many a rank
 TAG_REQ, TAG_WORK, TAG_TILE, TAG_ERR, TAG_DONE, TAG_WEIGHTS = 11, 12, 13, 14, 15, 16
 # variables a launcher sets: the job's size where known, else only that it is an MPI launch
 SIZE_VARS = ("PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MV2_COMM_WORLD_SIZE")
@@ -305,6 +306,38 @@ def window_bands(width: int, tile: int, n_bands: int, memory: int) -> int:
     return int(max(2, min(n_bands, (memory // 8) // max(1, band))))
 
 
+def band_chunks(n_tiles: int, ntx: int, ranks: int) -> list[tuple[int, int]] | None:
+    """In core, the chunks when the image has at least :data:`BANDS_PER_RANK` bands a rank: every
+    band of tiles is one chunk (one launch, its cells listed and sorted once, its cost known from the
+    set-up's exchange without a per-tile estimate: :func:`band_weights`); else None (chunks of
+    tiles within bands, :func:`chunks_by_weight`).
+
+    >>> band_chunks(1024, 32, 2)[:2], band_chunks(1024, 32, 8)
+    ([(0, 32), (32, 64)], None)
+    """
+    n_bands = -(-n_tiles // ntx)
+    if n_bands < BANDS_PER_RANK * ranks:
+        return None
+    return [(a, min(a + ntx, n_tiles)) for a in range(0, n_tiles, ntx)]
+
+
+def band_weights(ranges: tuple[np.ndarray, ...], nty: int) -> np.ndarray:
+    """The cells listed per band of tiles (a cell counts once for each tile it meets: the sum of
+    :func:`tile_weights` over the band's tiles), from the cells' tile ranges by a difference array
+    over the bands: two bincounts, no expansion.
+
+    >>> r = (np.array([0, 1, 0]), np.array([1, 0, 0]), np.array([0, 0, 1]), np.array([1, 0, 1]))
+    >>> band_weights(r, 2).tolist()
+    [2, 3]
+    """
+    tx0, tx1, ty0, ty1 = ranges
+    w = np.maximum(np.asarray(tx1, np.int64) - tx0 + 1, 0)
+    w[np.asarray(ty0) > np.asarray(ty1)] = 0
+    d = np.bincount(ty0, weights=w, minlength=nty + 1)[:nty + 1]
+    d[:nty + 1] -= np.bincount(np.asarray(ty1, np.int64) + 1, weights=w, minlength=nty + 1)[:nty + 1]
+    return np.rint(np.cumsum(d[:nty])).astype(np.int64)
+
+
 class Master:
     """Rank 0's side of the farm: hands out chunks, gathers tiles, streams complete bands to ``sink``."""
 
@@ -335,6 +368,7 @@ class Master:
         self._thread: threading.Thread | None = None
         self._halt = threading.Event()
         self.serve_error: BaseException | None = None
+        self.serve_cpu = 0.0  # the serving thread's CPU seconds
 
     # --------------------------------------------------------- dispatch
     def _band_of(self, t: int) -> int:
@@ -346,9 +380,17 @@ class Master:
         if self.next:  # chunks already handed out keep their cut
             raise RuntimeError("set_weights after the dispatch began")
         w = np.asarray(weights, np.float64)
-        self.chunks = chunks_by_weight(w, self.ntx, self.comm.Get_size())
+        chunks = chunks_by_weight(w, self.ntx, self.comm.Get_size())
+        self.set_chunks(chunks, [float(w[a:b].sum()) + (b - a) for a, b in chunks])
+
+    def set_chunks(self, chunks: list[tuple[int, int]], cost: list[float]) -> None:
+        """Chunks and their estimated costs given (in core, whole bands: :func:`band_chunks`): the
+        heaviest within the window goes first, as after :meth:`set_weights`."""
+        if self.next:
+            raise RuntimeError("set_chunks after the dispatch began")
+        self.chunks = list(chunks)
         self.order = list(range(len(self.chunks)))
-        self.cost = [float(w[a:b].sum()) + (b - a) for a, b in self.chunks]
+        self.cost = [float(c) for c in cost]
 
     def take(self) -> tuple[int, int] | None | Literal[False]:
         """The next chunk, None when none is left (or after an error), False when the window is full.
@@ -422,6 +464,7 @@ class Master:
 
     def _serve(self) -> None:
         delay = 1e-4
+        c0 = time.thread_time()
         try:
             while not self._halt.is_set():
                 with self.lock:
@@ -432,6 +475,8 @@ class Master:
             self.serve_error = e
             with self.lock:
                 self.stop()
+        finally:
+            self.serve_cpu += time.thread_time() - c0
 
     def stop_serving(self) -> None:
         """End the serving thread (before :meth:`finish`, which serves on the calling thread)."""
@@ -804,12 +849,13 @@ class ChunkLists:
 
 def shared_cells(src: Any, camera: Any, eyev: np.ndarray, cells4: np.ndarray, tile: int, width: int,
                  height: int, st: RenderStats | None = None
-                 ) -> tuple[np.ndarray, tuple[np.ndarray, ...], tuple[np.ndarray, np.ndarray]]:
+                 ) -> tuple[np.ndarray, tuple[np.ndarray, ...], tuple[np.ndarray, np.ndarray], np.ndarray]:
     """In core, every cell's front, tile range and band, the cells shared among the ranks: each rank
     computes those of ``1/N`` of the cells (by id) and :func:`allgather_parts` gives every rank the
     whole (a rank repeating them for the whole mesh cost 2 ranks about 0.3 s each of Blunt Fin x8's
     2 s). An error in a rank's share is agreed first (collective), so no rank waits in the exchange
-    for one that failed: every rank raises it. Returns (front, ranges, (band cells, band offsets))."""
+    for one that failed: every rank raises it. Returns (front, ranges, (band cells, band offsets),
+    cells listed per band (:func:`band_weights`, the in-core dispatch's estimate))."""
     from viewer.render import zsweep as Z
 
     comm = getattr(src, "comm", None)
@@ -819,11 +865,13 @@ def shared_cells(src: Any, camera: Any, eyev: np.ndarray, cells4: np.ndarray, ti
     nty = -(-height // tile)
     lo, hi = m * rank // size, m * (rank + 1) // size
     error: BaseException | None = None
+    c0 = time.process_time()
     try:
         mine = cells4[lo:hi]
         front = cell_fronts(eyev, mine)
         ranges = Z.bin_cells(camera, eyev, mine, tile, width, height)
         items, counts = band_groups(ranges, nty, base=lo)
+        bw = band_weights(ranges, nty)
     except Exception as e:  # noqa: BLE001 - agreed below
         if size == 1:
             raise
@@ -831,17 +879,20 @@ def shared_cells(src: Any, camera: Any, eyev: np.ndarray, cells4: np.ndarray, ti
     if size == 1:
         offsets = np.zeros(nty + 1, np.int64)
         np.cumsum(counts, out=offsets[1:])
-        return front, ranges, (items, offsets)
-    t0 = time.perf_counter()
+        return front, ranges, (items, offsets), bw
+    t0, c1 = time.perf_counter(), time.process_time()
+    if st is not None:
+        st["share_cpu_seconds"] = c1 - c0
     msg = agree(comm, error)
     if msg is not None:
         raise UgviewError(msg)
-    parts, _ = allgather_parts(comm, [front, *ranges, items, np.ascontiguousarray(counts, np.int64)])
-    front, tx0, tx1, ty0, ty1, items, counts = parts
+    parts, _ = allgather_parts(comm, [front, *ranges, items, np.ascontiguousarray(counts, np.int64), bw])
+    front, tx0, tx1, ty0, ty1, items, counts, bw = parts
     bands = merge_bands(items, counts.reshape(size, nty))
     if st is not None:  # the exchange, waiting for the slowest rank's share included
         st["exchange_seconds"] = time.perf_counter() - t0
-    return front, (tx0, tx1, ty0, ty1), bands
+        st["exchange_cpu_seconds"] = time.process_time() - c1
+    return front, (tx0, tx1, ty0, ty1), bands, bw.reshape(size, nty).sum(axis=0)
 
 
 def _zsweep_rank(mesh: Any, camera: Any, tf: Any, width: int, height: int, tile: int, memory: int,
@@ -855,25 +906,34 @@ def _zsweep_rank(mesh: Any, camera: Any, tf: Any, width: int, height: int, tile:
     t0, c0 = time.perf_counter(), time.process_time()
     eyev = eye_vertices(camera, mesh.points, mesh.scalar)
     cells4 = mesh.cells if mesh.cells.dtype == np.int32 else mesh.cells.astype(np.int32)
-    front, ranges, bands = shared_cells(src, camera, eyev, cells4, tile, width, height, st)
+    st["eye_cpu_seconds"] = time.process_time() - c0
+    front, ranges, bands, per_band = shared_cells(src, camera, eyev, cells4, tile, width, height, st)
     ntx, nty = -(-width // tile), -(-height // tile)
-    tw = time.perf_counter()
-    weights = shared_tile_weights(src, ranges, ntx, nty)
-    st["weights_seconds"] = time.perf_counter() - tw
-    if src.master is not None and weights is not None:
-        src.master.set_weights(weights)
-    lists = ChunkLists(ranges, front, ntx, nty, bands)
     tiles = src.tiles
+    comm = getattr(src, "comm", None)
+    whole = band_chunks(len(tiles), ntx, comm.Get_size() if comm is not None else 1)
+    if whole is not None:  # whole bands: their costs are known on every rank from the exchange
+        if src.master is not None:
+            src.master.set_chunks(whole, [float(per_band[a // ntx]) + (b - a) for a, b in whole])
+    else:  # chunks within bands: each tile's estimate, summed on rank 0
+        tw, cw = time.perf_counter(), time.process_time()
+        weights = shared_tile_weights(src, ranges, ntx, nty)
+        st["weights_seconds"] = time.perf_counter() - tw
+        st["weights_cpu_seconds"] = time.process_time() - cw
+        if src.master is not None and weights is not None:
+            src.master.set_weights(weights)
+    lists = ChunkLists(ranges, front, ntx, nty, bands)
     listed = [0]
     st["setup_seconds"] = time.perf_counter() - t0
     st["setup_cpu_seconds"] = time.process_time() - c0  # no kernel runs yet: this rank's set-up work
-    st["list_seconds"] = 0.0
+    st["list_seconds"] = st["list_cpu_seconds"] = 0.0
 
     def launches() -> Iterator[tuple]:
         for a, b in src.chunks():
-            tl = time.perf_counter()
+            tl, cl = time.perf_counter(), time.process_time()
             cells, offsets = lists(a, b)
             st["list_seconds"] += time.perf_counter() - tl
+            st["list_cpu_seconds"] += time.process_time() - cl
             listed[0] += len(cells)
             yield tiles[a:b], cells, offsets
 
@@ -951,6 +1011,19 @@ def ooc_weights(lists: list[np.ndarray], index: np.ndarray) -> np.ndarray:
     return np.array([n[np.asarray(k, np.int64)].sum() for k in lists])
 
 
+def _rusage() -> Any:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF)
+
+
+def _rusage_since(ru0: Any) -> dict[str, float]:
+    """This process's system CPU seconds and minor page faults since ``ru0`` (fresh pages that the
+    kernel zeroes: with glibc's mmap threshold at 1 MiB every big temporary is some)."""
+    ru = _rusage()
+    return {"sys_cpu_seconds": round(ru.ru_stime - ru0.ru_stime, 4), "minor_faults": int(ru.ru_minflt - ru0.ru_minflt)}
+
+
 def peak_rss_mb() -> float:
     import resource
 
@@ -1007,6 +1080,7 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
     barrier(comm)
     t_render = time.perf_counter()
     cpu_render = time.process_time()
+    ru0 = _rusage()
     error: BaseException | None = None
     try:
         if method == "zsweep":
@@ -1028,6 +1102,7 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
         except BaseException as e:  # noqa: BLE001 - agreed below
             error = error or e
         error = error or master.sink_error or master.serve_error
+        st["serve_cpu_seconds"] = master.serve_cpu
     else:
         w = src.worker
         assert w is not None
@@ -1042,8 +1117,11 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
              "cpu_seconds": round(time.process_time() - cpu_render, 4), "tiles": src.count,
              "wait_seconds": round(src.waited[0], 4), "setup_seconds": round(float(st.get("setup_seconds", 0.0)), 4),
              "list_seconds": round(float(st.get("list_seconds", 0.0)), 4),
-             **{k: round(float(st[k]), 4) for k in ("setup_cpu_seconds", "exchange_seconds", "weights_seconds")
+             **{k: round(float(st[k]), 4) for k in ("setup_cpu_seconds", "exchange_seconds", "weights_seconds", "eye_cpu_seconds",
+                                   "share_cpu_seconds", "exchange_cpu_seconds", "weights_cpu_seconds",
+                                   "list_cpu_seconds", "serve_cpu_seconds")
                 if k in st},
+             **_rusage_since(ru0),
              "kernel_seconds": round(float(st.get("kernel_seconds", 0.0)), 4),
              "cells_read": int(st.get("cells_read", 0)), "bytes_read": int(st.bytes_read),
              "peak_rss_mb": round(peak_rss_mb(), 1)}
