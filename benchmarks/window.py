@@ -147,6 +147,7 @@ class Probe:
     def __init__(self, app) -> None:  # noqa: ANN001 - ViewerApp
         self.app = app
         self.frames: list[float] = []
+        self.phases: list[dict] = []   # each frame's parts (ViewerApp.phases): wall and GL-thread CPU
         self.shown: list[str] = []   # what the first changed frame of each event showed
 
     def inject(self, fn, *args) -> float:  # noqa: ANN001 - a GLFW callback
@@ -162,6 +163,7 @@ class Probe:
         self.app.wait()
         shot = self.app.step(capture=True)
         self.frames.append(self.app.frame_times[-1])
+        self.phases.append(dict(self.app.phases.frames[-1], drawn=self.app.frame_drawn))
         self.t_frame = time.perf_counter()   # the end of the last frame
         return self.app.view_pixels(shot)
 
@@ -210,6 +212,7 @@ def gesture_drag(p: Probe, start: tuple[float, float], step: tuple[float, float]
     p.inject(app.on_mouse_button, button, glfw.PRESS, 0)
     before = p.frame()
     p.frames.clear()
+    p.phases.clear()
     lat = []
     x, y = start
     for _ in range(moves):
@@ -219,7 +222,7 @@ def gesture_drag(p: Probe, start: tuple[float, float], step: tuple[float, float]
         lat.append(dt)
     t = p.inject(app.on_mouse_button, button, glfw.RELEASE, 0)
     exact = p.exact_after(t)
-    return {"latency": lat, "ui": list(p.frames), "exact": exact, "exact_all": [exact]}
+    return {"latency": lat, "ui": list(p.frames), "phases": list(p.phases), "exact": exact, "exact_all": [exact]}
 
 
 def gesture_repeat(p: Probe, act, n: int, each: bool, on_exact=None) -> dict:  # noqa: ANN001
@@ -229,6 +232,7 @@ def gesture_repeat(p: Probe, act, n: int, each: bool, on_exact=None) -> dict:  #
     lat, exact = [], []
     before, _ = p.settle()
     p.frames.clear()
+    p.phases.clear()
     for k in range(n):
         t = act(k)
         before, dt = p.until_changed(before, t)
@@ -242,7 +246,8 @@ def gesture_repeat(p: Probe, act, n: int, each: bool, on_exact=None) -> dict:  #
             t_end = time.perf_counter() + 0.25
             while time.perf_counter() < t_end:
                 before = p.frame()
-    return {"latency": lat, "ui": list(p.frames), "exact": float(np.median(exact)), "exact_all": exact}
+    return {"latency": lat, "ui": list(p.frames), "phases": list(p.phases), "exact": float(np.median(exact)),
+            "exact_all": exact}
 
 
 def _split(trace: list[tuple[float, str]], t_event: float, t_exact: float) -> tuple[float, float, float] | None:
@@ -264,6 +269,32 @@ def _split(trace: list[tuple[float, str]], t_event: float, t_exact: float) -> tu
     if start is None or rendered is None or posted is None:
         return None
     return start - t_event, posted - start, t_exact - posted
+
+
+PARTS = ("events", "results", "schedule", "panels", "imgui", "preview", "draw", "finish", "swap")
+
+
+def phase_summary(name: str, phases: list[dict], long_ms: float = 33.0) -> str:
+    """One gesture's frames by part (ViewerApp.phases): the median wall ms of each part and its share
+    of the median frame, the GL thread's CPU share of all frames' wall, and each frame over
+    ``long_ms``: its parts over 2 ms as wall/CPU ms (wall minus CPU: the GL thread waited, for the
+    GIL, the OS or llvmpipe's rasterizer threads)."""
+    if not phases:
+        return f"{name}: no frames"
+    tot = np.array([f["total"] for f in phases]) * 1000
+    med = {k: float(np.median([f.get(k, (0.0, 0.0))[0] for f in phases])) * 1000 for k in PARTS}
+    frame_med = float(np.median(tot[:, 0]))
+    parts = ", ".join(f"{k} {v:.1f}" for k, v in med.items() if v >= 0.05)
+    drawn = sum(bool(f.get("drawn", True)) for f in phases)
+    out = [f"{name}: {len(phases)} frames ({drawn} drawn), median {frame_med:.1f} ms (GL-thread CPU {tot[:, 1].sum() / max(tot[:, 0].sum(), 1e-9):.0%} "
+           f"of the wall); median ms by part: {parts}"]
+    for f in phases:
+        w, c = f["total"]
+        if w * 1000 > long_ms:
+            big = sorted(((k, v) for k, v in f.items() if k in PARTS), key=lambda kv: -kv[1][0])
+            desc = ", ".join(f"{k} {v[0] * 1000:.1f}/{v[1] * 1000:.1f}" for k, v in big if v[0] * 1000 >= 2.0)
+            out.append(f"  long frame {w * 1000:.1f} ms (CPU {c * 1000:.1f}): {desc}")
+    return "\n".join(out)
 
 
 def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0,
@@ -376,6 +407,7 @@ def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0,
         app.close()
     out = []
     for name, r in rows:
+        print(phase_summary(f"{label}, {name}", r.get("phases", [])), file=sys.stderr, flush=True)
         lat = np.array(r["latency"]) * 1000
         ui = np.array(r["ui"]) * 1000
         shown = max(set(r["shown"]), key=r["shown"].count) if r["shown"] else "n/a"

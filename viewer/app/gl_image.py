@@ -34,6 +34,7 @@ class GLImage:
         self.has_coarse = False
         self.tiles = 0
         self.stale = True   # the full texture holds no tile of the current image (see clear_full)
+        self.version = 0   # bumped by every change of what draw() shows (the window skips unchanged frames)
 
     def resize(self, width: int, height: int) -> None:
         """New full-resolution textures (cleared); the coarse image is kept, it is stretched."""
@@ -48,6 +49,7 @@ class GLImage:
         self.fbo = self.ctx.framebuffer(color_attachments=[self.full])
         self.size = (width, height)
         self.clear_full()
+        self.version += 1
 
     def clear_full(self) -> None:
         """Forget the full-resolution tiles (a new camera): the coarse image shows again.
@@ -59,6 +61,7 @@ class GLImage:
         self.stale = True
         self.tiles = 0
         self.covered = 0
+        self.version += 1
 
     @property
     def complete(self) -> bool:
@@ -77,9 +80,10 @@ class GLImage:
         if self.stale and (x0, y0, tw, th) != (0, 0, w, h):
             self.full.write(bytes(w * h * 4))   # a first tile of a new image: the rest not covered
         self.stale = False
-        self.full.write(block.tobytes(), viewport=(x0, y0, tw, th))
+        self.full.write(block, viewport=(x0, y0, tw, th))   # the array's buffer: no bytes copy
         self.tiles += 1
         self.covered += tw * th
+        self.version += 1
 
     def set_coarse(self, image: np.ndarray) -> None:
         """Replace the coarse preview (any size; drawn stretched over the view)."""
@@ -90,8 +94,9 @@ class GLImage:
             self.coarse = self.ctx.texture((w, h), 4)
             self.coarse.filter = (moderngl.LINEAR, moderngl.LINEAR)
             self.coarse.repeat_x = self.coarse.repeat_y = False
-        self.coarse.write(np.ascontiguousarray(image, dtype=np.uint8).tobytes())
+        self.coarse.write(np.ascontiguousarray(image, dtype=np.uint8))
         self.has_coarse = True
+        self.version += 1
 
     def draw(self, viewport: tuple[int, int, int, int], background: tuple[float, ...],
              under: moderngl.Texture | None = None) -> None:

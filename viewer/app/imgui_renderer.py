@@ -8,6 +8,7 @@ Texture ids given to ImGui are the GL names of moderngl textures kept here.
 from __future__ import annotations
 
 import ctypes
+import zlib
 
 import moderngl
 import numpy as np
@@ -67,6 +68,23 @@ class ImGuiRenderer:
         tex.status = imgui.ImTextureStatus.destroyed
 
     # -------------------------------------------------------------- drawing
+    def frame_key(self, draw_data: imgui.ImDrawData) -> tuple | None:
+        """What ``draw_data`` would draw, as a value (vertex and index bytes by CRC, every command's
+        range, clip and texture): equal keys draw equal pixels. None while a texture waits for an
+        upload (the frame must be drawn). About 50 us for the window's panel (3,000 vertices)."""
+        if any(t.status != imgui.ImTextureStatus.ok for t in imgui.get_platform_io().textures):
+            return None
+        key: list = [tuple(self.io.display_size), tuple(self.io.display_framebuffer_scale)]
+        for cmds in draw_data.cmd_lists:
+            vsize = cmds.vtx_buffer.size() * imgui.VERTEX_SIZE
+            isize = cmds.idx_buffer.size() * imgui.INDEX_SIZE
+            key.append((zlib.crc32(ctypes.string_at(cmds.vtx_buffer.data_address(), vsize)) if vsize else 0,
+                        zlib.crc32(ctypes.string_at(cmds.idx_buffer.data_address(), isize)) if isize else 0,
+                        vsize, isize))
+            key.extend((c.elem_count, c.idx_offset, c.vtx_offset, tuple(c.clip_rect), c.tex_ref.get_tex_id())
+                       for c in cmds.cmd_buffer)
+        return tuple(key)
+
     def render(self, draw_data: imgui.ImDrawData) -> None:
         self._update_textures()
         dw, dh = self.io.display_size

@@ -105,12 +105,23 @@ class Panels:
         if st.tf == TransferFunction.default(app.scene.scalar_range, app.scene.bounds):
             app.model.set_tf(app.fields.fitted_tf(st.field, st.tf, app.scene.bounds, self.tf_editor.preset))
 
+    @staticmethod
+    def background(under: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The panel's colour (the style's window background, over ``under`` if translucent): what the
+        window clears to, the panel itself drawing no background."""
+        c = imgui.get_style().color_(imgui.Col_.window_bg)
+        a = min(max(float(c.w), 0.0), 1.0)
+        return tuple(float(v) * a + u * (1.0 - a) for v, u in zip((c.x, c.y, c.z), under, strict=True))  # type: ignore[return-value]
+
     def draw(self) -> None:
         _, wh = imgui.get_io().display_size
         imgui.set_next_window_pos(imgui.ImVec2(0, 0))
         imgui.set_next_window_size(imgui.ImVec2(self.width, wh))
+        # no background quad: the window's clear paints the panel's colour (panel_background), which
+        # costs llvmpipe next to nothing, where a blended quad of the panel took 3 ms of CPU a frame
         flags = (imgui.WindowFlags_.no_move | imgui.WindowFlags_.no_resize | imgui.WindowFlags_.no_collapse
-                 | imgui.WindowFlags_.no_title_bar | imgui.WindowFlags_.no_saved_settings)
+                 | imgui.WindowFlags_.no_title_bar | imgui.WindowFlags_.no_saved_settings
+                 | imgui.WindowFlags_.no_background)
         imgui.begin("ugview", None, flags)
         self.player.tick(time.perf_counter(), shown=self.app.full_done)
         self._title()

@@ -105,6 +105,10 @@ class ViewerApp:
         self.controller = CameraController()
         self.cursor = (-1.0, -1.0)  # last cursor position seen (window pixels); events carry none
         self.frame_times: deque[float] = deque(maxlen=100_000)
+        self.phases = FramePhases()   # where each frame's time went (wall and this thread's CPU)
+        self.frame_drawn = False   # the last step drew and swapped (else nothing on screen changed)
+        self._drawn_key: tuple | None = None   # what the window shows: its frame's inputs (see _draw_ui_frame)
+        self._last_shot: np.ndarray | None = None   # the capture of the frame on screen, if it was captured
         self.full_state: ViewState | None = None   # the view (camera, TF, size) the full texture shows
         self.status = ""
         self.preview: GLPreview | None = None     # the GPU preview (once the grid is loaded)
@@ -152,6 +156,11 @@ class ViewerApp:
         glfw.set_scroll_callback(w, self.on_scroll)
         glfw.set_key_callback(w, self.on_key)
         glfw.set_char_callback(w, self.on_char)
+        glfw.set_window_refresh_callback(w, self.on_refresh)
+
+    def on_refresh(self, window: object) -> None:
+        """The window system lost the window's pixels (exposed, restored): the next frame draws."""
+        self._drawn_key = None
 
     # ------------------------------------------------------------ geometry
     def on_window_size(self, window: object, width: int, height: int) -> None:
@@ -291,9 +300,13 @@ class ViewerApp:
     def step(self, capture: bool = False) -> np.ndarray | None:
         """One frame. With ``capture`` returns the framebuffer (h, w, 3) uint8, row 0 at the top."""
         t0 = time.perf_counter()
+        ph = self.phases
+        ph.start()
         glfw.poll_events()
+        ph.mark("events")
         self._poll_prep()
         self._apply(self.scheduler.drain())
+        ph.mark("results")
         self.exporter.poll()
         self.image.resize(*self.render_size)
         self.scheduler.set_view(self.view_state())
@@ -304,22 +317,37 @@ class ViewerApp:
             # ahead only then: at every camera rest they would delay the next camera move)
             self.scheduler.prepare_levels = (COARSE, FULL)
         self.scheduler.tick()
-        self._draw_ui_frame()
+        ph.mark("schedule")
+        self._draw_ui_frame(capture)
         t_read = 0.0
         shot = None
-        if capture:
+        if capture and not self.frame_drawn:
+            assert self._last_shot is not None   # a capture is drawn unless the last drawn frame's is kept
+            t_read = time.perf_counter()
+            shot = self._last_shot.copy()   # what the window still shows
+            t_read = time.perf_counter() - t_read
+            ph.skip()
+        elif capture:
             self.ctx.finish()   # the frame's own rasterization (llvmpipe) stays in its time
+            ph.mark("finish")
             t_read = time.perf_counter()
             shot = self.read_screen()
+            self._last_shot = shot.copy()
             t_read = time.perf_counter() - t_read
+            ph.skip()
         err = self.ctx.error
         if err != "GL_NO_ERROR" and len(self.gl_errors) < 100:
             self.gl_errors.append(err)
-        glfw.swap_buffers(self.window)  # llvmpipe rasterizes here: part of the frame's cost
+        if self.frame_drawn:
+            glfw.swap_buffers(self.window)  # llvmpipe rasterizes here: part of the frame's cost
+            ph.mark("swap")
         self.frame_times.append(time.perf_counter() - t0 - t_read)   # a capture's read-back left out
+        ph.end()
         return shot
 
-    def _draw_ui_frame(self) -> None:
+    def _draw_ui_frame(self, capture: bool = False) -> None:
+        """ImGui's frame (the panels' logic, always) and the drawing, unless nothing on screen would
+        change (:attr:`frame_drawn` says which): then the window keeps the last frame it showed."""
         io = imgui.get_io()
         ww, wh = self._window_size
         io.display_size = imgui.ImVec2(ww, wh)
@@ -331,6 +359,7 @@ class ViewerApp:
         imgui.new_frame()
         self.panels.tf_editor.discrete_edit = False
         self.panels.draw()
+        self.phases.mark("panels")
         # a widget being dragged (an opacity point, a slider): coarse images follow, the full one
         # waits for the mouse-up (a full composite cannot be interrupted half-way); a point added or
         # removed this frame (a double-click's second press) is one edit: its full image at once
@@ -343,10 +372,8 @@ class ViewerApp:
         if self.show_help:
             self.show_help = self.panels.draw_keys(KEYS_HELP, self.view_rect)
         imgui.render()
-        self.ctx.screen.use()
+        self.phases.mark("imgui")
         fw, fh = self._fb_size
-        self.ctx.viewport = (0, 0, fw, fh)
-        self.ctx.clear(*UI_BACKGROUND, depth=1.0)  # depth for the overlays' pre-pass
         vp = self.gl_viewport()
         st = self.model.state
         under = None
@@ -364,9 +391,33 @@ class ViewerApp:
             self.ctx.screen.use()
             self.ctx.viewport = (0, 0, fw, fh)
         self.showing_preview = under is not None
+        self.phases.mark("preview")
+        draw_data = imgui.get_draw_data()
+        ui_key = self.ui.frame_key(draw_data)
+        key = None if ui_key is None else (
+            ui_key, self._fb_size, vp, self.image.version, tuple(st.tf.background),
+            None if under is None else (under.glo, self.preview._key if self.preview is not None else None),
+            id(self.overlays), st.overlays.bounding_box, st.overlays.wireframe,
+            st.camera if (st.overlays.bounding_box or st.overlays.wireframe) else None)
+        if key is not None and key == self._drawn_key and not (capture and self._last_shot is None):
+            # nothing on screen would change: no drawing, no swap (on llvmpipe a frame of the whole
+            # window costs 10-15 ms of CPU, which a re-composite running beside it needs)
+            self.frame_drawn = False
+            return
+        self._drawn_key = key
+        self._last_shot = None
+        self.frame_drawn = True
+        self.ctx.screen.use()
+        self.ctx.viewport = (0, 0, fw, fh)
+        overlays = st.overlays.bounding_box or st.overlays.wireframe
+        # the panel's colour (it draws no background of its own; the image covers the rest); depth
+        # only for the overlays' pre-pass
+        bg = self.panels.background(UI_BACKGROUND)
+        self.ctx.clear(*bg, depth=1.0) if overlays else self.ctx.clear(*bg)
         self.image.draw(vp, tuple(st.tf.background), under=under)
         self.overlays.draw(st.camera, vp, box=st.overlays.bounding_box, wireframe=st.overlays.wireframe)
-        self.ui.render(imgui.get_draw_data())
+        self.ui.render(draw_data)
+        self.phases.mark("draw")
 
     def _holds_previous(self, vs: ViewState) -> bool:
         """The transfer function changed with the camera still and the last re-composite took at
@@ -580,6 +631,45 @@ class ViewerApp:
         imgui.destroy_context()
         glfw.destroy_window(self.window)
         glfw.terminate()
+
+
+class FramePhases:
+    """Where a frame's time goes: wall and GL-thread CPU seconds of each named part of :meth:`ViewerApp.step`.
+
+    ``frames`` holds one dict a frame, ``{part: (wall, cpu)}`` plus ``"total"`` (the read-back of a
+    capture left out, as in ``frame_times``). Wall minus CPU is time the GL thread did not run:
+    waiting for the GIL behind a worker, for the OS (other processes) or in a blocking call
+    (llvmpipe's rasterizer threads at ``finish`` or ``swap``). Two clock reads a part: cheap.
+    """
+
+    def __init__(self, maxlen: int = 100_000) -> None:
+        self.frames: deque[dict[str, tuple[float, float]]] = deque(maxlen=maxlen)
+        self._cur: dict[str, tuple[float, float]] = {}
+        self._t0 = self._c0 = self._t = self._c = 0.0
+        self._skipped = (0.0, 0.0)
+
+    def start(self) -> None:
+        self._t0 = self._t = time.perf_counter()
+        self._c0 = self._c = time.thread_time()
+        self._cur = {}
+        self._skipped = (0.0, 0.0)
+
+    def mark(self, part: str) -> None:
+        t, c = time.perf_counter(), time.thread_time()
+        w0, c0 = self._cur.get(part, (0.0, 0.0))
+        self._cur[part] = (w0 + t - self._t, c0 + c - self._c)
+        self._t, self._c = t, c
+
+    def skip(self) -> None:
+        """What ran since the last mark is not the frame's (a capture's read-back)."""
+        t, c = time.perf_counter(), time.thread_time()
+        self._skipped = (self._skipped[0] + t - self._t, self._skipped[1] + c - self._c)
+        self._t, self._c = t, c
+
+    def end(self) -> None:
+        t, c = time.perf_counter(), time.thread_time()
+        self._cur["total"] = (t - self._t0 - self._skipped[0], c - self._c0 - self._skipped[1])
+        self.frames.append(self._cur)
 
 
 class _WakingQueue(queue.Queue):
