@@ -313,12 +313,17 @@ typedef struct {
 
 #define ZS_RESET 1
 #define ZS_FINAL 2
+#define ZS_UNPARK 4        // the job runs on a parked slot (the host's re-run after a growth)
 #define ZS_GROW 1          // status: one cell overflows the lists; pos = its index
+#define ZS_PARKED 2        // status: the job's slot is parked, nothing done (pos = start)
 #define ZS_MAX_BATCH 65536
 
 // ctrl: [0] the job counter (zero at launch), then per job 5 ints: code, pos = first cell not
 // swept, done = all opaque, batches, overflow retries.
-// Slot state: (batch size for the next batch, done).
+// Slot state: (batch size for the next batch, done: 1 opaque, 2 parked). A job of an explicit slot
+// (out of core: the host may queue the next launch before this one's status is back) that stops
+// with ZS_GROW parks its slot: later jobs of that slot do nothing (not even their reset) and report
+// ZS_PARKED, until the host has grown the lists and re-run them in order, with ZS_UNPARK.
 // Cells: ZS_INDEXED (in core): list[c] is a cell, cellv[list[c]] its 4 vertex ids (any order)
 // into verts, front[list[c]] its front depth; else (out of core) cell c is packed as
 // verts[4c .. 4c + 3] with front[c], and cellv, list are not read.
@@ -361,6 +366,17 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
         if (jn >= njobs) break;
         zs_job jb = jobs[jn];
         int slot = jb.slot >= 0 ? jb.slot : (int)get_group_id(0);
+        // a parked slot: skip the job (every item read the same slot word after the same barrier;
+        // the barrier below orders these reads before item 0's reset of the word)
+        int parked = jb.slot >= 0 && !(jb.flags & ZS_UNPARK) && slots[slot].y == 2;
+        barrier(CLK_GLOBAL_MEM_FENCE);
+        if (parked) {
+            if (lid == 0) {
+                __global int *ps = (__global int *)ctrl + 4 + 5 * jn;
+                ps[0] = ZS_PARKED; ps[1] = jb.start; ps[2] = 0; ps[3] = 0; ps[4] = 0;
+            }
+            continue;
+        }
         zs_view v = view;
         v.x0 = jb.x0; v.y0 = jb.y0; v.tw = jb.tw; v.th = jb.th;
         int npx = jb.tw * jb.th;
@@ -380,7 +396,7 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
 #endif
         barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
         int2 st = slots[slot];
-        int batch = st.x, done = st.y, pos = jb.start, code = 0, nbatch = 0, nretry = 0;
+        int batch = st.x, done = st.y == 1, pos = jb.start, code = 0, nbatch = 0, nretry = 0;
         while (!done && pos < jb.end) {
             int b = ug_min(batch, jb.end - pos);
             float Z = pos + b < jb.end ? ZS_FRONT(pos + b) : jb.limit;
@@ -446,7 +462,7 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
             for (int px = lid; px < npx; px += L) { float4 r = ray[px]; o[px] = (float4)(r.xyz, 1.0f - r.w); }
         }
         if (lid == 0) {
-            slots[slot] = (int2)(batch, done);
+            slots[slot] = (int2)(batch, code == ZS_GROW && jb.slot >= 0 ? 2 : done);
             __global int *st = (__global int *)ctrl + 4 + 5 * jn;
             st[0] = code; st[1] = pos; st[2] = done; st[3] = nbatch; st[4] = nretry;
         }

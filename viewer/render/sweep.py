@@ -55,8 +55,9 @@ if TYPE_CHECKING:
 SEGMENT_BYTES = 16
 FIRST_BATCH = 256
 LOCAL = 64  # work-group size on GPUs (fixed: drivers build a kernel variant per local size); 1 on CPUs
-RESET, FINAL = 1, 2  # job flags (kernels/zsweep.cl)
-GROW = 1  # job status: one cell overflows the pending lists
+RESET, FINAL, UNPARK = 1, 2, 4  # job flags (kernels/zsweep.cl)
+GROW, PARKED = 1, 2  # job status: one cell overflows the pending lists; the slot is parked (nothing done)
+DEPTH = 2  # TileSweeper: launches in flight (the host prepares a step while two are queued)
 
 VIEW_DTYPE = np.dtype([("x0", "<i4"), ("y0", "<i4"), ("tw", "<i4"), ("th", "<i4"), ("W", "<i4"),
                        ("H", "<i4"), ("sx", "<f4"), ("sy", "<f4"), ("parallel", "<i4")])
@@ -299,6 +300,12 @@ class SweepState:
         self._bufs: dict[str, tuple[cl_t.Buffer, int]] = {}
         # gpu variant: uploads from pinned staging on the copy queue (events the next launch waits for)
         self.overlap = not self.serial
+        # out of core on PoCL's CPU driver: a launch's inputs live in host arrays the buffers use
+        # (CL_MEM_USE_HOST_PTR, zero copy), filled by the host directly: a buffer write queued behind a
+        # running kernel blocks there (GIL held) until the kernel ends, which ruled out queueing a
+        # step while the last one runs
+        self._hbufs: dict[str, tuple[cl_t.Buffer, int, np.ndarray]] = {}
+        self.hostptr = self.serial and not indexed and _pocl(runtime) and self._zero_copy()
         self._staging: dict[str, tuple[np.ndarray, cl_t.Event | None]] = {}
         self._copies: list = []
         self._inputs: dict[int, tuple] = {}
@@ -338,10 +345,49 @@ class SweepState:
         self.seg, self.capacity = new, new_k
         self.stats.capacity_growths += 1
 
+    def _host_array(self, nbytes: int) -> np.ndarray:
+        import mmap
+
+        return np.frombuffer(mmap.mmap(-1, nbytes), np.uint8)  # page-aligned, its own pages
+
+    def _zero_copy(self) -> bool:
+        """Whether a CL_MEM_USE_HOST_PTR buffer is its host array (a host write without an enqueued
+        copy is what the device reads): probed with a buffer-to-buffer copy."""
+        cl, mf = self.cl, self.cl.mem_flags
+        try:
+            arr = self._host_array(4096)
+            src = cl.Buffer(self.rt.context, mf.READ_WRITE | mf.USE_HOST_PTR, hostbuf=arr)
+            dst = cl.Buffer(self.rt.context, mf.READ_WRITE, 4096)
+            arr[:] = 0x5A
+            got = np.zeros(4096, np.uint8)
+            cl.enqueue_copy(self.q, dst, src)
+            cl.enqueue_copy(self.q, got, dst, is_blocking=True)
+            return bool((got == 0x5A).all())
+        except cl.Error:
+            return False
+
+    def _host_buffer(self, name: str, host: np.ndarray, flags: Any) -> cl_t.Buffer:
+        """:meth:`buffer` on the zero-copy path: ``host`` copied into the buffer's own host array.
+        Only for buffers no queued launch reads any more (the tags alternate, see TileSweeper)."""
+        mf = self.cl.mem_flags
+        buf, cap, arr = self._hbufs.get(name, (None, 0, None))
+        if buf is None or arr is None or host.nbytes > cap:
+            cap = max(host.nbytes, 2 * cap, 1 << 12)
+            arr = self._host_array(cap)
+            buf = self.cl.Buffer(self.rt.context, (flags or mf.READ_WRITE) | mf.USE_HOST_PTR, hostbuf=arr)
+            self.rt.counters.device_bytes_allocated += cap
+            self._hbufs[name] = (buf, cap, arr)
+        if host.nbytes:
+            arr[:host.nbytes] = np.ascontiguousarray(host).reshape(-1).view(np.uint8)
+            self.rt.counters.bytes_to_device += int(host.nbytes)
+        return buf
+
     def buffer(self, name: str, host: np.ndarray, flags: Any = None) -> cl_t.Buffer:
         """A device buffer ``name`` holding ``host`` (reused while big enough). The copy is queued
         without waiting, but PoCL holds it (and the calling thread, GIL included) behind a running
-        kernel, so callers upload while the queue is idle."""
+        kernel, so callers upload while the queue is idle (or the state has :attr:`hostptr`)."""
+        if self.hostptr:
+            return self._host_buffer(name, host, flags)
         buf, cap = self._bufs.get(name, (None, 0))
         if host.nbytes > cap or buf is None:
             cap = max(host.nbytes, 2 * cap, 1 << 12)
@@ -378,7 +424,7 @@ class SweepState:
         ro = self.cl.mem_flags.READ_ONLY
         dummy = self.buffer("dummy", np.zeros(4, np.int32), ro)
         self._inputs[tag] = (self.buffer(f"verts{tag}", host[0], ro), dummy, dummy,
-                             self.buffer(f"front{tag}", host[1], ro), host)
+                             self.buffer(f"front{tag}", host[1], ro), None if self.hostptr else host)
 
     def upload_mesh(self, verts: np.ndarray, cellv: np.ndarray, front: np.ndarray,
                     source: np.ndarray | None = None) -> None:
@@ -467,11 +513,14 @@ class TileSweeper:
     :meth:`begin` starts a tile, :meth:`sweep` hands it the next cells (sorted by
     front, with the depth before which no later cell starts) and :meth:`finish`
     queues what is left; :meth:`completed` returns the tiles whose last launch has
-    finished and :meth:`flush` waits for the rest, in tile order. Nothing waits for
-    the device until the next launch needs the previous one's status, so the host
-    prepares the next step (or the next tile's first) while the device sweeps. The
-    tile is cut into one row strip per compute unit, each a job with its own state
-    slot, so every core sweeps its strip of the same cells.
+    finished and :meth:`flush` waits for the rest, in tile order. Up to :data:`DEPTH`
+    launches are in flight (each with its own tag of input buffers): a step is queued
+    before the previous one's status is back, so the device has the next step while the
+    host prepares the one after. A strip whose single cell overflowed its lists parks its
+    slot on the device; the jobs of that slot queued behind it do nothing (status PARKED)
+    and are run again, in order, once the lists have grown. The tile is cut into one
+    row strip per compute unit, each a job with its own state slot, so every core
+    sweeps its strip of the same cells.
     """
 
     def __init__(self, runtime: Runtime, camera: Camera, tf: TransferFunction, width: int, height: int,
@@ -482,8 +531,11 @@ class TileSweeper:
         self.stats = RenderStats.of(stats)
         self.state = SweepState(runtime, camera, tf, width, height, self.tile * self.strip_rows, self.strips,
                                 memory, capacity, self.stats)
+        # launches in flight, oldest first: (handle, jobs, tag, tile); the tags alternate. Where an
+        # upload would block behind a running kernel (not the zero-copy path), one at a time
+        self.depth = DEPTH if (self.state.hostptr or self.state.overlap) else 1
+        self.pending: list[tuple] = []
         self.cur: _Tile | None = None
-        self.pending: tuple | None = None  # (launch handle, jobs, tag, tile) in flight
         self.queue: list[_Tile] = []       # finished tiles whose final launch may still run
         self.ready: list[tuple[int, int, np.ndarray]] = []
         self.tag = 0
@@ -510,22 +562,29 @@ class TileSweeper:
                 jobs.append((x0, y0 + r0, tw, min(self.strip_rows, th - r0), 0, 0, k, RESET, 0.0, -1, 0, 0))
         self.cur = _Tile((x0, y0, tw, th), np.array(jobs, JOB_DTYPE), self.strips)
 
+    def _free_tag(self) -> int:
+        """A tag no launch in flight uses (waiting for the oldest ones as needed), and at most
+        ``depth - 1`` launches left in flight. Waiting first also matters where the upload is a
+        queued write: on PoCL one behind a running kernel blocks inside the driver call, with the
+        GIL held, until the kernel ends (the wait releases the GIL)."""
+        tag, self.tag = self.tag, 1 - self.tag
+        while self.pending and (len(self.pending) >= self.depth or any(p[2] == tag for p in self.pending)):
+            self._settle_one()
+        return tag
+
     def sweep(self, packed: np.ndarray, front: np.ndarray, limit: float, cancel: Event | None = None,
               final: bool = False) -> None:
         """Intersect and composite ``packed`` cells (sorted by ``front``); no later cell starts before ``limit``.
 
-        Returns once the previous launch has finished and this one is queued: the caller
-        prepares the next step while this one runs. :attr:`done` reflects
+        Returns once this step is queued (and launches beyond :data:`DEPTH` - 1 have finished):
+        the caller prepares the next step while this one runs. :attr:`done` reflects
         the steps finished so far. ``final``: these are the tile's last cells; the same launch
         composites what is left."""
         t = self.cur
         if t is None or t.done or len(packed) == 0:
             return
         check_cancel(cancel)
-        tag, self.tag = self.tag, 1 - self.tag
-        # wait first (the wait releases the GIL): on PoCL a write queued behind a running kernel
-        # blocks inside the driver call, with the GIL held, until the kernel ends
-        self._settle()
+        tag = self._free_tag()
         if t.done:
             return
         self.state.upload(packed, front, tag)
@@ -539,36 +598,65 @@ class TileSweeper:
             jobs["out"] = np.arange(len(jobs))
             out = t.final_out = np.empty((len(jobs), self.state.npx, 4), np.float32)
         t.fresh = False
-        self.pending = (self.state.launch(jobs, len(jobs), out, tag=tag), jobs, tag, t)
+        self.pending.append((self.state.launch(jobs, len(jobs), out, tag=tag), jobs, tag, t))
 
-    def _settle(self) -> None:
-        """Wait for the launch in flight; a strip that overflowed with one cell gets its lists grown
-        and the rest of that launch's cells (still on the device) again."""
-        if self.pending is not None:
-            handle, jobs, tag, t = self.pending
-            self.pending = None
-            status = self.state.wait(handle)
-            while True:
-                t.strip_done[jobs["slot"]] = status[:, 2] != 0
-                grow = status[:, 0] == GROW
-                if not grow.any():
-                    break
+    def _settle_one(self) -> None:
+        """Wait for the oldest launch in flight; a strip that overflowed with one cell gets its lists
+        grown and the rest of that launch's cells (still on the device) again, a strip whose slot was
+        parked gets the whole launch's cells again (the launch that parked it is older: re-run first)."""
+        handle, jobs, tag, t = self.pending.pop(0)
+        status = self.state.wait(handle)
+        parks = bool((status[:, 0] == GROW).any())
+        while True:
+            t.strip_done[jobs["slot"]] = status[:, 2] != 0
+            code = status[:, 0]
+            redo = code != 0
+            if not redo.any():
+                break
+            if (code == GROW).any():
                 self.state.grow()
-                jobs = jobs[grow].copy()  # the others kept their state and are through these cells
-                jobs["start"] = status[grow, 1]
-                jobs["flags"] &= ~RESET
-                if jobs["flags"][0] & FINAL:  # their final images come from this run
-                    part = np.empty((len(jobs), self.state.npx, 4), np.float32)
-                    jobs["out"] = np.arange(len(jobs))
-                    status = self.state.run(jobs, len(jobs), part, tag=tag)
-                    t.final_out[jobs["slot"]] = part
-                else:
-                    status = self.state.run(jobs, len(jobs), tag=tag)
-            if t.strip_done.all() and not t.done:
-                t.done = True
-                self.stats.tiles_early_out += 1
-        # every queued tile but one still in flight is complete now
-        while self.queue and (self.pending is None or self.pending[3] is not self.queue[0]):
+            grown = code[redo] == GROW
+            jobs = jobs[redo].copy()  # the others kept their state and are through these cells
+            jobs["start"] = status[redo, 1]
+            jobs["flags"][grown] &= ~RESET  # a parked job did nothing, its reset included
+            jobs["flags"] |= UNPARK
+            if jobs["flags"][0] & FINAL:  # their final images come from this run
+                part = np.empty((len(jobs), self.state.npx, 4), np.float32)
+                jobs["out"] = np.arange(len(jobs))
+                status = self.state.run(jobs, len(jobs), part, tag=tag)
+                assert t.final_out is not None
+                t.final_out[jobs["slot"]] = part
+            else:
+                status = self.state.run(jobs, len(jobs), tag=tag)
+        if t.strip_done.all() and not t.done:
+            t.done = True
+            self.stats.tiles_early_out += 1
+        if parks:  # the launches behind it skipped the parked strip: theirs run again now, in order,
+            while self.pending:  # before any later launch reaches that strip's slot
+                self._settle_one()
+        self._collect()
+
+    def finish(self) -> None:
+        """The current tile has no more cells: queue its final composite (if no final step did)."""
+        t, self.cur = self.cur, None
+        assert t is not None, "finish() without a current tile"
+        if t.final_out is None:  # no final step ran (no cells, or the tile went opaque first)
+            tag = self._free_tag()  # (a job queued behind one that parks its slot is run again later)
+            jobs = t.jobs.copy()
+            jobs["start"] = jobs["end"] = 0
+            jobs["limit"] = np.float32(3.0e38)
+            jobs["flags"] = FINAL | (RESET if t.fresh else 0)
+            jobs["out"] = np.arange(len(jobs))
+            t.final_out = np.empty((len(jobs), self.state.npx, 4), np.float32)
+            if tag not in self.state._inputs:
+                self.state.upload(np.zeros((1, 16), np.float32), np.zeros(1, np.float32), tag)
+            self.pending.append((self.state.launch(jobs, len(jobs), t.final_out, tag=tag), jobs, tag, t))
+        self.queue.append(t)
+        self._collect()
+
+    def _collect(self) -> None:
+        """Every queued tile that no launch in flight belongs to is complete: to :attr:`ready`."""
+        while self.queue and not any(p[3] is self.queue[0] for p in self.pending):
             t = self.queue.pop(0)
             x0, y0, tw, th = t.rect
             img = np.empty((th, tw, 4), np.float32)
@@ -578,23 +666,6 @@ class TileSweeper:
                 img[r0:r0 + rows] = t.final_out[k, :rows * tw].reshape(rows, tw, 4)
             self.ready.append((x0, y0, img))
 
-    def finish(self) -> None:
-        """The current tile has no more cells: queue its final composite (if no final step did)."""
-        t, self.cur = self.cur, None
-        assert t is not None, "finish() without a current tile"
-        if t.final_out is None:  # no final step ran (no cells, or the tile went opaque first)
-            self._settle()  # its strips' state must be final before the composite is queued
-            jobs = t.jobs.copy()
-            jobs["start"] = jobs["end"] = 0
-            jobs["limit"] = np.float32(3.0e38)
-            jobs["flags"] = FINAL | (RESET if t.fresh else 0)
-            jobs["out"] = np.arange(len(jobs))
-            t.final_out = np.empty((len(jobs), self.state.npx, 4), np.float32)
-            if self.tag not in self.state._inputs:
-                self.state.upload(np.zeros((1, 16), np.float32), np.zeros(1, np.float32), self.tag)
-            self.pending = (self.state.launch(jobs, len(jobs), t.final_out, tag=self.tag), jobs, self.tag, t)
-        self.queue.append(t)
-
     def completed(self) -> list[tuple[int, int, np.ndarray]]:
         """Tiles finished on the device since the last call, in order: (x0, y0, (th, tw, 4) image)."""
         out, self.ready = self.ready, []
@@ -602,8 +673,9 @@ class TileSweeper:
 
     def flush(self) -> list[tuple[int, int, np.ndarray]]:
         """Wait for everything queued; the remaining tiles in order."""
-        self._settle()
-        self._settle()
+        while self.pending:
+            self._settle_one()
+        self._collect()
         return self.completed()
 
 
