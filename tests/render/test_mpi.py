@@ -351,6 +351,14 @@ def test_chunk_lists_equal_the_whole_tile_lists(width, height, tile):
     cells, offsets = tile_lists(ranges, order, ntx, nty)
     assert (M.tile_weights(ranges, ntx, nty) == np.diff(offsets)).all()
     assert np.array_equal(M.cell_fronts(ev, c4), front)
+    # the ranks' share of the set-up: bin_cells and the fronts bit for bit (also with the eye
+    # inside the mesh: vertices behind it cover the whole screen; and a parallel projection)
+    for c in (cam, cam.copy().dolly(50.0), Camera.from_dict({**cam.to_dict(), "parallel_projection": True})):
+        e = eye_vertices(c, mesh.points, mesh.scalar)
+        want = Z.bin_cells(c, e, c4[5:], tile, width, height)
+        got = M.bin_share(c, e, M._columns(c4[5:]), tile, width, height)
+        assert all(x.dtype == y.dtype and np.array_equal(x, y) for x, y in zip(want, got, strict=True))
+        assert np.array_equal(M.cell_fronts(e, M._columns(c4[5:])), Z.sweep_order(e, c4[5:])[0])
     for ranks in (1, 3, 7):
         # the cells' bands as the ranks share them (shared_cells): each rank's 1/N, merged
         cuts = [len(c4) * r // ranks for r in range(ranks + 1)]

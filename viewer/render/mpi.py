@@ -699,12 +699,70 @@ def shared_tile_weights(src: Any, ranges: tuple[np.ndarray, ...], ntx: int, nty:
     return total
 
 
-def cell_fronts(eyev: np.ndarray, cells: np.ndarray) -> np.ndarray:
+def _columns(cells: np.ndarray) -> list[np.ndarray]:
+    """The cells' 4 vertex columns as the index type ``np.take`` uses (it converts int32 indices on
+    every call otherwise: 8 bytes a cell of fresh pages per gather)."""
+    return [np.ascontiguousarray(cells[:, k], np.intp) for k in range(4)]
+
+
+def cell_fronts(eyev: np.ndarray, cells: np.ndarray | list[np.ndarray]) -> np.ndarray:
     """Each cell's front-most vertex depth, bitwise as :func:`viewer.render.zsweep.sweep_order`
-    gives it (an exact minimum), without its sort."""
+    gives it (an exact minimum), without its sort. ``cells``: (m, 4), or its :func:`_columns`."""
+    cols = _columns(cells) if isinstance(cells, np.ndarray) else cells
     z = np.ascontiguousarray(eyev[:, 2])
-    return np.minimum(np.minimum(np.take(z, cells[:, 0]), np.take(z, cells[:, 1])),
-                      np.minimum(np.take(z, cells[:, 2]), np.take(z, cells[:, 3])))
+    front = np.take(z, cols[0])
+    other = np.empty_like(front)
+    for c in cols[1:]:
+        np.take(z, c, out=other, mode="clip")  # valid indices: "clip" is not buffered as "raise" is
+        np.minimum(front, other, out=front)
+    return front
+
+
+def bin_share(camera: Any, eyev: np.ndarray, cells: np.ndarray | list[np.ndarray], tile: int, width: int,
+              height: int) -> tuple[np.ndarray, ...]:
+    """:func:`viewer.render.zsweep.bin_cells`, bit for bit (the same operations on the same values:
+    the vertices' tile numbers, then the min / max of 4 gathered columns a cell), with fewer
+    temporaries: the index columns converted once (:func:`_columns`, shared with
+    :func:`cell_fronts`), the gathers and reductions in place. With the 1 MiB mmap threshold that
+    ``ugview render`` sets, every big temporary is fresh pages the kernel faults in and zeroes:
+    ``bin_cells`` on half of Blunt Fin x8 (a rank's share of 2) took 35 K faults and 0.15 s of CPU,
+    three times its arithmetic. The tests compare it with ``bin_cells``."""
+    from viewer.render.sweep import vertex_pixels
+
+    cols = _columns(cells) if isinstance(cells, np.ndarray) else cells
+    lo_x, hi_x, lo_y, hi_y = vertex_pixels(camera, eyev, width, height)
+    ntx, nty = -(-width // tile), -(-height // tile)
+    small = np.int16 if max(ntx, nty) < 2**14 else np.int32
+    scratch = np.empty(len(lo_x), np.float64)
+    m = len(cols[0])
+    a, b = np.empty(m, small), np.empty(m, small)
+    out = []
+    for v, shift, lim, fn in ((lo_x, -1.5, width, np.minimum), (hi_x, 1.5, width, np.maximum),
+                              (lo_y, -1.5, height, np.minimum), (hi_y, 1.5, height, np.maximum)):
+        np.copyto(scratch, v)  # floor(clip(v - 0.5 + shift, -1, lim) / tile), as bin_cells has it
+        np.subtract(scratch, 0.5, out=scratch)
+        np.add(scratch, shift, out=scratch)
+        np.clip(scratch, -1, lim, out=scratch)
+        np.divide(scratch, tile, out=scratch)
+        np.floor(scratch, out=scratch)
+        t = scratch.astype(small)
+        np.take(t, cols[0], out=a, mode="clip")  # valid indices: "clip" is not buffered as "raise" is
+        for c in cols[1:]:
+            np.take(t, c, out=b, mode="clip")
+            fn(a, b, out=a)
+        out.append(a.astype(np.int32))
+    tx0, tx1, ty0, ty1 = out
+    empty = tx1 < 0
+    empty |= tx0 > ntx - 1
+    empty |= ty1 < 0
+    empty |= ty0 > nty - 1
+    np.clip(tx0, 0, ntx - 1, out=tx0)
+    np.clip(tx1, 0, ntx - 1, out=tx1)
+    np.clip(ty0, 0, nty - 1, out=ty0)
+    np.clip(ty1, 0, nty - 1, out=ty1)
+    tx0[empty] = 1
+    tx1[empty] = 0
+    return tx0, tx1, ty0, ty1
 
 
 def band_groups(ranges: tuple[np.ndarray, ...], n_bands: int, base: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -718,11 +776,16 @@ def band_groups(ranges: tuple[np.ndarray, ...], n_bands: int, base: int = 0) -> 
     ([12, 10, 12], [1, 2])
     """
     tx0, tx1, ty0, ty1 = ranges
-    span = np.where(tx0 <= tx1, np.maximum(ty1 - ty0 + 1, 0), 0).astype(np.int32)
+    span = np.subtract(ty1, ty0, dtype=np.int32)  # in place where it can: fewer fresh pages
+    span += 1
+    np.maximum(span, 0, out=span)
+    span[tx0 > tx1] = 0
     item = np.repeat(np.arange(len(span), dtype=np.int32), span)
-    step = np.arange(len(item), dtype=np.int32)
-    step -= np.take(np.cumsum(span, dtype=np.int32) - span, item)
-    band = np.take(ty0, item) + step
+    starts = np.cumsum(span, dtype=np.int32)
+    starts -= span
+    band = np.arange(len(item), dtype=np.int32)  # the band of each (cell, band) pair
+    band -= np.take(starts, item)
+    band += np.take(np.asarray(ty0, np.int32), item)
     by = np.argsort(band.astype(np.uint16) if n_bands < 2**16 else band, kind="stable")
     items = np.take(item, by)
     if base:
@@ -798,15 +861,20 @@ class ChunkLists:
         """The chunk's tiles are consecutive columns of one band: the (cell, column) pairs of one
         expansion, one stable sort by column, and the columns' runs are the tiles' lists in order
         (what :func:`viewer.render.sweep.tile_lists` gives, without its rows' expansion and copies)."""
-        wx = (tx1 - tx0 + 1).astype(np.int32)
-        item = np.repeat(np.arange(len(wx), dtype=np.int32), wx)
-        col = np.arange(len(item), dtype=np.int32)
-        col -= (np.cumsum(wx, dtype=np.int32) - wx)[item]
-        col += np.take(tx0, item)
+        wx = np.subtract(tx1, tx0, dtype=np.int32)
+        wx += 1
+        # repeats, not gathers by a pair's cell: no int64 index arrays (26 bytes a pair, not 38)
+        first = np.cumsum(wx, dtype=np.int32)
+        np.subtract(tx0, first, out=first)
+        first += wx  # a pair's column = its cell's first column + its place among the cell's pairs
+        col = np.repeat(first, wx)
+        del first
+        col += np.arange(len(col), dtype=np.int32)
         by = np.argsort(col.astype(np.uint16) if w < 2**16 else col, kind="stable")
         offsets = np.zeros(w + 1, np.int64)
         np.cumsum(np.bincount(col, minlength=w), out=offsets[1:])
-        return np.take(sel, np.take(item, by)), offsets
+        del col
+        return np.take(np.repeat(sel, wx), by), offsets
 
     def __call__(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
         """(cells, offsets) of tiles ``a`` to ``b - 1``, offsets relative to the chunk."""
@@ -815,16 +883,18 @@ class ChunkLists:
         ntx = self.ntx
         r0, r1 = a // ntx, (b - 1) // ntx
         c0, c1 = (a % ntx, (b - 1) % ntx) if r0 == r1 else (0, ntx - 1)
-        sel = self._meeting_rows(r0, r1)
+        sel = self._meeting_rows(r0, r1).astype(np.intp)  # converted once, not at every gather
         R = self.ranges
         # np.take: several times fancy indexing's speed on these gathers; the columns first, the
         # rows only of the cells that meet the chunk's columns
         tx0, tx1 = np.take(R[0], sel), np.take(R[1], sel)
-        keep = np.flatnonzero((tx0 <= c1) & (tx1 >= c0))
-        sel = np.take(sel, keep)
+        if c0 > 0 or c1 < ntx - 1:  # a whole band's cells all meet it
+            keep = np.flatnonzero((tx0 <= c1) & (tx1 >= c0))
+            sel, tx0, tx1 = np.take(sel, keep), np.take(tx0, keep), np.take(tx1, keep)
         by_front = argsort_stable(np.take(self.front, sel))  # sweep order among the chunk's cells
-        keep = np.take(keep, by_front)
-        sel, tx0, tx1 = np.take(sel, by_front), np.take(tx0, keep), np.take(tx1, keep)
+        ids, tx0, tx1 = np.take(sel, by_front), np.take(tx0, by_front), np.take(tx1, by_front)
+        del by_front
+        sel = ids.astype(np.int32)  # the kernel's list type
         w, h = c1 - c0 + 1, r1 - r0 + 1
         np.clip(tx0, c0, c1, out=tx0)
         np.clip(tx1, c0, c1, out=tx1)
@@ -832,7 +902,7 @@ class ChunkLists:
         tx1 -= c0
         if r0 == r1:  # one band (every chunk but where a band's width is no multiple of the chunk's)
             return self._one_band(sel, tx0, tx1, w)
-        ty0, ty1 = np.take(R[2], sel), np.take(R[3], sel)
+        ty0, ty1 = np.take(R[2], ids), np.take(R[3], ids)
         np.clip(ty0, r0, r1, out=ty0)
         np.clip(ty1, r0, r1, out=ty1)
         ty0 -= r0
@@ -856,8 +926,6 @@ def shared_cells(src: Any, camera: Any, eyev: np.ndarray, cells4: np.ndarray, ti
     2 s). An error in a rank's share is agreed first (collective), so no rank waits in the exchange
     for one that failed: every rank raises it. Returns (front, ranges, (band cells, band offsets),
     cells listed per band (:func:`band_weights`, the in-core dispatch's estimate))."""
-    from viewer.render import zsweep as Z
-
     comm = getattr(src, "comm", None)
     size = comm.Get_size() if comm is not None else 1
     rank = comm.Get_rank() if comm is not None else 0
@@ -867,9 +935,10 @@ def shared_cells(src: Any, camera: Any, eyev: np.ndarray, cells4: np.ndarray, ti
     error: BaseException | None = None
     c0 = time.process_time()
     try:
-        mine = cells4[lo:hi]
-        front = cell_fronts(eyev, mine)
-        ranges = Z.bin_cells(camera, eyev, mine, tile, width, height)
+        cols = _columns(cells4[lo:hi])
+        front = cell_fronts(eyev, cols)
+        ranges = bin_share(camera, eyev, cols, tile, width, height)
+        del cols
         items, counts = band_groups(ranges, nty, base=lo)
         bw = band_weights(ranges, nty)
     except Exception as e:  # noqa: BLE001 - agreed below
