@@ -560,31 +560,53 @@ def tile_run(prep: Prepared, tx: int, ty: int, k: int = -1) -> Run:
     return Run(eye, cells, row_min(np.take(eye[:, 2], cells)), k=k)
 
 
-def take(runs: list[Run], limit: float, most: int = TAKE, bound: float | None = None
+def rows16(eye: np.ndarray) -> np.ndarray:
+    """An (n, 4) float32 array (C order) as n 16-byte items (complex128: only moved, never computed)."""
+    return np.ascontiguousarray(eye).view(np.complex128).reshape(len(eye))
+
+
+def take(runs: list[Run], limit: float, most: int = TAKE, bound: float | None = None,
+         alloc: Callable[[int], tuple[np.ndarray, np.ndarray] | None] | None = None
          ) -> tuple[np.ndarray, np.ndarray]:
     """Remove from the runs the cells with front < ``limit`` (at most about ``most``), packed, front-sorted.
 
-    ``bound``: the runs' (most + 1)-th smallest front (inf: fewer), where the caller knows it."""
+    ``bound``: the runs' (most + 1)-th smallest front (inf: fewer), where the caller knows it.
+    ``alloc(n)``: where the ``n`` packed cells (n, 16) float32 and fronts (n,) go (the sweeper's
+    upload arrays, :meth:`~viewer.render.sweep.TileSweeper.staging`), or None for new arrays."""
     # keep the batch bounded: stop at the (most + 1)-th smallest front
     limit = min(limit, kth_front(runs, most + 1, limit) if bound is None else bound)
-    parts, fronts = [], []
+    spans = []
     for r in runs:
         if not r.front[r.pos] < limit:  # most runs of a deep tile start beyond the step
             continue
         end = r.pos + int(np.searchsorted(r.front[r.pos:r.pos + most], limit, side="left"))
         if end > r.pos:
-            # np.take gathers rows 10x faster than fancy indexing here (same values)
-            parts.append(np.take(r.eye, r.cells[r.pos:end], axis=0).reshape(-1, 16))
-            fronts.append(r.front[r.pos:end])
+            spans.append((r, r.pos, end))
             r.pos = end
     runs[:] = [r for r in runs if r.pos < len(r.front)]
-    if not parts:
+    n = sum(end - pos for _, pos, end in spans)
+    if n == 0:
         return np.zeros((0, 16), np.float32), np.zeros(0, np.float32)
-    front = np.concatenate(fronts)
-    if len(parts) == 1:  # one run: already in front order
-        return parts[0], front
-    order = argsort_stable(front)
-    return np.take(np.concatenate(parts), order, axis=0), np.take(front, order)
+    dest = alloc(n) if alloc is not None else None
+    packed, front = dest if dest is not None else (np.empty((n, 16), np.float32), np.empty(n, np.float32))
+    # np.take gathers rows 10x faster than fancy indexing here (same values), and a vertex as one
+    # 16-byte item (complex128 view) 1.8x faster than a row of 4 floats
+    if len(spans) == 1:  # one run: already in front order
+        r, pos, end = spans[0]
+        np.take(rows16(r.eye), r.cells[pos:end], out=packed.view(np.complex128))
+        front[:] = r.front[pos:end]
+        return packed, front
+    parts = np.empty((n, 4), np.complex128)
+    fronts = np.empty(n, np.float32)
+    at = 0
+    for r, pos, end in spans:
+        np.take(rows16(r.eye), r.cells[pos:end], out=parts[at:at + end - pos])
+        fronts[at:at + end - pos] = r.front[pos:end]
+        at += end - pos
+    order = argsort_stable(fronts)
+    np.take(parts, order, axis=0, out=packed.view(np.complex128))
+    np.take(fronts, order, out=front)
+    return packed, front
 
 
 def kth_front(runs: list[Run], k: int, below: float = math.inf) -> float:
@@ -677,11 +699,12 @@ def sweep_one_tile(sweeper: TileSweeper, pf: Prefetcher, mcs: np.ndarray, near: 
         if not runs:
             break
         limit = float(near[mcs[i]]) if i < len(mcs) else math.inf
-        packed, front = take(runs, limit, step, bound)
+        packed, front = take(runs, limit, step, bound, sweeper.staging)
         if len(front) == 0:  # ties at the batch bound: take them, all of them (a grid plane square to
             # the view gives thousands of cells one front; bounded by ``step`` this looped forever)
             nf = min(r.next_front for r in runs)
-            packed, front = take(runs, float(np.nextafter(np.float32(nf), np.float32(np.inf))), ALL)
+            packed, front = take(runs, float(np.nextafter(np.float32(nf), np.float32(np.inf))), ALL,
+                                 alloc=sweeper.staging)
         z = min(limit, min((r.next_front for r in runs), default=math.inf))
         st.pool_bytes = sum(r.nbytes for r in runs)
         if live is not None:

@@ -378,9 +378,31 @@ class SweepState:
             self.rt.counters.device_bytes_allocated += cap
             self._hbufs[name] = (buf, cap, arr)
         if host.nbytes:
-            arr[:host.nbytes] = np.ascontiguousarray(host).reshape(-1).view(np.uint8)
+            if not (host.ctypes.data == arr.ctypes.data and host.flags.c_contiguous):  # (staged in place)
+                arr[:host.nbytes] = np.ascontiguousarray(host).reshape(-1).view(np.uint8)
             self.rt.counters.bytes_to_device += int(host.nbytes)
         return buf
+
+    def _host_view(self, name: str, nbytes: int, flags: Any) -> np.ndarray:
+        """The host array of zero-copy buffer ``name``, at least ``nbytes`` (grown, not kept)."""
+        buf, cap, arr = self._hbufs.get(name, (None, 0, None))
+        if buf is None or arr is None or nbytes > cap:
+            cap = max(nbytes, 2 * cap, 1 << 12)
+            arr = self._host_array(cap)
+            mf = self.cl.mem_flags
+            buf = self.cl.Buffer(self.rt.context, (flags or mf.READ_WRITE) | mf.USE_HOST_PTR, hostbuf=arr)
+            self.rt.counters.device_bytes_allocated += cap
+            self._hbufs[name] = (buf, cap, arr)
+        return arr
+
+    def host_inputs(self, n: int, tag: int) -> tuple[np.ndarray, np.ndarray]:
+        """(zero-copy path) Views of tag ``tag``'s upload arrays for ``n`` packed cells (n, 16) and
+        fronts (n,): :meth:`upload` of these views copies nothing. Only for a tag no launch in
+        flight uses."""
+        ro = self.cl.mem_flags.READ_ONLY
+        verts = self._host_view(f"verts{tag}", 64 * n, ro)[:64 * n].view(np.float32).reshape(n, 16)
+        front = self._host_view(f"front{tag}", 4 * n, ro)[:4 * n].view(np.float32)
+        return verts, front
 
     def buffer(self, name: str, host: np.ndarray, flags: Any = None) -> cl_t.Buffer:
         """A device buffer ``name`` holding ``host`` (reused while big enough). The copy is queued
@@ -536,6 +558,7 @@ class TileSweeper:
         self.depth = DEPTH if (self.state.hostptr or self.state.overlap) else 1
         self.pending: list[tuple] = []
         self.cur: _Tile | None = None
+        self._staged: int | None = None  # the tag :meth:`staging` freed for the next launch
         self.queue: list[_Tile] = []       # finished tiles whose final launch may still run
         self.ready: list[tuple[int, int, np.ndarray]] = []
         self.tag = 0
@@ -562,6 +585,16 @@ class TileSweeper:
                 jobs.append((x0, y0 + r0, tw, min(self.strip_rows, th - r0), 0, 0, k, RESET, 0.0, -1, 0, 0))
         self.cur = _Tile((x0, y0, tw, th), np.array(jobs, JOB_DTYPE), self.strips)
 
+    def staging(self, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Where the next :meth:`sweep`'s ``n`` packed cells (n, 16) and fronts (n,) may be written:
+        the zero-copy upload arrays of the tag it will use (freed first), so they are not copied
+        again; None where uploads are copies."""
+        if not self.state.hostptr or self.cur is None or self.cur.done:
+            return None
+        if self._staged is None:
+            self._staged = self._free_tag()
+        return self.state.host_inputs(n, self._staged)
+
     def _free_tag(self) -> int:
         """A tag no launch in flight uses (waiting for the oldest ones as needed), and at most
         ``depth - 1`` launches left in flight. Waiting first also matters where the upload is a
@@ -584,7 +617,8 @@ class TileSweeper:
         if t is None or t.done or len(packed) == 0:
             return
         check_cancel(cancel)
-        tag = self._free_tag()
+        tag = self._free_tag() if self._staged is None else self._staged
+        self._staged = None
         if t.done:
             return
         self.state.upload(packed, front, tag)
@@ -641,7 +675,8 @@ class TileSweeper:
         t, self.cur = self.cur, None
         assert t is not None, "finish() without a current tile"
         if t.final_out is None:  # no final step ran (no cells, or the tile went opaque first)
-            tag = self._free_tag()  # (a job queued behind one that parks its slot is run again later)
+            tag = self._free_tag() if self._staged is None else self._staged
+            self._staged = None  # (a job queued behind one that parks its slot is run again later)
             jobs = t.jobs.copy()
             jobs["start"] = jobs["end"] = 0
             jobs["limit"] = np.float32(3.0e38)
