@@ -266,6 +266,7 @@ def test_owners_in_memory_or_through_the_corner_sort_give_the_same_file(tmp_path
     write_series(tmp_path / "d.ugm", mesh)
     build_metacells(tmp_path / "d.ugm", tmp_path / "held.ugc", 200, memory=memory, progress=False)
     monkeypatch.setattr(metacells, "HOLD_OWNERS", False)
+    monkeypatch.setattr(metacells, "PAGE_OWNERS", False)  # the corner sort for every cell, not the paged lookup
     build_metacells(tmp_path / "d.ugm", tmp_path / "sorted.ugc", 200, memory=memory, progress=False)
     assert (tmp_path / "held.ugc").read_bytes() == (tmp_path / "sorted.ugc").read_bytes()
     monkeypatch.setattr(normalize, "PACKED_BITS", 0)  # corners sorted as records, not packed values
@@ -274,3 +275,78 @@ def test_owners_in_memory_or_through_the_corner_sort_give_the_same_file(tmp_path
     with MetacellFile(tmp_path / "sorted.ugc") as f:
         assert f.fields == ["A", "B", "C"] and f.times == [0.0, 0.5, 1.0]
         check_invariants(mesh, f, 200)
+
+
+def _with_fields(m: TetMesh) -> TetMesh:
+    """``m`` with three fields over three steps, as :func:`_series`."""
+    x, y, z = m.points.T.astype(np.float32)
+    steps = [{"A": m.scalar + s, "B": (x * (s + 1) - y).astype(np.float32), "C": (z * z + s).astype(np.float32)}
+             for s in range(3)]
+    steps[0]["A"] = m.scalar
+    return TetMesh(m.points, m.cells, m.scalar, "A", fields=steps[0], times=[0.0, 0.5, 1.0],
+                   step_fields_of=lambda s: steps[s])
+
+
+@pytest.mark.parametrize(("order", "gives_up"), [("grid", None), ("half shuffled", "mid"), ("shuffled", 0)])
+def test_paged_owner_lookup_gives_the_held_file(tmp_path, monkeypatch, order, gives_up):
+    """Owners looked up in pages of the owner file (cells in grid order: every cell), giving up on
+    the corner sort for the rest where a chunk needs more pages than the slots (cells shuffled from
+    the middle on, or from the start), and the corner sort for every cell: the same bytes as the
+    owners held whole, fields and steps included."""
+    from viewer.io.ugm import write_ugm as write_series
+    from viewer.preprocess import metacells
+
+    m = g.demo_mesh(40_000)  # 9,656 vertices: 38 pages of 256, 16 slots at 96 KiB
+    rng = np.random.default_rng(2)
+    first = {"grid": m.n_cells, "half shuffled": m.n_cells // 2, "shuffled": 0}[order]
+    cells = np.concatenate([m.cells[:first], rng.permutation(m.cells[first:])])
+    mesh = _with_fields(TetMesh(m.points, cells, m.scalar, "demo"))
+    write_series(tmp_path / "d.ugm", mesh)
+    build_metacells(tmp_path / "d.ugm", tmp_path / "held.ugc", 200, memory=96 << 10, progress=False)
+    sorted_from: list[int] = []
+    whole_sort = metacells._cells_sorted
+
+    def spy(src, plan, fetch, first=0):
+        sorted_from.append(first)
+        yield from whole_sort(src, plan, fetch, first)
+
+    monkeypatch.setattr(metacells, "_cells_sorted", spy)
+    monkeypatch.setattr(metacells, "HOLD_OWNERS", False)
+    build_metacells(tmp_path / "d.ugm", tmp_path / "paged.ugc", 200, memory=96 << 10, progress=False)
+    if gives_up is None:
+        assert sorted_from == []
+    elif gives_up == "mid":
+        assert len(sorted_from) == 1 and 0 < sorted_from[0] <= first
+    else:
+        assert sorted_from == [0]
+    assert (tmp_path / "held.ugc").read_bytes() == (tmp_path / "paged.ugc").read_bytes()
+    monkeypatch.setattr(metacells, "PAGE_OWNERS", False)
+    build_metacells(tmp_path / "d.ugm", tmp_path / "sorted.ugc", 200, memory=96 << 10, progress=False)
+    assert sorted_from[-1] == 0
+    assert (tmp_path / "held.ugc").read_bytes() == (tmp_path / "sorted.ugc").read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.ugm", "held.ugc", "paged.ugc", "sorted.ugc"]
+
+
+def test_owner_pages_lookup():
+    """The paged lookup equals indexing the whole owner array, the least recently used page
+    replaced (each page read once while the chunks' pages fit the slots); None where a chunk
+    needs more pages than the slots, or the pages read pass REREADS times the file."""
+    from viewer.preprocess.metacells import _OwnerPages
+
+    n, bits = 5_000, 8  # 20 pages, the last one short
+    owner = np.random.default_rng(3).integers(0, 1 << 32, n, dtype=np.uint32)
+    reads: list[tuple[int, int]] = []
+
+    def fetch(a, b):
+        reads.append((a, b))
+        return (owner[a:min(b, n)],)
+
+    pages = _OwnerPages(fetch, n, bits, 4)
+    rng = np.random.default_rng(4)
+    for lo in range(0, n, 256):  # a window of 3 pages sliding a page at a time: each page read once
+        cells = rng.integers(max(0, lo - 512), min(n, lo + 256), (50, 4))
+        assert np.array_equal(pages.lookup(cells), owner[cells])
+    assert sorted(a for a, _ in reads) == list(range(0, n, 256)) and pages.loads == 20
+    assert pages.lookup(np.arange(0, n, 256)[:5].reshape(-1, 1).repeat(4, 1)) is None  # 5 pages, 4 slots
+    pages.REREADS = 0
+    assert pages.lookup(np.zeros((1, 4), np.int64)) is None  # page 0 again: past the rereads

@@ -12,11 +12,16 @@ stable distribution into temporary files:
 
 1. three sorts (x; slab, y; part, z) give each vertex its metacell, its *owner*;
    the owners in vertex order are kept in memory where they fit a sort's share
-   of the budget (4 bytes a vertex: Blunt Fin x64's 2 M vertices), else a fourth
-   sort writes them to a temporary *owner file*;
+   of the budget (4 bytes a vertex: Blunt Fin x64's 2 M vertices), else a dense
+   distribution (every vertex id once: no comparison sort) writes them in vertex
+   order to a temporary *owner file*;
 2. every cell gets its corners' owners: straight from the owner array as the
-   cells are read, else the corners are sorted by vertex, scanned in step with
-   the owner file and put back in cell order (as in normalization);
+   cells are read; else from pages of the owner file, a few held, the least
+   recently used replaced (cells numbered with locality, as grids split into
+   tetrahedra and their subdivisions are, read each page about once: Blunt Fin
+   x512's 16 M owners through 64 pages of 64 KB); where a chunk of cells needs
+   more pages than that, the rest of the corners are sorted by vertex, scanned
+   in step with the owner file and put back in cell order (as in normalization);
 3. each cell is emitted once per distinct owner of its corners (its 4 vertex
    ids, keyed ``(metacell, cell, slot)``), together with one record per owned
    vertex, and everything is put in that key order (the stream is in cell
@@ -71,7 +76,8 @@ from viewer.progress import maybe_bar
 
 Fetch = Callable[[int, int], tuple[np.ndarray, ...]]
 DEFAULT_VERTICES_PER_METACELL = 4096
-HOLD_OWNERS = True  # False: the owner file and the corner sort whatever the size (the tests' other path)
+HOLD_OWNERS = True  # False: the owner file whatever the size (profiling and the tests' other paths)
+PAGE_OWNERS = True  # False: where owners are not held, the corner sort for every cell (no paged lookup)
 VREC = np.dtype([("vertex", "<i8"), ("xyzs", "<f4", (4,)), ("group", "<u4")])
 VOWN = np.dtype([("vertex", "<i8"), ("owner", "<u4")])
 CREC = np.dtype([("position", "<u8"), ("owner", "<u4")])
@@ -90,6 +96,11 @@ class _Plan:
         self.chunk = max(1024, memory // 64 // 32)
         self.window = max(1024, memory // 20 // 20)
         self.owner_bytes = self.sort_mem if HOLD_OWNERS else 0  # every vertex's owner in memory up to this
+        # else the owner file's pages for the paged lookup: a sixteenth of the budget, in 32 or more
+        # slots of at most 16 Ki vertices (64M: 64 slots of 64 KB)
+        pages = max(1 << 14, memory // 16)
+        self.page_bits = min(14, max(8, (pages // 4 // 32).bit_length() - 1))
+        self.page_slots = max(4, pages // (4 << self.page_bits))
         self.tmpdir, self.progress = tmpdir, progress
 
     def sort(self, chunks: Iterator[np.ndarray], key: KeyFunc | None, desc: str) -> Iterator[np.ndarray]:
@@ -147,7 +158,8 @@ def _assign(sorted_chunks: Iterator[np.ndarray], n: int, s: int, level: int) -> 
 
 def _partition(src: MeshSource, plan: _Plan, m: int, ofile: Path) -> tuple[int, np.ndarray | None]:
     """Each vertex's metacell: S (pieces per axis) and the owners in vertex order, in memory where
-    they fit ``plan.owner_bytes`` (else None, and they are written to ``ofile``, uint32)."""
+    they fit ``plan.owner_bytes`` (else None, and they are written to ``ofile``, uint32: every vertex
+    id once, so a dense distribution puts them in vertex order, no comparison sort)."""
     n = src.n_points
     s = max(1, math.ceil((n / m) ** (1 / 3) - 1e-9))
     by_x = plan.sort(_counted(_vertex_records(src, plan.chunk), "read vertices", n, plan), lambda r: sortable_f32(r["xyzs"][:, 0]), "sort by x")
@@ -169,7 +181,7 @@ def _partition(src: MeshSource, plan: _Plan, m: int, ofile: Path) -> tuple[int, 
             yield rec
 
     with open_exclusive(ofile) as f:
-        for chunk in plan.sort(slim(), lambda r: r["vertex"], "vertex order"):
+        for chunk in _distributed(slim(), lambda r: r["vertex"], n, plan, "vertex order", dense=True):
             write_array(f, chunk["owner"], plan.tmpdir, temporary=True)
     return s, None
 
@@ -208,6 +220,82 @@ def _cells_direct(src: MeshSource, owners: _Owners, chunk: int) -> Iterator[tupl
         yield start, cells, np.take(owners.held, cells)
 
 
+class _OwnerPages:
+    """The owners of a chunk's corners from the owner file, ``slots`` pages of ``1 << bits`` vertices
+    held, the least recently used replaced: cells of meshes that are numbered with some locality
+    (grids split into tetrahedra, and their subdivisions: a few bands of vertex ids a chunk) read
+    each page about once. :meth:`lookup` gives up (None) where a chunk needs more pages than the
+    slots or the pages read pass ``REREADS`` times the file (the rest then takes the corner sort)."""
+
+    REREADS = 4
+
+    def __init__(self, fetch: Fetch, n: int, bits: int, slots: int) -> None:
+        self.fetch, self.n, self.bits, self.slots = fetch, n, bits, slots
+        self.n_pages = max(1, -(-n // (1 << bits)))
+        self.base = np.full(self.n_pages, -1, np.int64)  # a held page's first row in ``data``, else -1
+        self.page_in = np.full(slots, -1, np.int64)
+        self.used = np.zeros(slots, np.int64)  # the lookup that last used the slot
+        self.data = np.zeros(slots << bits, np.uint32)
+        self.loads = self.calls = 0
+
+    def lookup(self, cells: np.ndarray) -> np.ndarray | None:
+        """The owners of ``cells`` (same shape), or None."""
+        self.calls += 1
+        page = cells >> self.bits
+        need = np.flatnonzero(np.bincount(page.reshape(-1), minlength=self.n_pages))
+        if len(need) > self.slots:
+            return None
+        missing = need[self.base[need] < 0]
+        if len(missing):
+            if self.loads + len(missing) > self.REREADS * self.n_pages + self.slots:
+                return None
+            busy = np.zeros(self.slots, bool)
+            busy[self.base[need[self.base[need] >= 0]] >> self.bits] = True
+            free = np.flatnonzero(~busy)
+            for slot, p in zip(free[np.argsort(self.used[free], kind="stable")][:len(missing)].tolist(),
+                               missing.tolist(), strict=True):
+                old = int(self.page_in[slot])
+                if old >= 0:
+                    self.base[old] = -1
+                lo = p << self.bits
+                (got,) = self.fetch(lo, lo + (1 << self.bits))
+                self.data[slot << self.bits:(slot << self.bits) + len(got)] = got
+                self.page_in[slot], self.base[p] = p, slot << self.bits
+            self.loads += len(missing)
+        self.used[self.base[need] >> self.bits] = self.calls
+        at = np.take(self.base, page)
+        at += cells & ((1 << self.bits) - 1)
+        return np.take(self.data, at)
+
+
+def _cells_paged(src: MeshSource, plan: _Plan, fetch: Fetch) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """As :func:`_cells_direct`, the owners looked up in pages of the owner file (:class:`_OwnerPages`);
+    from the first chunk it gives up on, the rest of the cells by :func:`_cells_sorted`."""
+    pages = _OwnerPages(fetch, src.n_points, plan.page_bits, plan.page_slots)
+    for start, cells in src.iter_cells(plan.chunk * 2):
+        owner = pages.lookup(cells)
+        if owner is None:
+            break
+        yield start, cells, owner
+    else:
+        return
+    del pages  # (its slots freed for the sorts)
+    yield from _cells_sorted(src, plan, fetch, start)
+
+
+class _CellTail(MeshSource):
+    """The cells of ``src`` from ``first`` on, numbered from 0 (the vertices unchanged)."""
+
+    def __init__(self, src: MeshSource, first: int) -> None:
+        self.src, self.first = src, first
+        self.n_points, self.n_cells, self.path = src.n_points, src.n_cells - first, src.path
+        self.scalar_name, self.content_hash = src.scalar_name, src.content_hash
+
+    def iter_cells(self, chunk_cells: int, first: int = 0) -> Iterator[tuple[int, np.ndarray]]:
+        for start, cells in self.src.iter_cells(chunk_cells, self.first + first):
+            yield start - self.first, cells
+
+
 def _corner_owners(corners: Iterator[tuple[np.ndarray, np.ndarray]], gather: SortedGather) -> Iterator[np.ndarray]:
     for vertex, position in corners:
         rec = np.empty(len(vertex), CREC)
@@ -215,9 +303,12 @@ def _corner_owners(corners: Iterator[tuple[np.ndarray, np.ndarray]], gather: Sor
         yield rec
 
 
-def _cells_sorted(src: MeshSource, plan: _Plan, fetch: Fetch) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
-    """As :func:`_cells_direct`, the owners read from the owner file in step with the vertex-sorted
-    corners and put back in cell order (by distribution), the cells read again beside them."""
+def _cells_sorted(whole: MeshSource, plan: _Plan, fetch: Fetch, first: int = 0
+                  ) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """As :func:`_cells_direct` from cell ``first`` on, the owners read from the owner file in step
+    with the vertex-sorted corners and put back in cell order (by distribution), the cells read
+    again beside them."""
+    src = _CellTail(whole, first) if first else whole
     t = src.n_cells
     gather = SortedGather(fetch, src.n_points, plan.window)
     # the merge and the gather on a worker thread, the distribution on this one: two cores
@@ -227,7 +318,7 @@ def _cells_sorted(src: MeshSource, plan: _Plan, fetch: Fetch) -> Iterator[tuple[
     placed = _cell_order(background(_corner_owners(corners, gather)), 4 * t, plan)
     owners = _Rows((c["owner"] for c in placed), np.empty(0, np.uint32))
     for start, cells in src.iter_cells(plan.chunk * 2):
-        yield start, cells, owners.take(cells.size).reshape(-1, 4)
+        yield first + start, cells, owners.take(cells.size).reshape(-1, 4)
     owners.close()
 
 
@@ -575,8 +666,8 @@ class _Selected(MeshSource):
         self.n_points, self.n_cells, self.path = src.n_points, src.n_cells, src.path
         self.scalar_name, self.content_hash = field, src.content_hash
 
-    def iter_cells(self, chunk_cells: int) -> Iterator[tuple[int, np.ndarray]]:
-        return self.src.iter_cells(chunk_cells)
+    def iter_cells(self, chunk_cells: int, first: int = 0) -> Iterator[tuple[int, np.ndarray]]:
+        return self.src.iter_cells(chunk_cells, first)
 
     def read_vertices(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
         points, _ = self.src.read_vertices(start, stop)
@@ -639,7 +730,7 @@ def _write(src: MeshSource, plan: _Plan, owners: _Owners, out_path: Path, m: int
     """Passes 2 to 4 and the values: ``stored`` names the fields, the source's steps and their times."""
     t = src.n_cells
     cells = _cells_direct(src, owners, plan.chunk * 2) if owners.in_memory else \
-        _cells_sorted(src, plan, owners.fetch)
+        _cells_paged(src, plan, owners.fetch) if PAGE_OWNERS else _cells_sorted(src, plan, owners.fetch)
     # each stage's producer on a worker thread, its consumer on the next: two cores
     groups = background(_by_metacell(background(cells), owners, src.n_points, t, s ** 3, plan))
     names, steps, times = stored

@@ -31,8 +31,8 @@ class MeshSource:
     content_hash: str | None
     path: Path | None
 
-    def iter_cells(self, chunk_cells: int) -> Iterator[tuple[int, np.ndarray]]:
-        """Yield ``(first cell id, (k, 4) int64 cells)`` in cell order."""
+    def iter_cells(self, chunk_cells: int, first: int = 0) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(first cell id, (k, 4) int64 cells)`` in cell order, from cell ``first`` on."""
         raise NotImplementedError
 
     def read_vertices(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
@@ -82,8 +82,8 @@ class UgmSource(MeshSource):
         self.scalar_name = self._r.scalar_name
         self.content_hash = self._r.meta.get("content_hash")
 
-    def iter_cells(self, chunk_cells: int) -> Iterator[tuple[int, np.ndarray]]:
-        for start in range(0, self.n_cells, max(1, chunk_cells)):
+    def iter_cells(self, chunk_cells: int, first: int = 0) -> Iterator[tuple[int, np.ndarray]]:
+        for start in range(first, self.n_cells, max(1, chunk_cells)):
             yield start, self._check_cells(self._r.read_cells(start, start + chunk_cells))
 
     def read_vertices(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
@@ -122,8 +122,8 @@ class MemorySource(MeshSource):
         self.scalar_name = mesh.scalar_name
         self.content_hash = mesh.meta.get("content_hash")
 
-    def iter_cells(self, chunk_cells: int) -> Iterator[tuple[int, np.ndarray]]:
-        for start in range(0, self.n_cells, max(1, chunk_cells)):
+    def iter_cells(self, chunk_cells: int, first: int = 0) -> Iterator[tuple[int, np.ndarray]]:
+        for start in range(first, self.n_cells, max(1, chunk_cells)):
             yield start, self._check_cells(self.mesh.cells[start:start + chunk_cells])
 
     def read_vertices(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
