@@ -11,13 +11,20 @@ efficiency at 16, 64 and 256 ranks.
   interleaved runs.
 * **Per-tile costs** are measured in this process at one thread: each rank's renderer of
   viewer/render/mpi.py fed one tile at a time by a local source (no MPI), the time between
-  consecutive finished tiles being the tile's cost, plus the per-rank set-up (eye space, sort,
-  binning in core; the metacell screen boxes out of core) that every rank repeats.
-* **The model** (assumptions in the written section): every rank pays the set-up; the chunks of
-  :func:`viewer.render.mpi.chunks_by_weight` go to whichever rank is free first, heaviest first within
-  the window of bands (the dispatch of rank 0); a chunk costs its tiles' measured costs, an assumed network overhead, and out of core
-  the reads of the metacells its tiles meet beyond what one process reads; x64 and x512 scale the
-  costs by their cell count over x8's. Its 2-rank prediction is printed beside the measurement.
+  consecutive finished tiles being the tile's cost, plus the set-up: out of core the metacell
+  screen boxes every rank repeats; in core (:func:`incore_parts`) the part every rank repeats
+  (eye space, the vertices' tile numbers), the part the ranks share (fronts, tile ranges, bands:
+  1/N each, then an ``Allgatherv``), each tile's and each band's listing, and the one-process
+  render itself (T1).
+* **The model** (assumptions in the written section): a rank's set-up as the code splits it
+  (:func:`incore_setup` in core: repeated + shared / N + the exchange); the chunks as the code cuts
+  them (in core whole bands while there are 8 a rank, :func:`viewer.render.mpi.band_chunks`, else
+  :func:`viewer.render.mpi.chunks_by_weight`) go to whichever rank is free first, heaviest first
+  within the window of bands (the dispatch of rank 0); a chunk costs its tiles' measured costs (in
+  core less their own listings, plus the chunk's one listing), an assumed network overhead, and
+  out of core the reads of the metacells its tiles meet beyond what one process reads; x64 and
+  x512 scale the costs by their cell count over x8's. Its 2-rank prediction is printed beside the
+  measurement.
 
 ``python benchmarks/mpi.py [--sets x8] [--x64 | --x64-ooc] [--methods zsweep,ooc,mir] [--size 1024]
 [--repeats 3] [--no-model]`` writes the "MPI (issue 14)" section of benchmarks/results.md. MIR is measured like the others (every
@@ -47,6 +54,8 @@ os.environ.setdefault("POCL_CPU_MAX_CU_COUNT", "1")
 
 import numpy as np  # noqa: E402
 from common import WORK, machine, markdown_table, ugview_cmd, write_section  # noqa: E402
+
+from viewer.render.mpi import BANDS_PER_RANK  # noqa: E402
 
 TITLE = "MPI (issue 14)"
 MEMORY = {"zsweep": "2G", "ooc": "64M", "mir": "256M"}
@@ -152,9 +161,11 @@ def tile_costs(src: Path, method: str, size: int, tile: int | None = None) -> di
     from viewer.render import mpi as M
     from viewer.render.cl import get_runtime
     from viewer.render.dispatch import input_summary
+    from viewer.render.ooc import limit_allocator_slack
     from viewer.render.stats import RenderStats
     from viewer.render.sweep import default_tile, tiles_of
 
+    limit_allocator_slack(method)  # as `ugview render` sets it (once a process; 1 MiB for zsweep and ooc)
     info = input_summary(src)
     cam = Camera.reset_to(info["bounds"])
     tf = TransferFunction.default(info["scalar_range"], info["bounds"])
@@ -175,15 +186,8 @@ def tile_costs(src: Path, method: str, size: int, tile: int | None = None) -> di
     costs = [ls.times[t] for t in range(len(tiles))]
     out = {"costs": costs, "setup": max(0.0, total - sum(costs)), "tile": tile, "ntx": -(-size // tile),
            "bytes_read": int(st.get("bytes_read", 0)), "size": size, "memory": memory}
-    if method == "zsweep":  # the dispatcher's weights: cells listed per tile
-        from viewer.render import zsweep as Z
-        from viewer.render.sweep import eye_vertices, tile_lists
-
-        ev = eye_vertices(cam, mesh.points, mesh.scalar)
-        c4 = mesh.cells.astype(np.int32)
-        _, offsets = tile_lists(Z.bin_cells(cam, ev, c4, tile, size, size), Z.sweep_order(ev, c4)[1],
-                                out["ntx"], out["ntx"])
-        out["weights"] = np.diff(offsets).astype(float)
+    if method == "zsweep":
+        out.update(incore_parts(mesh, cam, tf, size, tile, rt))
     if method == "ooc":
         from viewer.io.ugc import MetacellFile
         from viewer.render import ooc as O
@@ -200,6 +204,69 @@ def tile_costs(src: Path, method: str, size: int, tile: int | None = None) -> di
                 O.prepare(f, k, cam, tile, size, size)
             out["s_per_byte"] = (time.perf_counter() - t0) / max(1.0, out["nbytes"][sample].sum())
     return out
+
+
+def incore_parts(mesh, cam, tf, size: int, tile: int, rt) -> dict:
+    """In core, the pieces of the model measured at one thread: the one-process render (``t1``:
+    render_zsweep, its second run); the set-up every rank repeats (``setup_rep``: eye space, the
+    cast of the cells, the vertices' tile numbers of :func:`viewer.render.mpi.bin_share`) and the
+    part the ranks share (``setup_share``: fronts, tile ranges, bands and band estimates of every
+    cell, :func:`viewer.render.mpi.shared_cells` on one rank, less the vertices' part; ``weights``:
+    the per-tile estimates, only where the chunks are tiles within bands); the bytes a cell's share
+    brings in the exchange; each tile's and each band's listing (``list_tile``, ``list_band``:
+    :class:`viewer.render.mpi.ChunkLists`); the dispatcher's estimates (``weights``: cells listed a
+    tile)."""
+    from viewer.render import mpi as M
+    from viewer.render.image import ArraySink
+    from viewer.render.stats import RenderStats
+    from viewer.render.sweep import eye_vertices
+    from viewer.render.zsweep import render_zsweep
+
+    for _ in range(2):
+        t0 = time.perf_counter()
+        render_zsweep(mesh, cam, tf, size, size, tile=tile, memory=2 << 30, sink=ArraySink(size, size),
+                      stats=RenderStats(), runtime=rt)
+        t1 = time.perf_counter() - t0
+    ntx = nty = -(-size // tile)
+
+    class One:
+        comm = master = None
+
+    t0 = time.perf_counter()
+    ev = eye_vertices(cam, mesh.points, mesh.scalar)
+    c4 = mesh.cells if mesh.cells.dtype == np.int32 else mesh.cells.astype(np.int32)
+    rep = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    M.bin_share(cam, ev, M._columns(c4[:0]), tile, size, size)  # the vertices' part alone
+    vert = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    front, ranges, bands, per_band = M.shared_cells(One(), cam, ev, c4, tile, size, size)
+    share = time.perf_counter() - t0 - vert
+    t0 = time.perf_counter()
+    weights = M.tile_weights(ranges, ntx, nty).astype(float)
+    wsec = time.perf_counter() - t0
+    lists = M.ChunkLists(ranges, front, ntx, nty, bands)
+
+    def timed(a: int, b: int) -> float:
+        t = time.perf_counter()
+        lists(a, b)
+        return time.perf_counter() - t
+
+    n_cells = len(c4)
+    return {"t1": t1, "setup_rep": rep + vert, "setup_share": max(0.0, share), "setup_weights": wsec,
+            "list_tile": [timed(t, t + 1) for t in range(ntx * nty)],
+            "list_band": [timed(b * ntx, (b + 1) * ntx) for b in range(nty)],
+            "exchange_bytes": float(n_cells * 20 + 4 * len(bands[0]) + 8 * nty), "weights": weights,
+            "per_band": per_band.astype(float)}
+
+
+def incore_setup(m: dict, ranks: int, whole: bool) -> float:
+    """In core, a rank's set-up on ``ranks`` ranks: the repeated part, its share of the shared part
+    (and of the per-tile estimates where the chunks are tiles within bands), and the exchange that
+    brings it the other ranks' shares at :data:`NET_BYTES_PER_S`."""
+    share = m["setup_share"] + (0.0 if whole else m["setup_weights"])
+    return (m["setup_rep"] + share / ranks
+            + (m["exchange_bytes"] * (ranks - 1) / ranks / NET_BYTES_PER_S if ranks > 1 else 0.0))
 
 
 class RankCache:
@@ -234,17 +301,28 @@ def simulate(m: dict, ranks: int, scale: float = 1.0) -> tuple[float, float]:
     metacells, and a chunk pays the read and preparation of its misses beyond what the single
     process read for the same tiles (its tiles in row-band order through one cache: already in the
     measured tile costs)."""
-    from viewer.render.mpi import chunks_by_weight, window_bands
+    from viewer.render.mpi import band_chunks, chunks_by_weight, window_bands
 
     costs = [c * scale for c in m["costs"]]
     ntx = m["ntx"]
-    chunks = chunks_by_weight(m["weights"], ntx, ranks)
     ooc = "lists" in m
+    incore = "list_tile" in m
+    whole = band_chunks(len(costs), ntx, ranks) if incore else None
+    chunks = whole if whole is not None else chunks_by_weight(m["weights"], ntx, ranks)
     if ooc:
         one = RankCache(m)
         base = [one.misses(range(t, t + 1)) for t in range(len(costs))]
         caches = [RankCache(m) for _ in range(ranks)]
-    est = [float(np.sum(m["weights"][a:b])) + (b - a) for a, b in chunks]
+    if whole is not None:  # as _zsweep_rank: a band's estimate is its cells listed, from the exchange
+        est = [float(m["per_band"][a // ntx]) + (b - a) for a, b in chunks]
+    else:
+        est = [float(np.sum(m["weights"][a:b])) + (b - a) for a, b in chunks]
+    if incore:  # a tile's measured cost less its own listing: a chunk lists its tiles once
+        kernel = [max(0.0, c - lt) for c, lt in zip(m["costs"], m["list_tile"], strict=True)]
+        # scaled so that one rank's sweep is the one-process render's (a launch a tile, as they were
+        # measured, costs more than a band's or one process's few launches)
+        calib = max(0.0, m["t1"] - m["setup_rep"] - m["setup_share"] - sum(m["list_band"])) / max(1e-9, sum(kernel))
+        kernel = [k * calib * scale for k in kernel]
     n_bands = -(-len(costs) // ntx)
     window = window_bands(m["size"], m["tile"], n_bands, m["memory"])
     last_band = [(b - 1) // ntx for _, b in chunks]
@@ -253,7 +331,8 @@ def simulate(m: dict, ranks: int, scale: float = 1.0) -> tuple[float, float]:
         for band in range(a // ntx, (b - 1) // ntx + 1):
             in_band[band].append(c)
     finish: list[float | None] = [None] * len(chunks)
-    free = [(m["setup"] * scale, r) for r in range(ranks)]
+    setup = incore_setup(m, ranks, whole is not None) if incore else m["setup"]
+    free = [(setup * scale, r) for r in range(ranks)]
     heapq.heapify(free)
     remaining = list(range(len(chunks)))
     total_read = 0.0
@@ -273,7 +352,11 @@ def simulate(m: dict, ranks: int, scale: float = 1.0) -> tuple[float, float]:
             continue
         c = remaining.pop(best)
         a, b = chunks[c]
-        work = CHUNK_OVERHEAD + sum(costs[a:b])
+        if incore:  # a whole band lists as one (measured), tiles within a band about as its costliest tile
+            lists = (m["list_band"][a // ntx] if whole is not None else max(m["list_tile"][a:b])) * scale
+            work = CHUNK_OVERHEAD + sum(kernel[a:b]) + lists
+        else:
+            work = CHUNK_OVERHEAD + sum(costs[a:b])
         if ooc:
             read = caches[r].misses(range(a, b))
             total_read += read
@@ -286,7 +369,7 @@ def simulate(m: dict, ranks: int, scale: float = 1.0) -> tuple[float, float]:
 def model(m: dict, level: str, method: str) -> list[list]:
     """Rows of the model table for one measured set: predicted efficiency at 2-256 ranks."""
     rows = []
-    t1 = m["setup"] + sum(m["costs"])
+    t1 = m["t1"] if "t1" in m else m["setup"] + sum(m["costs"])  # in core: the one-process render itself
     for target_level, scale in CELLS.items():
         if scale < CELLS[level]:
             continue
@@ -294,7 +377,9 @@ def model(m: dict, level: str, method: str) -> list[list]:
         effs = [f"{t1 * s / (n * simulate(m, n, s)[0]):.2f}" for n in (2, 16, 64, 256)]
         reads = ([f"{simulate(m, n, s)[1] * s / 2**20:.0f}" for n in (1, 16, 256)] if method == "ooc"
                  else ["-"] * 3)
-        rows.append([level, target_level, method, m["tile"], len(m["costs"]), f"{1e3 * m['setup'] * s:.0f}",
+        setup = (f"{1e3 * m['setup_rep'] * s:.0f} + {1e3 * m['setup_share'] * s:.0f} / N" if "setup_rep" in m
+                 else f"{1e3 * m['setup'] * s:.0f}")
+        rows.append([level, target_level, method, m["tile"], len(m["costs"]), setup,
                      f"{1e3 * t1 * s / len(m['costs']):.1f}", f"{1e3 * max(m['costs']) * s:.0f}", *effs,
                      " / ".join(reads)])
     return rows
@@ -388,7 +473,11 @@ def per_rank_rows(level: str, method: str, runs: dict[int, list[dict]]) -> list[
         rows.append([level, method, str(e["rank"]), f(e["seconds"]), f(e["busy_seconds"]),
                      f(e.get("wait_seconds", e["seconds"] - e["busy_seconds"])), f(e.get("cpu_seconds")),
                      str(e["tiles"]), f"set-up {f(e.get('setup_seconds'))} / list {f(e.get('list_seconds'))} / "
-                     f"kernel {f(e.get('kernel_seconds'))}"])
+                     f"kernel {f(e.get('kernel_seconds'))}"
+                     + (f"; CPU: set-up {f(e['setup_cpu_seconds'])} (share {f(e.get('share_cpu_seconds'))}, exchange "
+                        f"{f(e.get('exchange_cpu_seconds'))}) / list {f(e.get('list_cpu_seconds'))} / system "
+                        f"{f(e.get('sys_cpu_seconds'))}, {e.get('minor_faults', 0) / 1e3:.0f} K page faults"
+                        if "setup_cpu_seconds" in e else "")])
     return rows
 
 
@@ -544,20 +633,31 @@ other agents' use of the cores, so compare CPU and busy first.
                 rank_rows)}
 
 **Model** (built on the per-tile costs measured at one thread in the same runs, `benchmarks/mpi.py`),
-predicted efficiency beside the paper's parallel ZSweep ({PAPER}). Assumptions: (1) every rank
-repeats the set-up (in core: eye space, depth sort and binning of the whole mesh; out of core: the
-metacells' screen boxes and tile lists), the serial part; in core a chunk's tiles are listed when it
-comes (in the measured tile costs: the first tile of a band pays the band's pass over the cells, as
-a rank's first chunk in a band does); (2) chunks of consecutive tiles
-(`chunks_by_weight`: at least 8 a rank, at most 16 tiles, none heavier than 1/(8 N) of the
-estimated total unless a single tile is) go to the first free rank, the heaviest first by
-the dispatcher's estimate (cells listed in core, metacell cells out of core) among those within the
-window of bands rank 0 may buffer (all 32 bands in core at 2G, 8 of 16 out of core at 64M);
-(3) a chunk costs the sum of its tiles' measured costs (each measured as a launch of its own, so
-the per-launch cost is in it) plus {1e3 * CHUNK_OVERHEAD:.1f} ms for the request's round trip and its
-tiles' transfer to rank 0 (an assumption for a cluster network; 16 MB of tiles in all at 1024 x
-1024); rank 0's gathering and PNG encoding are assumed not to slow its own rendering;
-(4) x64 / x512 scale each tile's cost, the set-up and out of core the bytes read by the cell count
+predicted efficiency beside the paper's parallel ZSweep ({PAPER}). Assumptions: (1) the set-up as the code splits it.
+In core (`_zsweep_rank`) every rank repeats the eye space, the cast of the cells and the vertices'
+tile numbers ("set-up ms", first figure: measured), does 1/N of the cells' fronts, tile ranges,
+bands and band estimates (second figure: `shared_cells` measured on one rank over every cell;
+plus the per-tile estimates where the chunks are tiles within bands), and receives the other
+ranks' shares, (N - 1) / N of 20 bytes a cell and 4 a (cell, band) pair, at
+{NET_BYTES_PER_S / 1e9:.0f} GB/s (assumed: a cluster network; on one host it is shared memory); no rank
+sorts the whole mesh, each sorts its chunks' cells as it lists them. Out of core every rank repeats
+the metacells' screen boxes and tile lists, the serial part. (2) The chunks as the code cuts them:
+in core whole bands while there are at least {BANDS_PER_RANK} bands a rank (`band_chunks`: 32 bands
+of 32 pixels at 1024 x 1024, so 2 and 3 ranks), their estimate the band's cells listed; else, and
+out of core, chunks of consecutive tiles (`chunks_by_weight`: at least 8 a rank, at most 16
+tiles, none heavier than 1/(8 N) of the estimated total unless a single tile is); they go to the
+first free rank, the heaviest first by the dispatcher's estimate (cells listed in core, metacell
+cells out of core) among those within the window of bands rank 0 may buffer (all 32 bands in core
+at 2G, 8 of 16 out of core at 64M). (3) A chunk costs its tiles' measured costs plus
+{1e3 * CHUNK_OVERHEAD:.1f} ms for the request's round trip and its tiles' transfer to rank 0 (an assumption
+for a cluster network; 16 MB of tiles in all at 1024 x 1024); each tile's cost is measured as a
+launch of its own; in core less the tile's own listing and scaled so that their sum is the
+one-process render less its set-up and its bands' listings (a launch a tile costs more than one
+process's 3 or a band's one), and the chunk pays its listing once (a whole band's measured;
+tiles within a band about as the costliest of their single listings, each a pass over the band's
+cells); rank 0's gathering and PNG encoding are assumed not to slow its own rendering. T1 in core
+is the one-process `render_zsweep` at one thread, measured in the same process (the other
+methods: the set-up plus the tiles' costs). (4) x64 / x512 scale each tile's cost, the set-up and out of core the bytes read by the cell count
 (the subdivision keeps where the cells are; the cache is taken to hold the same share of them), the image stays 1024 x 1024 and the tiles as they are, so at 256 ranks only 4
 tiles a rank are left in core (1024 tiles of 32 pixels) and 1 out of core (256 of 64 pixels);
 (5) out of core, each rank has its own LRU cache of metacells as large as one process's (from
@@ -576,13 +676,14 @@ dispatch balances 2 ranks within a few per cent to about 10 %; the ranks' tiles 
 process's image bit for bit. What limits more ranks, by the model: (a) Blunt Fin's boundary layer
 makes single tiles up to 4 % (x8) and 8 % (x64) of the whole image's work, more than a rank's
 share at 16 ranks (6 %), so no dispatch order balances them: smaller tiles help out of core
-(`--tile 32`), larger images more; (b) in core every rank repeats the eye space, depth sort and
-binning of the whole mesh (about 10 % of the one-thread work at x64) and holds the whole mesh;
+(`--tile 32`), larger images more (in core, at 16 ranks and more the chunks are tiles within
+bands again: 32 bands are too few); (b) in core every rank repeats the eye space and the
+vertices' tile numbers, receives every cell's front, tile range and bands (about 24 bytes a cell:
+it computes 1/N of them), and holds the whole mesh (the "set-up ms" column: repeated + shared / N);
 (c) out of core neighbouring tiles on other ranks read the same metacells again (the "MB read"
 column: summed over 16 ranks several times one rank's). The paper's parallel ZSweep reached 83 %
 on 16 processors; this implementation, by its model, about 0.5-0.55 at 16 ranks on this
-1024 x 1024 view. Splitting the heavy tiles between ranks (by depth or by rows) and distributing
-the in-core set-up are the next steps. MIR's split is by cells and by rows of records, not by
+1024 x 1024 view. Splitting the heavy tiles between ranks (by depth or by rows) is the next step. MIR's split is by cells and by rows of records, not by
 tiles, so it has no heavy-tile limit: by its model it keeps 0.8-0.9 at 16 ranks and falls at 256
 where 4 rows a rank are too coarse a grain for Blunt Fin's rows; measured on 2 ranks it is below
 its model (see the note above the model table).
