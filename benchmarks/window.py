@@ -17,8 +17,9 @@ callbacks GLFW calls (each injection posts an empty GLFW event, as a real event 
 
 Frames run as in ``ugview view`` (:meth:`ViewerApp.wait` then :meth:`ViewerApp.step`: the UI
 thread sleeps until an event, a worker's message or a settle deadline), every frame read back
-(``glReadPixels``). The *latency* of an event is the time from the event to the end of the first
-frame whose view pixels differ from those before it (a coarse image, the preview or the exact one:
+(``glReadPixels``, whose time is left out of every figure: a user's frame has none). The *latency*
+of an event is the time from the event to the end of the first frame whose view pixels differ from
+those before it (a coarse image, the preview or the exact one:
 whatever reached the screen); *to exact* is the time from the end of the gesture to the exact
 image on screen (the median over a gesture's events on Blunt Fin, where each event waits for its
 exact image; after the gesture's last event on x8 and x64). UI frame times are those of every
@@ -163,8 +164,11 @@ class Probe:
         self.app.wait()
         shot = self.app.step(capture=True)
         self.frames.append(self.app.frame_times[-1])
-        self.phases.append(dict(self.app.phases.frames[-1], drawn=self.app.frame_drawn))
-        self.t_frame = time.perf_counter()   # the end of the last frame
+        phases = getattr(self.app, "phases", None)   # (an older ViewerApp has none: A/B runs)
+        if phases is not None:
+            self.phases.append(dict(phases.frames[-1], drawn=self.app.frame_drawn))
+        # the end of the last frame as a user sees it: the capture's read-back (before the swap) left out
+        self.t_frame = time.perf_counter() - getattr(self.app, "read_s", 0.0)
         return self.app.view_pixels(shot)
 
     def settle(self, timeout: float = 600.0) -> tuple[np.ndarray, float]:
@@ -181,7 +185,7 @@ class Probe:
         """Frames until the view differs from ``before``; (pixels, seconds since ``t_event``)."""
         while True:
             view = self.frame()
-            now = time.perf_counter()
+            now = self.t_frame
             if not np.array_equal(view, before):
                 self.shown.append(self.app.screen_status().showing)
                 return view, now - t_event
@@ -197,7 +201,7 @@ class Probe:
         self.frame()
         while not self.app.full_done:
             self.frame()
-        return time.perf_counter() - t_event
+        return self.t_frame - t_event
 
 
 def gesture_drag(p: Probe, start: tuple[float, float], step: tuple[float, float], moves: int,
@@ -272,6 +276,21 @@ def _split(trace: list[tuple[float, str]], t_event: float, t_exact: float) -> tu
 
 
 PARTS = ("events", "results", "schedule", "panels", "imgui", "preview", "draw", "finish", "swap")
+
+
+def thread_cpu() -> tuple[float, float]:
+    """CPU seconds (user + sys) of this process and of its llvmpipe rasterizer threads so far."""
+    tick = os.sysconf("SC_CLK_TCK")
+    lp = 0.0
+    for d in Path(f"/proc/{os.getpid()}/task").iterdir():
+        try:
+            if (d / "comm").read_text().startswith("llvmpipe"):
+                st = (d / "stat").read_text().rsplit(")", 1)[1].split()
+                lp += (int(st[11]) + int(st[12])) / tick
+        except OSError:
+            pass
+    t = os.times()
+    return t.user + t.system, lp
 
 
 def phase_summary(name: str, phases: list[dict], long_ms: float = 33.0) -> str:
@@ -352,6 +371,7 @@ def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0,
                 break
         prep = time.perf_counter() - t_prep
         proj0 = getattr(be, "projections", 0)
+        cpu0, lp0, wall0 = *thread_cpu(), time.perf_counter()
         app.scheduler.trace = trace = []
         tx, ty = ed.point_pixels[-1]
         p.shown.clear()
@@ -400,6 +420,7 @@ def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0,
         r = gesture_repeat(p, timed(cmap), n1, each, split)
         rows.append(["colour-map change", r | {"shown": list(p.shown)}])
         reproj = getattr(be, "projections", 0) - proj0
+        cpu1, lp1, wall1 = *thread_cpu(), time.perf_counter()
         app.scheduler.trace = None
         if shot is not None:   # the whole window after the edits, exact image on screen (to look at)
             save_png(shot, app.step(capture=True))
@@ -418,6 +439,9 @@ def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0,
         "transfer-function edits re-render out of core (no MIR for a .ugc); "
     note = (f"{label} ({scene.n_cells:,} cells, {Path(path).suffix}): first exact image {first:.1f} s after "
             f"opening; {how}projections during the TF edits: {reproj}.")
+    n_frames = sum(len(r["ui"]) for name, r in rows if name not in ("camera drag", "wheel zoom"))
+    note += (f" Window process during the TF gestures: {cpu1 - cpu0:.1f} CPU s in {wall1 - wall0:.1f} s "
+             f"(llvmpipe's rasterizer threads {lp1 - lp0:.1f} s; {n_frames} UI frames timed).")
     if splits:
         a, b, c = (float(np.median([sp[i] for sp in splits])) * 1000 for i in range(3))
         note += (f" Time to the exact image of a double-click or colour-map edit, median of {len(splits)}: "
@@ -434,6 +458,9 @@ def main() -> int:
     ap.add_argument("--no-write", action="store_true", help="print, do not write results.md")
     ap.add_argument("--tf-only", action="store_true", help="the transfer-function gestures only (no camera drag, wheel)")
     args = ap.parse_args()
+    # as `ugview view` runs (viewer.cli._process_settings): a 1 ms GIL switch interval, so the GL
+    # thread does not wait up to 5 ms for the GIL behind a worker's Python after each GL call
+    sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
     t_start = time.perf_counter()
     args.work.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("UGVIEW_CACHE", str(args.work / "cache" / "ugview"))

@@ -358,6 +358,52 @@ def test_a_tf_edit_at_rest_is_one_full_recomposite_shown_whole(tiny_scene):
         sched.close()
 
 
+def test_a_recomposite_shown_whole_starts_at_the_gl_threads_priority(tiny_scene):
+    """The fast re-composite of a TF edit runs on a thread of the GL thread's priority (on the niced
+    worker it waited for the frame that submitted it); renders and progressive jobs stay niced."""
+    import os
+
+    from viewer.app.scheduler import COARSE, FULL, Scheduler, ViewState
+
+    levels, reqs = [], []
+    inner = _recompositing_backend(levels, reqs)
+    seen = []
+
+    def backend(req, sink, cancel, stats, on_progress):
+        try:
+            nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        except (AttributeError, OSError):
+            nice = None
+        seen.append((req.level, req.progressive, threading.current_thread().name, nice))
+        return inner(req, sink, cancel, stats, on_progress)
+
+    backend.can_recomposite = inner.can_recomposite
+    sched = Scheduler(backend, settle=0.0)
+    try:
+        cam = default_camera(tiny_scene.bounds)
+        tf = TransferFunction.default(tiny_scene.scalar_range, tiny_scene.bounds)
+        a = ViewState.of(cam, tf, "auto", 8, 8)
+        sched.set_view(a)
+        _wait(sched, lambda: sched.shown_full == a)
+        b = ViewState.of(cam, tf_edit.set_unit_distance(tf, 3.0), "auto", 8, 8)
+        sched.set_view(b)
+        _wait(sched, lambda: sched.shown_full == b)
+        sched.recomposite_s = 5.0   # a slow re-composite: a coarse one first, then tile by tile
+        c = ViewState.of(cam, tf_edit.set_unit_distance(tf, 4.0), "auto", 8, 8)
+        sched.set_view(c)
+        _wait(sched, lambda: sched.shown_full == c)
+    finally:
+        sched.close()
+    whole = [s for s in seen if s[0] == FULL and not s[1]]
+    others = [s for s in seen if s not in whole]
+    assert whole and others and any(s[0] == COARSE for s in others)
+    assert all(s[2].startswith("ugview-recomposite") for s in whole)
+    assert all(s[2].startswith("ugview-render") for s in others)
+    here = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    if whole[0][3] is not None:
+        assert all(s[3] == here for s in whole) and all(s[3] > here for s in others)
+
+
 def test_held_tiles_of_an_aborted_render_are_never_posted(tiny_scene):
     from concurrent.futures import ThreadPoolExecutor
 

@@ -324,6 +324,42 @@ def test_a_cleared_full_image_is_zeroed_by_its_first_partial_tile_only(app):
         img.release()
 
 
+def test_a_frame_with_nothing_new_is_neither_drawn_nor_swapped_and_a_change_is(app):
+    """An idle frame keeps the window as it is (on llvmpipe a drawn frame costs 10-15 ms of CPU);
+    its capture is the screen's; an edit, a camera move or a lost window (refresh) draws again."""
+    before = settle(app)
+    frames(app, 2)
+    app.step()
+    assert not app.frame_drawn
+    kept = app.view_pixels(app.step(capture=True)).astype(int)
+    assert not app.frame_drawn and np.array_equal(kept, before)
+    app._drawn_key = None   # what a redraw of the same view would show: the same pixels
+    assert np.array_equal(app.view_pixels(app.step(capture=True)).astype(int), before) and app.frame_drawn
+    app.on_refresh(None)
+    app.step()
+    assert app.frame_drawn
+    from viewer.app import tf_edit
+
+    old = app.tf
+    app.model.set_tf(tf_edit.set_unit_distance(old, old.unit_distance * 2.0))
+    app.step()
+    assert app.frame_drawn   # the panel shows the edit at once
+    parts = {app.drawn_part}
+    while not app.full_done:
+        app.step()
+        parts.add(app.drawn_part)
+    changed = settle(app)
+    assert np.abs(changed - before).max() > 0
+    # where the swap keeps the back buffer the panel and the view were drawn apart: the window they
+    # make is the one a whole frame draws
+    assert parts <= {"all", "panel", "view"} and (not app._preserved or parts & {"panel", "view"})
+    window = app.step(capture=True)
+    app._drawn_key = None
+    assert np.array_equal(app.step(capture=True), window) and app.drawn_part == "all"
+    app.model.set_tf(old)
+    assert np.abs(settle(app) - before).max() <= 2   # a re-composite now: each within 1/255 of the oracle
+
+
 def test_resizing_the_window_renders_at_the_new_size(app):
     import glfw
 

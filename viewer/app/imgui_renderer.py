@@ -85,6 +85,18 @@ class ImGuiRenderer:
                        for c in cmds.cmd_buffer)
         return tuple(key)
 
+    @staticmethod
+    def max_x(draw_data: imgui.ImDrawData) -> float:
+        """The right-most vertex ImGui draws (display pixels): what it covers, clip rects aside."""
+        right = 0.0
+        for cmds in draw_data.cmd_lists:
+            n = cmds.vtx_buffer.size()
+            if n:
+                raw = ctypes.string_at(cmds.vtx_buffer.data_address(), n * imgui.VERTEX_SIZE)
+                xy = np.frombuffer(raw, np.float32).reshape(n, imgui.VERTEX_SIZE // 4)[:, 0]
+                right = max(right, float(xy.max()))
+        return right
+
     def render(self, draw_data: imgui.ImDrawData) -> None:
         self._update_textures()
         dw, dh = self.io.display_size

@@ -122,14 +122,18 @@ def display_rgba8(image: np.ndarray, background: tuple[float, ...]) -> np.ndarra
 
     The same arithmetic as the PNG writer (:func:`viewer.render.image.to_rgb8`), element by element
     (``(1 - a) * bg + c``, clipped, ``* 255 + 0.5``, truncated), done on the worker, so the window's
-    pixels equal ``ugview render``'s and GL only copies bytes. It runs on all four channels at once
-    (the alpha channel's result is overwritten): contiguous passes, about two thirds of the time of
-    three strided channels (880 x 720: 9-12 ms instead of 14-15 ms).
+    pixels equal ``ugview render``'s and GL only copies bytes. ``(1 - a) * bg`` is written channel by
+    channel from one (h, w) plane: numpy's broadcast of an (h, w, 1) plane against 4 colours runs
+    inner loops of 4 elements, which took 85 % of the time (880 x 180: 2.7-7.8 ms, now 0.8 ms);
+    the rest runs on all four channels at once (the alpha channel's result is overwritten).
     """
     band = np.asarray(image, np.float32)
-    bg4 = np.zeros(4, np.float32)
-    bg4[:3] = np.asarray(background, np.float32).reshape(-1)[:3]
-    rgba = np.subtract(np.float32(1.0), band[..., 3:4], dtype=np.float32) * bg4
+    bg = np.asarray(background, np.float32).reshape(-1)[:3]
+    one_minus_a = np.subtract(np.float32(1.0), band[..., 3], dtype=np.float32)
+    rgba = np.empty(band.shape, np.float32)
+    for k in range(3):
+        np.multiply(one_minus_a, bg[k], out=rgba[..., k])
+    rgba[..., 3] = 0.0
     rgba += band
     np.clip(rgba, 0.0, 1.0, out=rgba)
     rgba *= np.float32(255.0)
@@ -233,9 +237,11 @@ class Scheduler:
         self.settle = settle
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ugview-render",
                                        initializer=lower_thread_priority)
-        # a re-composite's display conversion, band by band beside the composite of the next band
-        self.converter = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ugview-convert",
-                                            initializer=lower_thread_priority)
+        # a full re-composite expected fast (a transfer-function edit, shown whole) runs here, at the
+        # GL thread's priority: on the niced worker it waited for the frame that submitted it (GL
+        # thread and llvmpipe's threads on both cores, 10-25 ms) before its first kernel launch.
+        # Jobs never overlap (one at a time, busy), so the kernels' cached arguments stay safe.
+        self.fast_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ugview-recomposite")
         self.messages: queue.Queue[Message] = queue.Queue()
         self._pending: deque[Message] = deque()   # drained from the queue, left for the next frame (budget)
         self.generation = 0
@@ -360,7 +366,7 @@ class Scheduler:
         if level == FULL:
             self.progress = (0, 0)
         self._log(f"submit {level} {self.generation}")
-        fut = self.pool.submit(self._run, req, cancel)
+        fut = (self.pool if progressive or level != FULL else self.fast_pool).submit(self._run, req, cancel)
         self.job = (fut, req, cancel)
 
     # ------------------------------------------------------------ worker
@@ -371,7 +377,9 @@ class Scheduler:
             if cancel.is_set():
                 raise Cancelled()
             background = tuple(req.state.tf_obj().background)
-            sink = QueueSink(self.messages, req, background, self.converter) if req.level == FULL else None
+            # a re-composite's bands are converted on this thread as they come (0.8 ms a band of 880 x 180;
+            # a niced converter thread beside the composite only ran once PoCL's threads were done)
+            sink = QueueSink(self.messages, req, background) if req.level == FULL else None
 
             def on_progress(done: int, total: int) -> None:
                 # a progressive full render's tiles (the status line's fraction); a re-composite shown
@@ -462,4 +470,4 @@ class Scheduler:
         if self.job:
             self.job[2].set()
         self.pool.shutdown(wait=True, cancel_futures=True)
-        self.converter.shutdown(wait=True, cancel_futures=True)
+        self.fast_pool.shutdown(wait=True, cancel_futures=True)

@@ -107,8 +107,11 @@ class ViewerApp:
         self.frame_times: deque[float] = deque(maxlen=100_000)
         self.phases = FramePhases()   # where each frame's time went (wall and this thread's CPU)
         self.frame_drawn = False   # the last step drew and swapped (else nothing on screen changed)
+        self.read_s = 0.0   # seconds the last step's capture read back (not the frame's: benchmarks subtract it)
         self._drawn_key: tuple | None = None   # what the window shows: its frame's inputs (see _draw_ui_frame)
         self._last_shot: np.ndarray | None = None   # the capture of the frame on screen, if it was captured
+        self.drawn_part = "all"   # what the last drawn frame drew: all, panel or view (see _draw_ui_frame)
+        self._preserved = _swap_keeps_back_buffer(self.ctx, self.window, Panels.background(UI_BACKGROUND))
         self.full_state: ViewState | None = None   # the view (camera, TF, size) the full texture shows
         self.status = ""
         self.preview: GLPreview | None = None     # the GPU preview (once the grid is loaded)
@@ -342,6 +345,7 @@ class ViewerApp:
             glfw.swap_buffers(self.window)  # llvmpipe rasterizes here: part of the frame's cost
             ph.mark("swap")
         self.frame_times.append(time.perf_counter() - t0 - t_read)   # a capture's read-back left out
+        self.read_s = t_read
         ph.end()
         return shot
 
@@ -394,29 +398,51 @@ class ViewerApp:
         self.phases.mark("preview")
         draw_data = imgui.get_draw_data()
         ui_key = self.ui.frame_key(draw_data)
-        key = None if ui_key is None else (
-            ui_key, self._fb_size, vp, self.image.version, tuple(st.tf.background),
-            None if under is None else (under.glo, self.preview._key if self.preview is not None else None),
-            id(self.overlays), st.overlays.bounding_box, st.overlays.wireframe,
-            st.camera if (st.overlays.bounding_box or st.overlays.wireframe) else None)
-        if key is not None and key == self._drawn_key and not (capture and self._last_shot is None):
+        in_panel = ui_key is not None and self.ui.max_x(draw_data) <= PANEL_WIDTH
+        view_key = (self._fb_size, vp, self.image.version, tuple(st.tf.background),
+                    None if under is None else (under.glo, self.preview._key if self.preview is not None else None),
+                    id(self.overlays), self.overlays.has_depth, st.overlays.bounding_box, st.overlays.wireframe,
+                    st.camera if (st.overlays.bounding_box or st.overlays.wireframe) else None)
+        key = None if ui_key is None else (ui_key, view_key, in_panel)
+        last = self._drawn_key
+        if key is not None and key == last and not (capture and self._last_shot is None):
             # nothing on screen would change: no drawing, no swap (on llvmpipe a frame of the whole
             # window costs 10-15 ms of CPU, which a re-composite running beside it needs)
             self.frame_drawn = False
             return
+        # where the swap keeps the back buffer (llvmpipe: a copy), only the part that changed is
+        # drawn: the panel alone (an edit's widgets, the status line) or the view alone (an image
+        # arriving), when ImGui draws nothing outside the panel now and did not the frame before
+        part = "all"
+        if self._preserved and key is not None and last is not None and in_panel and last[2] \
+                and view_key[:2] == last[1][:2]:
+            if view_key == last[1]:
+                part = "panel"
+            elif ui_key == last[0]:
+                part = "view"
         self._drawn_key = key
         self._last_shot = None
         self.frame_drawn = True
+        self.drawn_part = part
         self.ctx.screen.use()
         self.ctx.viewport = (0, 0, fw, fh)
         overlays = st.overlays.bounding_box or st.overlays.wireframe
         # the panel's colour (it draws no background of its own; the image covers the rest); depth
         # only for the overlays' pre-pass
-        bg = self.panels.background(UI_BACKGROUND)
-        self.ctx.clear(*bg, depth=1.0) if overlays else self.ctx.clear(*bg)
-        self.image.draw(vp, tuple(st.tf.background), under=under)
-        self.overlays.draw(st.camera, vp, box=st.overlays.bounding_box, wireframe=st.overlays.wireframe)
-        self.ui.render(draw_data)
+        r, g, b = self.panels.background(UI_BACKGROUND)
+        if part == "all":
+            self.ctx.clear(r, g, b, depth=1.0) if overlays else self.ctx.clear(r, g, b)
+        elif part == "panel":
+            self.ctx.clear(r, g, b, viewport=(0, 0, vp[0], fh))
+        elif overlays:
+            self.ctx.clear(r, g, b, depth=1.0, viewport=vp)
+        if part != "panel":
+            self.image.draw(vp, tuple(st.tf.background), under=under)
+            self.overlays.draw(st.camera, vp, box=st.overlays.bounding_box, wireframe=st.overlays.wireframe)
+            self.ctx.screen.use()
+            self.ctx.viewport = (0, 0, fw, fh)
+        if part != "view":
+            self.ui.render(draw_data)
         self.phases.mark("draw")
 
     def _holds_previous(self, vs: ViewState) -> bool:
@@ -446,8 +472,9 @@ class ViewerApp:
         fw, fh = self._fb_size
         GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
         GL.glReadBuffer(GL.GL_BACK)
-        raw = GL.glReadPixels(0, 0, fw, fh, GL.GL_RGB, GL.GL_UNSIGNED_BYTE)
-        return np.frombuffer(raw, np.uint8).reshape(fh, fw, 3)[::-1].copy()
+        # BGRA, the window's own layout on Mesa: a copy (0.4 ms at 1260 x 720) where RGB took 2.3 ms
+        raw = GL.glReadPixels(0, 0, fw, fh, GL.GL_BGRA, GL.GL_UNSIGNED_BYTE)
+        return np.frombuffer(raw, np.uint8).reshape(fh, fw, 4)[::-1, :, 2::-1].copy()
 
     def view_pixels(self, screen: np.ndarray) -> np.ndarray:
         """The volume's region of a :meth:`read_screen` capture."""
@@ -503,6 +530,13 @@ class ViewerApp:
             try:
                 self.preview = GLPreview(self.ctx, *grid)
                 self.scheduler.coarse_motion = False   # the preview follows the camera, not CPU renders
+                # drawn once now, off screen: llvmpipe compiles its shader at the first draw (0.1-0.4 s
+                # on a shared machine), which would otherwise be the first camera move's frame
+                _, _, vw, vh = self.gl_viewport()
+                st = self.model.state
+                self.preview.render(st.camera, st.tf, vw, vh)
+                self.ctx.finish()
+                self.ctx.screen.use()
             except Exception as e:  # noqa: BLE001 - no 3D textures: coarse CPU images follow instead
                 self.status = f"GPU preview unavailable: {e}"
         if self.scene.boundary is not None and self.scene.mesh is not None:
@@ -681,6 +715,32 @@ class _WakingQueue(queue.Queue):
             glfw.post_empty_event()   # thread-safe in GLFW
         except Exception:  # noqa: BLE001 - GLFW already terminated (window closed): nothing to wake
             pass
+
+
+def _swap_keeps_back_buffer(ctx: moderngl.Context, window: GLFWWindow, color: tuple[float, ...]) -> bool:
+    """Whether a swap leaves the back buffer as it was drawn (a copy swap, as Mesa's software
+    rasterizers do): two frames of two shades of ``color`` one level apart (not seen as a flash),
+    then the back buffer read back holds the last one. A flip (two or three buffers) shows an older
+    frame or nothing there: every frame is then drawn whole. UGVIEW_FULL_FRAMES=1 forces that."""
+    import os
+
+    from OpenGL import GL
+
+    if os.environ.get("UGVIEW_FULL_FRAMES") == "1":
+        return False
+    levels = [min(254, int(round(float(c) * 255))) for c in color[:3]]
+    shades = [tuple(v / 255 for v in levels), tuple((v + 1) / 255 for v in levels)]
+    try:
+        ctx.screen.use()
+        for r, g, b in shades:
+            ctx.clear(r, g, b)
+            glfw.swap_buffers(window)
+        GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
+        GL.glReadBuffer(GL.GL_BACK)
+        got = np.frombuffer(GL.glReadPixels(0, 0, 1, 1, GL.GL_RGB, GL.GL_UNSIGNED_BYTE), np.uint8)
+    except Exception:  # noqa: BLE001 - no read-back: assume nothing
+        return False
+    return [int(v) for v in got[:3]] == [v + 1 for v in levels]
 
 
 def _no_tqdm_monitor() -> None:
