@@ -131,7 +131,9 @@ def reference(path: Path, method: str, tile: int, size: int = 128) -> np.ndarray
 
 
 CASES = [("demo", "zsweep", 2, 16), ("demo", "ooc", 3, 16), ("holed", "zsweep", 3, 16), ("holed", "ooc", 2, 16),
-         ("bluntfin", "zsweep", 3, 16), ("bluntfin", "ooc", 2, 32)]
+         ("bluntfin", "zsweep", 3, 16), ("bluntfin", "ooc", 2, 32),
+         # in core with at least 8 bands a rank: whole bands are the chunks (band_chunks)
+         ("bluntfin", "zsweep", 2, 8), ("demo", "zsweep", 3, 4)]
 
 
 @needs_mpi
@@ -152,6 +154,8 @@ def test_ranks_give_the_single_process_image(inputs, name, method, n, tile, tmp_
     assert st["method"] == method and st["mpi"]["size"] == n
     ntx = -(-128 // tile)
     assert st["mpi"]["max_buffered_tiles"] <= st["mpi"]["window_bands"] * ntx  # rank 0's bound
+    if method == "zsweep":  # whole bands while there are 8 a rank, else chunks of tiles within bands
+        assert (st["mpi"]["chunks"] == ntx and st["mpi"]["chunk_tiles"] == ntx) == (ntx >= M.BANDS_PER_RANK * n)
     ranks = st["ranks"]
     assert [e["rank"] for e in ranks] == list(range(n))
     for e in ranks:
