@@ -347,12 +347,15 @@ def _distributed(args: argparse.Namespace) -> bool:
     """Whether the entry to composite is a part of a distributed MIR entry (viewer/render/mpi_mir.py)."""
     from viewer.errors import FormatError
     from viewer.render.mir_cache import MirEntry
-    from viewer.render.mpi_mir import part_list
 
     if args.last == bool(args.entry):
         return False
     try:
         with MirEntry(args.entry or last_entry(args.cache)) as e:
+            if "part_files" not in e.meta:  # a whole entry: no need of mpi_mir (its import: ~8 ms)
+                return False
+            from viewer.render.mpi_mir import part_list
+
             return part_list(e) is not None
     except (FormatError, OSError, UgviewError):
         return False  # the plain path reports it

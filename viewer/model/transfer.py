@@ -236,7 +236,13 @@ class TransferFunction(Value):
         both are constant. This is the table the compositing kernels walk: VTK's
         integrators split only at colour points, we split at both.
         """
-        s = np.union1d(np.asarray(self.color)[:, 0], np.asarray(self.opacity)[:, 0])
+        # np.union1d's sorted unique values without its np.ma check (importing numpy.ma costs a
+        # composite command 20-30 ms)
+        s = np.concatenate((np.asarray(self.color)[:, 0], np.asarray(self.opacity)[:, 0]))
+        s.sort()
+        keep = np.ones(s.size, bool)
+        keep[1:] = s[1:] != s[:-1]
+        s = s[keep]
         return s, self.rgb(s), self.tau(s)
 
     def table(self) -> np.ndarray:
