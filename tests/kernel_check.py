@@ -67,6 +67,9 @@ def main(out_dir: str) -> int:
         view.close()
         with MirView(entry, memory=1 << 20, resident_bytes=0) as v:  # banded, from the entry
             np.save(out / f"{name}-mir-banded.npy", v.composite(tf))
+        with MirView(entry, memory=1 << 20, resident_bytes=1 << 30) as v:  # resident from the 2nd call
+            v.composite(tf)
+            np.save(out / f"{name}-mir-resident.npy", v.composite(tf))
     # another field re-composited from the segments (mir_append_interp, mir_composite_fields,
     # streamed on the first call and resident on the second)
     from viewer.model import TetMesh

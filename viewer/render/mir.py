@@ -61,7 +61,10 @@ so about 1.6 to 2.3 s on two idle cores) with the former two ray-test passes;
 one pass (hull-area packing, atomic append) cut a render's CPU time by about
 a quarter (median 3.8 -> 2.9 s, wall 2.4 -> 2.1 s, 9 runs each, same machine); a resident re-composite takes about
 0.43 s of CPU time (0.19 to 0.7 s wall), above the 0.1 s target: the exact
-segment integral per segment dominates.
+segment integral per segment dominates. Since then a ray keeps its transfer-function interval
+from segment to segment (no table walk for a segment within it, ``mir_segment``) and the common
+small-depth piece is a shorter polynomial (``mir_piece``): a resident re-composite of Blunt Fin
+at 880 x 720 (13.1 M segments) takes 0.16 instead of 0.21 CPU seconds on the shared machine.
 """
 
 from __future__ import annotations
@@ -107,6 +110,19 @@ def check_size(width: int, height: int) -> None:
         raise UgviewError(f"image size must be positive, got {width}x{height}")
     if int(width) * int(height) >= 1 << 32:
         raise UgviewError(f"image {width}x{height} has too many pixels for 32-bit pixel ids")
+
+
+class _NoBar:
+    """What :func:`maybe_bar` gives without a description, without making a tqdm."""
+
+    def __enter__(self) -> _NoBar:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        pass
+
+    def update(self, n: int = 1) -> None:
+        pass
 
 
 # -------------------------------------------------------------- compositing
@@ -396,11 +412,37 @@ class MirView:
         self.rt.read(img, rgba)
         return img
 
+    def _band_resident(self, r0: int, r1: int, tf_buf: Any, ntf: int) -> np.ndarray:
+        """:meth:`_band` from the resident records: the kernel starts every ray clear and writes the
+        band's (rgb, 1 - T) itself, read straight into the image (no ray state uploaded, no pass
+        over it here: 10 MB of copies less a re-composite at 880 x 720)."""
+        W = self.width
+        npix = (r1 - r0) * W
+        if int(self.entry.row_offsets[r1]) == int(self.entry.row_offsets[r0]):
+            return np.zeros((r1 - r0, W, 4), np.float32)  # no segments: clear (rgb 0, alpha 0)
+        img = np.empty((r1 - r0, W, 4), np.float32)
+        rgba = self._buffer("rgba", img.nbytes)
+        cam = self._cam4.view(opencl().cltypes.float4)[0]
+        with self.rt.launch_lock:
+            if self._first is None:  # each pixel's first record by binary search
+                k = self.rt.kernel("mir_composite", "mir_composite_piece")
+                self.rt.launch(k, global_size(npix), (LOCAL,), self._resident, np.uint64(self.entry.n_records),
+                               np.uint32(r0 * W), np.int32(npix), np.int32(W), np.int32(self.height), cam, tf_buf,
+                               np.int32(ntf), rgba, np.int32(0))
+            else:
+                k = self.rt.kernel("mir_composite", "mir_composite_resident_rgba")
+                self.rt.launch(k, global_size(npix), (LOCAL,), self._resident, self._first, np.uint32(r0 * W),
+                               np.int32(npix), np.int32(W), np.int32(self.height), cam, tf_buf, np.int32(ntf), rgba)
+        self.rt.read(img, rgba)
+        return img
+
     def _band(self, r0: int, r1: int, tf_buf: Any, ntf: int, sel: tuple[str, int] | None = None) -> np.ndarray:
         W = self.width
         if sel is not None:
             return self._band_fields(r0, r1, tf_buf, ntf, sel)
-        if self._resident is None and self._is_trusted():
+        if self._resident is not None:
+            return self._band_resident(r0, r1, tf_buf, ntf)
+        if self._is_trusted():
             img = self._band_streamed(r0, r1, tf_buf, ntf)
             if img is not None:
                 return img
@@ -411,23 +453,14 @@ class MirView:
         if b > a:
             state = self._buffer("state", st.nbytes)
             self.rt.write(state, st)
-            if self._resident is not None and self._first is None:
-                self._launch(self._resident, self.entry.n_records, r0 * W, npix, tf_buf, ntf, state)
-            elif self._resident is not None:
-                k = self.rt.kernel("mir_composite", "mir_composite_resident")
-                with self.rt.launch_lock:
-                    self.rt.launch(k, global_size(npix), (LOCAL,), self._resident, self._first, np.uint32(r0 * W),
-                                   np.int32(npix), np.int32(self.width), np.int32(self.height),
-                                   self._cam4.view(opencl().cltypes.float4)[0], tf_buf, np.int32(ntf), state)
-            else:
-                piece = max(1024, self.memory // 8 // RECORD.itemsize)
-                rb = self._buffer("records", min(b - a, piece) * RECORD.itemsize)
-                for s in range(a, b, piece):
-                    recs = self.entry.read(s, min(b, s + piece))
-                    self.rt.write(rb, recs)
-                    # only the pixels this piece holds segments of (records are in pixel order)
-                    p0, p1 = (int(x) for x in pixel_of(recs["key"][[0, -1]]))
-                    self._launch(rb, len(recs), p0, p1 - p0 + 1, tf_buf, ntf, state, p0 - r0 * W)
+            piece = max(1024, self.memory // 8 // RECORD.itemsize)
+            rb = self._buffer("records", min(b - a, piece) * RECORD.itemsize)
+            for s in range(a, b, piece):
+                recs = self.entry.read(s, min(b, s + piece))
+                self.rt.write(rb, recs)
+                # only the pixels this piece holds segments of (records are in pixel order)
+                p0, p1 = (int(x) for x in pixel_of(recs["key"][[0, -1]]))
+                self._launch(rb, len(recs), p0, p1 - p0 + 1, tf_buf, ntf, state, p0 - r0 * W)
             self.rt.read(st, state)
         st[:, 3] = 1.0 - st[:, 3]
         return st.reshape(r1 - r0, W, 4)
@@ -520,7 +553,9 @@ class MirView:
         out = sink if sink is not None else ArraySink(self.width, self.height)
         rows = self._band_rows()
         try:
-            with maybe_bar("mir: composite" if progress else None, self.height, unit="row") as pb:
+            # no silent tqdm without a bar: making one imports multiprocessing (its lock), 10-20 ms of a
+            # composite command
+            with maybe_bar("mir: composite", self.height, unit="row") if progress else _NoBar() as pb:
                 for r0 in range(0, self.height, rows):
                     check_cancel(cancel)
                     r1 = min(self.height, r0 + rows)
