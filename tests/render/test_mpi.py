@@ -156,6 +156,8 @@ def test_ranks_give_the_single_process_image(inputs, name, method, n, tile, tmp_
     assert st["mpi"]["max_buffered_tiles"] <= st["mpi"]["window_bands"] * ntx  # rank 0's bound
     if method == "zsweep":  # whole bands while there are 8 a rank, else chunks of tiles within bands
         assert (st["mpi"]["chunks"] == ntx and st["mpi"]["chunk_tiles"] == ntx) == (ntx >= M.BANDS_PER_RANK * n)
+        # one launch a chunk at least, every rank's counted
+        assert st["launches"] == sum(e["launches"] for e in st["ranks"]) >= st["mpi"]["chunks"]
     ranks = st["ranks"]
     assert [e["rank"] for e in ranks] == list(range(n))
     for e in ranks:

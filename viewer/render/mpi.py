@@ -1181,6 +1181,8 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
             w.drain()
         w.end()
     seconds = time.perf_counter() - t_render
+    if snap is not None:  # this rank's launches and bytes moved (summed over the ranks below)
+        note_device(st, rt, snap)
     entry = {"rank": rank, "host": socket.gethostname(), "seconds": round(seconds, 4),
              "busy_seconds": round(max(0.0, seconds - src.waited[0]), 4),
              "cpu_seconds": round(time.process_time() - cpu_render, 4), "tiles": src.count,
@@ -1191,7 +1193,7 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
                                    "list_cpu_seconds", "serve_cpu_seconds")
                 if k in st},
              **_rusage_since(ru0),
-             "kernel_seconds": round(float(st.get("kernel_seconds", 0.0)), 4),
+             "kernel_seconds": round(float(st.get("kernel_seconds", 0.0)), 4), "launches": int(st.get("launches", 0)),
              "cells_read": int(st.get("cells_read", 0)), "bytes_read": int(st.bytes_read),
              "peak_rss_mb": round(peak_rss_mb(), 1)}
     counters = {k: st.get(k, 0) for k in SUMMED}
@@ -1201,8 +1203,6 @@ def render_parallel(comm: Any, method: str, source: Any, camera: Any, tf: Any, w
         if rank == 0 and sink is not None:
             sink.abort()
         raise_agreed(comm, msg, everywhere)
-    if snap is not None:
-        note_device(st, rt, snap)
     st.method, st.width, st.height, st.tile, st.tiles = method, width, height, the_tile, len(tiles)
     if rank == 0:
         ranks = [g[0] for g in gathered]
