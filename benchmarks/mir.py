@@ -12,7 +12,8 @@ three mappers render the same mesh with the same camera and transfer function
 ``python benchmarks/mir.py [--sizes 512,1024,2048] [--vtk-sizes 512] [--bf8]`` writes the
 "MIR (Table 2)" section of benchmarks/results.md; ``python benchmarks/mir.py --speed [--repeats 4]
 [--big 8192]`` the "MIR speed (issue 12, part 6)" section (about 1 minute; ``--big 8192`` adds the
-demo mesh at 8192 x 8192, minutes and about 14 GB of cache entry).
+demo mesh at 8192 x 8192, minutes and about 14 GB of cache entry); ``python benchmarks/mir.py
+--window [--repeats 9]`` the re-composite of Blunt Fin x1 and x8 at the window's size (issue 13).
 """
 
 from __future__ import annotations
@@ -283,6 +284,72 @@ def _big(work: Path, size: int) -> str:
         f"(here {rows[1][4] - rows[0][4]:.0f} MB above it)."])
 
 
+WINDOW_TITLE = "MIR re-composite at the window's size (issue 13, part 2)"
+
+
+def _cpu_self() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)  # PoCL's worker threads are this process's
+    return r.ru_utime + r.ru_stime
+
+
+def _window(work: Path, repeats: int) -> str:
+    """Blunt Fin x1 and x8 at the window's default size and camera (880 x 720, the view an edit
+    re-composites): the MIR entry rendered once, then :meth:`MirView.composite` from resident
+    records (the window's path) with the default and the viridis transfer function in turn."""
+    import numpy as np
+
+    from viewer.app.interaction import default_camera
+    from viewer.io.ugn import UgnReader
+    from viewer.model import TransferFunction
+    from viewer.render.mir import MirView
+
+    rows = []
+    for level in ("x1", "x8"):
+        ugm, ugn = WORK / f"bluntfin-{level}.ugm", work / f"bluntfin-{level}.ugn"
+        if not ugm.exists():
+            print(f"skip {level}: {ugm} missing (benchmarks/preprocess.py makes it)")
+            continue
+        if not ugn.exists():
+            run_measured(ugview_cmd("normalize", ugm, "-o", ugn, "--quiet"))
+        with UgnReader(ugn) as r:
+            bounds, srange = r.meta["bounds"], r.meta["scalar_range"]
+        cam, tf = default_camera(bounds), TransferFunction.default(srange, bounds)
+        cam.save(work / "window-cam.json")
+        tf.save(work / "window-tf.json")
+        cache = work / "window-cache"
+        shutil.rmtree(cache, ignore_errors=True)
+        st_path = work / f"window-{level}.json"
+        run_measured(ugview_cmd("render", ugn, "--method", "mir", "--size", "880x720", "--camera",
+                                work / "window-cam.json", "--tf", work / "window-tf.json", "--cache", cache,
+                                "--stats", st_path, "--quiet", "-o", work / f"window-{level}.png"))
+        st = json.loads(st_path.read_text())
+        tfs = [tf, tf.with_colormap("Viridis")]
+        with MirView(st["cache_entry"]) as v:
+            v.composite(tfs[1])
+            v.composite(tfs[0])  # from the second composite on the records are resident
+            walls, cpus = [], []
+            for i in range(repeats):
+                t, c = time.perf_counter(), _cpu_self()
+                img = v.composite(tfs[i % 2])
+                walls.append(time.perf_counter() - t)
+                cpus.append(_cpu_self() - c)
+            resident = v._resident is not None
+        assert img is not None and np.isfinite(img).all()
+        rows.append([f"Blunt Fin {level}", st["segments"], "yes" if resident else "no (streamed)",
+                     statistics.median(walls) * 1000, min(walls) * 1000, statistics.median(cpus) * 1000])
+        print(rows[-1], flush=True)
+        shutil.rmtree(cache, ignore_errors=True)
+    return "\n\n".join([
+        markdown_table(["880 x 720, the window's camera", "segments", "resident", "composite (ms, median)",
+                        "composite (ms, min)", "CPU ms (median, PoCL threads included)"], rows),
+        f"`MirView.composite` alone (no display conversion, no window), {repeats} calls alternating the "
+        f"default and the viridis transfer function, after two that make the records resident. Machine: "
+        f"{machine()}.",
+        f"`python benchmarks/mir.py --window --repeats {repeats}`"])
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="512,1024,2048")
@@ -295,12 +362,18 @@ def main() -> int:
     ap.add_argument("--work", type=Path, default=WORK / "mir", help="scratch folder (default benchmarks/_work/mir)")
     ap.add_argument("--speed", action="store_true",
                     help="instead: issue 12 part 6 (Blunt Fin 512: banded vs host path, composite, PT)")
-    ap.add_argument("--repeats", type=int, default=4, help="--speed: interleaved repeats")
+    ap.add_argument("--repeats", type=int, default=4, help="--speed: interleaved repeats (--window: composites)")
+    ap.add_argument("--window", action="store_true",
+                    help="instead: issue 13 part 2, Blunt Fin x1 and x8 re-composited at 880 x 720 (resident)")
     ap.add_argument("--big", type=int, default=0, metavar="SIZE",
                     help="--speed: also the demo mesh at SIZE x SIZE (8192: about 14 GB of cache entry)")
     args = ap.parse_args()
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
+    if args.window:
+        body = _window(work, max(args.repeats, 3))
+        print(body) if args.no_write else write_section(WINDOW_TITLE, body)
+        return 0
     if args.speed:
         body = _speed(work, args.repeats, args.big)
         print(body) if args.no_write else write_section(SPEED_TITLE, body)
