@@ -350,3 +350,24 @@ def test_owner_pages_lookup():
     assert pages.lookup(np.arange(0, n, 256)[:5].reshape(-1, 1).repeat(4, 1)) is None  # 5 pages, 4 slots
     pages.REREADS = 0
     assert pages.lookup(np.zeros((1, 4), np.int64)) is None  # page 0 again: past the rereads
+
+
+@pytest.mark.parametrize(("per", "masked"), [(1, 16), (8, 16), (40, 16), (8, 0)])
+def test_a_bucket_read_back_is_its_stable_order_by_metacell(tmp_path, per, masked):
+    """A distribution file read back in memory gives its records stably by metacell, one
+    metacell a piece: as it is (one metacell a file), by masks (a few) or by the stable order."""
+    from viewer.preprocess.metacells import _Buckets, _Plan
+
+    dt = np.dtype([("mc", "<u2"), ("v", "<u4", (4,))])
+    rec = np.zeros(10_000, dt)
+    rec["mc"] = np.random.default_rng(1).integers(0, per, len(rec)) if per > 1 else 0
+    rec["v"][:, 0] = np.arange(len(rec))  # the input order, to check stability
+    files = _Buckets(tmp_path, "cells", 1, 1 << 15, _Plan(64 << 20, tmp_path, False))
+    files.MASKED = masked
+    for part in np.array_split(rec, 3):
+        files.add(part, np.zeros(len(part), np.int64))
+    files.close()
+    pieces = list(files.sorted_chunks(0, dt, per))
+    assert np.array_equal(np.concatenate(pieces), rec[np.argsort(rec["mc"], kind="stable")])
+    assert all(len(np.unique(p["mc"])) == 1 for p in pieces) and len(pieces) == len(np.unique(rec["mc"]))
+    assert list(tmp_path.iterdir()) == []

@@ -364,18 +364,36 @@ class _Buckets:
             for f in self.outs:
                 f.close()
 
+    MASKED = 16  # up to this many metacells in a file: each one's records picked out by a mask
+
     def sorted_chunks(self, b: int, dtype: np.dtype, per: int) -> Iterator[np.ndarray]:
         """Bucket ``b``'s records stably by ``mc`` (in memory where it fits 1.25 sort shares, else an
-        external sort); the file is removed when read."""
+        external sort); the file is removed when read.
+
+        In memory, one metacell's records at a time: a file of one metacell is in order already
+        (a stable distribution), a file of a few gives each one's by a mask (the file, a mask and
+        that metacell held: not a sorted copy of the file and its index; Blunt Fin x512's 8
+        metacells a file, 4 MB), a file of more its pieces of the stable order."""
         n, path, plan = self.counts[b], self.paths[b], self.plan
         try:
             if not n:
                 return
             if n * dtype.itemsize <= plan.sort_mem * 5 // 8:
                 rec = np.fromfile(path, dtype, count=n)
-                if per > 1:  # (one metacell a file is in order already: a stable distribution)
-                    rec = _take(rec, np.argsort(rec["mc"], kind="stable"))
-                yield rec
+                if per == 1:
+                    yield rec
+                    return
+                mc = rec["mc"]
+                counts = np.bincount(mc, minlength=per)
+                present = np.flatnonzero(counts).tolist()
+                if len(present) <= self.MASKED:
+                    for k in present:
+                        yield rec[mc == k]
+                    return
+                order = np.argsort(mc, kind="stable")
+                ends = np.cumsum(counts).tolist()
+                for k in present:
+                    yield _take(rec, order[ends[k] - int(counts[k]):ends[k]])
             else:
                 yield from external_sort(_file_chunks(path, dtype, n, plan.chunk * 4), lambda r: r["mc"],
                                          plan.sort_mem, plan.tmpdir, out_records=plan.chunk * 4)
