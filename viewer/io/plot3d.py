@@ -425,7 +425,8 @@ def _index_differences(a: np.ndarray, dims: tuple[int, ...]) -> np.ndarray:
         if grid.shape[axis] == 1:
             out.append(np.zeros(grid.size))
         else:
-            out.append(np.gradient(grid, axis=axis, edge_order=1).reshape(-1))
+            # one axis: one array (numpy's stubs type the result as a tuple of arrays)
+            out.append(np.asarray(np.gradient(grid, axis=axis, edge_order=1)).reshape(-1))
     return np.stack(out)
 
 
