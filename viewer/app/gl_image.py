@@ -29,6 +29,7 @@ class GLImage:
         self.size = (0, 0)
         self.full: moderngl.Texture | None = None
         self.coarse: moderngl.Texture | None = None
+        self.coarse_fbo: moderngl.Framebuffer | None = None   # to blit the coarse image from
         self.fbo: moderngl.Framebuffer | None = None
         self.covered = 0   # pixels of the full image uploaded since the last clear
         self.has_coarse = False
@@ -89,23 +90,32 @@ class GLImage:
         """Replace the coarse preview (any size; drawn stretched over the view)."""
         h, w = image.shape[:2]
         if self.coarse is None or self.coarse.size != (w, h):
-            if self.coarse is not None:
-                self.coarse.release()
+            for obj in (self.coarse_fbo, self.coarse):
+                if obj is not None:
+                    obj.release()
             self.coarse = self.ctx.texture((w, h), 4)
             self.coarse.filter = (moderngl.LINEAR, moderngl.LINEAR)
             self.coarse.repeat_x = self.coarse.repeat_y = False
+            self.coarse_fbo = self.ctx.framebuffer(color_attachments=[self.coarse])
         self.coarse.write(np.ascontiguousarray(image, dtype=np.uint8))
         self.has_coarse = True
         self.version += 1
 
     def draw(self, viewport: tuple[int, int, int, int], background: tuple[float, ...],
-             under: moderngl.Texture | None = None) -> None:
+             under: moderngl.Texture | None = None, under_fbo: moderngl.Framebuffer | None = None) -> None:
         """Draw into ``viewport`` (x, y from the bottom, w, h in framebuffer pixels); ``under`` replaces
-        the coarse image where full tiles are missing (the GPU preview while the camera moves)."""
+        the coarse image where full tiles are missing (the GPU preview while the camera moves;
+        ``under_fbo``, a framebuffer of it, lets it be blitted)."""
         if self.full is None:
             return
         if self.complete:
             self._blit(viewport)
+            return
+        src = under_fbo if under is not None else (self.coarse_fbo if self.has_coarse else None)
+        if self.stale and src is not None:
+            # no full tile: the preview or coarse image alone, stretched by a linear blit (llvmpipe
+            # 5.5 ms of CPU at 880 x 720 where the two-texture quad took 9.3)
+            self._blit(viewport, src, moderngl.LINEAR)
             return
         self.ctx.viewport = viewport
         self.ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST)
@@ -118,8 +128,10 @@ class GLImage:
         uniform(self.program, "use_full").value = 0.0 if self.stale else 1.0
         self.vao.render(moderngl.TRIANGLE_STRIP)
 
-    def _blit(self, viewport: tuple[int, int, int, int]) -> None:
-        """The complete image straight into the bound framebuffer: a copy, no shading (cheap on llvmpipe).
+    def _blit(self, viewport: tuple[int, int, int, int], src: moderngl.Framebuffer | None = None,
+              filter: int = moderngl.NEAREST) -> None:
+        """The complete image (or ``src``, stretched) straight into the bound framebuffer: a copy, no
+        shading (cheap on llvmpipe).
 
         Texture row 0 is the image's top row, GL's row 0 the bottom: the blit flips.
         """
@@ -127,14 +139,17 @@ class GLImage:
 
         x, y, w, h = viewport
         screen = self.ctx.fbo
-        assert self.fbo is not None
-        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self.fbo.glo)
+        src = src or self.fbo
+        assert src is not None
+        sw, sh = src.size
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, src.glo)
         GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, screen.glo)
-        GL.glBlitFramebuffer(0, 0, w, h, x, y + h, x + w, y, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
+        GL.glBlitFramebuffer(0, 0, sw, sh, x, y + h, x + w, y, GL.GL_COLOR_BUFFER_BIT,
+                             GL.GL_LINEAR if filter == moderngl.LINEAR else GL.GL_NEAREST)
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, screen.glo)
         screen.use()  # keep moderngl's idea of the bound framebuffer right
 
     def release(self) -> None:
-        for obj in (self.fbo, self.full, self.coarse, self.vao, self.vbo, self.program):
+        for obj in (self.fbo, self.full, self.coarse_fbo, self.coarse, self.vao, self.vbo, self.program):
             if obj is not None:
                 obj.release()

@@ -437,7 +437,8 @@ class ViewerApp:
         elif overlays:
             self.ctx.clear(r, g, b, depth=1.0, viewport=vp)
         if part != "panel":
-            self.image.draw(vp, tuple(st.tf.background), under=under)
+            self.image.draw(vp, tuple(st.tf.background), under=under,
+                            under_fbo=self.preview.fbo if under is not None and self.preview is not None else None)
             self.overlays.draw(st.camera, vp, box=st.overlays.bounding_box, wireframe=st.overlays.wireframe)
             self.ctx.screen.use()
             self.ctx.viewport = (0, 0, fw, fh)
