@@ -63,7 +63,8 @@ class Overlays:
     """GL buffers for the box, the wireframe and the depth pre-pass of one mesh."""
 
     def __init__(self, ctx: moderngl.Context, bounds: tuple[float, ...],
-                 points: np.ndarray | None = None, faces: np.ndarray | None = None) -> None:
+                 points: np.ndarray | None = None, faces: np.ndarray | None = None,
+                 edges: np.ndarray | None = None) -> None:
         self.ctx = ctx
         self.bounds = tuple(float(b) for b in bounds)
         self.program = load_program(ctx, "overlay")
@@ -72,7 +73,7 @@ class Overlays:
         self._wire = self._surface = None
         if points is not None and faces is not None and len(faces):
             pts = np.ascontiguousarray(points, dtype="f4")
-            self._wire = self._lines(pts, face_edges(faces))
+            self._wire = self._lines(pts, face_edges(faces) if edges is None else edges)
             self._surface = self._triangles(pts, faces)
 
     @property

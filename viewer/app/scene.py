@@ -51,6 +51,7 @@ class Scene:
     info: dict = field(default_factory=dict)
     kind: str = "ugm"                                        # ugm (or an imported mesh), ugc or ugn
     preview: tuple[np.ndarray, np.ndarray, tuple] | None = None  # (values, inside, bounds): the GPU preview
+    boundary_edges: np.ndarray | None = None                 # (e, 2) unique edges of ``boundary`` (the wireframe)
 
     @classmethod
     def from_mesh(cls, mesh: TetMesh, path: Path) -> Scene:
@@ -69,6 +70,10 @@ class Scene:
             from viewer.model.topology import boundary_faces
 
             self.boundary = boundary_faces(self.mesh.cells)
+            # here, not on the GL thread: np.unique over Blunt Fin's boundary edges took a 45 ms frame
+            from viewer.app.overlays import face_edges
+
+            self.boundary_edges = face_edges(self.boundary) if len(self.boundary) else None
 
 
 def preview_grid(scene: Scene) -> tuple[np.ndarray, np.ndarray, tuple] | None:

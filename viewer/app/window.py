@@ -542,7 +542,8 @@ class ViewerApp:
                 self.status = f"GPU preview unavailable: {e}"
         if self.scene.boundary is not None and self.scene.mesh is not None:
             self.overlays.release()
-            self.overlays = Overlays(self.ctx, self.scene.bounds, self.scene.mesh.points, self.scene.boundary)
+            self.overlays = Overlays(self.ctx, self.scene.bounds, self.scene.mesh.points, self.scene.boundary,
+                                     getattr(self.scene, "boundary_edges", None))
 
     def screen_status(self) -> ScreenStatus:
         """Which image is on screen and what the worker is doing (the view's status line)."""
