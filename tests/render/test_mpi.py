@@ -550,10 +550,13 @@ def test_auto_picks_mir_for_a_ugn_under_mpi(inputs, tmp_path):
 
 
 def test_mir_rounds_group_stably_and_reuse_their_buffers():
-    """The rounds' grouping by destination equals the stable sort by owning rank (one compress a
-    destination up to PARTITION_MAX ranks, the argsort beyond); a receive buffer is used again only
-    once no view of it is left (the sort may still hold the records of a round); the records staged
-    for a round are the pending ones in order, whether views of one batch or copied from several."""
+    """The rounds' grouping by destination equals the stable sort by owning rank, whether the round
+    is one array or pieces of several batches, its records in long runs of one destination (copied
+    run by run) or scattered (one compress a destination up to PARTITION_MAX ranks, the argsort
+    beyond, uint16 destinations beyond 256 ranks), with empty pixel ranges; a round of one piece
+    and one destination is sent as it is; a receive buffer is used again only once no view of it is
+    left (the sort may still hold the records of a round); the records taken for a round are the
+    pending ones in order, as views of the batches."""
     from collections import deque
 
     from viewer.render.mir_cache import RECORD
@@ -568,16 +571,26 @@ def test_mir_rounds_group_stably_and_reuse_their_buffers():
 
     rng = np.random.default_rng(3)
     n, W, H = 5000, 64, 64
-    recs = np.zeros(n, RECORD)
-    recs["key"] = (rng.integers(0, W * H, n).astype(np.uint64) << np.uint64(32)) | np.arange(n, dtype=np.uint64)
-    for size in (1, 2, 3, 17):
-        cuts = np.linspace(0, H, size + 1).astype(np.uint64) * np.uint64(W)
-        r = Rounds(Comm(size), cuts, 1000)
-        send, counts = r._group(recs)
-        dest = np.searchsorted(cuts[1:-1], recs["key"] >> np.uint64(32), side="right")
-        assert (send == recs[np.argsort(dest, kind="stable")]).all()
-        assert (counts == np.bincount(dest, minlength=size)).all()
+    for runs in (False, True):
+        recs = np.zeros(n, RECORD)
+        pix = np.repeat(rng.integers(0, W * H, n // 250), 250) if runs else rng.integers(0, W * H, n)
+        recs["key"] = (pix.astype(np.uint64) << np.uint64(32)) | np.arange(n, dtype=np.uint64)
+        recs["zb"], recs["sf"], recs["sb"] = rng.random((3, n))
+        for size in (1, 2, 3, 17, 300):
+            cuts = np.linspace(0, H * W, size + 1).astype(np.uint64)
+            if size > 2:
+                cuts[1] = cuts[2]  # rank 1 owns no pixel
+            dest = np.searchsorted(cuts[1:-1], recs["key"] >> np.uint64(32), side="right")
+            want = recs[np.argsort(dest, kind="stable")]
+            for split in ([], [1700], [1, 2000, 2001, 4999]):
+                r = Rounds(Comm(size), cuts, 1000)
+                send, counts = r._group(np.split(recs, split) if split else recs)
+                assert send.dtype == RECORD and (send == want).all(), (runs, size, split)
+                assert (counts == np.bincount(dest, minlength=size)).all()
     r = Rounds(Comm(2), np.array([0, 8, 16], np.uint64), 100)
+    one = recs[:300][recs["key"][:300] >> np.uint64(32) >= 8]  # every record to rank 1
+    send, counts = r._group(one)
+    assert send is one and counts.tolist() == [0, len(one)] and r.copied == 0
     a = r._receive_buffer(50, 5)
     held = a.view(RECORD).reshape(50)[:10]  # what the sort keeps of a round
     del a
@@ -587,10 +600,10 @@ def test_mir_rounds_group_stably_and_reuse_their_buffers():
     c = r._receive_buffer(70, 5)  # the first buffer is free again
     assert r.new_buffers == 2 and not np.shares_memory(b, c)
     pending = deque([recs[:30], recs[30:100], recs[100:400]])
-    first = r._take(pending, 20, RECORD)
-    assert np.shares_memory(first, recs) and (first == recs[:20]).all()
-    got = r._take(pending, 150, RECORD)  # across three batches: copied
-    assert not np.shares_memory(got, recs) and (got == recs[20:170]).all()
+    first = r._take(pending, 20)
+    assert len(first) == 1 and np.shares_memory(first[0], recs) and (first[0] == recs[:20]).all()
+    got = r._take(pending, 150)  # across three batches: views of each
+    assert [len(p) for p in got] == [10, 70, 70] and (np.concatenate(got) == recs[20:170]).all()
     assert (np.concatenate(list(pending)) == recs[170:400]).all()
     r.release()
     assert r._pool == []

@@ -131,29 +131,43 @@ def cell_cuts(block_records: np.ndarray, n: int, block: int, parts: int) -> np.n
 class Rounds:
     """The collective rounds that move records to the rank owning their pixel.
 
-    Every buffer a round needs is kept from round to round: the records staged for sending, their
-    pixels and destinations, the send buffer grouped by destination, and a pool of receive buffers,
-    each used again once nothing refers to it any more (the sort lets go of a round's records when it
-    has sorted their run). Fresh arrays a round (above the process's 1 MiB mmap threshold, so fresh
-    pages every time) cost Blunt Fin x8's 2 ranks 0.9 M more page faults than one process."""
+    Every buffer a round needs is kept from round to round: the send buffer grouped by destination,
+    the records' destinations and a mask, and a pool of receive buffers, each used again once
+    nothing refers to it any more (the sort lets go of a round's records when it has sorted their
+    run). Fresh arrays a round (above the process's 1 MiB mmap threshold, so fresh pages every
+    time) cost Blunt Fin x8's 2 ranks 0.9 M more page faults than one process.
 
-    PARTITION_MAX = 16  # up to this many ranks, records are grouped by one compress a destination
+    A round's records are grouped straight from the projected batches into the send buffer (no
+    staging copy), as bytes: a copy of RECORD, a structured dtype, goes field by field in NumPy
+    (14 ns a record, against 1.3 ns for its bytes). The projector's batches come in long runs of
+    one destination (Blunt Fin x8 at 1024 x 1024 on 2 ranks: 1 to about 1000 runs in a round of
+    419 K records), so a piece whose runs average :data:`RUN_MIN` records or more is grouped by
+    copying its runs (3 ns a record), any other by one compress a destination of its records seen
+    as 20-byte voids (8 ns a record on 2 ranks), or beyond :data:`PARTITION_MAX` ranks by a take in
+    the stable order of the destinations; a round of one piece and one destination is sent as it
+    is. (A compress or take of RECORD itself: 34 to 40 ns a record.)"""
+
+    PARTITION_MAX = 16  # up to this many ranks, records of short runs are grouped by one compress a destination
+    RUN_MIN = 64        # a piece of runs of at least this many records on average is grouped by copying runs
 
     def __init__(self, comm: Any, bounds: np.ndarray, round_records: int) -> None:
         self.comm, self.size = comm, comm.Get_size()
         self.bounds = np.asarray(bounds, np.uint64)  # pixel ids: rank k owns [bounds[k], bounds[k + 1])
+        # a record's key is its pixel << 32 | ...: key >= b << 32 exactly where pixel >= b (pixel ids < 2 ** 32)
+        self._thresholds = self.bounds[1:-1] << np.uint64(32)
+        self._ddtype = np.dtype(np.uint8 if self.size <= 256 else np.uint16)
         self.round_records = int(round_records)
         self.closed = False
         self.count = 0
         self.sent = self.received = 0
         self.waited = 0.0
         self._send: np.ndarray | None = None
-        self._stage: np.ndarray | None = None
-        self._pix = np.empty(0, np.uint64)
+        self._dest = np.empty(0, self._ddtype)
         self._mask = np.empty(0, bool)
         self._mask2 = np.empty(0, bool)
         self._pool: list[np.ndarray] = []
         self.new_buffers = 0
+        self.copied = 0  # records copied into the send buffer (a round sent as it is copies none)
         # where a round's time goes: grouping its records, waiting for every rank's header, the data
         self.prep_seconds = self.head_wait = self.data_seconds = self.batch_wait = 0.0
         self.queue_wait = 0.0  # the exchange thread held up by the sort (the queue ahead of it full)
@@ -162,7 +176,7 @@ class Rounds:
         if self._send is None or len(self._send) < n or self._send.dtype != dtype:
             cap = max(n, self.round_records)
             self._send = np.empty(cap, dtype)
-            self._pix = np.empty(cap, np.uint64)
+            self._dest = np.empty(cap, self._ddtype)
             self._mask = np.empty(cap, bool)
             self._mask2 = np.empty(cap, bool)
 
@@ -179,55 +193,107 @@ class Rounds:
 
     def release(self) -> None:
         """Drop the buffers (the records the sort still holds stay alive through their views)."""
-        self._pool, self._send, self._stage = [], None, None
-        self._pix = self._mask = self._mask2 = np.empty(0, bool)
+        self._pool, self._send = [], None
+        self._dest = np.empty(0, self._ddtype)
+        self._mask = self._mask2 = np.empty(0, bool)
 
-    def _group(self, recs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``recs`` grouped by destination rank, in their order within each (stable), and the counts."""
-        n = len(recs)
-        self._ensure(n, recs.dtype)
+    def _destinations(self, keys: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Each record's owning rank, from its ``keys`` (a strided view will do), into ``out`` (kept)."""
+        thr, n = self._thresholds, len(keys)
+        if len(thr) == 0:
+            out[:] = 0
+        elif self.size <= self.PARTITION_MAX:  # uint8: one comparison a bound, summed
+            np.greater_equal(keys, thr[0], out=out.view(bool))
+            tmp = self._mask2[:n]
+            for t in thr[1:]:
+                np.greater_equal(keys, t, out=tmp)
+                np.add(out, tmp.view(np.uint8), out=out)
+        else:
+            out[:] = np.searchsorted(thr, keys, side="right")
+        return out
+
+    def _group(self, recs: np.ndarray | list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """The records of ``recs`` (an array, or pieces of one round in order) grouped by destination
+        rank, in their order within each (stable), and the counts. The result is the send buffer,
+        or the one piece itself where all of it goes to one rank."""
+        pieces = [p for p in ([recs] if isinstance(recs, np.ndarray) else recs) if len(p)]
+        size = self.size
+        counts = np.zeros(size, np.int64)
+        if not pieces:
+            return np.zeros(0, np.uint8), counts
+        dtype = pieces[0].dtype
+        item = dtype.itemsize
+        n = sum(len(p) for p in pieces)
+        self._ensure(n, dtype)
         assert self._send is not None
-        send, pix = self._send[:n], self._pix[:n]
-        np.right_shift(recs["key"], np.uint64(32), out=pix)
-        counts = np.zeros(self.size, np.int64)
-        if self.size > self.PARTITION_MAX:
-            # small unsigned destinations: NumPy's stable sort of them is a radix sort (linear)
-            dest = np.searchsorted(self.bounds[1:-1], pix, side="right").astype(np.uint32)
-            np.take(recs, np.argsort(dest, kind="stable"), out=send)
-            counts[:] = np.bincount(dest, minlength=self.size)
-            return send, counts
-        mask, tmp = self._mask[:n], self._mask2[:n]
-        off = 0
-        for d in range(self.size):  # rank d owns the pixels [bounds[d], bounds[d + 1])
-            if d == 0:
-                np.less(pix, self.bounds[1], out=mask)
-            elif d == self.size - 1:
-                np.greater_equal(pix, self.bounds[d], out=mask)
+        # 1. destinations and runs of each piece, and the counts
+        plans: list[tuple[np.ndarray, Any, Any]] = []
+        pos = 0
+        for p in pieces:
+            m = len(p)
+            d = self._destinations(p["key"], self._dest[pos:pos + m])
+            pos += m
+            change = self._mask[:max(0, m - 1)]
+            np.not_equal(d[1:], d[:-1], out=change)
+            ends = np.flatnonzero(change)
+            if (len(ends) + 1) * self.RUN_MIN <= m:  # long runs: copied as they are
+                starts = np.concatenate([[0], ends + 1])
+                ends = np.concatenate([ends + 1, [m]])
+                rd = d[starts]
+                counts += np.bincount(rd, ends - starts, minlength=size).astype(np.int64)
+                plans.append((p, (starts.tolist(), ends.tolist(), rd.tolist()), None))
             else:
-                np.greater_equal(pix, self.bounds[d], out=mask)
-                np.less(pix, self.bounds[d + 1], out=tmp)
-                mask &= tmp
-            c = int(np.count_nonzero(mask))
-            if c:
-                np.compress(mask, recs, out=send[off:off + c])
-            counts[d] = c
-            off += c
+                pc = np.bincount(d, minlength=size).astype(np.int64)
+                counts += pc
+                plans.append((p, None, (d, pc)))
+        if len(pieces) == 1 and (counts == n).any() and pieces[0].flags.c_contiguous:
+            return pieces[0], counts  # one destination: sent as it is
+        # 2. each piece's groups at their places in the send buffer
+        send = self._send[:n]
+        sendb, sendv = send.view(np.uint8), send.view(f"V{item}")
+        cur = np.concatenate([[0], np.cumsum(counts)[:-1]]).tolist()
+        for p, runs, short in plans:
+            p = np.ascontiguousarray(p)
+            if runs is not None:
+                src = p.view(np.uint8)
+                for s, e, r in zip(*runs, strict=True):
+                    o = cur[r]
+                    sendb[item * o:item * (o + e - s)] = src[item * s:item * e]
+                    cur[r] = o + e - s
+                continue
+            d, pc = short
+            pv = p.view(f"V{item}")
+            if size > self.PARTITION_MAX:
+                order = np.argsort(d, kind="stable")  # small unsigned integers: a radix sort (linear)
+                a = 0
+                for r in np.flatnonzero(pc).tolist():
+                    c = int(pc[r])
+                    np.take(pv, order[a:a + c], out=sendv[cur[r]:cur[r] + c])
+                    a += c
+                    cur[r] += c
+                continue
+            mask = self._mask[:len(p)]
+            for r in np.flatnonzero(pc).tolist():
+                c = int(pc[r])
+                np.equal(d, r, out=mask)
+                np.compress(mask, pv, out=sendv[cur[r]:cur[r] + c])
+                cur[r] += c
+        self.copied += n
         return send, counts
 
-    def exchange(self, recs: np.ndarray, done: bool, failed: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """One round: send ``recs`` (RECORD) to their owners; returns (received records, every rank's flags)."""
+    def exchange(self, recs: np.ndarray | list[np.ndarray], done: bool,
+                 failed: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """One round: send ``recs`` (RECORD: an array, or the round's pieces in order) to their owners;
+        returns (received records, every rank's flags)."""
         from mpi4py import MPI
 
         from viewer.render.mir_cache import RECORD
 
         t0 = time.perf_counter()
         words = RECORD.itemsize // 4
-        if len(recs):
-            send, counts = self._group(recs)
-            rows = send.view(np.uint32).reshape(len(recs), words)
-        else:
-            rows = np.zeros((0, words), np.uint32)
-            counts = np.zeros(self.size, np.int64)
+        send, counts = self._group(recs)
+        nsend = int(counts.sum())
+        rows = send.view(np.uint32).reshape(nsend, words) if nsend else np.zeros((0, words), np.uint32)
         flags = (DONE if done else 0) | (FAILED if failed else 0)
         head = np.empty((self.size, 2), np.int64)
         head[:, 0], head[:, 1] = counts, flags
@@ -248,7 +314,7 @@ class Rounds:
         self.comm.Alltoallv([rows, (sc, sd), MPI.UINT32_T], [recv, (rc, rd), MPI.UINT32_T])
         self.data_seconds += time.perf_counter() - t1
         self.count += 1
-        self.sent += len(recs)
+        self.sent += nsend
         self.received += len(recv)
         self.waited += time.perf_counter() - t0
         allflags = got[:, 1]
@@ -259,8 +325,6 @@ class Rounds:
     def received_records(self, batches: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
         """The records this rank owns, from every rank, as the rounds bring them; ``batches``:
         this rank's projected records."""
-        from viewer.render.mir_cache import RECORD
-
         R = self.round_records
         pending: deque[np.ndarray] = deque()
         npend, exhausted = 0, False
@@ -275,9 +339,10 @@ class Rounds:
                     elif len(b):
                         pending.append(b)
                         npend += len(b)
-                take = self._take(pending, min(R, npend), RECORD)
-                npend -= len(take)
+                take = self._take(pending, min(R, npend))
+                npend -= sum(len(p) for p in take)
                 recv, flags = self.exchange(take, exhausted and npend == 0)
+                del take
                 if (flags & FAILED).any():
                     raise PeerFailed()
                 if len(recv):
@@ -287,24 +352,16 @@ class Rounds:
         finally:
             self.release()
 
-    def _take(self, pending: deque[np.ndarray], n: int, dtype: np.dtype) -> np.ndarray:
-        """The first ``n`` pending records: a view of the first batch where it holds them, else
-        copied into the kept staging buffer (never a view of it left pending)."""
-        if n == 0:
-            return np.zeros(0, dtype)
-        if len(pending[0]) >= n:
-            first = pending.popleft()
-            if len(first) > n:
-                pending.appendleft(first[n:])
-            return first[:n]
-        if self._stage is None or len(self._stage) < n or self._stage.dtype != pending[0].dtype:
-            self._stage = np.empty(max(n, self.round_records), pending[0].dtype)
-        out, k = self._stage[:n], 0
-        while k < n:
+    @staticmethod
+    def _take(pending: deque[np.ndarray], n: int) -> list[np.ndarray]:
+        """The first ``n`` pending records, as views of the pending batches in order (the rest of
+        a batch left pending); the round groups them straight into its send buffer."""
+        out: list[np.ndarray] = []
+        while n > 0:
             piece = pending.popleft()
-            m = min(len(piece), n - k)
-            out[k:k + m] = piece[:m]
-            k += m
+            m = min(len(piece), n)
+            out.append(piece[:m])
+            n -= m
             if m < len(piece):
                 pending.appendleft(piece[m:])
         return out
