@@ -5,7 +5,7 @@ metacells seconds, the metacell build rate, file sizes and each command's peak m
 Usage: ``python benchmarks/preprocess.py [--quick] [--x512] [--memory 64M] [--repeats 1]
 [--metacells-only] [--no-write]``. Meshes are made under ``benchmarks/_work/`` (never committed)
 and kept for the next run; ``--quick`` skips Blunt Fin x64 (12 M cells); ``--x512`` adds Blunt Fin
-x512 (96 M cells: its .ugm is about 3.3 GB, its .ugn 6.1 GB, its .ugc about 2.6 GB; on a quiet
+x512 (96 M cells: its .ugm is about 3.3 GB, its .ugn 6.1 GB, its .ugc 1.6 GB; on a quiet
 2-core machine expect several minutes per command, see the notes it writes). Each command runs as
 its own child process; its peak RSS is that child's ``ru_maxrss``.
 """
