@@ -28,6 +28,14 @@ the read-back is left out). For the transfer-function gestures the notes split t
 exact image (from the scheduler's trace): event to the job's start, the re-composite with the
 display conversion, and its arrival to the frame that shows it.
 
+A frame with nothing new on screen is neither drawn nor swapped (it still counts as a UI frame,
+a short one). On stderr, each gesture's frames by part (``ViewerApp.phases``: events, results
+(uploads), schedule, panels, imgui, preview, draw, finish, swap), as the median ms of each part,
+the GL thread's CPU share, and every frame over 33 ms with its parts as wall/CPU ms: wall far
+above CPU in ``finish`` or ``swap`` is llvmpipe's rasterizer threads at work (their CPU is in the
+note: the process's and theirs during the TF gestures), in a pure-Python part the GIL or the OS.
+The run uses a 1 ms GIL switch interval, as ``ugview view`` does.
+
 Inputs are made once into ``--work`` (default /tmp/ugview-bench-window) and reused: Blunt Fin
 imported, x8 and x64 by ``ugview generate subdivide --levels 1`` / ``2``, and x64's metacells by
 ``ugview metacells`` (x64 is opened as its ``.ugc``, out of core: transfer-function edits re-render
