@@ -194,6 +194,20 @@ __kernel void mir_composite_resident_rgba(__global const mir_record *rec, __glob
     rgba[k] = (float4)(ray.rgb, 1.0f - ray.T);
 }
 
+// An edit's pixels (MirView's shortcut): pixel pix0 + list[k] composited from a clear ray into rgba[k]
+__kernel void mir_composite_list(__global const mir_record *rec, __global const ulong *first, uint pix0,
+                                 __global const uint *list, int nlist, int W, int H, float4 cam,
+                                 __global const float8 *tf, int ntf, __global float4 *rgba) {
+    int k = get_global_id(0);
+    if (k >= nlist) return;
+    uint p = pix0 + list[k];
+    ug_ray ray;
+    ray.rgb = (float3)(0.0f, 0.0f, 0.0f);
+    ray.T = 1.0f;
+    ray = mir_ray_composite(rec, first[p], first[p + 1], p, W, H, cam, tf, ntf, ray, 1);
+    rgba[k] = (float4)(ray.rgb, 1.0f - ray.T);
+}
+
 // ---- another field or step (viewer/render/mir_fields.py): each segment's scalars are
 // re-interpolated from vals (the vertex values of that field and step) with the entry's
 // interp row of it: the cell's 4 vertex ids and the front and back weights, 3 each in u16

@@ -70,6 +70,8 @@ def main(out_dir: str) -> int:
         with MirView(entry, memory=1 << 20, resident_bytes=1 << 30) as v:  # resident from the 2nd call
             v.composite(tf)
             np.save(out / f"{name}-mir-resident.npy", v.composite(tf))
+            # an edit after a whole resident composite: the pixels it changes (mir_composite_list)
+            np.save(out / f"{name}-mir-edit.npy", v.composite(tf.with_colormap("Viridis")))
     # another field re-composited from the segments (mir_append_interp, mir_composite_fields,
     # streamed on the first call and resident on the second)
     from viewer.model import TetMesh

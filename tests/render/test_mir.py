@@ -309,3 +309,33 @@ def test_resident_recomposite_equals_streamed(mesh_name, size, tmp_path):
         assert (view._first is not None) == (mesh_name == "holed")
         assert np.array_equal(streamed, resident)
         assert resident[..., 3].max() > 0.05
+
+
+def test_an_edit_recomposites_only_the_pixels_it_can_change(tmp_path):
+    """With the records resident, an edit of part of the transfer function composites again only the
+    pixels whose segments' scalars meet the changed rows; the image is bit for bit a whole
+    composite's, and the same function again composites nothing."""
+    mesh = grid(6)
+    lo, hi = mesh.scalar_range
+    cam = _cam(mesh, False)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    tf.opacity = [[lo + (hi - lo) * f, a] for f, a in ((0, 0.0), (0.25, 0.3), (0.5, 0.1), (0.75, 0.6), (1, 1.0))]
+    edit = TransferFunction.from_dict(tf.to_dict())
+    edit.opacity[-1] = [hi, 0.2]  # the top point: only the pixels reaching above the 0.75 point
+    view = render_mir(mesh, cam, tf, 48, 40, cache_dir=tmp_path, fields=None)
+    view.composite(tf)  # the second composite: records resident
+    assert view._resident is not None and view._first is not None
+    st: dict = {}
+    img = view.composite(edit, stats=st).copy()
+    assert 0 < st["composited_pixels"] < 48 * 40
+    with MirView(view.path) as fresh:  # whole composites of the edited function, streamed and resident
+        whole = [fresh.composite(edit).copy(), fresh.composite(edit).copy()]
+    assert np.array_equal(img, whole[0]) and np.array_equal(img, whole[1])
+    again: dict = {}
+    assert np.array_equal(view.composite(edit, stats=again), img) and again["composited_pixels"] == 0
+    back: dict = {}
+    other = tf.with_colormap("Viridis")
+    with MirView(view.path) as fresh:
+        assert np.array_equal(view.composite(other, stats=back), fresh.composite(other))
+    assert back["composited_pixels"] == 48 * 40  # every colour changed: every pixel
+    view.close()

@@ -29,7 +29,9 @@
    :meth:`MirView.composite` re-composites with a new transfer function
    without projecting or sorting; from its second call on it keeps all records
    resident on the device when they fit ``resident_bytes`` (the
-   transfer-function editor's path). From a mesh of several fields or time
+   transfer-function editor's path); from then on it keeps every pixel's scalar range and the last
+   image, and an edit composites again only the pixels whose range meets the table rows that
+   changed (:func:`changed_span`; the same bits as a whole composite). From a mesh of several fields or time
    steps the entry also keeps each segment's vertex ids and barycentric weights
    (:mod:`viewer.render.mir_fields`), and ``composite(tf, field=, step=)``
    composites another field or step from them (``mir_composite_fields``): the
@@ -112,6 +114,34 @@ def check_size(width: int, height: int) -> None:
         raise UgviewError(f"image {width}x{height} has too many pixels for 32-bit pixel ids")
 
 
+LAST_IMAGE_BYTES = 64 << 20  # the edit shortcut keeps the last image (16 bytes a pixel) up to this size
+
+
+def changed_span(old: np.ndarray, new: np.ndarray) -> tuple[float, float] | None:
+    """The scalar interval outside which two transfer-function tables (``TransferFunction.table()``)
+    read the same rows: from the last row below the lowest changed one to the first above the
+    highest (rows in one table only, or different, are changed), infinite where none; None when the
+    tables are the same.
+
+    Examples
+    --------
+    >>> t = np.zeros((4, 8), np.float32); t[:, 0] = [0, 1, 2, 3]
+    >>> u = t.copy(); u[2, 4] = 0.5
+    >>> changed_span(t, u), changed_span(t, t)
+    ((1.0, 3.0), None)
+    """
+    a = {r.tobytes(): float(r[0]) for r in np.asarray(old, np.float32)}
+    b = {r.tobytes(): float(r[0]) for r in np.asarray(new, np.float32)}
+    changed = [v for k, v in a.items() if k not in b] + [v for k, v in b.items() if k not in a]
+    if not changed:
+        return None
+    cmin, cmax = min(changed), max(changed)
+    s = sorted(set(a.values()) | set(b.values()))
+    below = [x for x in s if x < cmin]
+    above = [x for x in s if x > cmax]
+    return (below[-1] if below else -np.inf), (above[0] if above else np.inf)
+
+
 class _NoBar:
     """What :func:`maybe_bar` gives without a description, without making a tqdm."""
 
@@ -161,6 +191,10 @@ class MirView:
         self.camera = self.entry.camera
         self.image: np.ndarray | None = None
         self._resident: Any = None
+        # the edit shortcut (resident records with the first table, own field): every pixel's scalar
+        # range (lo, hi) over its segments, and the table and image of the last whole composite
+        self._ranges: tuple[np.ndarray, np.ndarray] | None = None
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
         self._bufs: dict[str, Any] = {}
         self._calls = 0
         self._lock = threading.Lock()  # one composite at a time: they share the state buffers
@@ -196,10 +230,20 @@ class MirView:
         # the offsets table (8 bytes a pixel) only where it is no bigger than the records themselves:
         # a small mesh in a huge image keeps the binary search instead
         counts = np.zeros(npx, np.int64) if 8 * (npx + 1) <= self.entry.nbytes else None
+        keep = counts is not None and 16 * npx <= LAST_IMAGE_BYTES
+        lo = np.full(npx, np.inf, np.float32) if keep else None
+        hi = np.full(npx, -np.inf, np.float32) if keep else None
         for s in range(0, self.entry.n_records, step):
             recs = self.entry.read(s, s + step)
             if counts is not None:
-                counts += np.bincount(pixel_of(recs["key"]), minlength=npx)
+                pix = pixel_of(recs["key"])
+                counts += np.bincount(pix, minlength=npx)
+                if lo is not None and hi is not None and len(recs):
+                    # each pixel's scalar range (records in pixel order: one reduceat a chunk; NaN stays)
+                    at = np.flatnonzero(np.r_[True, pix[1:] != pix[:-1]])
+                    pu = pix[at]
+                    lo[pu] = np.minimum(lo[pu], np.minimum.reduceat(np.minimum(recs["sf"], recs["sb"]), at))
+                    hi[pu] = np.maximum(hi[pu], np.maximum.reduceat(np.maximum(recs["sf"], recs["sb"]), at))
             self.rt.write(buf, recs, dst_offset=s * RECORD.itemsize)
         self._first = None
         if counts is not None:
@@ -208,6 +252,7 @@ class MirView:
             self._first = self.rt.buffer(0, cl.mem_flags.READ_ONLY, host=first)
         self.rt.queue.finish()
         self._resident = buf
+        self._ranges = (lo, hi) if lo is not None and hi is not None else None
 
     def _aux_bytes(self) -> int:
         return self.entry.n_records * 4 * INTERP_WORDS
@@ -436,6 +481,40 @@ class MirView:
         self.rt.read(img, rgba)
         return img
 
+    def _band_edit(self, r0: int, r1: int, tf_buf: Any, ntf: int, redo: np.ndarray, last: np.ndarray) -> np.ndarray:
+        """The band of an edit: the last image's (``last``), with the pixels ``redo`` (True: their
+        segments' scalars meet the changed part of the table) composited again."""
+        W = self.width
+        img = last[r0:r1].copy()
+        idx = np.flatnonzero(redo[r0 * W:r1 * W]).astype(np.uint32)
+        if idx.size:
+            lst = self._buffer("redo", idx.nbytes)
+            self.rt.write(lst, idx)
+            rgba = self._buffer("rgba", 16 * idx.size)
+            k = self.rt.kernel("mir_composite", "mir_composite_list")
+            with self.rt.launch_lock:
+                self.rt.launch(k, global_size(idx.size), (LOCAL,), self._resident, self._first, np.uint32(r0 * W),
+                               lst, np.int32(idx.size), np.int32(W), np.int32(self.height),
+                               self._cam4.view(opencl().cltypes.float4)[0], tf_buf, np.int32(ntf), rgba)
+            vals = np.empty((idx.size, 4), np.float32)
+            self.rt.read(vals, rgba)
+            img.reshape(-1, 4)[idx] = vals
+        return img
+
+    def _redo(self, table: np.ndarray) -> np.ndarray | None:
+        """The pixels a composite with ``table`` must compute again after the last whole one (None:
+        all of them). A pixel's rays read only the table rows from the last at or below its lowest
+        scalar to the first above its highest; one whose range misses every changed row (with the
+        unchanged rows around them) gets the same bits as before (the kernel's result does not depend
+        on where its table walk starts). The same function: no pixel."""
+        if self._last is None or self._ranges is None or self._first is None:
+            return None
+        span = changed_span(self._last[0], table)
+        lo, hi = self._ranges
+        if span is None:
+            return np.zeros(lo.shape, bool)
+        return ~((hi < span[0]) | (lo > span[1]))  # NaN ranges: redone
+
     def _band(self, r0: int, r1: int, tf_buf: Any, ntf: int, sel: tuple[str, int] | None = None) -> np.ndarray:
         W = self.width
         if sel is not None:
@@ -552,6 +631,10 @@ class MirView:
         tf_buf = self.rt.resident("tf", table)
         out = sink if sink is not None else ArraySink(self.width, self.height)
         rows = self._band_rows()
+        redo = self._redo(table) if sel is None else None
+        last, self._last = self._last, None  # kept again only when this composite is whole
+        keep = (np.empty((self.height, self.width, 4), np.float32)
+                if sel is None and self._ranges is not None and self._first is not None else None)
         try:
             # no silent tqdm without a bar: making one imports multiprocessing (its lock), 10-20 ms of a
             # composite command
@@ -559,7 +642,15 @@ class MirView:
                 for r0 in range(0, self.height, rows):
                     check_cancel(cancel)
                     r1 = min(self.height, r0 + rows)
-                    out.put(0, r0, self._band(r0, r1, tf_buf, len(table), sel))
+                    # a band the edit changes mostly: whole (a list of most pixels costs more)
+                    if (redo is not None and last is not None
+                            and 2 * int(np.count_nonzero(redo[r0 * self.width:r1 * self.width])) <= (r1 - r0) * self.width):
+                        band = self._band_edit(r0, r1, tf_buf, len(table), redo, last[1])
+                    else:
+                        band = self._band(r0, r1, tf_buf, len(table), sel)
+                    if keep is not None:
+                        keep[r0:r1] = band
+                    out.put(0, r0, band)
                     pb.update(r1 - r0)
                     if on_progress:
                         on_progress(r1, self.height)
@@ -567,10 +658,14 @@ class MirView:
         except BaseException:
             out.abort()
             raise
+        if keep is not None:
+            self._last = (table, keep)
         if stats is not None:
             st = RenderStats.of(stats)
             st.composite = time.perf_counter() - t0
             st.resident = self._resident is not None
+            # pixels composited (an edit's shortcut redoes only those its change can reach)
+            st["composited_pixels"] = int(redo.sum()) if redo is not None else self.width * self.height
             note_device(st, self.rt, snap, LOCAL)
         if sink is None:
             self.image = out.array  # type: ignore[attr-defined]
@@ -579,6 +674,7 @@ class MirView:
 
     def close(self) -> None:
         self._resident = self._first = self._aux_resident = self._values = None
+        self._ranges = self._last = None
         self._bufs.clear()
         self.entry.close()
 
