@@ -170,7 +170,19 @@ the whole file. What the composite command's `seconds` still hold beyond the com
 pyopencl, PoCL's start and the kernel build (about 0.4 CPU s for a 16 x 16 entry on the shared
 machine), which is why it misses 0.1 x a render that itself got faster. The 8192 x 8192 demo render
 keeps its peak flat (4096 x 4096: 142.7 MB against 128.2 MB at 512) but costs about 150 ns of CPU a
-segment (0.70 G segments at 8192: about 100 CPU s), so it cannot meet 30 s on 2 cores."""
+segment (0.70 G segments at 8192: about 100 CPU s), so it cannot meet 30 s on 2 cores.
+
+**The composite command's start-up** (profiled on the shared machine, CPU ms, loaded): importing
+pyopencl 70-110 (a third of it pytools' `importlib.metadata`), PoCL's platform and device probe 6-9,
+building `kernels/mir_composite.cl` with PoCL's cache hit 55-90 (a program of the piece kernel alone
+about 50; from a PoCL binary 25, but fetching that binary the first time makes PoCL compile every
+kernel: 5.7 s, so no binary cache), the kernel object 6, PNG conversion and deflate about 35; all in
+`seconds`, as in the render's. Cut: `numpy.ma` (np.union1d in the table, 20-30), tqdm's
+multiprocessing lock (about 10) and `mpi_mir` (8) are no longer imported; a start-up thread for
+OpenCL beside the entry's opening gave nothing measurable on 2 busy cores (dropped). The composite
+kernel itself is about 25 % cheaper (a ray keeps its table interval: `mir_segment`). Paired runs,
+Blunt Fin 512 (load 7-8): child CPU median 0.696 -> 0.654 s, `seconds` 0.577 -> 0.542. The 0.1 x
+target stays out of reach while OpenCL's start (about 0.15 CPU s) is in both commands' seconds."""
 
 
 def _cpu_children() -> float:
