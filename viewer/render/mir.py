@@ -224,7 +224,11 @@ class MirView:
     def _make_resident(self) -> None:
         """Upload the records, and every pixel's first record (so a composite needs no search)."""
         cl = opencl()
-        buf = self.rt.buffer(self.entry.nbytes, cl.mem_flags.READ_ONLY)
+        # a verified entry on a CPU device is read straight into the buffer, mapped (its memory is
+        # the process's): no CRC per block, no copies (x8 at 880 x 720, 510 MB: 1.36 -> about 0.5 s)
+        mapped = self.rt.is_cpu and self._is_trusted()
+        flags = cl.mem_flags.READ_ONLY | (cl.mem_flags.ALLOC_HOST_PTR if mapped else 0)
+        buf = self.rt.buffer(self.entry.nbytes, flags)
         step = max(1, (8 << 20) // RECORD.itemsize)
         npx = self.width * self.height
         # the offsets table (8 bytes a pixel) only where it is no bigger than the records themselves:
@@ -234,7 +238,17 @@ class MirView:
         lo = np.full(npx, np.inf, np.float32) if keep else None
         hi = np.full(npx, -np.inf, np.float32) if keep else None
         for s in range(0, self.entry.n_records, step):
-            recs = self.entry.read(s, s + step)
+            e = min(self.entry.n_records, s + step)
+            if mapped:
+                recs, _ = cl.enqueue_map_buffer(self.rt.queue, buf, cl.map_flags.WRITE_INVALIDATE_REGION,
+                                                s * RECORD.itemsize, (e - s,), RECORD, is_blocking=True)
+                try:
+                    self.entry.read_into(s, e, recs)
+                except BaseException:
+                    recs.base.release(self.rt.queue)
+                    raise
+            else:
+                recs = self.entry.read(s, e)
             if counts is not None:
                 pix = pixel_of(recs["key"])
                 counts += np.bincount(pix, minlength=npx)
@@ -244,7 +258,12 @@ class MirView:
                     pu = pix[at]
                     lo[pu] = np.minimum(lo[pu], np.minimum.reduceat(np.minimum(recs["sf"], recs["sb"]), at))
                     hi[pu] = np.maximum(hi[pu], np.maximum.reduceat(np.maximum(recs["sf"], recs["sb"]), at))
-            self.rt.write(buf, recs, dst_offset=s * RECORD.itemsize)
+            if mapped:
+                recs.base.release(self.rt.queue)
+                self.rt.counters.bytes_to_device += (e - s) * RECORD.itemsize
+            else:
+                self.rt.write(buf, recs, dst_offset=s * RECORD.itemsize)
+            del recs
         self._first = None
         if counts is not None:
             first = np.zeros(npx + 1, np.uint64)
