@@ -728,6 +728,7 @@ def bin_share(camera: Any, eyev: np.ndarray, cells: np.ndarray | list[np.ndarray
     ``bin_cells`` on half of Blunt Fin x8 (a rank's share of 2) took 35 K faults and 0.15 s of CPU,
     three times its arithmetic. The tests compare it with ``bin_cells``."""
     from viewer.render.sweep import vertex_pixels
+    from viewer.render.zsweep import clip_tile_ranges
 
     cols = _columns(cells) if isinstance(cells, np.ndarray) else cells
     lo_x, hi_x, lo_y, hi_y = vertex_pixels(camera, eyev, width, height)
@@ -751,18 +752,7 @@ def bin_share(camera: Any, eyev: np.ndarray, cells: np.ndarray | list[np.ndarray
             np.take(t, c, out=b, mode="clip")
             fn(a, b, out=a)
         out.append(a.astype(np.int32))
-    tx0, tx1, ty0, ty1 = out
-    empty = tx1 < 0
-    empty |= tx0 > ntx - 1
-    empty |= ty1 < 0
-    empty |= ty0 > nty - 1
-    np.clip(tx0, 0, ntx - 1, out=tx0)
-    np.clip(tx1, 0, ntx - 1, out=tx1)
-    np.clip(ty0, 0, nty - 1, out=ty0)
-    np.clip(ty1, 0, nty - 1, out=ty1)
-    tx0[empty] = 1
-    tx1[empty] = 0
-    return tx0, tx1, ty0, ty1
+    return clip_tile_ranges(out, ntx, nty)
 
 
 def band_groups(ranges: tuple[np.ndarray, ...], n_bands: int, base: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -95,8 +95,17 @@ def bin_cells(camera: Camera, eyev: np.ndarray, cells: np.ndarray, tile: int, wi
             # np.take: 2-3x fancy indexing's speed on these gathers, the same values
             out[k][i:i + CHUNK] = fn(fn(np.take(t, c[:, 0]), np.take(t, c[:, 1])),
                                      fn(np.take(t, c[:, 2]), np.take(t, c[:, 3])))
-    tx0, tx1, ty0, ty1 = out
-    empty = (tx1 < 0) | (tx0 > ntx - 1) | (ty1 < 0) | (ty0 > nty - 1)
+    return clip_tile_ranges(out, ntx, nty)
+
+
+def clip_tile_ranges(ranges: list[np.ndarray], ntx: int, nty: int) -> tuple[np.ndarray, ...]:
+    """The tile ranges ``[tx0, tx1, ty0, ty1]`` (int32, unclipped) clipped to the ``ntx`` x ``nty``
+    tiles in place, a range wholly off the screen made empty (tx0 = 1 > tx1 = 0)."""
+    tx0, tx1, ty0, ty1 = ranges
+    empty = tx1 < 0
+    empty |= tx0 > ntx - 1
+    empty |= ty1 < 0
+    empty |= ty0 > nty - 1
     np.clip(tx0, 0, ntx - 1, out=tx0)
     np.clip(tx1, 0, ntx - 1, out=tx1)
     np.clip(ty0, 0, nty - 1, out=ty0)
