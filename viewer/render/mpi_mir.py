@@ -171,6 +171,7 @@ class Rounds:
         # where a round's time goes: grouping its records, waiting for every rank's header, the data
         self.prep_seconds = self.head_wait = self.data_seconds = self.batch_wait = 0.0
         self.queue_wait = 0.0  # the exchange thread held up by the sort (the queue ahead of it full)
+        self.data_cpu = 0.0  # CPU of the exchange thread in the data calls (MPI waits by polling)
 
     def _ensure(self, n: int, dtype: np.dtype) -> None:
         if self._send is None or len(self._send) < n or self._send.dtype != dtype:
@@ -311,7 +312,9 @@ class Rounds:
         # every rank has reached this round (the header is through): the records move at once,
         # in a blocking call, which drives MPI's progress; a test-and-sleep loop here moved a large
         # message one shared-memory chunk per poll (Blunt Fin x8: 2 ranks 3 x slower than one)
+        c1 = time.thread_time()
         self.comm.Alltoallv([rows, (sc, sd), MPI.UINT32_T], [recv, (rc, rd), MPI.UINT32_T])
+        self.data_cpu += time.thread_time() - c1
         self.data_seconds += time.perf_counter() - t1
         self.count += 1
         self.sent += nsend
@@ -445,7 +448,7 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
               records=w.n, rounds=rounds.count, round_wait=rounds.waited, records_sent=rounds.sent,
               head_wait=rounds.head_wait, data_seconds=rounds.data_seconds, batch_wait=rounds.batch_wait,
               prep_seconds=rounds.prep_seconds, receive_buffers=rounds.new_buffers, rounds_ahead=ahead,
-              queue_wait=rounds.queue_wait)
+              queue_wait=rounds.queue_wait, data_cpu=rounds.data_cpu)
 
 
 # ------------------------------------------------------------------ the composite
@@ -766,6 +769,7 @@ def render_mir_parallel(comm: Any, source: Any, camera: Any, tf: Any, width: int
              "receive_buffers": int(bst.get("receive_buffers", 0)), "rounds_ahead": int(bst.get("rounds_ahead", 0)),
              "sort_held_rounds_seconds": round(float(bst.get("queue_wait", 0.0)), 4),
              "round_data_seconds": round(float(bst.get("data_seconds", 0.0)), 4),
+             "round_data_cpu_seconds": round(float(bst.get("data_cpu", 0.0)), 4),
              "projection_wait_seconds": round(float(bst.get("batch_wait", 0.0)), 4),
              "project_seconds": round(float(bst.get("project", 0.0)), 4),
              "sort_seconds": round(float(bst.get("sort", 0.0)), 4),
