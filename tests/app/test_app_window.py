@@ -352,12 +352,59 @@ def test_a_frame_with_nothing_new_is_neither_drawn_nor_swapped_and_a_change_is(a
     assert np.abs(changed - before).max() > 0
     # where the swap keeps the back buffer the panel and the view were drawn apart: the window they
     # make is the one a whole frame draws
-    assert parts <= {"all", "panel", "view"} and (not app._preserved or parts & {"panel", "view"})
+    assert parts <= {"all", "panel", "view", "tiles", "panel+tiles"} and \
+        (not app._preserved or parts & {"panel", "view", "tiles", "panel+tiles"})
     window = app.step(capture=True)
     app._drawn_key = None
     assert np.array_equal(app.step(capture=True), window) and app.drawn_part == "all"
     app.model.set_tf(old)
     assert np.abs(settle(app) - before).max() <= 2   # a re-composite now: each within 1/255 of the oracle
+
+
+def test_tiles_of_a_streaming_render_drawn_alone_make_the_whole_frame(app):
+    """While a full render streams its tiles over the coarse image, a frame copies only the tiles
+    that arrived (where the swap keeps the back buffer): after each one the window equals a frame
+    drawn whole, and so does the exact image at the end."""
+    from viewer.app.gl_image import GLImage
+
+    img = GLImage(app.ctx)
+    try:
+        img.resize(8, 6)
+        img.set_coarse(np.full((2, 2, 4), 90, np.uint8))
+        img.put_tile(0, 0, np.full((3, 8, 4), 200, np.uint8))
+        assert not img.can_draw_damage()   # not drawn since the coarse image came
+        img.draw((0, 0, 8, 6), (0.0, 0.0, 0.0))
+        img.put_tile(0, 3, np.full((3, 8, 4), 210, np.uint8))
+        assert img.can_draw_damage() and img.damage == [(0, 3, 8, 3)]
+        img.clear_full()
+        assert not img.can_draw_damage()
+    finally:
+        img.release()
+    settle(app)
+    drain = app.scheduler.drain
+    app.scheduler.drain = lambda: drain(budget_bytes=1)   # one tile a frame: several frames of tiles
+    try:
+        app.model.orbit(25.0, 0.0)
+        parts, compared = [], 0
+        for _ in range(2000):
+            shot = app.step(capture=True)
+            parts.append(app.drawn_part if app.frame_drawn else "-")
+            if app.frame_drawn and app.drawn_part in ("tiles", "panel+tiles"):
+                app._drawn_key = None   # the same frame drawn whole (no message drained between)
+                app._draw_ui_frame(capture=True)
+                assert app.drawn_part == "all"
+                assert np.array_equal(app.view_pixels(app.read_screen()), app.view_pixels(shot))
+                compared += 1
+            if app.full_done:
+                break
+    finally:
+        app.scheduler.drain = drain
+    assert app.full_done and set(parts) <= {"-", "all", "panel", "view", "tiles", "panel+tiles"}
+    assert compared or not app._preserved   # the tiles came over several frames
+    final = app.step(capture=True)
+    app._drawn_key = None
+    assert np.array_equal(app.step(capture=True), final)
+    assert np.abs(app.view_pixels(final).astype(int) - offline(app)).max() <= 1
 
 
 def test_resizing_the_window_renders_at_the_new_size(app):

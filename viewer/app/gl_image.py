@@ -36,6 +36,9 @@ class GLImage:
         self.tiles = 0
         self.stale = True   # the full texture holds no tile of the current image (see clear_full)
         self.version = 0   # bumped by every change of what draw() shows (the window skips unchanged frames)
+        # the full-resolution tiles put since the window last drew the view (None: more changed than tiles)
+        self.damage: list[tuple[int, int, int, int]] | None = None
+        self.drawn_path = ""   # how draw() last drew: blit (complete), stretch (no tile yet) or quad
 
     def resize(self, width: int, height: int) -> None:
         """New full-resolution textures (cleared); the coarse image is kept, it is stretched."""
@@ -51,6 +54,7 @@ class GLImage:
         self.size = (width, height)
         self.clear_full()
         self.version += 1
+        self.damage = None
 
     def clear_full(self) -> None:
         """Forget the full-resolution tiles (a new camera): the coarse image shows again.
@@ -63,6 +67,7 @@ class GLImage:
         self.tiles = 0
         self.covered = 0
         self.version += 1
+        self.damage = None
 
     @property
     def complete(self) -> bool:
@@ -85,6 +90,8 @@ class GLImage:
         self.tiles += 1
         self.covered += tw * th
         self.version += 1
+        if self.damage is not None:
+            self.damage.append((x0, y0, tw, th))
 
     def set_coarse(self, image: np.ndarray) -> None:
         """Replace the coarse preview (any size; drawn stretched over the view)."""
@@ -100,6 +107,7 @@ class GLImage:
         self.coarse.write(np.ascontiguousarray(image, dtype=np.uint8))
         self.has_coarse = True
         self.version += 1
+        self.damage = None
 
     def draw(self, viewport: tuple[int, int, int, int], background: tuple[float, ...],
              under: moderngl.Texture | None = None, under_fbo: moderngl.Framebuffer | None = None) -> None:
@@ -108,15 +116,19 @@ class GLImage:
         ``under_fbo``, a framebuffer of it, lets it be blitted)."""
         if self.full is None:
             return
+        self.damage = []
         if self.complete:
+            self.drawn_path = "blit"
             self._blit(viewport)
             return
         src = under_fbo if under is not None else (self.coarse_fbo if self.has_coarse else None)
         if self.stale and src is not None:
             # no full tile: the preview or coarse image alone, stretched by a linear blit (llvmpipe
             # 5.5 ms of CPU at 880 x 720 where the two-texture quad took 9.3)
+            self.drawn_path = "stretch"
             self._blit(viewport, src, moderngl.LINEAR)
             return
+        self.drawn_path = "quad"
         self.ctx.viewport = viewport
         self.ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST)
         self.full.use(0)
@@ -127,6 +139,31 @@ class GLImage:
         uniform(self.program, "use_coarse").value = 1.0 if (self.has_coarse or under is not None) else 0.0
         uniform(self.program, "use_full").value = 0.0 if self.stale else 1.0
         self.vao.render(moderngl.TRIANGLE_STRIP)
+
+    def can_draw_damage(self) -> bool:
+        """Only full-resolution tiles arrived since the last :meth:`draw`, which drew tiles over the
+        coarse image or preview: copying those tiles alone gives the pixels a whole draw would (a
+        tile's pixels are its texels; the others did not change)."""
+        return self.damage is not None and self.drawn_path == "quad" and not self.stale
+
+    def draw_damage(self, viewport: tuple[int, int, int, int]) -> None:
+        """Copy the tiles put since the last draw into ``viewport`` (see :meth:`can_draw_damage`): a
+        frame of a streaming render costs its tiles' pixels, not the view's (llvmpipe: 9 ms)."""
+        from OpenGL import GL
+
+        x, y, _, h = viewport
+        screen = self.ctx.fbo
+        assert self.fbo is not None and self.damage is not None
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self.fbo.glo)
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, screen.glo)
+        for x0, y0, tw, th in self.damage:   # texture row 0 is the image's top: flipped, as _blit does
+            GL.glBlitFramebuffer(x0, y0, x0 + tw, y0 + th, x + x0, y + h - y0, x + x0 + tw, y + h - y0 - th,
+                                 GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, screen.glo)
+        screen.use()
+        self.damage = []
+        if self.complete:
+            self.drawn_path = "blit"
 
     def _blit(self, viewport: tuple[int, int, int, int], src: moderngl.Framebuffer | None = None,
               filter: int = moderngl.NEAREST) -> None:

@@ -110,7 +110,7 @@ class ViewerApp:
         self.read_s = 0.0   # seconds the last step's capture read back (not the frame's: benchmarks subtract it)
         self._drawn_key: tuple | None = None   # what the window shows: its frame's inputs (see _draw_ui_frame)
         self._last_shot: np.ndarray | None = None   # the capture of the frame on screen, if it was captured
-        self.drawn_part = "all"   # what the last drawn frame drew: all, panel or view (see _draw_ui_frame)
+        self.drawn_part = "all"   # what the last drawn frame drew: all, panel, view, tiles or panel+tiles
         self._preserved = _swap_keeps_back_buffer(self.ctx, self.window, Panels.background(UI_BACKGROUND))
         self.full_state: ViewState | None = None   # the view (camera, TF, size) the full texture shows
         self.status = ""
@@ -420,6 +420,10 @@ class ViewerApp:
                 part = "panel"
             elif ui_key == last[0]:
                 part = "view"
+            # only tiles of a streaming render arrived (no overlay over them): those tiles alone
+            if part != "panel" and view_key[3:] == last[1][3:] and not st.overlays.bounding_box \
+                    and not st.overlays.wireframe and self.image.can_draw_damage():
+                part = "tiles" if part == "view" else "panel+tiles"
         self._drawn_key = key
         self._last_shot = None
         self.frame_drawn = True
@@ -432,17 +436,19 @@ class ViewerApp:
         r, g, b = self.panels.background(UI_BACKGROUND)
         if part == "all":
             self.ctx.clear(r, g, b, depth=1.0) if overlays else self.ctx.clear(r, g, b)
-        elif part == "panel":
+        elif part in ("panel", "panel+tiles"):
             self.ctx.clear(r, g, b, viewport=(0, 0, vp[0], fh))
         elif overlays:
             self.ctx.clear(r, g, b, depth=1.0, viewport=vp)
-        if part != "panel":
+        if part in ("tiles", "panel+tiles"):
+            self.image.draw_damage(vp)
+        elif part != "panel":
             self.image.draw(vp, tuple(st.tf.background), under=under,
                             under_fbo=self.preview.fbo if under is not None and self.preview is not None else None)
             self.overlays.draw(st.camera, vp, box=st.overlays.bounding_box, wireframe=st.overlays.wireframe)
             self.ctx.screen.use()
             self.ctx.viewport = (0, 0, fw, fh)
-        if part != "view":
+        if part not in ("view", "tiles"):
             self.ui.render(draw_data)
         self.phases.mark("draw")
 
