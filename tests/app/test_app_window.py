@@ -376,6 +376,12 @@ def test_tiles_of_a_streaming_render_drawn_alone_make_the_whole_frame(app):
         img.draw((0, 0, 8, 6), (0.0, 0.0, 0.0))
         img.put_tile(0, 3, np.full((3, 8, 4), 210, np.uint8))
         assert img.can_draw_damage() and img.damage == [(0, 3, 8, 3)]
+        for x in range(0, 8, 2):   # side by side tiles: one row to copy
+            img.put_tile(x, 0, np.full((1, 2, 4), 220, np.uint8))
+        assert img.can_draw_damage() and img.damage == [(0, 0, 8, 1), (0, 3, 8, 3)]
+        for k in range(40):        # scattered ones: more than a frame copies alone
+            img.put_tile(k % 8, 1 + k % 2, np.full((1, 1, 4), 230, np.uint8)) if k % 3 else None
+        assert not img.can_draw_damage()
         img.clear_full()
         assert not img.can_draw_damage()
     finally:

@@ -16,6 +16,19 @@ import numpy as np
 from viewer.app.shaders import load_program, uniform
 
 QUAD = np.array([0, 0, 1, 0, 0, 1, 1, 1], dtype=np.float32)
+MAX_DAMAGE_BLITS = 16   # tiles (merged into rows) a frame copies alone; more: the view is drawn whole
+
+
+def _merged(rects: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """(x, y, w, h) tiles with side by side neighbours of the same rows joined, in order."""
+    out: list[tuple[int, int, int, int]] = []
+    for x, y, w, h in sorted(rects, key=lambda r: (r[1], r[3], r[0])):
+        if out and out[-1][1] == y and out[-1][3] == h and out[-1][0] + out[-1][2] == x:
+            px, py, pw, ph = out[-1]
+            out[-1] = (px, py, pw + w, ph)
+        else:
+            out.append((x, y, w, h))
+    return out
 
 
 class GLImage:
@@ -144,7 +157,12 @@ class GLImage:
         """Only full-resolution tiles arrived since the last :meth:`draw`, which drew tiles over the
         coarse image or preview: copying those tiles alone gives the pixels a whole draw would (a
         tile's pixels are its texels; the others did not change)."""
-        return self.damage is not None and self.drawn_path == "quad" and not self.stale
+        if self.damage is None or self.drawn_path != "quad" or self.stale:
+            return False
+        self.damage = _merged(self.damage)
+        # each blit costs the GL thread tens of us (llvmpipe saves and restores its state): many small
+        # tiles (ZSweep's 32 px ones, hundreds a frame) are one draw of the whole view instead
+        return len(self.damage) <= MAX_DAMAGE_BLITS
 
     def draw_damage(self, viewport: tuple[int, int, int, int]) -> None:
         """Copy the tiles put since the last draw into ``viewport`` (see :meth:`can_draw_damage`): a
