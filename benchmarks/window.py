@@ -348,6 +348,10 @@ def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0,
     try:
         _, first = p.settle()
         first = time.perf_counter() - t_open
+        # the gestures start once the window's preparation is in (histogram, boundary, GPU preview):
+        # a drag begun before then is followed by CPU renders, at a time that varied run to run
+        while app._prep is not None:
+            p.frame()
         each = first < 15.0   # a mesh whose exact image takes long: exact after each gesture's last event
         x0, y0, w, h = app.view_rect
         n = 6 if quick else 20
