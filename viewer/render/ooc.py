@@ -35,7 +35,7 @@ tile's metacells by nearest corner) is known from the index before the first
 read, so the cache evicts the prepared metacell needed farthest in the future
 (Belady), and adjacent tiles do not re-read what they share; a finished read lands in the
 cache on its thread and the next starts, so read-ahead goes as deep as the budget allows. A
-sweep step takes at most 1/16 of the budget's cells (:data:`STEP_SHARE`): runs join a tile's
+sweep step takes at most 1/24 of the budget's cells (:data:`STEP_SHARE`): runs join a tile's
 pool later, the pool stays small and the cache keeps the room. Memory: the budget covers the
 resident metacells, the metacells being prepared, the tile's pool of loaded cells,
 one band of finished tiles (a right-to-left band's, held for the sink),
@@ -92,13 +92,16 @@ CAPACITY = 128
 TAKE, MIN_TAKE = 1 << 16, 2048  # cells packed and handed to the sweeper per step (bounds the copies)
 ALL = 1 << 62  # a take without a batch bound (the cells tied at the bound)
 STEP_BYTES_PER_CELL = 400  # packed (64) x 3 copies, work items (~5 x 16), row temporaries (~128)
-STEP_SHARE = 16  # a sweep step's cells take at most 1 / STEP_SHARE of the budget: smaller steps let
+STEP_SHARE = 24  # a sweep step's cells take at most 1 / STEP_SHARE of the budget: smaller steps let
 #                 metacells join a tile's pool later (a smaller pool, more room for the cache), larger ones
 #                 launch less often (each launch is a gap in the device's work and a kernel prologue
 #                 over every pixel of the strip). Blunt Fin x64 at 1024 x 1024, 64 MB, shared machine
 #                 (load 6-13), 2 runs each: 32 -> 930 reads, 3026 launches, 13,925 batches, CPU 20.1-20.6 s
 #                 (main thread 5.5 s); 16 -> 953-956, 1620, 11,435, 18.1-18.7 s (main 4.1-4.2 s);
-#                 8 -> 1034, 915, 10,262, 19.3 s; 4 -> 1281 reads, 20.8 s
+#                 8 -> 1034, 915, 10,262, 19.3 s; 4 -> 1281 reads, 20.8 s. With two launches in flight
+#                 (2026-12-24, AMD EPYC, 2 cores, load ~2, the same image): 16 -> 772-777 reads (1.51x, over
+#                 issue 12's 1.5x), 10.6-13.5 s; 20 -> 761, 10.8 s; 24 -> 743-750 (1.45x), 12.1-12.3 s;
+#                 32 -> 736-741, 12.0 s: 24 keeps the reads under 1.5x, its time within the runs' noise
 PREPARE_FACTOR = 6  # raw bytes + id gathers and sorts while a metacell is prepared
 TRIM_STEPS = 8  # the heap's free pages go back to the system every this many sweep steps (and per tile)
 HEAP_SLACK = 0.2  # of the budget: freed blocks the C heap keeps, the driver's upload buffers (measured
