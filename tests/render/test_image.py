@@ -92,3 +92,21 @@ def test_tall_thin_png_streams_band_by_band(tmp_path):
     assert got.shape == (h, w, 3)
     assert np.array_equal(got[:, 0, 0], np.arange(h) % 256)
     assert peak <= band * w * 16
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_to_rgb8_matches_the_plain_formula(dtype) -> None:
+    """to_rgb8 (channel-by-channel, in place) gives the bytes of the plain broadcast formula in the
+    band's precision, and its alpha_255 form (the window's) the same RGB with alpha 255."""
+    rng = np.random.default_rng(7)
+    a = (rng.random((37, 53, 1)) * 1.2 - 0.1).astype(dtype)
+    band = np.concatenate([(rng.random((37, 53, 3)) * 1.2).astype(dtype) * a, a], axis=-1)
+    band[3] = 0.0
+    for bg in ((0.0, 0.0, 0.0), (0.1, 0.25, 0.9), (1.0, 1.0, 1.0)):
+        b = np.asarray(bg, np.float32).astype(np.result_type(dtype, np.float32)).reshape(1, 1, 3)
+        want = ((np.clip((1.0 - band[..., 3:4]) * b + band[..., :3], 0.0, 1.0) * 255.0 + 0.5)
+                .astype(np.uint8))
+        got = to_rgb8(band, bg)
+        assert got.shape == (37, 53, 3) and np.array_equal(got, want)
+        rgba = to_rgb8(band, bg, alpha_255=True)
+        assert np.array_equal(rgba[..., :3], want) and (rgba[..., 3] == 255).all()

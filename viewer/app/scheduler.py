@@ -118,29 +118,12 @@ class Message:
 
 
 def display_rgba8(image: np.ndarray, background: tuple[float, ...]) -> np.ndarray:
-    """Premultiplied float RGBA -> what the window shows: 8-bit RGB over the background, alpha 255.
+    """Premultiplied float RGBA -> what the window shows: 8-bit RGB over the background, alpha 255,
+    by the PNG writer's arithmetic (:func:`viewer.render.image.to_rgb8`) in float32, done on the
+    worker, so the window's pixels equal ``ugview render``'s and GL only copies bytes."""
+    from viewer.render.image import to_rgb8
 
-    The same arithmetic as the PNG writer (:func:`viewer.render.image.to_rgb8`), element by element
-    (``(1 - a) * bg + c``, clipped, ``* 255 + 0.5``, truncated), done on the worker, so the window's
-    pixels equal ``ugview render``'s and GL only copies bytes. ``(1 - a) * bg`` is written channel by
-    channel from one (h, w) plane: numpy's broadcast of an (h, w, 1) plane against 4 colours runs
-    inner loops of 4 elements, which took 85 % of the time (880 x 180: 2.7-7.8 ms, now 0.8 ms);
-    the rest runs on all four channels at once (the alpha channel's result is overwritten).
-    """
-    band = np.asarray(image, np.float32)
-    bg = np.asarray(background, np.float32).reshape(-1)[:3]
-    one_minus_a = np.subtract(np.float32(1.0), band[..., 3], dtype=np.float32)
-    rgba = np.empty(band.shape, np.float32)
-    for k in range(3):
-        np.multiply(one_minus_a, bg[k], out=rgba[..., k])
-    rgba[..., 3] = 0.0
-    rgba += band
-    np.clip(rgba, 0.0, 1.0, out=rgba)
-    rgba *= np.float32(255.0)
-    rgba += np.float32(0.5)
-    out = rgba.astype(np.uint8)
-    out[..., 3] = 255
-    return out
+    return to_rgb8(np.asarray(image, np.float32), background, alpha_255=True)
 
 
 WORKER_NICE = 10

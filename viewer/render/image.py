@@ -165,15 +165,34 @@ class _FileSink(BandSink):
         self._stack = None  # type: ignore[assignment]
 
 
-def to_rgb8(band: np.ndarray, background: Any) -> np.ndarray:
-    """Premultiplied RGBA -> 8-bit RGB composited over ``background`` (3 numbers in [0, 1])."""
-    bg = np.asarray(background, np.float32).reshape(1, 1, 3)
-    rgb = (1.0 - band[..., 3:4]) * bg  # one temporary, the rest in place (the window converts every edit)
-    rgb += band[..., :3]
-    np.clip(rgb, 0.0, 1.0, out=rgb)
-    rgb *= 255.0
-    rgb += 0.5
-    return rgb.astype(np.uint8)
+def to_rgb8(band: np.ndarray, background: Any, alpha_255: bool = False) -> np.ndarray:
+    """Premultiplied RGBA -> 8-bit RGB composited over ``background`` (3 numbers in [0, 1]):
+    ``(1 - a) * bg + c``, clipped, ``* 255 + 0.5``, truncated, in the band's float precision (at
+    least float32). ``alpha_255``: RGBA with alpha 255 instead (what the window shows, the same RGB).
+
+    ``(1 - a) * bg`` is written channel by channel from one (h, w) plane: numpy's broadcast of an
+    (h, w, 1) plane against the colours runs inner loops of 3 or 4 elements, which took most of the
+    time (the window's 880 x 180 band: 2.7-7.8 ms, this way 0.8 ms); the rest runs on all channels
+    at once (the alpha channel's result is overwritten)."""
+    dt = np.result_type(band.dtype, np.float32)
+    bg = np.asarray(background, np.float32).reshape(-1)[:3].astype(dt)
+    one_minus_a = np.subtract(dt.type(1.0), band[..., 3], dtype=dt)
+    n = 4 if alpha_255 else 3
+    out = np.empty(band.shape[:-1] + (n,), dt)
+    for k in range(3):
+        np.multiply(one_minus_a, bg[k], out=out[..., k])
+    if alpha_255:
+        out[..., 3] = 0.0
+        out += band
+    else:
+        out += band[..., :3]
+    np.clip(out, 0.0, 1.0, out=out)
+    out *= dt.type(255.0)
+    out += dt.type(0.5)
+    px = out.astype(np.uint8)
+    if alpha_255:
+        px[..., 3] = 255
+    return px
 
 
 def to_rgba8(band: np.ndarray) -> np.ndarray:
