@@ -178,6 +178,16 @@ __kernel void mir_composite_resident(__global const mir_record *rec, __global co
     state[k] = (float4)(ray.rgb, ray.T);
 }
 
+// Pixel p of resident records (first[p] its first record) composited from a clear ray: (rgb, 1 - T)
+UG_INLINE float4 mir_clear_rgba(__global const mir_record *rec, __global const ulong *first, uint p, int W, int H,
+                                float4 cam, __global const float8 *tf, int ntf) {
+    ug_ray ray;
+    ray.rgb = (float3)(0.0f, 0.0f, 0.0f);
+    ray.T = 1.0f;
+    ray = mir_ray_composite(rec, first[p], first[p + 1], p, W, H, cam, tf, ntf, ray, 1);
+    return (float4)(ray.rgb, 1.0f - ray.T);
+}
+
 // mir_composite_resident for a band of a new composite (MirView's resident path): every ray starts
 // clear and rgba[k] = (rgb, 1 - T) of pixel pix0 + k, as the host turns the state into the image, so
 // no state goes to the device and no pass over it follows on the host.
@@ -186,12 +196,7 @@ __kernel void mir_composite_resident_rgba(__global const mir_record *rec, __glob
                                           __global float4 *rgba) {
     int k = get_global_id(0);
     if (k >= npix) return;
-    uint p = pix0 + (uint)k;
-    ug_ray ray;
-    ray.rgb = (float3)(0.0f, 0.0f, 0.0f);
-    ray.T = 1.0f;
-    ray = mir_ray_composite(rec, first[p], first[p + 1], p, W, H, cam, tf, ntf, ray, 1);
-    rgba[k] = (float4)(ray.rgb, 1.0f - ray.T);
+    rgba[k] = mir_clear_rgba(rec, first, pix0 + (uint)k, W, H, cam, tf, ntf);
 }
 
 // An edit's pixels (MirView's shortcut): pixel pix0 + list[k] composited from a clear ray into rgba[k]
@@ -200,12 +205,7 @@ __kernel void mir_composite_list(__global const mir_record *rec, __global const 
                                  __global const float8 *tf, int ntf, __global float4 *rgba) {
     int k = get_global_id(0);
     if (k >= nlist) return;
-    uint p = pix0 + list[k];
-    ug_ray ray;
-    ray.rgb = (float3)(0.0f, 0.0f, 0.0f);
-    ray.T = 1.0f;
-    ray = mir_ray_composite(rec, first[p], first[p + 1], p, W, H, cam, tf, ntf, ray, 1);
-    rgba[k] = (float4)(ray.rgb, 1.0f - ray.T);
+    rgba[k] = mir_clear_rgba(rec, first, pix0 + list[k], W, H, cam, tf, ntf);
 }
 
 // ---- another field or step (viewer/render/mir_fields.py): each segment's scalars are
