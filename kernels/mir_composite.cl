@@ -163,22 +163,8 @@ __kernel void mir_composite(__global const mir_record *rec, ulong n, uint pix0, 
     state[sbase + k] = (float4)(ray.rgb, ray.T);
 }
 
-// The records all resident, with first[p] the first record of pixel p (first[W * H] = n).
-__kernel void mir_composite_resident(__global const mir_record *rec, __global const ulong *first, uint pix0,
-                                     int npix, int W, int H, float4 cam, __global const float8 *tf, int ntf,
-                                     __global float4 *state) {
-    int k = get_global_id(0);
-    if (k >= npix) return;
-    uint p = pix0 + (uint)k;
-    ug_ray ray;
-    float4 st = state[k];
-    ray.rgb = st.xyz;
-    ray.T = st.w;
-    ray = mir_ray_composite(rec, first[p], first[p + 1], p, W, H, cam, tf, ntf, ray, 1);
-    state[k] = (float4)(ray.rgb, ray.T);
-}
-
-// Pixel p of resident records (first[p] its first record) composited from a clear ray: (rgb, 1 - T)
+// The records all resident, with first[p] the first record of pixel p (first[W * H] = n): pixel p
+// composited from a clear ray, (rgb, 1 - T)
 UG_INLINE float4 mir_clear_rgba(__global const mir_record *rec, __global const ulong *first, uint p, int W, int H,
                                 float4 cam, __global const float8 *tf, int ntf) {
     ug_ray ray;
@@ -188,7 +174,7 @@ UG_INLINE float4 mir_clear_rgba(__global const mir_record *rec, __global const u
     return (float4)(ray.rgb, 1.0f - ray.T);
 }
 
-// mir_composite_resident for a band of a new composite (MirView's resident path): every ray starts
+// A band of a composite from the resident records (MirView's resident path): every ray starts
 // clear and rgba[k] = (rgb, 1 - T) of pixel pix0 + k, as the host turns the state into the image, so
 // no state goes to the device and no pass over it follows on the host.
 __kernel void mir_composite_resident_rgba(__global const mir_record *rec, __global const ulong *first, uint pix0,
@@ -267,7 +253,7 @@ __kernel void mir_composite_fields(__global const uchar *rec_raw, __global const
     state[sbase + k] = (float4)(ray.rgb, ray.T);
 }
 
-// mir_composite_resident with re-interpolated scalars
+// mir_composite_resident_rgba's records with re-interpolated scalars, continuing a ray state
 __kernel void mir_composite_fields_resident(__global const mir_record *rec, __global const mir_interp *aux,
                                             __global const ulong *first, uint pix0, int npix, int W, int H,
                                             float4 cam, __global const float8 *tf, int ntf,

@@ -142,19 +142,6 @@ def changed_span(old: np.ndarray, new: np.ndarray) -> tuple[float, float] | None
     return (below[-1] if below else -np.inf), (above[0] if above else np.inf)
 
 
-class _NoBar:
-    """What :func:`maybe_bar` gives without a description, without making a tqdm."""
-
-    def __enter__(self) -> _NoBar:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        pass
-
-    def update(self, n: int = 1) -> None:
-        pass
-
-
 # -------------------------------------------------------------- compositing
 class MirView:
     """One view's sorted intersections: re-composite them with any transfer function.
@@ -654,19 +641,22 @@ class MirView:
         last, self._last = self._last, None  # kept again only when this composite is whole
         keep = (np.empty((self.height, self.width, 4), np.float32)
                 if sel is None and self._ranges is not None and self._first is not None else None)
+        composited = 0  # pixels composited (an edit's shortcut redoes only those its change can reach)
         try:
-            # no silent tqdm without a bar: making one imports multiprocessing (its lock), 10-20 ms of a
-            # composite command
-            with maybe_bar("mir: composite", self.height, unit="row") if progress else _NoBar() as pb:
+            with maybe_bar("mir: composite" if progress else None, self.height, unit="row") as pb:
                 for r0 in range(0, self.height, rows):
                     check_cancel(cancel)
                     r1 = min(self.height, r0 + rows)
                     # a band the edit changes mostly: whole (a list of most pixels costs more)
-                    if (redo is not None and last is not None
-                            and 2 * int(np.count_nonzero(redo[r0 * self.width:r1 * self.width])) <= (r1 - r0) * self.width):
+                    n_redo = (int(np.count_nonzero(redo[r0 * self.width:r1 * self.width]))
+                              if redo is not None and last is not None else None)
+                    if n_redo is not None and redo is not None and last is not None \
+                            and 2 * n_redo <= (r1 - r0) * self.width:
                         band = self._band_edit(r0, r1, tf_buf, len(table), redo, last[1])
+                        composited += n_redo
                     else:
                         band = self._band(r0, r1, tf_buf, len(table), sel)
+                        composited += (r1 - r0) * self.width
                     if keep is not None:
                         keep[r0:r1] = band
                     out.put(0, r0, band)
@@ -683,8 +673,7 @@ class MirView:
             st = RenderStats.of(stats)
             st.composite = time.perf_counter() - t0
             st.resident = self._resident is not None
-            # pixels composited (an edit's shortcut redoes only those its change can reach)
-            st["composited_pixels"] = int(redo.sum()) if redo is not None else self.width * self.height
+            st["composited_pixels"] = composited
             note_device(st, self.rt, snap, LOCAL)
         if sink is None:
             self.image = out.array  # type: ignore[attr-defined]
