@@ -369,14 +369,8 @@ class SweepState:
     def _host_buffer(self, name: str, host: np.ndarray, flags: Any) -> cl_t.Buffer:
         """:meth:`buffer` on the zero-copy path: ``host`` copied into the buffer's own host array.
         Only for buffers no queued launch reads any more (the tags alternate, see TileSweeper)."""
-        mf = self.cl.mem_flags
-        buf, cap, arr = self._hbufs.get(name, (None, 0, None))
-        if buf is None or arr is None or host.nbytes > cap:
-            cap = max(host.nbytes, 2 * cap, 1 << 12)
-            arr = self._host_array(cap)
-            buf = self.cl.Buffer(self.rt.context, (flags or mf.READ_WRITE) | mf.USE_HOST_PTR, hostbuf=arr)
-            self.rt.counters.device_bytes_allocated += cap
-            self._hbufs[name] = (buf, cap, arr)
+        arr = self._host_view(name, host.nbytes, flags)
+        buf = self._hbufs[name][0]
         if host.nbytes:
             if not (host.ctypes.data == arr.ctypes.data and host.flags.c_contiguous):  # (staged in place)
                 arr[:host.nbytes] = np.ascontiguousarray(host).reshape(-1).view(np.uint8)
