@@ -67,7 +67,8 @@ class Prefetcher:
         self.load, self.estimate, self.policy = load, estimate, policy
         self.last_used: dict[int, int] = {}  # for 'lru': cursor at the last get
         self.external = external or (lambda: 0)
-        self.seq, self.cursor = list(sequence), 0
+        self.seq, self.cursor = [int(k) for k in sequence], 0
+        self._scan = 0  # positions below it (from the cursor) are resident or in flight: see _schedule
         self.budget, self.workers = int(budget), int(workers)
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ugview-prefetch") \
             if workers > 0 else None
@@ -202,29 +203,32 @@ class Prefetcher:
                 if over <= 0 or nxt <= before:
                     break
                 over -= self.cache.pop(k)[1]
+                self._scan = 0  # the resident prefix may have a hole now
         count = len(self.cache) + len(self.inflight)
         self.stats.max_resident_metacells = max(self.stats.max_resident_metacells, count)
         return over <= 0
 
     def _schedule(self) -> None:
         """Start reads for the next needed metacells while the thread count allows, each only where it
-        fits the budget after evicting metacells needed later than it."""
+        fits the budget after evicting metacells needed later than it. The positions from the cursor
+        up to :attr:`_scan` are known resident (or being read) and are not looked at again: called
+        after every get, step and landed read, the scan of all 64 positions was a tenth of the main
+        thread's CPU in small renders where every metacell stays resident; an eviction resets it."""
         if self.pool is None or self.closed:
             return
-        seen: set[int] = set()
         running = self._running()
-        for pos in range(self.cursor, min(len(self.seq), self.cursor + 64)):
-            if running >= 2 * self.workers:
-                break
-            k = int(self.seq[pos])
-            if k in seen or k in self.cache or k in self.inflight:
-                seen.add(k)
-                continue
-            seen.add(k)
-            est = int(self.estimate(k))
-            if not self._evict(est, before=pos):
-                break
-            self.inflight[k] = (self._submit_now(k), est)
-            running += 1
+        end = min(len(self.seq), self.cursor + 64)
+        pos = max(self.cursor, self._scan)
+        while pos < end and running < 2 * self.workers:
+            k = self.seq[pos]
+            if k not in self.cache and k not in self.inflight:
+                est = int(self.estimate(k))
+                # (evicts only metacells next needed after pos: none of the known resident prefix)
+                if not self._evict(est, before=pos):
+                    break
+                self.inflight[k] = (self._submit_now(k), est)
+                running += 1
+            pos += 1
+            self._scan = pos  # every position before it (from the cursor) is resident or in flight
         count = len(self.cache) + len(self.inflight)
         self.stats.max_resident_metacells = max(self.stats.max_resident_metacells, count)
