@@ -9,7 +9,8 @@
 // mir_segment (ug_segment_from's split at every colour and opacity control
 // point, with the ray's table interval kept from segment to segment); the gaps
 // between segments (a non-convex mesh) contribute nothing; a ray stops once
-// its opacity reaches UG_OPAQUE.
+// its opacity reaches UG_OPAQUE. Built with MIR_STREAMED_ONLY, the program holds only the kernels a
+// view streamed from the file needs (mir_composite, mir_composite_piece): less to build at start-up.
 #include "integrate.h"
 
 typedef struct {
@@ -163,6 +164,7 @@ __kernel void mir_composite(__global const mir_record *rec, ulong n, uint pix0, 
     state[sbase + k] = (float4)(ray.rgb, ray.T);
 }
 
+#ifndef MIR_STREAMED_ONLY  // MirView's streamed-only program (the composite command) leaves the rest out
 // The records all resident, with first[p] the first record of pixel p (first[W * H] = n): pixel p
 // composited from a clear ray, (rgb, 1 - T)
 UG_INLINE float4 mir_clear_rgba(__global const mir_record *rec, __global const ulong *first, uint p, int W, int H,
@@ -284,14 +286,18 @@ __kernel void mir_composite_band(__global const mir_record *rec, __global const 
     rgba[k] = (float4)(ray.rgb, 1.0f - ray.T);
 }
 
+#endif  // MIR_STREAMED_ONLY
+
 // A piece of whole rows streamed from the cache file (MirView's streamed composite): the records
-// of pixels pix0 .. pix0 + npix, no pixel's segments in another piece; rgba[obase + k] = (rgb, 1 - T)
-// of pixel pix0 + k's ray, starting clear.
-__kernel void mir_composite_piece(__global const mir_record *rec, ulong n, uint pix0, int npix, int W, int H,
-                                  float4 cam, __global const float8 *tf, int ntf, __global float4 *rgba,
+// of pixels pix0 .. pix0 + npix, no pixel's segments in another piece, starting rec_off bytes into
+// rec_raw (a window of the file mapped as it is: rec_off is the records' place in its first page);
+// rgba[obase + k] = (rgb, 1 - T) of pixel pix0 + k's ray, starting clear.
+__kernel void mir_composite_piece(__global const uchar *rec_raw, uint rec_off, ulong n, uint pix0, int npix, int W,
+                                  int H, float4 cam, __global const float8 *tf, int ntf, __global float4 *rgba,
                                   int obase) {
     int k = get_global_id(0);
     if (k >= npix) return;
+    __global const mir_record *rec = (__global const mir_record *)(rec_raw + rec_off);
     uint p = pix0 + (uint)k;
     ug_ray ray;
     ray.rgb = (float3)(0.0f, 0.0f, 0.0f);

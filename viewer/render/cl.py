@@ -301,6 +301,11 @@ class Runtime:
                 self._programs[key] = prg
             return prg
 
+    def built(self, name: str, defines: dict[str, object] | None = None) -> bool:
+        """Whether ``kernels/<name>.cl`` is built for these defines in this runtime already."""
+        with self._lock:
+            return (name, tuple(sorted((defines or {}).items()))) in self._programs
+
     def kernel(self, program: str, kernel: str, defines: dict[str, object] | None = None) -> cl_t.Kernel:
         """The cached kernel object ``kernel`` of ``kernels/<program>.cl``.
 

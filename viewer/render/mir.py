@@ -184,6 +184,7 @@ class MirView:
         self._last: tuple[np.ndarray, np.ndarray] | None = None
         self._bufs: dict[str, Any] = {}
         self._calls = 0
+        self._streamed_only: bool | None = None  # _defines(), decided once
         self._lock = threading.Lock()  # one composite at a time: they share the state buffers
         sx, sy = self.camera.screen_scale(self.width, self.height)
         self._cam4 = np.array([sx, sy, float(self.camera.parallel_projection), 0], np.float32)
@@ -388,11 +389,20 @@ class MirView:
 
     def _launch(self, rec_buf: Any, n: int, pix0: int, npix: int, tf_buf: Any, ntf: int, state: Any,
                 sbase: int = 0) -> None:
-        k = self.rt.kernel("mir_composite", "mir_composite")
+        k = self.rt.kernel("mir_composite", "mir_composite", self._defines())
         with self.rt.launch_lock:
             self.rt.launch(k, global_size(npix), (LOCAL,), rec_buf, np.uint64(n), np.uint32(pix0), np.int32(npix),
                            np.int32(self.width), np.int32(self.height), self._cam4.view(opencl().cltypes.float4)[0],
                            tf_buf, np.int32(ntf), state, np.int32(sbase))
+
+    def _defines(self) -> dict[str, object] | None:
+        """The defines of the streamed kernels' program: for a view that never goes resident (the
+        composite command, the distributed ranks) the program of those kernels alone
+        (``MIR_STREAMED_ONLY``: about 13 of PoCL's 75-80 CPU ms of building it from its cache
+        less), unless this runtime has built the whole program already (a render's)."""
+        if self._streamed_only is None:
+            self._streamed_only = self.resident_bytes <= 0 and not self.rt.built("mir_composite")
+        return {"MIR_STREAMED_ONLY": 1} if self._streamed_only else None
 
     def _buffer(self, name: str, nbytes: int) -> Any:
         """A device buffer kept for reuse (PoCL does not hand freed buffers back promptly)."""
@@ -420,19 +430,23 @@ class MirView:
         return bufs
 
     def _band_streamed(self, r0: int, r1: int, tf_buf: Any, ntf: int) -> np.ndarray | None:
-        """:meth:`_band` streamed from a trusted entry in pieces of whole rows, each read straight
-        into a mapped device buffer while the other piece composites; None where a row's records
-        outgrow a piece (then :meth:`_band` pieces them)."""
-        cl = opencl()
+        """:meth:`_band` streamed from a trusted entry in pieces of whole rows; None where a row's
+        records outgrow a piece (then :meth:`_band` pieces them). On a CPU device each piece is a
+        window of the file mapped read-only and handed to the kernel as it is (the device's memory is
+        the process's: no read, no copy); elsewhere it is read straight into a mapped device buffer
+        while the other piece composites."""
         W, ro = self.width, self.entry.row_offsets
         piece = max(1024, self.memory // 8 // RECORD.itemsize)
         if int(np.diff(ro[r0:r1 + 1]).max(initial=0)) > piece:
             return None
+        if self.rt.is_cpu:
+            return self._band_file_mapped(r0, r1, tf_buf, ntf, piece)
+        cl = opencl()
         npix = (r1 - r0) * W
         rgba = self._buffer("rgba", 16 * npix)
         bufs = self._piece_buffers(min(piece, max(1, int(ro[r1] - ro[r0]))))
         cap = bufs[0].size // RECORD.itemsize
-        k = self.rt.kernel("mir_composite", "mir_composite_piece")
+        k = self.rt.kernel("mir_composite", "mir_composite_piece", self._defines())
         cam = self._cam4.view(cl.cltypes.float4)[0]
         q = self.rt.copy_queue  # maps and unmaps beside the kernels of the main queue
         done: list[Any] = [None, None]
@@ -453,14 +467,68 @@ class MirView:
                 q.flush()
                 self.rt.counters.bytes_to_device += (e - s) * RECORD.itemsize
             with self.rt.launch_lock:
-                done[slot] = self.rt.launch(k, global_size((b - a) * W), (LOCAL,), bufs[slot], np.uint64(e - s),
-                                            np.uint32(a * W), np.int32((b - a) * W), np.int32(W),
+                done[slot] = self.rt.launch(k, global_size((b - a) * W), (LOCAL,), bufs[slot], np.uint32(0),
+                                            np.uint64(e - s), np.uint32(a * W), np.int32((b - a) * W), np.int32(W),
                                             np.int32(self.height), cam, tf_buf, np.int32(ntf), rgba,
                                             np.int32((a - r0) * W), wait_for=wait or None)
             self.rt.queue.flush()
             a, slot = b, slot ^ 1
         img = np.empty((r1 - r0, W, 4), np.float32)
         self.rt.read(img, rgba)
+        return img
+
+    def _band_file_mapped(self, r0: int, r1: int, tf_buf: Any, ntf: int, piece: int) -> np.ndarray:
+        """:meth:`_band_streamed` on a CPU device: every piece of at most ``piece`` records of whole
+        rows is a read-only map of the entry's bytes (page-aligned: the kernel skips to the records)
+        wrapped as a device buffer (``USE_HOST_PTR``), unmapped once its kernel is done: two pieces of
+        at most ``memory / 8`` bytes of the file are mapped at a time, one composited while the
+        next is queued."""
+        import mmap
+
+        cl = opencl()
+        W, ro = self.width, self.entry.row_offsets
+        npix = (r1 - r0) * W
+        rgba = self._buffer("rgba", 16 * npix)
+        k = self.rt.kernel("mir_composite", "mir_composite_piece", self._defines())
+        cam = self._cam4.view(cl.cltypes.float4)[0]
+        base = int(self.entry._r.arrays["records"]["offset"])
+        fd = self.entry._r._f.fileno()
+        flags = cl.mem_flags.READ_ONLY | cl.mem_flags.USE_HOST_PTR
+        held: list[Any] = []  # (map, buffer, event) of the pieces queued: two at most
+        try:
+            a = r0
+            while a < r1:
+                b = min(r1, max(a + 1, int(np.searchsorted(ro, ro[a] + piece, side="right")) - 1))
+                s, e = int(ro[a]), int(ro[b])
+                if e > s:
+                    if len(held) == 2:  # the older piece's kernel done: its map goes
+                        _, old, ev = held.pop(0)
+                        ev.wait()
+                        old.release()
+                    lo, hi = base + s * RECORD.itemsize, base + e * RECORD.itemsize
+                    at = lo - lo % mmap.ALLOCATIONGRANULARITY
+                    m = mmap.mmap(fd, hi - at, access=mmap.ACCESS_READ, offset=at)
+                    buf = cl.Buffer(self.rt.context, flags, hostbuf=np.frombuffer(m, np.uint8))
+                    with self.rt.launch_lock:
+                        ev = self.rt.launch(k, global_size((b - a) * W), (LOCAL,), buf, np.uint32(lo - at),
+                                            np.uint64(e - s), np.uint32(a * W), np.int32((b - a) * W), np.int32(W),
+                                            np.int32(self.height), cam, tf_buf, np.int32(ntf), rgba,
+                                            np.int32((a - r0) * W))
+                    held.append((m, buf, ev))
+                    self.rt.queue.flush()
+                else:  # rows without segments: clear
+                    with self.rt.launch_lock:
+                        self.rt.launch(k, global_size((b - a) * W), (LOCAL,), rgba, np.uint32(0), np.uint64(0),
+                                       np.uint32(a * W), np.int32((b - a) * W), np.int32(W), np.int32(self.height),
+                                       cam, tf_buf, np.int32(ntf), rgba, np.int32((a - r0) * W))
+                a = b
+            img = np.empty((r1 - r0, W, 4), np.float32)
+            self.rt.read(img, rgba)
+        finally:
+            self.rt.queue.finish()  # no kernel still reads a map that goes away
+            for _, buf, _ in held:
+                buf.release()
+            held.clear()
         return img
 
     def _band_resident(self, r0: int, r1: int, tf_buf: Any, ntf: int) -> np.ndarray:
@@ -477,7 +545,8 @@ class MirView:
         with self.rt.launch_lock:
             if self._first is None:  # each pixel's first record by binary search
                 k = self.rt.kernel("mir_composite", "mir_composite_piece")
-                self.rt.launch(k, global_size(npix), (LOCAL,), self._resident, np.uint64(self.entry.n_records),
+                self.rt.launch(k, global_size(npix), (LOCAL,), self._resident, np.uint32(0),
+                               np.uint64(self.entry.n_records),
                                np.uint32(r0 * W), np.int32(npix), np.int32(W), np.int32(self.height), cam, tf_buf,
                                np.int32(ntf), rgba, np.int32(0))
             else:
