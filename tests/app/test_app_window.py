@@ -248,6 +248,102 @@ def test_edits_with_a_still_camera_never_reproject(app):
     assert not app._coarse_follows_tf_drag(vs)
 
 
+def _mir_views_ready(app):
+    """The pointer on the TF editor until both MIR views of this camera are built (edits re-composite)."""
+    from viewer.app.scheduler import COARSE, FULL
+
+    settle(app)
+    x, y, w, h = app.panels.tf_editor.plot_rect
+    app.on_cursor_pos(None, x + w / 2, y + h / 2)
+    be = app.backend
+    app.run_until(lambda: be.can_recomposite(app.view_state(), FULL)
+                  and be.can_recomposite(app.view_state(), COARSE) and not app.scheduler.busy, timeout=90)
+    settle(app)
+
+
+def test_the_mouse_up_of_a_tf_drag_starts_the_exact_image_in_its_frame_without_a_preview(app):
+    """At the mouse-up of a TF drag the coarse re-composite of its last move may have ended just after
+    the frame drained the worker's messages: the frame takes them before its tick, so the exact image
+    starts in that frame (it waited for the next one, behind a frame that drew the GPU preview), and
+    while that coarse image of this very view is still coming, no preview is drawn."""
+    import threading
+    from concurrent.futures import Future
+    from dataclasses import replace
+
+    import glfw
+
+    from viewer.app import tf_edit
+    from viewer.app.scheduler import COARSE, FULL, RenderRequest
+
+    _mir_views_ready(app)
+    sched = app.scheduler
+    # a coarse re-composite of this very view on its way: the coarse image of the last move stays
+    vs = app.view_state()
+    saved, saved_coarse = sched.job, app.coarse_state
+    app.coarse_state = replace(vs, tf=tf_edit.set_unit_distance(app.tf, 7.0).frozen())
+    sched.job = (Future(), RenderRequest(sched.generation + 1, vs, COARSE, 8, 8), threading.Event())
+    try:
+        assert not sched.hold_full and app._coarse_follows_tf_drag(vs)
+    finally:
+        sched.job, app.coarse_state = saved, saved_coarse
+    editor = app.panels.tf_editor
+    x, y = editor.point_pixels[-1]
+    app.on_cursor_pos(None, x, y)
+    frames(app)
+    app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.PRESS, 0)
+    frames(app)
+    for k in range(1, 20):                           # until a move's coarse re-composite is the job
+        app.on_cursor_pos(None, x, y + 3 * k)
+        app.step()
+        job = sched.job
+        if job and job[1].level == COARSE and job[1].state == app.view_state() and not job[0].done():
+            break
+        app.run_until(lambda: not sched.busy, timeout=30)
+    else:
+        pytest.fail("no coarse re-composite followed the drag")
+    assert sched.hold_full
+    job[0].result(timeout=30)                         # it ends ...
+    drain = sched.drain
+    calls = []
+    sched.drain = lambda *a, **k: [] if not calls and not calls.append(1) else drain(*a, **k)
+    try:                                              # ... just after the mouse-up frame's first drain
+        app.on_mouse_button(None, glfw.MOUSE_BUTTON_LEFT, glfw.RELEASE, 0)
+        app.step()
+    finally:
+        sched.drain = drain
+    assert not sched.hold_full and sched.job[1].level == FULL and sched.job[1].state == app.view_state()
+    assert not app.showing_preview and app.coarse_state == app.view_state()
+    shot = settle(app)
+    assert np.abs(shot - offline(app)).max() <= 1
+
+
+def test_the_status_line_says_what_the_frame_of_a_widget_edit_shows(app, monkeypatch):
+    """An edit made by a widget (inside the panel's frame): the status line drawn in that very frame
+    says what the view shows in it (the previous exact image, held for a fast re-composite), not what
+    the frame before showed ('exact image')."""
+    from viewer.app import tf_edit
+
+    _mir_views_ready(app)
+    app.scheduler.recomposite_s = 0.0
+    editor = app.panels.tf_editor
+    draw, draw_status = app.panels.draw, app.panels.draw_status
+    drawn = []
+
+    def panel_with_an_edit():
+        draw()
+        if not drawn:   # as a widget does: the TF changes while the panel is drawn
+            editor.set_tf(tf_edit.move_opacity_point(app.tf, len(app.tf.opacity) - 1, 0, 0.55))
+
+    monkeypatch.setattr(app.panels, "draw", panel_with_an_edit)
+    monkeypatch.setattr(app.panels, "draw_status", lambda st: (drawn.append(st), draw_status(st)))
+    app.step()
+    assert drawn[0] == app.screen_status() and drawn[0].showing == "previous"
+    assert drawn[0].line() == "previous image, re-compositing"
+    monkeypatch.undo()
+    shot = settle(app)
+    assert np.abs(shot - offline(app)).max() <= 1
+
+
 def test_a_fast_recomposite_keeps_the_previous_exact_image_until_the_new_one(app):
     """An edit with the camera still whose re-composite is expected fast (the last one's time): the
     previous exact image stays on screen, the panel says so, no GPU preview is drawn (its CPU goes to

@@ -125,6 +125,8 @@ class Panels:
         imgui.begin("ugview", None, flags)
         self.player.tick(time.perf_counter(), shown=self.app.full_done)
         self._title()
+        self._status_at = imgui.get_cursor_pos()   # the status line's place (draw_status writes it)
+        imgui.dummy(imgui.ImVec2(1, imgui.get_text_line_height()))
         self._screen_status(self.app.screen_status())
         if self.app.fields.several and imgui.collapsing_header("Field and time", imgui.TreeNodeFlags_.default_open):
             self._fields()
@@ -266,10 +268,22 @@ class Panels:
         if ft:
             imgui.text(f"UI frame: {1000 * sum(ft) / len(ft):.1f} ms avg, {1000 * max(ft):.1f} ms max")
 
-    def _screen_status(self, status: ScreenStatus) -> None:
-        """At the top of the panel, so it is in view at any window height: which image is on
-        screen, the exact image's progress, and what the first image waits for."""
+    def draw_status(self, status: ScreenStatus) -> None:
+        """The status line (which image is on screen, the exact image's progress), at the top of the
+        panel, in the line :meth:`draw` kept for it: the window calls this once it has decided what the
+        view shows this frame, after the widgets (whose edits change it) and before ImGui's render."""
+        at = getattr(self, "_status_at", None)
+        if at is None:
+            return
+        imgui.begin("ugview")   # the panel's window again: what is drawn now is appended to it
+        imgui.set_cursor_pos(at)
         imgui.text(f"on screen: {status.line()}")
+        imgui.end()
+
+    def _screen_status(self, status: ScreenStatus) -> None:
+        """Under the status line (:meth:`draw_status`), at the top of the panel so it is in view at any
+        window height: the progress of an exact image rendered tile by tile, and what the first image
+        waits for."""
         if status.showing != "exact" and (status.running == "full" or 0 < status.fraction < 1):
             imgui.progress_bar(status.fraction, imgui.ImVec2(-1, 0), f"exact {100 * status.fraction:.0f}%")
         if status.note:

@@ -283,7 +283,8 @@ class Player:
 class ScreenStatus:
     """What the view shows now, for its status line: ``showing`` is 'exact', 'previous' (the exact
     image before a transfer-function edit, until its fast re-composite replaces it), 'preview',
-    'coarse' or 'nothing yet'; ``running`` the level being rendered ('' when idle); ``fraction`` the exact image's
+    'coarse' or 'nothing yet'; ``running`` the level being rendered ('' when idle; 're-composite': a
+    fast full one, shown whole when done, whose progress is not posted); ``fraction`` the exact image's
     progress; ``note`` a line on what the first image waits for."""
 
     showing: str
@@ -295,7 +296,9 @@ class ScreenStatus:
         if self.showing == "exact":
             return "exact image"
         text = {"coarse": "coarse image", "previous": "previous image"}.get(self.showing, self.showing)
-        if self.running == "full" or 0 < self.fraction < 1:
+        if self.running == "re-composite":   # a transfer-function edit's, shown whole when done
+            text += ", re-compositing"
+        elif self.running == "full" or 0 < self.fraction < 1:
             text += f", exact {100 * self.fraction:.0f}%"
         elif self.running:
             text += f", rendering {self.running}"

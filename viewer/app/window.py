@@ -36,7 +36,15 @@ from viewer.app.overlays import Overlays
 from viewer.app.panels import Panels
 from viewer.app.preview import GLPreview
 from viewer.app.scene import Scene
-from viewer.app.scheduler import COARSE, FULL, Message, Scheduler, ViewState, lower_thread_priority
+from viewer.app.scheduler import (
+    COARSE,
+    COARSE_FIRST_S,
+    FULL,
+    Message,
+    Scheduler,
+    ViewState,
+    lower_thread_priority,
+)
 from viewer.app.state import PANEL_WIDTH, ScreenStatus, ViewerModel, ViewerState
 from viewer.errors import UgviewError
 from viewer.model.camera import Camera
@@ -53,10 +61,13 @@ if TYPE_CHECKING:
 __all__ = ["PANEL_WIDTH", "ViewerApp"]
 UI_BACKGROUND = (0.11, 0.11, 0.12)
 # a transfer-function edit with the camera still whose re-composite is expected within this (the
-# last one's time): the previous exact image stays on screen until the new one replaces it, with
-# no GPU preview in between (on llvmpipe a preview costs 10-15 ms of the CPU the composite needs)
-HOLD_RECOMPOSITE_S = 0.15
-HOLD_S = 0.25   # the longest the previous image stays for an edit; then the preview shows it
+# last one's time; a slower one gets a coarse re-composite first, scheduler.COARSE_FIRST_S): the
+# previous exact image stays on screen until the new one replaces it, with no GPU preview in between.
+# The preview is for motion: on llvmpipe its frame costs 10-15 ms of the CPU the composite needs, and
+# beside a composite on both cores it took 40-65 ms of wall (x8's colour-map changes, whose
+# re-composite of 0.16-0.23 s was over the 0.15 s this was before)
+HOLD_RECOMPOSITE_S = COARSE_FIRST_S
+HOLD_S = 0.5   # the longest the previous image stays for an edit; then the preview shows it
 FONT_SIZE = 15.0
 
 
@@ -370,9 +381,32 @@ class ViewerApp:
         self.scheduler.hold_full = imgui.is_any_item_active() and imgui.is_mouse_down(0) \
             and not self.panels.tf_editor.discrete_edit
         # an edit made by a widget in this frame (a TF point released, a preset picked) starts its
-        # render now, not a frame later
+        # render now, not a frame later; a job that ended since the frame's drain (the coarse
+        # re-composite of a TF drag's last move, at its mouse-up) is drained first, else the
+        # worker looked busy until the next frame (x8: the exact image submitted 38 ms after the
+        # mouse-up, behind a frame that drew the GPU preview)
+        sched = self.scheduler
+        job = sched.job
+        if job is not None and job[0].done() and sched.busy and sched.has_messages \
+                and (job[1].level != FULL or job[1].state != self.view_state()):
+            self._apply(sched.drain())
         self.scheduler.set_view(self.view_state())
         self.scheduler.tick()
+        # what the view shows this frame, decided once the frame's edits and jobs are in, and the
+        # status line written from it (into the line the panel kept for it at its top): written with
+        # the panel, it said what the last frame showed (an edit picked in a widget: 'exact image' over
+        # the previous image or the preview, until the next frame)
+        vs = self.view_state()
+        self.holding_previous = self._holds_previous(vs)
+        if self.preview is not None and self.preview_shows_state and self.full_state is not None \
+                and self.full_state != vs and not self.holding_previous:
+            self.image.clear_full()   # the full image shows another view: the preview of this one instead
+            self.full_state = None
+        # the camera moved (or the TF changed) since the coarse image: the GPU preview shows this
+        # view now, until the exact tiles replace it
+        self.showing_preview = self.preview is not None and self.preview_shows_state and not self.image.complete \
+            and self.coarse_state != vs and not self._coarse_follows_tf_drag(vs)
+        self.panels.draw_status(self.screen_status())
         if self.show_help:
             self.show_help = self.panels.draw_keys(KEYS_HELP, self.view_rect)
         imgui.render()
@@ -381,20 +415,11 @@ class ViewerApp:
         vp = self.gl_viewport()
         st = self.model.state
         under = None
-        vs = self.view_state()
-        self.holding_previous = self._holds_previous(vs)
-        if self.preview is not None and self.preview_shows_state and self.full_state is not None \
-                and self.full_state != vs and not self.holding_previous:
-            self.image.clear_full()   # the full image shows another view: the preview of this one instead
-            self.full_state = None
-        if self.preview is not None and self.preview_shows_state and not self.image.complete \
-                and self.coarse_state != vs and not self._coarse_follows_tf_drag(vs):
-            # the camera moved (or the TF changed) since the coarse image: the GPU preview shows
-            # this view now, until the exact tiles replace it
+        if self.showing_preview:
+            assert self.preview is not None
             under = self.preview.render(st.camera, st.tf, vp[2], vp[3])
             self.ctx.screen.use()
             self.ctx.viewport = (0, 0, fw, fh)
-        self.showing_preview = under is not None
         self.phases.mark("preview")
         draw_data = imgui.get_draw_data()
         ui_key = self.ui.frame_key(draw_data)
@@ -459,7 +484,9 @@ class ViewerApp:
         sched, full = self.scheduler, self.full_state
         if full is None or full == vs or not vs.same_geometry(full) or not self.image.complete:
             return False
-        fast = sched.recomposite_s is not None and sched.recomposite_s <= HOLD_RECOMPOSITE_S
+        # none yet: expected fast (the MIR views built ahead made their records resident), as the
+        # scheduler expects it (no coarse one first); a slow one shows the preview after HOLD_S
+        fast = sched.recomposite_s is None or sched.recomposite_s <= HOLD_RECOMPOSITE_S
         # a widget held (a drag): only where coarse re-composites follow it (they replace the image)
         follows = not sched.hold_full or sched._recomposites(vs, COARSE)
         return fast and follows and time.perf_counter() - sched.changed_at < HOLD_S and sched._recomposites(vs, FULL)
@@ -468,9 +495,15 @@ class ViewerApp:
         """A transfer-function widget is dragged with the camera still and coarse re-composites of
         this camera follow it (exact, a sixteenth of the pixels, tens of ms): the coarse image stays
         on screen until the next one, without a GPU preview drawn every move (on llvmpipe each one
-        costs the frame about 12 ms of CPU, beside the composites)."""
-        return (self.scheduler.hold_full and self.coarse_state is not None and vs.same_geometry(self.coarse_state)
-                and self.scheduler._recomposites(vs, COARSE))
+        costs the frame about 12 ms of CPU, beside the composites). So too after the mouse-up while
+        the coarse re-composite of this very view runs (the drag's last move): it is on screen in
+        milliseconds, and the exact one starts once it is in."""
+        sched = self.scheduler
+        job = sched.job
+        coming = job is not None and job[1].level == COARSE and job[1].state == vs and sched.busy \
+            and not job[2].is_set()
+        return ((sched.hold_full or coming) and self.coarse_state is not None
+                and vs.same_geometry(self.coarse_state) and sched._recomposites(vs, COARSE))
 
     def read_screen(self) -> np.ndarray:
         from OpenGL import GL
@@ -557,6 +590,8 @@ class ViewerApp:
         full = self.full_done
         job = sched.job
         running = job[1].level if sched.busy and job else ""
+        if running == FULL and job is not None and not job[1].progressive:
+            running = "re-composite"   # a fast one, shown whole: no tiles, no progress to show
         done, total = sched.progress
         fraction = 1.0 if full else (done / total if total and running == FULL else 0.0)
         if full:
