@@ -125,24 +125,38 @@ UG_INLINE void mir_segment(ug_ray *ray, mir_span *sp, __global const float8 *tf,
     mir_span_at(sp, tf, n, k);
 }
 
+// |d| of pixel p's ray with d.z == 1 (the factor from a segment's z extent to its length).
+// cam: s0 sx, s1 sy, s2 parallel (0/1)
+UG_INLINE float mir_pixel_dl(uint p, int W, int H, float4 cam) {
+    int i = (int)(p % (uint)W), j = (int)(p / (uint)W);
+    float X = (2.0f * (i + 0.5f) / W - 1.0f) * cam.s0;
+    float Y = (1.0f - 2.0f * (j + 0.5f) / H) * cam.s1;
+    return cam.s2 != 0.0f ? 1.0f : sqrt(X * X + Y * Y + 1.0f);
+}
+
+// Composite pixel p's records from *r on (stopping at n and at the first record of another pixel,
+// unless bounded: [*r, n) are all p's) onto ray; *r is left after the last record composited.
+UG_INLINE ug_ray mir_ray_walk(__global const mir_record *rec, ulong *r, ulong n, uint p, float dl,
+                              __global const float8 *tf, int ntf, ug_ray ray, int bounded) {
+    mir_span sp;  // the table interval, carried along the ray (neighbouring segments share a scalar)
+    mir_span_none(&sp);
+    ulong i = *r;
+    while (i < n && (bounded || rec[i].pixel == p)) {
+        mir_record s = rec[i++];
+        mir_segment(&ray, &sp, tf, ntf, s.sf, s.sb, (s.zb - mir_unsortable(s.zkey)) * dl);
+        if (ray.T < 1.0f - UG_OPAQUE) break;
+    }
+    *r = i;
+    return ray;
+}
+
 // Composite pixel p's records [r, n) (stopping at the first record of another pixel, unless bounded:
 // [r, n) are all p's) onto ray.
 // cam: s0 sx, s1 sy, s2 parallel (0/1)
 UG_INLINE ug_ray mir_ray_composite(__global const mir_record *rec, ulong r, ulong n, uint p, int W, int H,
                                    float4 cam, __global const float8 *tf, int ntf, ug_ray ray, int bounded) {
     if (ray.T < 1.0f - UG_OPAQUE) return ray;
-    int i = (int)(p % (uint)W), j = (int)(p / (uint)W);
-    float X = (2.0f * (i + 0.5f) / W - 1.0f) * cam.s0;
-    float Y = (1.0f - 2.0f * (j + 0.5f) / H) * cam.s1;
-    float dl = cam.s2 != 0.0f ? 1.0f : sqrt(X * X + Y * Y + 1.0f);  // |d| with d.z == 1
-    mir_span sp;  // the table interval, carried along the ray (neighbouring segments share a scalar)
-    mir_span_none(&sp);
-    for (; r < n && (bounded || rec[r].pixel == p); r++) {
-        mir_record s = rec[r];
-        mir_segment(&ray, &sp, tf, ntf, s.sf, s.sb, (s.zb - mir_unsortable(s.zkey)) * dl);
-        if (ray.T < 1.0f - UG_OPAQUE) break;
-    }
-    return ray;
+    return mir_ray_walk(rec, &r, n, p, mir_pixel_dl(p, W, H, cam), tf, ntf, ray, bounded);
 }
 
 // cam: s0 sx, s1 sy, s2 parallel (0/1)
@@ -291,18 +305,25 @@ __kernel void mir_composite_band(__global const mir_record *rec, __global const 
 // A piece of whole rows streamed from the cache file (MirView's streamed composite): the records
 // of pixels pix0 .. pix0 + npix, no pixel's segments in another piece, starting rec_off bytes into
 // rec_raw (a window of the file mapped as it is: rec_off is the records' place in its first page);
-// rgba[obase + k] = (rgb, 1 - T) of pixel pix0 + k's ray, starting clear.
+// rgba[obase + k] = (rgb, 1 - T) of pixel pix0 + k's ray, starting clear. A work item composites
+// `run` consecutive pixels: one binary search for the first one's records, the others' follow.
 __kernel void mir_composite_piece(__global const uchar *rec_raw, uint rec_off, ulong n, uint pix0, int npix, int W,
                                   int H, float4 cam, __global const float8 *tf, int ntf, __global float4 *rgba,
-                                  int obase) {
-    int k = get_global_id(0);
+                                  int obase, int run) {
+    int k = get_global_id(0) * run;
     if (k >= npix) return;
+    int k1 = npix - k < run ? npix : k + run;
     __global const mir_record *rec = (__global const mir_record *)(rec_raw + rec_off);
     uint p = pix0 + (uint)k;
-    ug_ray ray;
-    ray.rgb = (float3)(0.0f, 0.0f, 0.0f);
-    ray.T = 1.0f;
-    ulong r = mir_lower_bound(rec, n, p);
-    if (r < n && rec[r].pixel == p) ray = mir_ray_composite(rec, r, n, p, W, H, cam, tf, ntf, ray, 0);
-    rgba[obase + k] = (float4)(ray.rgb, 1.0f - ray.T);
+    ulong r = mir_lower_bound(rec, n, p);  // from here on: the first record of a pixel >= p
+    for (; k < k1; k++, p++) {
+        ug_ray ray;
+        ray.rgb = (float3)(0.0f, 0.0f, 0.0f);
+        ray.T = 1.0f;
+        if (r < n && rec[r].pixel == p) {
+            ray = mir_ray_walk(rec, &r, n, p, mir_pixel_dl(p, W, H, cam), tf, ntf, ray, 0);
+            while (r < n && rec[r].pixel == p) r++;  // what an opaque ray left
+        }
+        rgba[obase + k] = (float4)(ray.rgb, 1.0f - ray.T);
+    }
 }

@@ -114,6 +114,7 @@ def check_size(width: int, height: int) -> None:
         raise UgviewError(f"image {width}x{height} has too many pixels for 32-bit pixel ids")
 
 
+PIECE_RUN = 8  # mir_composite_piece's pixels a work item in the cpu variant
 LAST_IMAGE_BYTES = 64 << 20  # the edit shortcut keeps the last image (16 bytes a pixel) up to this size
 
 
@@ -395,6 +396,16 @@ class MirView:
                            np.int32(self.width), np.int32(self.height), self._cam4.view(opencl().cltypes.float4)[0],
                            tf_buf, np.int32(ntf), state, np.int32(sbase))
 
+    @property
+    def _run(self) -> np.int32:
+        """Pixels a work item of ``mir_composite_piece`` composites in turn: 8 in the cpu variant
+        (one binary search for 8 pixels' records: about a fifth of the kernel's CPU less at 512 x 512),
+        1 on GPUs (a work item a pixel)."""
+        return np.int32(PIECE_RUN if self.rt.serial else 1)
+
+    def _piece_size(self, npix: int) -> tuple[int]:
+        return global_size(-(-npix // int(self._run)))
+
     def _defines(self) -> dict[str, object] | None:
         """The defines of the streamed kernels' program: for a view that never goes resident (the
         composite command, the distributed ranks) the program of those kernels alone
@@ -467,10 +478,10 @@ class MirView:
                 q.flush()
                 self.rt.counters.bytes_to_device += (e - s) * RECORD.itemsize
             with self.rt.launch_lock:
-                done[slot] = self.rt.launch(k, global_size((b - a) * W), (LOCAL,), bufs[slot], np.uint32(0),
+                done[slot] = self.rt.launch(k, self._piece_size((b - a) * W), (LOCAL,), bufs[slot], np.uint32(0),
                                             np.uint64(e - s), np.uint32(a * W), np.int32((b - a) * W), np.int32(W),
                                             np.int32(self.height), cam, tf_buf, np.int32(ntf), rgba,
-                                            np.int32((a - r0) * W), wait_for=wait or None)
+                                            np.int32((a - r0) * W), self._run, wait_for=wait or None)
             self.rt.queue.flush()
             a, slot = b, slot ^ 1
         img = np.empty((r1 - r0, W, 4), np.float32)
@@ -510,17 +521,17 @@ class MirView:
                     m = mmap.mmap(fd, hi - at, access=mmap.ACCESS_READ, offset=at)
                     buf = cl.Buffer(self.rt.context, flags, hostbuf=np.frombuffer(m, np.uint8))
                     with self.rt.launch_lock:
-                        ev = self.rt.launch(k, global_size((b - a) * W), (LOCAL,), buf, np.uint32(lo - at),
+                        ev = self.rt.launch(k, self._piece_size((b - a) * W), (LOCAL,), buf, np.uint32(lo - at),
                                             np.uint64(e - s), np.uint32(a * W), np.int32((b - a) * W), np.int32(W),
                                             np.int32(self.height), cam, tf_buf, np.int32(ntf), rgba,
-                                            np.int32((a - r0) * W))
+                                            np.int32((a - r0) * W), self._run)
                     held.append((m, buf, ev))
                     self.rt.queue.flush()
                 else:  # rows without segments: clear
                     with self.rt.launch_lock:
-                        self.rt.launch(k, global_size((b - a) * W), (LOCAL,), rgba, np.uint32(0), np.uint64(0),
+                        self.rt.launch(k, self._piece_size((b - a) * W), (LOCAL,), rgba, np.uint32(0), np.uint64(0),
                                        np.uint32(a * W), np.int32((b - a) * W), np.int32(W), np.int32(self.height),
-                                       cam, tf_buf, np.int32(ntf), rgba, np.int32((a - r0) * W))
+                                       cam, tf_buf, np.int32(ntf), rgba, np.int32((a - r0) * W), self._run)
                 a = b
             img = np.empty((r1 - r0, W, 4), np.float32)
             self.rt.read(img, rgba)
@@ -545,10 +556,10 @@ class MirView:
         with self.rt.launch_lock:
             if self._first is None:  # each pixel's first record by binary search
                 k = self.rt.kernel("mir_composite", "mir_composite_piece")
-                self.rt.launch(k, global_size(npix), (LOCAL,), self._resident, np.uint32(0),
+                self.rt.launch(k, self._piece_size(npix), (LOCAL,), self._resident, np.uint32(0),
                                np.uint64(self.entry.n_records),
                                np.uint32(r0 * W), np.int32(npix), np.int32(W), np.int32(self.height), cam, tf_buf,
-                               np.int32(ntf), rgba, np.int32(0))
+                               np.int32(ntf), rgba, np.int32(0), self._run)
             else:
                 k = self.rt.kernel("mir_composite", "mir_composite_resident_rgba")
                 self.rt.launch(k, global_size(npix), (LOCAL,), self._resident, self._first, np.uint32(r0 * W),
