@@ -43,6 +43,7 @@ import contextlib
 import functools
 import socket
 import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
@@ -53,12 +54,12 @@ import numpy as np
 
 from viewer.render.stats import RenderStats
 
-DONE, FAILED = 1, 2           # round flags
 TAG_BAND, TAG_CDONE, TAG_STOP = 21, 22, 23
+TAG_REC, TAG_FAIL = 24, 25    # the exchange's records (an empty message: the sender's last) and a rank's error
 BOX_STRIDE = 4                # the row estimate takes every 4th cell (systematic, not clustered)
-EXCHANGE_SHARE = 4            # 1/4 of --memory: rounds received ahead of the sort (on the exchange
-                              # thread), taken from the sort's half, so a rank sorting a run keeps
-                              # taking part in the rounds instead of holding up every other rank
+EXCHANGE_SHARE = 4            # 1/4 of --memory, taken from the sort's half, for the exchange: what is
+                              # queued ahead of the sort (AHEAD_SHARE) and this rank's sends on their way
+AHEAD_SHARE = 8               # 1/8 of --memory: records received ahead of the sort (on the exchange thread)
 PIXEL_WEIGHT = 1 / 8          # a pixel's compositing cost in records (for the row cuts)
 CELL_BLOCK = 4096             # cells are split among the ranks in whole blocks (a multiple of BOX_STRIDE)
 CELL_COST = 4                 # a cell's projection cost in records besides its records (assumed: the
@@ -150,51 +151,73 @@ class Rounds:
     PARTITION_MAX = 16  # up to this many ranks, records of short runs are grouped by one compress a destination
     RUN_MIN = 64        # a piece of runs of at least this many records on average is grouped by copying runs
 
-    def __init__(self, comm: Any, bounds: np.ndarray, round_records: int) -> None:
+    def __init__(self, comm: Any, bounds: np.ndarray, round_records: int, inflight: int = 2) -> None:
         self.comm, self.size = comm, comm.Get_size()
         self.bounds = np.asarray(bounds, np.uint64)  # pixel ids: rank k owns [bounds[k], bounds[k + 1])
         # a record's key is its pixel << 32 | ...: key >= b << 32 exactly where pixel >= b (pixel ids < 2 ** 32)
         self._thresholds = self.bounds[1:-1] << np.uint64(32)
         self._ddtype = np.dtype(np.uint8 if self.size <= 256 else np.uint16)
         self.round_records = int(round_records)
+        self.inflight_max = max(1, int(inflight))  # rounds whose sends may be on their way at once
         self.closed = False
         self.count = 0
         self.sent = self.received = 0
         self.waited = 0.0
-        self._send: np.ndarray | None = None
         self._dest = np.empty(0, self._ddtype)
         self._mask = np.empty(0, bool)
         self._mask2 = np.empty(0, bool)
-        self._pool: list[np.ndarray] = []
+        self._pool: list[np.ndarray] = []  # byte buffers, for the rounds' sends and the records received
+        self._fail_reqs: list[Any] = []
+        self.halt = threading.Event()  # set: the exchange ends at its next step (this rank stops)
         self.new_buffers = 0
-        self.copied = 0  # records copied into the send buffer (a round sent as it is copies none)
-        # where a round's time goes: grouping its records, waiting for every rank's header, the data
+        self.pool_peak = 0  # the most bytes the pool held
+        self.copied = 0  # records copied into a send buffer (a round sent as it is copies none)
+        # where the exchange's time goes: grouping the records, held up by the other ranks (its sends
+        # not taken yet, or at the end their last records), in the MPI calls, waiting for the projection
         self.prep_seconds = self.head_wait = self.data_seconds = self.batch_wait = 0.0
         self.queue_wait = 0.0  # the exchange thread held up by the sort (the queue ahead of it full)
-        self.data_cpu = 0.0  # CPU of the exchange thread in the data calls (MPI waits by polling)
+        self.data_cpu = 0.0  # CPU of the exchange thread in the MPI calls
 
-    def _ensure(self, n: int, dtype: np.dtype) -> None:
-        if self._send is None or len(self._send) < n or self._send.dtype != dtype:
+    def _ensure(self, n: int) -> None:
+        if len(self._dest) < n:
             cap = max(n, self.round_records)
-            self._send = np.empty(cap, dtype)
             self._dest = np.empty(cap, self._ddtype)
             self._mask = np.empty(cap, bool)
             self._mask2 = np.empty(cap, bool)
 
-    def _receive_buffer(self, n: int, words: int) -> np.ndarray:
-        """``(n, words)`` uint32: a pool buffer that nothing else refers to (views of it hold it), or a new one."""
-        for buf in self._pool:
+    def _buffer(self, nbytes: int) -> np.ndarray:
+        """``nbytes`` bytes (uint8) of a pool buffer that nothing else refers to (views of it hold
+        it: a send on its way, records the sort still holds), the smallest that fits, or of a new one.
+        Free buffers too small for it are dropped (the pool stays about what is in use), and a new
+        one is rounded up to an eighth of a round, so a buffer fits most later rounds."""
+        best: np.ndarray | None = None
+        small = []
+        for i in range(len(self._pool)):  # (no enumerate: its kept tuple is one more reference)
+            buf = self._pool[i]
             # references: the pool's list, this loop's name and getrefcount's argument
-            if len(buf) >= n and buf.shape[1] == words and sys.getrefcount(buf) <= 3:
-                return buf[:n]
-        buf = np.empty((max(n, self.round_records * min(self.size, 2)), words), np.uint32)
-        self._pool.append(buf)
-        self.new_buffers += 1
-        return buf[:n]
+            if sys.getrefcount(buf) <= 3:
+                if len(buf) >= nbytes:
+                    if best is None or len(buf) < len(best):
+                        best = buf
+                else:
+                    small.append(i)
+        if best is None:
+            for i in reversed(small):
+                del self._pool[i]
+            gran = max(1 << 16, self.round_records * 20 // 8)
+            best = np.empty(-(-max(nbytes, 1) // gran) * gran, np.uint8)
+            self._pool.append(best)
+            self.new_buffers += 1
+            self.pool_peak = max(self.pool_peak, sum(len(b) for b in self._pool))
+        return best[:nbytes]
+
+    def _receive_buffer(self, n: int, words: int) -> np.ndarray:
+        """``(n, words)`` uint32 of a pool buffer (:meth:`_buffer`)."""
+        return self._buffer(4 * n * words).view(np.uint32).reshape(n, words)
 
     def release(self) -> None:
         """Drop the buffers (the records the sort still holds stay alive through their views)."""
-        self._pool, self._send = [], None
+        self._pool = []
         self._dest = np.empty(0, self._ddtype)
         self._mask = self._mask2 = np.empty(0, bool)
 
@@ -225,8 +248,7 @@ class Rounds:
         dtype = pieces[0].dtype
         item = dtype.itemsize
         n = sum(len(p) for p in pieces)
-        self._ensure(n, dtype)
-        assert self._send is not None
+        self._ensure(n)
         # 1. destinations and runs of each piece, and the counts
         plans: list[tuple[np.ndarray, Any, Any]] = []
         pos = 0
@@ -250,7 +272,7 @@ class Rounds:
         if len(pieces) == 1 and (counts == n).any() and pieces[0].flags.c_contiguous:
             return pieces[0], counts  # one destination: sent as it is
         # 2. each piece's groups at their places in the send buffer
-        send = self._send[:n]
+        send = self._buffer(n * item).view(dtype)
         sendb, sendv = send.view(np.uint8), send.view(f"V{item}")
         cur = np.concatenate([[0], np.cumsum(counts)[:-1]]).tolist()
         for p, runs, short in plans:
@@ -282,77 +304,125 @@ class Rounds:
         self.copied += n
         return send, counts
 
-    def exchange(self, recs: np.ndarray | list[np.ndarray], done: bool,
-                 failed: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """One round: send ``recs`` (RECORD: an array, or the round's pieces in order) to their owners;
-        returns (received records, every rank's flags)."""
+    def received_records(self, source: _Feed) -> Iterator[np.ndarray]:
+        """The records this rank owns, from every rank, as they come; ``source``: this rank's
+        projected records.
+
+        No lock-step: each round of this rank's records (at most ``round_records``, grouped by
+        destination) goes to each other rank as a message of its own (``Isend``), its own part
+        straight to the sort, and whatever the others sent is received (``Improbe`` / ``Mrecv``)
+        as it arrives. The other ranks need not be at the same point: on one host MPICH moves a
+        large message by a single copy by the receiver (CMA), with the sender busy elsewhere, so a
+        rank projecting or sorting does not hold up another's exchange as the collective rounds
+        did (each rank then waited for the slower at every round's header and data, 126 rounds at
+        Blunt Fin x64). At most ``inflight`` rounds of this rank's are on their way at once (the
+        memory bound: a rank not taking its records holds the senders up once they reach it), and
+        an empty message ends a rank's records (MPI keeps a sender's messages in order). An error
+        on a rank reaches the others as a message (``TAG_FAIL``, :meth:`fail`): they stop at once."""
         from mpi4py import MPI
 
         from viewer.render.mir_cache import RECORD
 
-        t0 = time.perf_counter()
+        comm, size = self.comm, self.size
+        me = comm.Get_rank()
         words = RECORD.itemsize // 4
-        send, counts = self._group(recs)
-        nsend = int(counts.sum())
-        rows = send.view(np.uint32).reshape(nsend, words) if nsend else np.zeros((0, words), np.uint32)
-        flags = (DONE if done else 0) | (FAILED if failed else 0)
-        head = np.empty((self.size, 2), np.int64)
-        head[:, 0], head[:, 1] = counts, flags
-        got = np.empty_like(head)
-        tp = time.perf_counter()
-        self.prep_seconds += tp - t0
-        _wait(self.comm.Ialltoall(head, got))
-        t1 = time.perf_counter()
-        self.head_wait += t1 - tp
-        rcounts = got[:, 0]
-        recv = self._receive_buffer(int(rcounts.sum()), words)
-        sc, rc = (counts * words).astype(np.int64), (rcounts * words).astype(np.int64)
-        sd = np.concatenate([[0], np.cumsum(sc)[:-1]]).astype(np.int64)
-        rd = np.concatenate([[0], np.cumsum(rc)[:-1]]).astype(np.int64)
-        # every rank has reached this round (the header is through): the records move at once,
-        # in a blocking call, which drives MPI's progress; a test-and-sleep loop here moved a large
-        # message one shared-memory chunk per poll (Blunt Fin x8: 2 ranks 3 x slower than one)
-        c1 = time.thread_time()
-        self.comm.Alltoallv([rows, (sc, sd), MPI.UINT32_T], [recv, (rc, rd), MPI.UINT32_T])
-        self.data_cpu += time.thread_time() - c1
-        self.data_seconds += time.perf_counter() - t1
-        self.count += 1
-        self.sent += nsend
-        self.received += len(recv)
-        self.waited += time.perf_counter() - t0
-        allflags = got[:, 1]
-        if (allflags & FAILED).any() or (allflags & DONE).all():
-            self.closed = True
-        return recv.view(RECORD).reshape(len(recv)), allflags
-
-    def received_records(self, batches: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
-        """The records this rank owns, from every rank, as the rounds bring them; ``batches``:
-        this rank's projected records."""
         R = self.round_records
         pending: deque[np.ndarray] = deque()
-        npend, exhausted = 0, False
+        npend, exhausted, end_sent, ended = 0, False, False, 0
+        inflight: deque[tuple[list[Any], Any]] = deque()
+        status = MPI.Status()
+        empty = np.zeros(0, np.uint32)
+        delay = 1e-4
         try:
-            while True:
-                while not exhausted and npend < R:
-                    tb = time.perf_counter()
-                    b = next(batches, None)
-                    self.batch_wait += time.perf_counter() - tb
-                    if b is None:
-                        exhausted = True
-                    elif len(b):
-                        pending.append(b)
-                        npend += len(b)
-                take = self._take(pending, min(R, npend))
-                npend -= sum(len(p) for p in take)
-                recv, flags = self.exchange(take, exhausted and npend == 0)
-                del take
-                if (flags & FAILED).any():
+            while not self.halt.is_set():
+                busy = False
+                t0, c0 = time.perf_counter(), time.thread_time()
+                if comm.Iprobe(source=MPI.ANY_SOURCE, tag=TAG_FAIL):
                     raise PeerFailed()
-                if len(recv):
+                received: list[np.ndarray] = []
+                while len(received) < size:  # what has arrived (a round's worth at most, then the sort)
+                    msg = comm.Improbe(source=MPI.ANY_SOURCE, tag=TAG_REC, status=status)
+                    if msg is None:
+                        break
+                    n = status.Get_count(MPI.UINT32_T) // words
+                    if n == 0:
+                        msg.Recv([empty, MPI.UINT32_T])
+                        ended += 1
+                        continue
+                    recv = self._receive_buffer(n, words)
+                    msg.Recv([recv, MPI.UINT32_T])
+                    self.received += n
+                    received.append(recv.view(RECORD).reshape(n))
+                while inflight and MPI.Request.Testall(inflight[0][0]):
+                    inflight.popleft()
+                self.data_seconds += time.perf_counter() - t0
+                self.data_cpu += time.thread_time() - c0
+                for recv in received:
                     yield recv
-                if (flags & DONE).all():
+                busy = bool(received)
+                del received
+                if not end_sent and len(inflight) < self.inflight_max:
+                    tb = time.perf_counter()
+                    while not exhausted and npend < R:  # the projected batches at hand
+                        b = source.get(0.0 if busy else delay)
+                        if b is _EMPTY:
+                            break
+                        if b is None:
+                            exhausted = True
+                        elif len(b):
+                            pending.append(b)
+                            npend += len(b)
+                    self.batch_wait += time.perf_counter() - tb
+                    if npend >= R or (exhausted and npend):
+                        tp = time.perf_counter()
+                        take = self._take(pending, min(R, npend))
+                        npend -= sum(len(p) for p in take)
+                        send, counts = self._group(take)
+                        del take
+                        rows = send.view(np.uint32).reshape(len(send), words)
+                        self.prep_seconds += time.perf_counter() - tp
+                        t1, c1 = time.perf_counter(), time.thread_time()
+                        reqs, mine, off = [], None, 0
+                        for d, c in enumerate(counts.tolist()):
+                            if c and d == me:
+                                mine = rows[off:off + c]
+                            elif c:
+                                reqs.append(comm.Isend([rows[off:off + c], MPI.UINT32_T], dest=d, tag=TAG_REC))
+                            off += c
+                        self.data_seconds += time.perf_counter() - t1
+                        self.data_cpu += time.thread_time() - c1
+                        self.count += 1
+                        self.sent += len(send) - (0 if mine is None else len(mine))
+                        if reqs:
+                            inflight.append((reqs, send))
+                        del send, rows
+                        if mine is not None:  # a copy: the send buffer goes back once its sends are through
+                            own = self._receive_buffer(len(mine), words)
+                            own[...] = mine
+                            del mine
+                            self.received += len(own)
+                            yield own.view(RECORD).reshape(len(own))
+                            del own
+                        busy = True
+                    elif exhausted:  # this rank's last: an empty message to every other rank
+                        inflight.append(([comm.Isend([empty, MPI.UINT32_T], dest=d, tag=TAG_REC)
+                                          for d in range(size) if d != me], None))
+                        end_sent = busy = True
+                    elif not busy:
+                        delay = min(delay * 2, 2e-3)
+                        continue  # waited for the projection (source.get) already
+                if end_sent and ended == size - 1 and not inflight:
+                    self.closed = True
                     return
+                if busy:
+                    delay = 1e-4
+                else:  # held up by the other ranks: its sends not taken yet, or their records to come
+                    tw = time.perf_counter()
+                    time.sleep(delay)
+                    self.head_wait += time.perf_counter() - tw
+                    delay = min(delay * 2, 2e-3)
         finally:
+            self.waited = self.head_wait
             self.release()
 
     @staticmethod
@@ -370,11 +440,81 @@ class Rounds:
         return out
 
     def fail(self) -> None:
-        """After an error on this rank: the one round that tells every rank (if the rounds run)."""
+        """After an error on this rank (its exchange thread ended): tell every other rank, which stops
+        its exchange at once (its sends to this rank and this rank's to it are left: the exchange has
+        a communicator of its own)."""
         if not self.closed:
-            from viewer.render.mir_cache import RECORD
+            from mpi4py import MPI
 
-            self.exchange(np.zeros(0, RECORD), True, True)
+            me = self.comm.Get_rank()
+            flag = np.ones(1, np.uint32)
+            self._fail_reqs = [self.comm.Isend([flag, MPI.UINT32_T], dest=d, tag=TAG_FAIL)
+                               for d in range(self.size) if d != me]
+            self._fail_flag = flag
+            self.closed = True
+
+
+_EMPTY = object()  # _Feed.get: nothing ready yet
+
+
+class _Feed:
+    """``items`` produced on a worker thread, at most ``depth`` ahead; :meth:`get` waits at most
+    ``timeout`` (the exchange polls MPI between), :meth:`close` stops and joins the worker."""
+
+    def __init__(self, items: Iterator[Any], depth: int) -> None:
+        import queue
+        import threading
+
+        self._q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+        self._stop = threading.Event()
+        self._items = items
+        self._done = False
+        self._thread = threading.Thread(target=self._work, name="mir-project", daemon=True)
+        self._thread.start()
+
+    def _put(self, item: Any) -> bool:
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                self._q.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _work(self) -> None:
+        try:
+            for item in self._items:
+                if not self._put((None, item)):
+                    return
+            self._put((None, None))
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer
+            self._put((e, None))
+        finally:
+            close = getattr(self._items, "close", None)
+            if close:
+                close()
+
+    def get(self, timeout: float) -> Any:
+        """The next item, None after the last, or :data:`_EMPTY` if none came within ``timeout``."""
+        import queue
+
+        if self._done:
+            return None
+        try:
+            err, item = self._q.get(timeout=timeout) if timeout > 0 else self._q.get_nowait()
+        except queue.Empty:
+            return _EMPTY
+        if err is not None:
+            raise err
+        if item is None:
+            self._done = True
+        return item
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
 # ------------------------------------------------------------------ the build
@@ -396,11 +536,12 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
     W = int(base["width"])
     chunk_cells = max(256, min(1 << 16, memory // 16 // 64))
     out_records = max(1024, memory // 16 // RECORD.itemsize)
-    rounds = Rounds(comm, np.asarray(cuts, np.uint64) * np.uint64(W),
+    xc = comm.Dup()  # the exchange's own: what an error leaves in flight stays there
+    rounds = Rounds(xc, np.asarray(cuts, np.uint64) * np.uint64(W),
                     max(4096, memory // 16 // RECORD.itemsize // size))
-    # a round brings a rank about round_records records; the rounds queued ahead of the sort hold
-    # up to memory / EXCHANGE_SHARE of them, and the sort's runs get the rest of its half
-    ahead = max(2, memory // EXCHANGE_SHARE // (rounds.round_records * RECORD.itemsize))
+    # what is queued ahead of the sort (a message or this rank's own part of a round: at most
+    # round_records records each) holds up to memory / AHEAD_SHARE; the sort's runs get the rest of its half
+    ahead = max(2, memory // AHEAD_SHARE // (rounds.round_records * RECORD.itemsize))
     sort_memory = max(1 << 20, memory // 2 - memory // EXCHANGE_SHARE)
     t0 = time.perf_counter()
     projected = [t0]
@@ -413,7 +554,7 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
                     check_cancel(cancel)
                     yield from proj.project(r.read(s, min(hi, s + chunk_cells)))
 
-            source = in_background(batches(), PREFETCH)
+            source = _Feed(batches(), PREFETCH)
 
             def incoming() -> Iterator[np.ndarray]:
                 for recs in rounds.received_records(source):
@@ -435,19 +576,23 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
                         check_cancel(cancel)
                         w.append(piece)
             finally:  # the exchange's thread ends first (no two threads in MPI), then the projection's
-                for g in (received, source):
-                    with contextlib.suppress(Exception):
-                        g.close()  # type: ignore[attr-defined]
+                rounds.halt.set()
+                with contextlib.suppress(Exception):
+                    received.close()  # type: ignore[attr-defined]
+                with contextlib.suppress(Exception):
+                    source.close()
     except PeerFailed:
         raise
     except BaseException:
         rounds.fail()
         raise
+    xc.Free()
     end = time.perf_counter()
     st.update(project=projected[0] - t0, sort=end - projected[0], cells=hi - lo, records_projected=proj.records,
               records=w.n, rounds=rounds.count, round_wait=rounds.waited, records_sent=rounds.sent,
               head_wait=rounds.head_wait, data_seconds=rounds.data_seconds, batch_wait=rounds.batch_wait,
               prep_seconds=rounds.prep_seconds, receive_buffers=rounds.new_buffers, rounds_ahead=ahead,
+              pool_peak_mb=rounds.pool_peak / 1e6,
               queue_wait=rounds.queue_wait, data_cpu=rounds.data_cpu)
 
 
@@ -766,7 +911,8 @@ def render_mir_parallel(comm: Any, source: Any, camera: Any, tf: Any, width: int
              "round_wait_seconds": round(float(bst.get("round_wait", 0.0)), 4),
              "round_header_wait_seconds": round(float(bst.get("head_wait", 0.0)), 4),
              "round_prep_seconds": round(float(bst.get("prep_seconds", 0.0)), 4),
-             "receive_buffers": int(bst.get("receive_buffers", 0)), "rounds_ahead": int(bst.get("rounds_ahead", 0)),
+             "receive_buffers": int(bst.get("receive_buffers", 0)),
+             "exchange_buffers_peak_mb": round(float(bst.get("pool_peak_mb", 0.0)), 1), "rounds_ahead": int(bst.get("rounds_ahead", 0)),
              "sort_held_rounds_seconds": round(float(bst.get("queue_wait", 0.0)), 4),
              "round_data_seconds": round(float(bst.get("data_seconds", 0.0)), 4),
              "round_data_cpu_seconds": round(float(bst.get("data_cpu", 0.0)), 4),
