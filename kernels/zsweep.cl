@@ -77,11 +77,25 @@
 #endif
 
 typedef struct {
-    int x0, y0, tw, th;   // tile origin and size in image pixels
+    int x0, y0, tw, th;   // tile origin and size in image pixels (th: the job's rows, see group)
     int W, H;             // image size
     float sx, sy;         // Camera.screen_scale
     int parallel;
+    int group, gstride;   // 0: the rows y0 .. y0 + th - 1; else the job's rows come in groups of `group`
+                          // rows, one group every `gstride` rows from y0 (the strips of a tile interleaved)
 } zs_view;
+
+// Image row of the job's row r (its pixels are stored row after row, r = px / tw).
+UG_INLINE int zs_row(const zs_view *v, int r) {
+    return v->y0 + (v->group ? (r / v->group) * v->gstride + r % v->group : r);
+}
+// The job's row of image row j >= y0, or -1 where j is another job's.
+UG_INLINE int zs_rel(const zs_view *v, int j) {
+    int d = j - v->y0;
+    if (!v->group) return d;
+    int q = d / v->gstride, m = d - q * v->gstride;
+    return m < v->group ? q * v->group + m : -1;
+}
 
 UG_INLINE void zs_ray(const zs_view *v, int i, int j, float3 *o, float3 *d) {
     // exactly as tests/render/test_raytet.py and every other renderer: pixel centres in float32
@@ -118,13 +132,17 @@ UG_INLINE int zs_cover(const zs_view *v, const float4 p[4], float px[4], float p
         xlo = ug_fmin(xlo, px[k]); xhi = ug_fmax(xhi, px[k]); ylo = ug_fmin(ylo, py[k]); yhi = ug_fmax(yhi, py[k]);
     }
     float tx0 = (float)v->x0, tx1 = (float)(v->x0 + v->tw - 1);
-    float ty0 = (float)v->y0, ty1 = (float)(v->y0 + v->th - 1);
+    float ty0 = (float)v->y0, ty1 = (float)zs_row(v, v->th - 1);
     if (behind) { xlo = tx0; xhi = tx1; ylo = ty0; yhi = ty1; }
     else {  // pixel i's centre i + 0.5 inside [lo, hi], widened by a pixel against rounding
         xlo = ug_fmax(ug_ceil(xlo - 0.5f) - 1.0f, tx0); xhi = ug_fmin(ug_floor(xhi - 0.5f) + 1.0f, tx1);
         ylo = ug_fmax(ug_ceil(ylo - 0.5f) - 1.0f, ty0); yhi = ug_fmin(ug_floor(yhi - 0.5f) + 1.0f, ty1);
     }
     if (!(xlo <= xhi && ylo <= yhi)) return 0;
+    if (v->group) {  // interleaved rows: the first of the job's rows at or after ylo, within yhi?
+        int d = (int)ylo - v->y0, q = d / v->gstride;
+        if (d - q * v->gstride >= v->group && v->y0 + (q + 1) * v->gstride > (int)yhi) return 0;
+    }
     *i0 = (int)xlo; *i1 = (int)xhi; *j0 = (int)ylo; *j1 = (int)yhi;
     return behind ? 2 : 1;
 }
@@ -151,6 +169,8 @@ UG_INLINE void zs_cell(const float4 p[4], const zs_view *vp, __global const floa
     ug_raster r;
     if (!wide) ug_raster_setup(&t, px_, py_, v.parallel, &r);
     for (int j = j0; j <= j1; j++) {
+        int rj = zs_rel(&v, j);  // the job's row of image row j
+        if (rj < 0) continue;   // another strip's row (interleaved strips)
         int a0 = i0, a1 = i1;
         ug_row row;
         if (!wide) {
@@ -160,7 +180,7 @@ UG_INLINE void zs_cell(const float4 p[4], const zs_view *vp, __global const floa
             a0 = ug_max(a0, c.x); a1 = ug_min(a1, c.y);
         }
         for (int i = a0; i <= a1; i++) {
-            int px = (j - v.y0) * v.tw + (i - v.x0);
+            int px = rj * v.tw + (i - v.x0);
             if (ray[px].w < UG_T_MIN) continue;  // opaque: nothing behind counts
             float zf, zb, sf, sb;
             int hit = -1;
@@ -206,7 +226,7 @@ UG_INLINE void zs_composite_px(const zs_view *vp, int px, float Z, __global floa
         list[b + 1] = x;
     }
     float3 o, d;
-    zs_ray(&v, v.x0 + px % v.tw, v.y0 + px / v.tw, &o, &d);
+    zs_ray(&v, v.x0 + px % v.tw, zs_row(&v, px / v.tw), &o, &d);
     float dl = sqrt(d.x * d.x + d.y * d.y + d.z * d.z);
     ug_ray acc;
     acc.rgb = r.xyz; acc.T = r.w;
@@ -308,7 +328,7 @@ typedef struct {
     int flags;            // ZS_RESET: start from transparent rays; ZS_FINAL: composite all, write out
     float limit;          // sweep depth after the last cell (no later cell starts before it)
     int out;              // output tile index for ZS_FINAL (premultiplied RGBA, alpha = 1 - T)
-    int pad0, pad1;
+    int group, gstride;   // interleaved rows (zs_view): th rows in groups of `group`, one every `gstride`
 } zs_job;
 
 #define ZS_RESET 1
@@ -378,7 +398,7 @@ __kernel void zs_sweep(__global const float4 *verts, __global const int4 *cellv,
             continue;
         }
         zs_view v = view;
-        v.x0 = jb.x0; v.y0 = jb.y0; v.tw = jb.tw; v.th = jb.th;
+        v.x0 = jb.x0; v.y0 = jb.y0; v.tw = jb.tw; v.th = jb.th; v.group = jb.group; v.gstride = jb.gstride;
         int npx = jb.tw * jb.th;
         __global float4 *ray = rays + (size_t)slot * NPX;
         __global int *count = counts + (size_t)slot * NPX;

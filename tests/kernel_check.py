@@ -61,6 +61,11 @@ def main(out_dir: str) -> int:
         ugc = out / f"{name}.ugc"
         build_metacells(mesh, ugc, vertices_per_metacell=48, progress=False)
         np.save(out / f"{name}-ooc.npy", render_ooc(ugc, cam, tf, size, size, tile=8))
+        import viewer.render.sweep as sweep  # two strips interleaved every 2 rows (the cpu variant's;
+        cu, group = sweep.compute_units, sweep.GROUP  # the gpu variant's stay contiguous)
+        sweep.compute_units, sweep.GROUP = (lambda rt: 2), 2
+        np.save(out / f"{name}-ooc-strips.npy", render_ooc(ugc, cam, tf, size, size, tile=8))
+        sweep.compute_units, sweep.GROUP = cu, group
         view = render_mir(mesh, cam, tf, size, size, cache_dir=out / "cache", progress=False)
         np.save(out / f"{name}-mir.npy", view.image)
         entry = view.path

@@ -205,3 +205,33 @@ def test_int32_local_ids_give_the_same_image(monkeypatch, ugc_dir):
     monkeypatch.setattr(ooc, "index_dtype", lambda n: np.dtype(np.int32))
     wide = render_ooc(path, cam, tf, 40, 30, tile=10)
     np.testing.assert_array_equal(small, wide)
+
+
+@pytest.mark.parametrize("group", [0, 1, 2, 3])
+def test_interleaved_strips_give_the_in_core_image(monkeypatch, ugc_dir, group):
+    """On CPU drivers a tile's strips interleave in groups of GROUP rows (the kernel maps a job's rows
+    to image rows): every grouping and strip count gives in-core's image bit for bit, also where the
+    lists grow (a strip overflowing with one cell, its jobs re-run) and in a last band shorter than
+    the tile."""
+    import viewer.render.ooc as ooc
+    import viewer.render.sweep as sweep
+    from viewer.render.cl import get_runtime
+
+    if sweep._serial(get_runtime()) is False:
+        pytest.skip("interleaved strips are for the cpu variant")
+    monkeypatch.setattr(sweep, "GROUP", group)
+    mesh = generate.demo_mesh(3000)
+    path = metacells_of(mesh, ugc_dir, "demo", per=60)
+    cam = Camera.reset_to(mesh.bounds).azimuth(35).elevation(25)
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    ref = render_zsweep(mesh, cam, tf, 40, 30, tile=10)
+    for strips in (2, 3):
+        monkeypatch.setattr(sweep, "compute_units", lambda rt, s=strips: s)
+        st: dict = {}
+        got = render_ooc(path, cam, tf, 40, 30, tile=13, stats=st)  # 30 rows: a last band of 4
+        np.testing.assert_array_equal(got, ref)
+    monkeypatch.setattr(ooc, "CAPACITY", 1)  # growths: a strip parks its slot, its jobs run again
+    st = {}
+    got = render_ooc(path, cam, tf, 40, 30, tile=13, stats=st)
+    assert st["capacity_growths"] > 0
+    np.testing.assert_array_equal(got, ref)

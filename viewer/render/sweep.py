@@ -20,7 +20,7 @@ same pixel and the host waits once per launch, not once per batch.
   counts, pending lists) and the launch of jobs on it.
 * :class:`TileSweeper`: one tile at a time, fed cells in sweep order in steps
   (out-of-core ZSweep); the tile is cut into row strips, one per compute unit,
-  so every core works on it.
+  so every core works on it (on CPU drivers interleaved every :data:`GROUP` rows).
 * :func:`sweep_tiles`: whole tiles, each from reset to its final image
   (in-core ZSweep).
 
@@ -58,12 +58,20 @@ LOCAL = 64  # work-group size on GPUs (fixed: drivers build a kernel variant per
 RESET, FINAL, UNPARK = 1, 2, 4  # job flags (kernels/zsweep.cl)
 GROW, PARKED = 1, 2  # job status: one cell overflows the pending lists; the slot is parked (nothing done)
 DEPTH = 2  # TileSweeper: launches in flight (the host prepares a step while two are queued)
+GROUP = 16  # TileSweeper on CPU drivers: its strips take turns every GROUP rows of the tile, so an edge
+#            tile's few covered rows go to both cores (contiguous halves: one often had almost nothing).
+#            Blunt Fin out of core, x1 at 512 / x8 at 1024, per launch the larger of the two PoCL threads'
+#            CPU, summed (the launches' critical path, one launch in flight; shared machine, load 7-9):
+#            contiguous 0.29-0.31 / 1.88-2.11 s, 16 rows 0.27-0.28 / 1.70-2.01 s, the kernel's CPU the
+#            same; 8 rows balanced better but set up more cells twice (a cell meeting both strips'
+#            rows): x1 kernel CPU +5-30 %
 
 VIEW_DTYPE = np.dtype([("x0", "<i4"), ("y0", "<i4"), ("tw", "<i4"), ("th", "<i4"), ("W", "<i4"),
-                       ("H", "<i4"), ("sx", "<f4"), ("sy", "<f4"), ("parallel", "<i4")])
+                       ("H", "<i4"), ("sx", "<f4"), ("sy", "<f4"), ("parallel", "<i4"), ("group", "<i4"),
+                       ("gstride", "<i4")])
 JOB_DTYPE = np.dtype([("x0", "<i4"), ("y0", "<i4"), ("tw", "<i4"), ("th", "<i4"), ("start", "<i4"),
                       ("end", "<i4"), ("slot", "<i4"), ("flags", "<i4"), ("limit", "<f4"), ("out", "<i4"),
-                      ("pad0", "<i4"), ("pad1", "<i4")])
+                      ("group", "<i4"), ("gstride", "<i4")])
 
 
 def default_tile(runtime: Runtime, in_core: bool = False) -> int:
@@ -203,6 +211,22 @@ def tile_lists(ranges: tuple[np.ndarray, ...], order: np.ndarray, ntx: int, nty:
     offsets = np.zeros(ntx * nty + 1, np.int64)
     np.cumsum(np.bincount(tid, minlength=ntx * nty), out=offsets[1:])
     return np.take(order, np.take(pos, by_tile)), offsets
+
+
+def strip_rows(th: int, strips: int, group: int) -> list[int]:
+    """Rows of each of ``strips`` strips of a tile ``th`` rows high: contiguous (``group`` 0: the
+    first strips ``ceil(th / strips)`` rows each), or interleaved in groups of ``group`` rows, strip
+    k's groups starting at rows k group + m strips group.
+
+    >>> strip_rows(64, 2, 0), strip_rows(64, 2, 8), strip_rows(50, 2, 8), strip_rows(5, 2, 0)
+    ([32, 32], [32, 32], [26, 24], [3, 2])
+    """
+    if not group:
+        per = -(-th // strips)
+        return [max(0, min(per, th - k * per)) for k in range(strips)]
+    stride = group * strips
+    full, rest = divmod(th, stride)
+    return [full * group + max(0, min(group, rest - k * group)) for k in range(strips)]
 
 
 def tiles_of(width: int, height: int, tile: int):
@@ -536,14 +560,20 @@ class TileSweeper:
     slot on the device; the jobs of that slot queued behind it do nothing (status PARKED)
     and are run again, in order, once the lists have grown. The tile is cut into one
     row strip per compute unit, each a job with its own state slot, so every core
-    sweeps its strip of the same cells.
+    sweeps its strip of the same cells; on CPU drivers (a few strips) the strips take
+    turns every :data:`GROUP` rows (the job's ``group`` and ``gstride``: the kernel maps
+    the job's rows to the image's), so a tile whose cells cover only some rows still
+    keeps both cores busy.
     """
 
     def __init__(self, runtime: Runtime, camera: Camera, tf: TransferFunction, width: int, height: int,
                  tile: int, memory: int, capacity: int = 64, stats: RenderStats | dict | None = None) -> None:
         self.tile = int(tile)
         self.strips = max(1, min(compute_units(runtime), self.tile))
-        self.strip_rows = -(-self.tile // self.strips)
+        # on CPU drivers the strips interleave in groups of GROUP rows (a few strips, see GROUP); a
+        # GPU's many strips (one per compute unit) stay contiguous
+        self.group = GROUP if _serial(runtime) and self.strips > 1 and GROUP * self.strips < self.tile else 0
+        self.strip_rows = max(strip_rows(self.tile, self.strips, self.group))
         self.stats = RenderStats.of(stats)
         self.state = SweepState(runtime, camera, tf, width, height, self.tile * self.strip_rows, self.strips,
                                 memory, capacity, self.stats)
@@ -573,10 +603,11 @@ class TileSweeper:
     def begin(self, x0: int, y0: int, tw: int, th: int) -> None:
         """Start a tile: transparent rays, empty lists (the device resets them with its first launch)."""
         jobs = []
-        for k in range(self.strips):
-            r0 = k * self.strip_rows
-            if r0 < th:
-                jobs.append((x0, y0 + r0, tw, min(self.strip_rows, th - r0), 0, 0, k, RESET, 0.0, -1, 0, 0))
+        g = self.group
+        for k, rows in enumerate(strip_rows(th, self.strips, g)):
+            if rows:
+                r0 = k * g if g else k * -(-th // self.strips)
+                jobs.append((x0, y0 + r0, tw, rows, 0, 0, k, RESET, 0.0, -1, g, g * self.strips))
         self.cur = _Tile((x0, y0, tw, th), np.array(jobs, JOB_DTYPE), self.strips)
 
     def staging(self, n: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -692,7 +723,14 @@ class TileSweeper:
             assert t.final_out is not None  # a queued tile's final step ran (finish)
             for k, job in enumerate(t.jobs):
                 r0, rows = int(job["y0"]) - y0, int(job["th"])
-                img[r0:r0 + rows] = t.final_out[k, :rows * tw].reshape(rows, tw, 4)
+                part = t.final_out[k, :rows * tw].reshape(rows, tw, 4)
+                if job["group"]:  # interleaved: groups of `group` rows every `gstride` rows
+                    g, gs = int(job["group"]), int(job["gstride"])
+                    for a in range(0, rows, g):
+                        at = r0 + (a // g) * gs
+                        img[at:at + min(g, rows - a)] = part[a:a + g]
+                else:
+                    img[r0:r0 + rows] = part
             self.ready.append((x0, y0, img))
 
     def completed(self) -> list[tuple[int, int, np.ndarray]]:
