@@ -59,6 +59,7 @@ TAG_REC, TAG_FAIL = 24, 25    # the exchange's records (an empty message: the se
 BOX_STRIDE = 4                # the row estimate takes every 4th cell (systematic, not clustered)
 EXCHANGE_SHARE = 4            # 1/4 of --memory, taken from the sort's half, for the exchange: what is
                               # queued ahead of the sort (AHEAD_SHARE) and this rank's sends on their way
+PROJECT_SHARE = 32            # 1/32 of --memory: a projected batch (the projector's buffer, 2 queued, 1 being filled)
 AHEAD_SHARE = 8               # 1/8 of --memory: records received ahead of the sort (on the exchange thread)
 PIXEL_WEIGHT = 1 / 8          # a pixel's compositing cost in records (for the row cuts)
 CELL_BLOCK = 4096             # cells are split among the ranks in whole blocks (a multiple of BOX_STRIDE)
@@ -828,7 +829,8 @@ def render_mir_parallel(comm: Any, source: Any, camera: Any, tf: Any, width: int
             # (the same cells whatever N: reads start on blocks, which are multiples of the stride)
             b0, b1 = cell_range(-(-n // CELL_BLOCK), rank, size)
             lo, hi = b0 * CELL_BLOCK, min(n, b1 * CELL_BLOCK)
-            proj = Projector(rt, camera, width, height, memory // 16 // RECORD.itemsize)
+            # batches of memory / 32 (one process: / 16): a rank also holds the exchange's buffers
+            proj = Projector(rt, camera, width, height, memory // PROJECT_SHARE // RECORD.itemsize)
             hist = np.zeros(height, np.float64)  # the cells' screen boxes: the expected records per row
             blocks = np.zeros(b1 - b0, np.float64)  # and per block of cells
             step = max(1, max(1024, memory // 8 // 64) // CELL_BLOCK) * CELL_BLOCK
