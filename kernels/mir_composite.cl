@@ -134,29 +134,21 @@ UG_INLINE float mir_pixel_dl(uint p, int W, int H, float4 cam) {
     return cam.s2 != 0.0f ? 1.0f : sqrt(X * X + Y * Y + 1.0f);
 }
 
-// Composite pixel p's records from *r on (stopping at n and at the first record of another pixel,
-// unless bounded: [*r, n) are all p's) onto ray; *r is left after the last record composited.
-UG_INLINE ug_ray mir_ray_walk(__global const mir_record *rec, ulong *r, ulong n, uint p, float dl,
-                              __global const float8 *tf, int ntf, ug_ray ray, int bounded) {
-    mir_span sp;  // the table interval, carried along the ray (neighbouring segments share a scalar)
-    mir_span_none(&sp);
-    ulong i = *r;
-    while (i < n && (bounded || rec[i].pixel == p)) {
-        mir_record s = rec[i++];
-        mir_segment(&ray, &sp, tf, ntf, s.sf, s.sb, (s.zb - mir_unsortable(s.zkey)) * dl);
-        if (ray.T < 1.0f - UG_OPAQUE) break;
-    }
-    *r = i;
-    return ray;
-}
-
 // Composite pixel p's records [r, n) (stopping at the first record of another pixel, unless bounded:
 // [r, n) are all p's) onto ray.
 // cam: s0 sx, s1 sy, s2 parallel (0/1)
 UG_INLINE ug_ray mir_ray_composite(__global const mir_record *rec, ulong r, ulong n, uint p, int W, int H,
                                    float4 cam, __global const float8 *tf, int ntf, ug_ray ray, int bounded) {
     if (ray.T < 1.0f - UG_OPAQUE) return ray;
-    return mir_ray_walk(rec, &r, n, p, mir_pixel_dl(p, W, H, cam), tf, ntf, ray, bounded);
+    float dl = mir_pixel_dl(p, W, H, cam);
+    mir_span sp;
+    mir_span_none(&sp);
+    for (; r < n && (bounded || rec[r].pixel == p); r++) {
+        mir_record s = rec[r];
+        mir_segment(&ray, &sp, tf, ntf, s.sf, s.sb, (s.zb - mir_unsortable(s.zkey)) * dl);
+        if (ray.T < 1.0f - UG_OPAQUE) break;
+    }
+    return ray;
 }
 
 // cam: s0 sx, s1 sy, s2 parallel (0/1)
@@ -320,8 +312,15 @@ __kernel void mir_composite_piece(__global const uchar *rec_raw, uint rec_off, u
         ug_ray ray;
         ray.rgb = (float3)(0.0f, 0.0f, 0.0f);
         ray.T = 1.0f;
-        if (r < n && rec[r].pixel == p) {
-            ray = mir_ray_walk(rec, &r, n, p, mir_pixel_dl(p, W, H, cam), tf, ntf, ray, 0);
+        if (r < n && rec[r].pixel == p) {  // mir_ray_composite's loop, keeping where it stopped
+            float dl = mir_pixel_dl(p, W, H, cam);
+            mir_span sp;
+            mir_span_none(&sp);
+            for (; r < n && rec[r].pixel == p; r++) {
+                mir_record s = rec[r];
+                mir_segment(&ray, &sp, tf, ntf, s.sf, s.sb, (s.zb - mir_unsortable(s.zkey)) * dl);
+                if (ray.T < 1.0f - UG_OPAQUE) break;
+            }
             while (r < n && rec[r].pixel == p) r++;  // what an opaque ray left
         }
         rgba[obase + k] = (float4)(ray.rgb, 1.0f - ray.T);
