@@ -599,16 +599,23 @@ def take(runs: list[Run], limit: float, most: int = TAKE, bound: float | None = 
         np.take(rows16(r.eye), r.cells[pos:end], out=packed.view(np.complex128))
         front[:] = r.front[pos:end]
         return packed, front
-    parts = np.empty((n, 4), np.complex128)
+    # several runs: merged by front. The order is taken on the cells' vertex indices (into the runs'
+    # eye arrays, concatenated), so the 64-byte cells are gathered once, already in order (gathering
+    # them run by run and then permuting them moved every cell twice: a fifth of the main thread's CPU
+    # on Blunt Fin x64 at 1024)
+    idx = np.empty((n, 4), np.int32)
     fronts = np.empty(n, np.float32)
-    at = 0
+    eyes, at, base = [], 0, 0
     for r, pos, end in spans:
-        np.take(rows16(r.eye), r.cells[pos:end], out=parts[at:at + end - pos])
+        np.add(r.cells[pos:end], np.int32(base), out=idx[at:at + end - pos])
         fronts[at:at + end - pos] = r.front[pos:end]
+        eyes.append(rows16(r.eye))
         at += end - pos
+        base += len(r.eye)
     order = argsort_stable(fronts)
-    np.take(parts, order, axis=0, out=packed.view(np.complex128))
     np.take(fronts, order, out=front)
+    np.take(np.concatenate(eyes), np.take(idx, order, axis=0).reshape(-1),
+            out=packed.view(np.complex128).reshape(-1))
     return packed, front
 
 
