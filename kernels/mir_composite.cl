@@ -139,7 +139,7 @@ UG_INLINE float mir_pixel_dl(uint p, int W, int H, float4 cam) {
 // cam: s0 sx, s1 sy, s2 parallel (0/1)
 UG_INLINE ug_ray mir_ray_composite(__global const mir_record *rec, ulong r, ulong n, uint p, int W, int H,
                                    float4 cam, __global const float8 *tf, int ntf, ug_ray ray, int bounded) {
-    if (ray.T < 1.0f - UG_OPAQUE) return ray;
+    if (ray.T < 1.0f - UG_OPAQUE || r >= n) return ray;  // (most pixels of a view have no segments)
     float dl = mir_pixel_dl(p, W, H, cam);
     mir_span sp;
     mir_span_none(&sp);
