@@ -182,7 +182,22 @@ multiprocessing lock (about 10) and `mpi_mir` (8) are no longer imported; a star
 OpenCL beside the entry's opening gave nothing measurable on 2 busy cores (dropped). The composite
 kernel itself is about 25 % cheaper (a ray keeps its table interval: `mir_segment`). Paired runs,
 Blunt Fin 512 (load 7-8): child CPU median 0.696 -> 0.654 s, `seconds` 0.577 -> 0.542. The 0.1 x
-target stays out of reach while OpenCL's start (about 0.15 CPU s) is in both commands' seconds."""
+target stays out of reach while OpenCL's start (about 0.15 CPU s) is in both commands' seconds.
+
+**Since** (2026-12-24, later session): on a CPU device a streamed composite maps each piece of the
+trusted entry read-only and hands the map to the kernel as a `USE_HOST_PTR` buffer (no read into
+mapped buffers: 149 -> 128 CPU ms in process, peak RSS of the command 126 -> 115 MB); a view that
+never goes resident builds the streamed kernels alone (`MIR_STREAMED_ONLY`: PoCL's cache-hit build
+78 -> 65 CPU ms; most of it is clang preprocessing the source for PoCL's cache key, so inlining the
+headers gains nothing); a work item of `mir_composite_piece` composites 8 pixels from one binary search
+(the search was about a fifth of the kernel). Paired command runs, Blunt Fin 512 (10 each, load
+3.7-5.5): `seconds` median 0.378 -> 0.310 s, child CPU 0.831 -> 0.737 s, the PNG byte-identical.
+Left as it is: a PoCL binary cache (fetching the binary of even the one-kernel program compiles it
+for 8.7 s), a start-up thread (its `seconds` were no better on the loaded machine), an 8-pixel SIMD
+form of the segment walk (bit-identical, but no faster than the scalar loop in PoCL's code: 44 % of
+steps have a lane leaving its table interval, which goes scalar). What is left in `seconds` on a
+quieter moment (CPU ms): pyopencl import 41-54, PoCL context 13-15, build and kernel 68-105, composite
+including the PNG 143-174 (wall 92-109)."""
 
 
 def _cpu_children() -> float:

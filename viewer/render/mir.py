@@ -44,8 +44,12 @@ rows, their records put in pixel order by a counting scatter and a per-pixel sor
 (the order above, ties included: the entry is byte for byte the same), composited from there and
 written to the entry on a writer thread: no external sort, and the entry is not read back to
 composite. A row deeper than a band's buffer, or cells beyond the quarter, take the path above.
-A streamed composite of an entry the cache memo has verified reads pieces of whole rows straight
-into mapped device buffers (no per-block CRC, no copies), one piece read while the other composites.
+A streamed composite of an entry the cache memo has verified takes pieces of whole rows without a
+per-block CRC: on a CPU device each piece is a read-only map of the file handed to the kernel as it
+is (no read, no copy; two pieces mapped at a time), elsewhere it is read straight into a mapped
+device buffer while the other piece composites. A view that never goes resident builds only the
+streamed kernels (``MIR_STREAMED_ONLY``), and in the cpu variant a work item of
+``mir_composite_piece`` composites 8 consecutive pixels from one binary search.
 
 Memory: a 4 MB chunk of cells, up to 3 projection batches of ``memory/16``
 (two queued, one being written) plus their device buffer, the sort's
