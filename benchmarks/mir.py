@@ -190,7 +190,7 @@ mapped buffers: 149 -> 128 CPU ms in process, peak RSS of the command 126 -> 115
 never goes resident builds the streamed kernels alone (`MIR_STREAMED_ONLY`: PoCL's cache-hit build
 78 -> 65 CPU ms; most of it is clang preprocessing the source for PoCL's cache key, so inlining the
 headers gains nothing); a work item of `mir_composite_piece` composites 8 pixels from one binary search
-(the search was about a fifth of the kernel). Paired command runs, Blunt Fin 512 (10 each, load
+(the per-pixel search was about a fifth of the kernel; whole entry in one launch 97 -> 90 CPU ms). Paired command runs, Blunt Fin 512 (10 each, load
 3.7-5.5): `seconds` median 0.378 -> 0.310 s, child CPU 0.831 -> 0.737 s, the PNG byte-identical.
 Left as it is: a PoCL binary cache (fetching the binary of even the one-kernel program compiles it
 for 8.7 s), a start-up thread (its `seconds` were no better on the loaded machine), an 8-pixel SIMD
