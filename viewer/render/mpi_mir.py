@@ -13,13 +13,16 @@ As the Design of issue 14 (docs/distributed.md):
    ``N`` ranges of about equal weight (records, plus a little per pixel: :func:`row_cuts`).
    Rank ``k`` owns rows ``[cuts[k], cuts[k + 1])``. The ranges are whole rows, so each rank's
    part is an ordinary MIR cache entry whose other rows are empty.
-3. **Bounded rounds**: each rank sends each record to the rank owning its pixel in rounds of
-   ``Alltoallv`` (numpy buffers, no pickling) of at most ``memory / 16 / N`` bytes sent per
-   rank, so no rank receives more than ``memory / 16`` in a round; a round's header (an
-   ``Alltoall``) carries the counts and the flags ``done`` and ``failed``, so the ranks end the
-   rounds together, and an error on one rank ends them on every rank at the next round. The
-   rounds run on a thread of their own, up to ``memory / 4`` of received records ahead of the
-   sort, and reuse their buffers (:class:`Rounds`).
+3. **Bounded rounds, no lock-step**: each rank sends each record to the rank owning its pixel
+   in rounds of at most ``memory / 16 / N`` bytes of its own records, grouped by destination: a
+   message (``Isend`` of numpy buffers, no pickling) to each other rank, its own part straight to
+   its sort; whatever the others sent is received as it arrives (``Improbe`` / ``Mrecv``), so no
+   rank waits for another's pace at every round. At most 2 of a rank's rounds are on their way
+   at once, so a rank that does not take its records holds the senders up (the memory bound);
+   an empty message ends a rank's records, and an error on one rank reaches the others as a
+   message that stops their exchange at once. The exchange runs on a thread of its own, up to
+   ``memory / 8`` of received records ahead of the sort, with a pool of buffers used again
+   (:class:`Rounds`).
 4. **Sort**: each rank feeds what it receives to the project's external sort
    (:func:`viewer.preprocess.extsort.external_sort`, within ``memory / 4``), puts the ties in
    the canonical order (:func:`viewer.render.mir_build.canonical_ties`) and writes its part of
@@ -131,13 +134,13 @@ def cell_cuts(block_records: np.ndarray, n: int, block: int, parts: int) -> np.n
 
 # ------------------------------------------------------------------ rounds
 class Rounds:
-    """The collective rounds that move records to the rank owning their pixel.
+    """The rounds that move records to the rank owning their pixel (:meth:`received_records`).
 
-    Every buffer a round needs is kept from round to round: the send buffer grouped by destination,
-    the records' destinations and a mask, and a pool of receive buffers, each used again once
-    nothing refers to it any more (the sort lets go of a round's records when it has sorted their
-    run). Fresh arrays a round (above the process's 1 MiB mmap threshold, so fresh pages every
-    time) cost Blunt Fin x8's 2 ranks 0.9 M more page faults than one process.
+    The buffers come from a pool of byte buffers, each used again once nothing refers to it any
+    more (a send on its way, or the records the sort holds until it has sorted their run): fresh
+    arrays a round (above the process's 1 MiB mmap threshold, so fresh pages every time) cost
+    Blunt Fin x8's 2 ranks 0.9 M more page faults than one process. The records' destinations
+    and masks are kept from round to round.
 
     A round's records are grouped straight from the projected batches into the send buffer (no
     staging copy), as bytes: a copy of RECORD, a structured dtype, goes field by field in NumPy
@@ -563,6 +566,7 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
                     yield recs  # back when the queue ahead of the sort had room: a full one holds the rounds up
                     rounds.queue_wait += time.perf_counter() - tq
                 projected[0] = time.perf_counter()
+                _trim()  # the projection's and the exchange's buffers, before the merge
 
             # the rounds run on their own thread, ahead of the sort: a rank sorting a run does not
             # hold up the others' rounds (its projection runs on a third thread)
@@ -588,6 +592,7 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
         rounds.fail()
         raise
     xc.Free()
+    _trim()  # before the composite: what the sort's merge freed (the composite then peaked ~170 MB above it)
     end = time.perf_counter()
     st.update(project=projected[0] - t0, sort=end - projected[0], cells=hi - lo, records_projected=proj.records,
               records=w.n, rounds=rounds.count, round_wait=rounds.waited, records_sent=rounds.sent,
@@ -595,6 +600,18 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
               prep_seconds=rounds.prep_seconds, receive_buffers=rounds.new_buffers, rounds_ahead=ahead,
               pool_peak_mb=rounds.pool_peak / 1e6,
               queue_wait=rounds.queue_wait, data_cpu=rounds.data_cpu)
+
+
+def _trim() -> None:
+    """Hand the free memory of the C heap back to the system (glibc's ``malloc_trim``; elsewhere
+    nothing): arrays below glibc's adaptive mmap threshold (up to 32 MB) come from the heap, and
+    what the threads of a phase freed there stays in the rank's RSS until trimmed."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 # ------------------------------------------------------------------ the composite
