@@ -550,10 +550,18 @@ class MirView:
         """:meth:`_band` from the resident records: the kernel starts every ray clear and writes the
         band's (rgb, 1 - T) itself, read straight into the image (no ray state uploaded, no pass
         over it here: 10 MB of copies less a re-composite at 880 x 720)."""
+        img, done = self._band_resident_queue(r0, r1, tf_buf, ntf)
+        done.wait()
+        return img
+
+    def _band_resident_queue(self, r0: int, r1: int, tf_buf: Any, ntf: int) -> tuple[np.ndarray, Any]:
+        """:meth:`_band_resident` queued: the image and the event of its read (the queue is in order,
+        so a band queued next writes the shared output buffer only after this read)."""
         W = self.width
         npix = (r1 - r0) * W
         if int(self.entry.row_offsets[r1]) == int(self.entry.row_offsets[r0]):
-            return np.zeros((r1 - r0, W, 4), np.float32)  # no segments: clear (rgb 0, alpha 0)
+            # no segments: clear (rgb 0, alpha 0)
+            return np.zeros((r1 - r0, W, 4), np.float32), opencl().enqueue_marker(self.rt.queue)
         img = np.empty((r1 - r0, W, 4), np.float32)
         rgba = self._buffer("rgba", img.nbytes)
         cam = self._cam4.view(opencl().cltypes.float4)[0]
@@ -568,8 +576,9 @@ class MirView:
                 k = self.rt.kernel("mir_composite", "mir_composite_resident_rgba")
                 self.rt.launch(k, global_size(npix), (LOCAL,), self._resident, self._first, np.uint32(r0 * W),
                                np.int32(npix), np.int32(W), np.int32(self.height), cam, tf_buf, np.int32(ntf), rgba)
-        self.rt.read(img, rgba)
-        return img
+        done = self.rt.read(img, rgba, is_blocking=False)
+        self.rt.queue.flush()
+        return img, done
 
     def _band_edit(self, r0: int, r1: int, tf_buf: Any, ntf: int, redo: np.ndarray, last: np.ndarray) -> np.ndarray:
         """The band of an edit: the last image's (``last``), with the pixels ``redo`` (True: their
@@ -728,19 +737,35 @@ class MirView:
         composited = 0  # pixels composited (an edit's shortcut redoes only those its change can reach)
         try:
             with maybe_bar("mir: composite" if progress else None, self.height, unit="row") as pb:
+                def edited(r0: int, r1: int) -> int | None:
+                    """The pixels of the band the edit's shortcut composites again; None: the band
+                    is composited whole (no shortcut, or the edit changes most of it: a list of
+                    most pixels costs more)."""
+                    if redo is None or last is None:
+                        return None
+                    n = int(np.count_nonzero(redo[r0 * self.width:r1 * self.width]))
+                    return n if 2 * n <= (r1 - r0) * self.width else None
+
+                ahead: tuple[int, np.ndarray, Any] | None = None  # the next band, queued
                 for r0 in range(0, self.height, rows):
                     check_cancel(cancel)
                     r1 = min(self.height, r0 + rows)
-                    # a band the edit changes mostly: whole (a list of most pixels costs more)
-                    n_redo = (int(np.count_nonzero(redo[r0 * self.width:r1 * self.width]))
-                              if redo is not None and last is not None else None)
-                    if n_redo is not None and redo is not None and last is not None \
-                            and 2 * n_redo <= (r1 - r0) * self.width:
+                    n_redo = edited(r0, r1)
+                    if n_redo is not None and redo is not None and last is not None:
                         band = self._band_edit(r0, r1, tf_buf, len(table), redo, last[1])
                         composited += n_redo
+                    elif ahead is not None and ahead[0] == r0:
+                        ahead[2].wait()
+                        band = ahead[1]
+                        composited += (r1 - r0) * self.width
                     else:
                         band = self._band(r0, r1, tf_buf, len(table), sel)
                         composited += (r1 - r0) * self.width
+                    ahead = None
+                    n1 = min(self.height, r1 + rows)
+                    if r1 < self.height and sel is None and self._resident is not None and edited(r1, n1) is None:
+                        # the next whole band's kernel runs while this one goes to the sink
+                        ahead = (r1, *self._band_resident_queue(r1, n1, tf_buf, len(table)))
                     if keep is not None:
                         keep[r0:r1] = band
                     out.put(0, r0, band)
