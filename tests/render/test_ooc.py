@@ -235,3 +235,19 @@ def test_interleaved_strips_give_the_in_core_image(monkeypatch, ugc_dir, group):
     got = render_ooc(path, cam, tf, 40, 30, tile=13, stats=st)
     assert st["capacity_growths"] > 0
     np.testing.assert_array_equal(got, ref)
+
+
+def test_empty_tiles_queue_no_launch(ugc_dir):
+    """A tile that no cell meets is transparent without a kernel launch; the image is in-core's."""
+    mesh = generate.demo_mesh(3000)
+    path = metacells_of(mesh, ugc_dir, "demo", per=60)
+    cam = Camera.reset_to(mesh.bounds).azimuth(35).elevation(25).dolly(0.4)  # small in the middle
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    st: dict = {}
+    got = render_ooc(path, cam, tf, 60, 60, tile=10, stats=st)
+    ref = render_zsweep(mesh, cam, tf, 60, 60, tile=10)
+    np.testing.assert_array_equal(got, ref)
+    empty = sum(1 for y in range(0, 60, 10) for x in range(0, 60, 10) if not ref[y:y + 10, x:x + 10, 3].any())
+    assert empty >= 8
+    assert st["launches"] < st["tiles"] // 2  # (every tile queued a launch before: >= tiles)
+    assert (got[..., 3] == 0).sum() > 0

@@ -699,7 +699,10 @@ class TileSweeper:
         """The current tile has no more cells: queue its final composite (if no final step did)."""
         t, self.cur = self.cur, None
         assert t is not None, "finish() without a current tile"
-        if t.final_out is None:  # no final step ran (no cells, or the tile went opaque first)
+        if t.final_out is None and t.fresh:  # no cells at all: transparent, as the kernel writes it
+            # ((0, 0, 0, 1 - T) of reset rays); no launch (half of Blunt Fin x8's at 1024 were these)
+            t.final_out = np.zeros((len(t.jobs), self.state.npx, 4), np.float32)
+        if t.final_out is None:  # no final step ran (the tile went opaque first, or its last step was not final)
             tag = self._free_tag() if self._staged is None else self._staged
             self._staged = None  # (a job queued behind one that parks its slot is run again later)
             jobs = t.jobs.copy()
