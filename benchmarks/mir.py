@@ -359,7 +359,7 @@ def _window(work: Path, repeats: int) -> str:
             walls, cpus = [], []
             for i in range(repeats):
                 t, c = time.perf_counter(), _cpu_self()
-                img = v.composite(tfs[i % 2])
+                img = v.composite(tfs[(i + 1) % 2])  # never the function of the call before (no-op edit)
                 walls.append(time.perf_counter() - t)
                 cpus.append(_cpu_self() - c)
             resident = v._resident is not None
