@@ -234,7 +234,8 @@ def gesture_drag(p: Probe, start: tuple[float, float], step: tuple[float, float]
         lat.append(dt)
     t = p.inject(app.on_mouse_button, button, glfw.RELEASE, 0)
     exact = p.exact_after(t)
-    return {"latency": lat, "ui": list(p.frames), "phases": list(p.phases), "exact": exact, "exact_all": [exact]}
+    return {"latency": lat, "ui": list(p.frames), "phases": list(p.phases), "exact": exact, "exact_all": [exact],
+            "t_release": t}
 
 
 def gesture_repeat(p: Probe, act, n: int, each: bool, on_exact=None) -> dict:  # noqa: ANN001
@@ -345,6 +346,7 @@ def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0,
     p = Probe(app)
     rows = []
     splits: list[tuple[float, float, float]] = []
+    drag_split: tuple[float, float, float] | None = None
     try:
         _, first = p.settle()
         first = time.perf_counter() - t_open
@@ -389,6 +391,7 @@ def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0,
         p.shown.clear()
         r = gesture_drag(p, (tx, ty), (0, 8), n, glfw.MOUSE_BUTTON_LEFT)
         rows.append(["TF drag", r | {"shown": list(p.shown)}])
+        drag_split = _split(trace, r["t_release"], r["t_release"] + r["exact"])
         p.shown.clear()
 
         def timed(act):  # noqa: ANN001, ANN202 - each event's trace starts empty
@@ -454,6 +457,11 @@ def bench(path: Path, quick: bool, label: str, prepare_timeout: float = 600.0,
     n_frames = sum(len(r["ui"]) for name, r in rows if name not in ("camera drag", "wheel zoom"))
     note += (f" Window process during the TF gestures: {cpu1 - cpu0:.1f} CPU s in {wall1 - wall0:.1f} s "
              f"(llvmpipe's rasterizer threads {lp1 - lp0:.1f} s; {n_frames} UI frames timed).")
+    if drag_split is not None:
+        a, b, c = (x * 1000 for x in drag_split)
+        note += (f" Time to the exact image after the TF drag's mouse-up: {a:.0f} ms to the start of the full job "
+                 f"(a coarse re-composite of the last move may run), {b:.0f} ms its render, {c:.0f} ms to the frame "
+                 "that shows it.")
     if splits:
         a, b, c = (float(np.median([sp[i] for sp in splits])) * 1000 for i in range(3))
         note += (f" Time to the exact image of a double-click or colour-map edit, median of {len(splits)}: "

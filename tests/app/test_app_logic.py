@@ -592,3 +592,32 @@ def test_drain_takes_uploads_up_to_its_budget_and_keeps_the_rest_in_order(tiny_s
         assert not sched.has_messages and not sched.busy
     finally:
         sched.close()
+
+
+# ------------------------------------------------------------------ ImGui frames drawn in part
+def test_the_changed_box_of_two_imgui_frames():
+    """Triangles.changed_box: the box of the triangles one frame draws and the other does not; empty
+    when both draw the same; None (draw everything) for a triangle drawn twice or common triangles
+    in another order (translucent ones blend in order)."""
+    pytest.importorskip("imgui_bundle")
+    from viewer.app.imgui_renderer import Triangles
+
+    def frame(ids, boxes):
+        ids = np.asarray(ids, np.uint64)
+        return Triangles(ids * np.uint64(7), ids * np.uint64(13), np.asarray(boxes, np.float32).reshape(-1, 4))
+
+    a = frame([1, 2, 3], [[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50]])
+    assert a.changed_box(a) == (0.0, 0.0, 0.0, 0.0)
+    b = frame([1, 4, 3], [[0, 0, 10, 10], [22, 25, 28, 35], [40, 40, 50, 50]])   # the second one changed
+    assert b.changed_box(a) == (20.0, 20.0, 30.0, 35.0)
+    c = frame([1, 3], [[0, 0, 10, 10], [40, 40, 50, 50]])                          # one removed
+    assert c.changed_box(a) == (20.0, 20.0, 30.0, 30.0)
+    assert frame([1, 2, 3, 5], [[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50], [1, 2, 3, 4]]).changed_box(a) \
+        == (1.0, 2.0, 3.0, 4.0)                                                    # one added
+    assert frame([3, 1, 2], [[40, 40, 50, 50], [0, 0, 10, 10], [20, 20, 30, 30]]).changed_box(a) is None
+    assert frame([1, 1, 3], [[0, 0, 10, 10]] * 2 + [[40, 40, 50, 50]]).changed_box(a) is None
+    empty = frame([], [])
+    assert empty.changed_box(a) == (0.0, 0.0, 50.0, 50.0) and a.changed_box(empty) == (0.0, 0.0, 50.0, 50.0)
+    # a second hash that differs: another triangle, though the first collides
+    d = Triangles(a.h1.copy(), a.h2 + np.uint64(1), a.boxes)
+    assert d.changed_box(a) == (0.0, 0.0, 50.0, 50.0)

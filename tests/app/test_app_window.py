@@ -8,6 +8,7 @@ is left. Each check compares pixels read back from the framebuffer.
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -448,13 +449,56 @@ def test_a_frame_with_nothing_new_is_neither_drawn_nor_swapped_and_a_change_is(a
     assert np.abs(changed - before).max() > 0
     # where the swap keeps the back buffer the panel and the view were drawn apart: the window they
     # make is the one a whole frame draws
-    assert parts <= {"all", "panel", "view", "tiles", "panel+tiles"} and \
-        (not app._preserved or parts & {"panel", "view", "tiles", "panel+tiles"})
+    assert parts <= {"all", "panel", "view", "panel+view", "tiles", "panel+tiles"} and \
+        (not app._preserved or parts & {"panel", "view", "panel+view", "tiles", "panel+tiles"})
     window = app.step(capture=True)
     app._drawn_key = None
     assert np.array_equal(app.step(capture=True), window) and app.drawn_part == "all"
     app.model.set_tf(old)
     assert np.abs(settle(app) - before).max() <= 2   # a re-composite now: each within 1/255 of the oracle
+
+
+def test_a_panel_drawn_in_part_equals_the_panel_drawn_whole(app):
+    """Where the swap keeps the back buffer, a frame whose panel changed draws only the box around
+    the triangles ImGui draws now and did not before (or the other way round): after every such frame
+    of a series of edits (colour maps, points, the status line, a camera move) the panel equals the
+    same ImGui frame drawn whole, and most of them drew less than the whole panel."""
+    from imgui_bundle import imgui
+
+    from viewer.app import tf_edit
+
+    settle(app)
+    editor = app.panels.tf_editor
+    lo, hi = tf_edit.scalar_span(app.tf)
+    tf0 = app.tf
+    names = [n for n in editor.presets if n != editor.preset][:3]
+    edits = [lambda n=n: editor.set_tf(app.tf.with_colormap(n, (lo, hi))) for n in names]
+    edits += [lambda: editor.set_tf(tf_edit.move_opacity_point(app.tf, len(app.tf.opacity) - 1, 0, 0.6)),
+              lambda: editor.set_tf(tf_edit.add_opacity_point(app.tf, 0.5 * (lo + hi), 0.3)),
+              lambda: app.model.orbit(15.0, 0.0), lambda: app.model.set_tf(tf0)]
+    compared, partial = 0, 0
+    _, _, vw, _ = app.gl_viewport()
+    for edit in edits:
+        edit()
+        for _ in range(400):
+            shot = app.step(capture=True)
+            if app.frame_drawn and app.drawn_part in ("panel", "panel+view", "panel+tiles"):
+                rect = app.drawn_panel_rect
+                partial += rect is not None and rect[2] * rect[3] < app.gl_viewport()[0] * app._fb_size[1]
+                fw, fh = app._fb_size
+                app.ctx.screen.use()
+                app.ctx.clear(*app.panels.background((0.11, 0.11, 0.12)), viewport=(0, 0, fw - vw, fh))
+                app.ui.render(imgui.get_draw_data())           # the same ImGui frame, whole
+                whole = app.read_screen()
+                assert np.array_equal(whole[:, :fw - vw], shot[:, :fw - vw]), f"{app.drawn_part} {rect}"
+                compared += 1
+            if app.full_done and not app.scheduler.busy:
+                break
+            time.sleep(0.005)
+        app._drawn_key = None   # the back buffer was drawn over above: the next frame draws whole
+    if app._preserved:
+        assert compared >= len(edits) and partial >= compared // 2
+    settle(app)
 
 
 def test_tiles_of_a_streaming_render_drawn_alone_make_the_whole_frame(app):
@@ -501,7 +545,7 @@ def test_tiles_of_a_streaming_render_drawn_alone_make_the_whole_frame(app):
                 break
     finally:
         app.scheduler.drain = drain
-    assert app.full_done and set(parts) <= {"-", "all", "panel", "view", "tiles", "panel+tiles"}
+    assert app.full_done and set(parts) <= {"-", "all", "panel", "view", "panel+view", "tiles", "panel+tiles"}
     assert compared or not app._preserved   # the tiles came over several frames
     final = app.step(capture=True)
     app._drawn_key = None

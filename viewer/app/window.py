@@ -30,7 +30,7 @@ from viewer.app.backend import RenderBackend
 from viewer.app.export import Exporter
 from viewer.app.fields import FieldCatalog
 from viewer.app.gl_image import GLImage
-from viewer.app.imgui_renderer import ImGuiRenderer
+from viewer.app.imgui_renderer import ImGuiRenderer, Triangles
 from viewer.app.interaction import KEYS_HELP, CameraController
 from viewer.app.overlays import Overlays
 from viewer.app.panels import Panels
@@ -121,7 +121,9 @@ class ViewerApp:
         self.read_s = 0.0   # seconds the last step's capture read back (not the frame's: benchmarks subtract it)
         self._drawn_key: tuple | None = None   # what the window shows: its frame's inputs (see _draw_ui_frame)
         self._last_shot: np.ndarray | None = None   # the capture of the frame on screen, if it was captured
-        self.drawn_part = "all"   # what the last drawn frame drew: all, panel, view, tiles or panel+tiles
+        self.drawn_part = "all"   # what the last drawn frame drew: all, panel, view, panel+view, tiles or panel+tiles
+        self.drawn_panel_rect: tuple[int, int, int, int] | None = None   # of the panel, what it drew (None: all)
+        self._drawn_tris: Triangles | None = None   # what ImGui drew in the frame on screen (its triangles)
         self._preserved = _swap_keeps_back_buffer(self.ctx, self.window, Panels.background(UI_BACKGROUND))
         self.full_state: ViewState | None = None   # the view (camera, TF, size) the full texture shows
         self.status = ""
@@ -436,20 +438,30 @@ class ViewerApp:
             self.frame_drawn = False
             return
         # where the swap keeps the back buffer (llvmpipe: a copy), only the part that changed is
-        # drawn: the panel alone (an edit's widgets, the status line) or the view alone (an image
-        # arriving), when ImGui draws nothing outside the panel now and did not the frame before
+        # drawn: the panel (an edit's widgets, the status line), the view (an image arriving) or
+        # both apart, when ImGui draws nothing outside the panel now and did not the frame before;
+        # of the panel only the box around the triangles ImGui draws now and did not before, or
+        # the other way round (llvmpipe: the whole panel 4-5 ms of CPU, the status line 0.25 ms)
         part = "all"
+        panel_rect: tuple[int, int, int, int] | None = None   # the panel's part drawn (None: all of it)
+        tris = None
         if self._preserved and key is not None and last is not None and in_panel and last[2] \
                 and view_key[:2] == last[1][:2]:
-            if view_key == last[1]:
-                part = "panel"
-            elif ui_key == last[0]:
-                part = "view"
+            ui_same, view_same = ui_key == last[0], view_key == last[1]
+            if not ui_same:
+                tris = self.ui.triangles(draw_data)
+                box = tris.changed_box(self._drawn_tris) if self._drawn_tris is not None else None
+                if box is not None:
+                    panel_rect = self._panel_rect(box, vp[0])
+            part = "panel" if view_same else "view" if ui_same else "panel+view"
             # only tiles of a streaming render arrived (no overlay over them): those tiles alone
-            if part != "panel" and view_key[3:] == last[1][3:] and not st.overlays.bounding_box \
+            if not view_same and view_key[3:] == last[1][3:] and not st.overlays.bounding_box \
                     and not st.overlays.wireframe and self.image.can_draw_damage():
-                part = "tiles" if part == "view" else "panel+tiles"
+                part = "tiles" if ui_same else "panel+tiles"
+        if part not in ("view", "tiles") and self._preserved:
+            self._drawn_tris = tris if tris is not None else self.ui.triangles(draw_data)
         self._drawn_key = key
+        self.drawn_panel_rect = panel_rect
         self._last_shot = None
         self.frame_drawn = True
         self.drawn_part = part
@@ -459,11 +471,14 @@ class ViewerApp:
         # the panel's colour (it draws no background of its own; the image covers the rest); depth
         # only for the overlays' pre-pass
         r, g, b = self.panels.background(UI_BACKGROUND)
+        panel = part in ("panel", "panel+tiles", "panel+view")
         if part == "all":
             self.ctx.clear(r, g, b, depth=1.0) if overlays else self.ctx.clear(r, g, b)
-        elif part in ("panel", "panel+tiles"):
+        elif panel and panel_rect is None:
             self.ctx.clear(r, g, b, viewport=(0, 0, vp[0], fh))
-        elif overlays:
+        elif panel and panel_rect is not None and panel_rect[2] > 0 and panel_rect[3] > 0:
+            self.ctx.clear(r, g, b, viewport=panel_rect)
+        if part in ("view", "panel+view") and overlays:
             self.ctx.clear(r, g, b, depth=1.0, viewport=vp)
         if part in ("tiles", "panel+tiles"):
             self.image.draw_damage(vp)
@@ -473,9 +488,25 @@ class ViewerApp:
             self.overlays.draw(st.camera, vp, box=st.overlays.bounding_box, wireframe=st.overlays.wireframe)
             self.ctx.screen.use()
             self.ctx.viewport = (0, 0, fw, fh)
-        if part not in ("view", "tiles"):
+        if part == "all" or (panel and panel_rect is None):
             self.ui.render(draw_data)
+        elif panel and panel_rect is not None and panel_rect[2] > 0 and panel_rect[3] > 0:
+            self.ui.render(draw_data, panel_rect)
         self.phases.mark("draw")
+
+    def _panel_rect(self, box: tuple[float, float, float, float], panel_w: int) -> tuple[int, int, int, int]:
+        """A box of ImGui's display pixels (x0, y0, x1, y1 from the top) as the framebuffer rectangle
+        (x, y from the bottom, w, h) that covers it with a pixel to spare, within the panel; (0, 0, 0, 0)
+        for an empty box."""
+        import math
+
+        x0, y0, x1, y1 = box
+        if x1 <= x0 or y1 <= y0:
+            return (0, 0, 0, 0)
+        s, fh = self.fb_scale, self._fb_size[1]
+        gx0, gx1 = max(0, math.floor(x0 * s) - 1), min(panel_w, math.ceil(x1 * s) + 1)
+        gy0, gy1 = max(0, math.floor(fh - y1 * s) - 1), min(fh, math.ceil(fh - y0 * s) + 1)
+        return (gx0, gy0, max(0, gx1 - gx0), max(0, gy1 - gy0))
 
     def _holds_previous(self, vs: ViewState) -> bool:
         """The transfer function changed with the camera still and the last re-composite took at
