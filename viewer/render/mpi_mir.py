@@ -566,7 +566,6 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
                     yield recs  # back when the queue ahead of the sort had room: a full one holds the rounds up
                     rounds.queue_wait += time.perf_counter() - tq
                 projected[0] = time.perf_counter()
-                _trim()  # the projection's and the exchange's buffers, before the merge
 
             # the rounds run on their own thread, ahead of the sort: a rank sorting a run does not
             # hold up the others' rounds (its projection runs on a third thread)
