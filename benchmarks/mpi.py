@@ -464,7 +464,7 @@ def per_rank_rows(level: str, method: str, runs: dict[int, list[dict]]) -> list[
                          f(e["seconds"] - e["busy_seconds"]), f(e.get("cpu_seconds")), f"{e.get('records', 0):,}",
                          f"project {f(e.get('project_seconds'))} / sort {f(e.get('sort_seconds'))} / composite "
                          f"{f(e.get('composite_seconds'))}; {e.get('rounds', 0)} rounds: prep "
-                         f"{f(e.get('round_prep_seconds'))} / header {f(e.get('round_header_wait_seconds'))} / data "
+                         f"{f(e.get('round_prep_seconds'))} / peers {f(e.get('round_header_wait_seconds'))} / MPI "
                          f"{f(e.get('round_data_seconds'))} / sort-held {f(e.get('sort_held_rounds_seconds'))}"])
         return rows
     rows = [[level, method, "one process", f(one["seconds"]), f(one["seconds"]), "0.00", f(one.get("cpu_seconds")),
@@ -609,7 +609,7 @@ distribution adds in work: the repeated set-up, re-read metacells, messages, the
 waiting ranks), less sensitive to the other agents' load than the times.
 For MIR the CPU columns are the whole commands' CPU time (every process, start-up included,
 from `getrusage` of the children). Imbalance: max / mean - 1 of the ranks' busy seconds (MIR: less
-the time waiting in the exchange's collectives and for rank 0 to take its rows). MB read: the
+the time its exchange waited on the other ranks and for rank 0 to take its rows). MB read: the
 metacell bytes (out of core), the .ugm (in core, every rank reads it all) or the cells a rank
 projects (MIR, 64 bytes a cell). The last column: chunks (ZSweep), exchange rounds (MIR).
 
@@ -621,11 +621,11 @@ projects (MIR, 64 bytes a cell). The last column: chunks (ZSweep), exchange roun
 
 **Where each rank's time goes** (the median 2-rank run of each row above, from `--stats`; the
 1-rank run above it as "one process"; its MIR CPU is the whole command's): seconds = the render's wall time, busy = less the waits
-(ZSweep: for a chunk; MIR: in the rounds' collectives and for rank 0 to take the rows), CPU =
+(ZSweep: for a chunk; MIR: the exchange held up by the other ranks and waiting for rank 0 to take the rows), CPU =
 the rank's process CPU time over the render (its threads and the driver's). ZSweep: set-up (eye
 space, depth sort, binning, weights), listing the chunks' cells, the host waiting on the device
 (kernel). MIR: project / sort / composite phases; in the rounds: grouping the records by
-destination (prep), waiting for every rank's header, moving the data, the exchange held up by
+destination (prep), held up by the other ranks (peers: its sends not taken yet, or their last records), in the MPI calls, the exchange held up by
 this rank's sort (queue ahead of the sort full). On the shared machine the waits include the
 other agents' use of the cores, so compare CPU and busy first.
 
@@ -695,10 +695,10 @@ largest share of the records one rank owns when the row cuts of the screen-box e
 (`screen_rows`, its cost "cut" measured here, in the "set-up ms" column) are applied to the
 1-rank entry's true records per row, X = every record (20 bytes) over a rank's network at
 {NET_BYTES_PER_S / 1e9:.0f} GB/s (assumed), L = {1e6 * ROUND_LATENCY:.0f} us a rank and round for the exchange's
-collectives (assumed; the rounds, about 8 x 20 B x records / `--memory`, do not depend on N).
+messages (assumed; the rounds, about 8 x 20 B x records / `--memory`, do not depend on N).
 x64 and x512 scale P with the cells, S, C and X with the records (x 2 a level), O stays. Not
-modelled: the sort's log factor, the rounds' coupling of the ranks (a rank's exchange runs on its
-own thread, ahead of its sort).
+modelled: the sort's log factor, a rank held up by another's sort (a rank's exchange runs on its
+own thread, point to point, up to 2 rounds of its own on their way).
 
 Commands: `python benchmarks/mpi.py` (x8, every method, 3 repeats), `python benchmarks/mpi.py --x64-ooc`
 (x64 out of core only, 1 repeat, no model: about a minute), `python benchmarks/mpi.py --x64
