@@ -10,6 +10,7 @@ from __future__ import annotations
 import ctypes
 import zlib
 from dataclasses import dataclass
+from functools import cached_property
 
 import moderngl
 import numpy as np
@@ -17,10 +18,11 @@ from imgui_bundle import imgui
 
 from viewer.app.shaders import load_program, uniform
 
-# a triangle's words: 3 vertices of VERTEX_SIZE bytes, then its command's clip rect and texture
-_WORDS = 3 * imgui.VERTEX_SIZE // 4 + 5
+# a vertex's words (VERTEX_SIZE bytes: position, uv, colour) are hashed by two random odd multipliers
+# each, a triangle by its three vertices' hashes, its command's clip rect and texture (two 64-bit hashes)
 _RNG = np.random.default_rng(0x5EED)
-_A1, _A2 = (_RNG.integers(1, 1 << 63, _WORDS, dtype=np.uint64) * np.uint64(2) + np.uint64(1) for _ in range(2))
+_V1, _V2, _T1, _T2 = (_RNG.integers(1, 1 << 62, k, dtype=np.uint64) * np.uint64(2) + np.uint64(1)
+                      for k in (imgui.VERTEX_SIZE // 4, imgui.VERTEX_SIZE // 4, 8, 8))
 
 
 @dataclass(frozen=True)
@@ -32,17 +34,27 @@ class Triangles:
     h2: np.ndarray
     boxes: np.ndarray
 
+    @cached_property
+    def _sorted(self) -> tuple[np.ndarray, bool]:
+        """The order that sorts ``h1``, and whether a hash is there twice."""
+        order = np.argsort(self.h1, kind="stable")
+        s = self.h1[order]
+        return order, bool(len(s) > 1 and np.any(s[1:] == s[:-1]))
+
     def changed_box(self, before: Triangles) -> tuple[float, float, float, float] | None:
         """The box holding every triangle drawn ``before`` and not now, or now and not before: outside
         it the two frames' pixels are equal (the same triangles, in the same order, over the same
         clear). An empty box (0, 0, 0, 0) when nothing differs; None when that cannot be told (a
         triangle twice in a frame, or the common ones in another order): draw the whole panel."""
-        if len(np.unique(self.h1)) != len(self.h1) or len(np.unique(before.h1)) != len(before.h1):
+        order, twice = before._sorted
+        if twice or self._sorted[1]:
             return None
-        order = np.argsort(before.h1)
-        at = np.minimum(np.searchsorted(before.h1, self.h1, sorter=order), max(len(order) - 1, 0))
-        old = order[at] if len(order) else np.zeros(len(self.h1), np.int64)
-        kept = (before.h1[old] == self.h1) & (before.h2[old] == self.h2) if len(order) else np.zeros(len(self.h1), bool)
+        if len(order):
+            at = np.minimum(np.searchsorted(before.h1, self.h1, sorter=order), len(order) - 1)
+            old = order[at]
+            kept = (before.h1[old] == self.h1) & (before.h2[old] == self.h2)
+        else:
+            old, kept = np.zeros(len(self.h1), np.int64), np.zeros(len(self.h1), bool)
         if np.any(np.diff(old[kept]) <= 0):
             return None   # the triangles both frames draw, in another order: blending may differ
         gone = np.ones(len(before.h1), bool)
@@ -132,35 +144,46 @@ class ImGuiRenderer:
 
     @staticmethod
     def triangles(draw_data: imgui.ImDrawData) -> Triangles:
-        """Every triangle ``draw_data`` draws (:class:`Triangles`); about 0.3 ms for the window's panel."""
-        words, boxes = [], []
+        """Every triangle ``draw_data`` draws (:class:`Triangles`): each vertex hashed once, a triangle
+        from its three vertices' hashes and its command's, all lists at once (the window's panel:
+        2,100 triangles of 6 commands, about 0.5 ms)."""
+        verts, tris, clips, texs, counts = [], [], [], [], []
+        base = 0
         for cmds in draw_data.cmd_lists:
             n, m = cmds.vtx_buffer.size(), cmds.idx_buffer.size()
             if not n or not m:
                 continue
-            vtx = np.frombuffer(ctypes.string_at(cmds.vtx_buffer.data_address(), n * imgui.VERTEX_SIZE),
-                                np.uint32).reshape(n, imgui.VERTEX_SIZE // 4)
+            verts.append(np.frombuffer(ctypes.string_at(cmds.vtx_buffer.data_address(), n * imgui.VERTEX_SIZE),
+                                       np.uint32).reshape(n, imgui.VERTEX_SIZE // 4))
             idx = np.frombuffer(ctypes.string_at(cmds.idx_buffer.data_address(), m * imgui.INDEX_SIZE),
                                 np.uint32 if imgui.INDEX_SIZE == 4 else np.uint16)
             for c in cmds.cmd_buffer:
                 k = c.elem_count - c.elem_count % 3
-                if k <= 0:
-                    continue
-                tri = idx[c.idx_offset:c.idx_offset + k].astype(np.int64).reshape(-1, 3) + c.vtx_offset
-                tv = vtx[tri]                                   # (t, 3, words of a vertex)
-                clip = np.asarray(tuple(c.clip_rect), np.float32)
-                tail = np.array([*clip.view(np.uint32), c.tex_ref.get_tex_id() & 0xFFFFFFFF], np.uint32)
-                words.append(np.concatenate([tv.reshape(len(tri), -1), np.broadcast_to(tail, (len(tri), 5))], 1))
-                xy = tv[:, :, :2].view(np.float32)               # positions
-                box = np.stack([xy[..., 0].min(1), xy[..., 1].min(1), xy[..., 0].max(1), xy[..., 1].max(1)], 1)
-                lo, hi = np.array([clip[0], clip[1]] * 2, np.float32), np.array([clip[2], clip[3]] * 2, np.float32)
-                boxes.append(np.clip(box, lo, hi))
-        if not words:
+                if k > 0:
+                    tris.append(idx[c.idx_offset:c.idx_offset + k].astype(np.intp) + (c.vtx_offset + base))
+                    clips.append(tuple(c.clip_rect))
+                    texs.append(c.tex_ref.get_tex_id() & 0xFFFFFFFF)
+                    counts.append(k // 3)
+            base += n
+        if not tris:
             empty = np.zeros(0, np.uint64)
             return Triangles(empty, empty, np.zeros((0, 4), np.float32))
-        w = np.concatenate(words).astype(np.uint64)
-        with np.errstate(over="ignore"):
-            return Triangles(_mix(w @ _A1), _mix(w @ _A2), np.concatenate(boxes))
+        vtx = np.concatenate(verts)
+        a, b, d = np.concatenate(tris).reshape(-1, 3).T
+        clip = np.array(clips, np.float32)
+        tails = np.concatenate([clip.view(np.uint32), np.array(texs, np.uint32)[:, None]], 1).astype(np.uint64)
+        cmd = np.repeat(np.arange(len(counts)), counts)
+        wide = vtx.astype(np.uint64)
+        with np.errstate(over="ignore"):   # wrapping arithmetic
+            v1, v2, c1, c2 = wide @ _V1, wide @ _V2, tails @ _T1[3:], tails @ _T2[3:]
+            h1 = _mix(v1[a] * _T1[0] + v1[b] * _T1[1] + v1[d] * _T1[2] + c1[cmd])
+            h2 = _mix(v2[a] * _T2[0] + v2[b] * _T2[1] + v2[d] * _T2[2] + c2[cmd])
+        xs, ys = np.ascontiguousarray(vtx[:, 0]).view(np.float32), np.ascontiguousarray(vtx[:, 1]).view(np.float32)
+        box = np.empty((len(a), 4), np.float32)
+        for j, (q, f) in enumerate(((xs, np.minimum), (ys, np.minimum), (xs, np.maximum), (ys, np.maximum))):
+            f(f(q[a], q[b]), q[d], out=box[:, j])   # (axis-1 reductions of 3 are slow)
+        lo, hi = clip[:, [0, 1, 0, 1]][cmd], clip[:, [2, 3, 2, 3]][cmd]
+        return Triangles(h1, h2, np.clip(box, lo, hi))
 
     @staticmethod
     def max_x(draw_data: imgui.ImDrawData) -> float:
