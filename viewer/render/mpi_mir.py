@@ -321,7 +321,10 @@ class Rounds:
         did (each rank then waited for the slower at every round's header and data, 126 rounds at
         Blunt Fin x64). At most ``inflight`` rounds of this rank's are on their way at once (the
         memory bound: a rank not taking its records holds the senders up once they reach it), and
-        an empty message ends a rank's records (MPI keeps a sender's messages in order). An error
+        an empty message ends a rank's records (MPI keeps a sender's messages in order). The sends
+        are synchronous (``Issend``: through once the receiver has matched them), so a small
+        message sent eagerly counts as on its way too, and no receiver buffers more than the senders'
+        2 rounds each however many ranks send to it. An error
         on a rank reaches the others as a message (``TAG_FAIL``, :meth:`fail`): they stop at once."""
         from mpi4py import MPI
 
@@ -391,7 +394,7 @@ class Rounds:
                             if c and d == me:
                                 mine = rows[off:off + c]
                             elif c:
-                                reqs.append(comm.Isend([rows[off:off + c], MPI.UINT32_T], dest=d, tag=TAG_REC))
+                                reqs.append(comm.Issend([rows[off:off + c], MPI.UINT32_T], dest=d, tag=TAG_REC))
                             off += c
                         self.data_seconds += time.perf_counter() - t1
                         self.data_cpu += time.thread_time() - c1
