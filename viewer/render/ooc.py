@@ -471,15 +471,13 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
         full = estimate_bytes(f.index, k)
         return int(full * min(1.0, 1.1 * ratio[0])) if ratio[0] else full
 
-    sweeper = TileSweeper(rt, camera, tf, width, height, tile, memory, capacity=CAPACITY, stats=st)
-    base_lists = sweeper.lists_bytes
-
     live: dict[int, tuple[int, int]] = {}  # per metacell in the tile's pool: (its cells' bytes, eye bytes)
+    grown: list[int] = []  # the sweeper's pending lists: [bytes at the start], once it exists
 
     def external() -> int:  # held outside the cache: the tile's unswept cells and grown pending lists;
         # a run's eye vertices are the cached metacell's own array while the cache holds it
         held = sum(a if k in pf.cache else a + e for k, (a, e) in tuple(live.items()))  # a snapshot
-        return held + sweeper.lists_bytes - base_lists
+        return held + (sweeper.lists_bytes - grown[0] if grown else 0)
 
     st.pool_bytes = 0
     pf = Prefetcher(load, estimate, tile_sequence(lists, order), budget, prefetch, st,
@@ -489,6 +487,12 @@ def _render(f: MetacellFile, camera: Camera, tf: TransferFunction, width: int, h
     held: dict[int, np.ndarray] = {}  # finished tiles not yet due in row-band order
     due = 0
     try:
+        # the first metacells are read and prepared while the sweeper is set up: its kernel may still
+        # be building (``ugview render`` starts the build beside reading its input, and a .ugc's
+        # header is quick: Blunt Fin x1 at 512 waited 60-70 ms there, 10-14 % of its render)
+        pf.poke()
+        sweeper = TileSweeper(rt, camera, tf, width, height, tile, memory, capacity=CAPACITY, stats=st)
+        grown.append(sweeper.lists_bytes)
         done = 0
         for n, t in enumerate(order):
             x0, y0, tw, th = rects[t]
