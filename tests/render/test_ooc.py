@@ -251,3 +251,29 @@ def test_empty_tiles_queue_no_launch(ugc_dir):
     assert empty >= 8
     assert st["launches"] < st["tiles"] // 2  # (every tile queued a launch before: >= tiles)
     assert (got[..., 3] == 0).sum() > 0
+
+
+def test_empty_tiles_do_not_pile_up_behind_a_launch(monkeypatch, ugc_dir):
+    """Empty tiles launch nothing, so nothing waits for the launches in flight: the tiles finished
+    behind one are bounded (sweep.QUEUED_MAX), not the whole image's empty tiles (8192 x 8192 of the
+    demo out of core held +160 MB of them); the image stays in-core's."""
+    from viewer.render import sweep
+
+    monkeypatch.setattr(sweep, "QUEUED_MAX", 3)
+    longest = [0]
+    finish = sweep.TileSweeper.finish
+
+    def counting(self):
+        finish(self)
+        longest[0] = max(longest[0], len(self.queue))
+
+    monkeypatch.setattr(sweep.TileSweeper, "finish", counting)
+    mesh = generate.demo_mesh(3000)
+    path = metacells_of(mesh, ugc_dir, "demo", per=60)
+    cam = Camera.reset_to(mesh.bounds).azimuth(35).elevation(25).dolly(0.4)  # small in the middle
+    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    st: dict = {}
+    got = render_ooc(path, cam, tf, 160, 160, tile=8, stats=st)
+    np.testing.assert_array_equal(got, render_zsweep(mesh, cam, tf, 160, 160, tile=8))
+    assert st["launches"] < st["tiles"] // 2  # mostly empty tiles
+    assert 0 < longest[0] <= 3

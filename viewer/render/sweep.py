@@ -58,6 +58,7 @@ LOCAL = 64  # work-group size on GPUs (fixed: drivers build a kernel variant per
 RESET, FINAL, UNPARK = 1, 2, 4  # job flags (kernels/zsweep.cl)
 GROW, PARKED = 1, 2  # job status: one cell overflows the pending lists; the slot is parked (nothing done)
 DEPTH = 2  # TileSweeper: launches in flight (the host prepares a step while two are queued)
+QUEUED_MAX = 8  # TileSweeper: finished tiles held behind a launch in flight, at most (then it is waited for)
 GROUP = 16  # TileSweeper on CPU drivers: its strips take turns every GROUP rows of the tile, so an edge
 #            tile's few covered rows go to both cores (contiguous halves: one often had almost nothing).
 #            Blunt Fin out of core, x1 at 512 / x8 at 1024, per launch the larger of the two PoCL threads'
@@ -715,6 +716,12 @@ class TileSweeper:
                 self.state.upload(np.zeros((1, 16), np.float32), np.zeros(1, np.float32), tag)
             self.pending.append((self.state.launch(jobs, len(jobs), t.final_out, tag=tag), jobs, tag, t))
         self.queue.append(t)
+        # empty tiles launch nothing, so nothing else waits for the launches in flight: without a
+        # bound, the empty tiles behind an unsettled launch pile up (8192 x 8192 of the demo mesh
+        # out of core: thousands of them, +160 MB)
+        while len(self.queue) > QUEUED_MAX and self.pending:
+            self._settle_one()
+            self._collect()
         self._collect()
 
     def _collect(self) -> None:
