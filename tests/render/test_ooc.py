@@ -277,3 +277,35 @@ def test_empty_tiles_do_not_pile_up_behind_a_launch(monkeypatch, ugc_dir):
     np.testing.assert_array_equal(got, render_zsweep(mesh, cam, tf, 160, 160, tile=8))
     assert st["launches"] < st["tiles"] // 2  # mostly empty tiles
     assert 0 < longest[0] <= 3
+
+
+@pytest.mark.parametrize("ids", [np.uint16, np.int32])
+def test_take_merges_runs_the_same_both_ways(monkeypatch, ids):
+    """take() of several runs: through the concatenated eyes or run by run then permuted
+    (ooc.EYES_PER_CELL picks), the same packed cells and fronts, in front order."""
+    from viewer.render import ooc
+
+    rng = np.random.default_rng(5)
+
+    def runs():
+        out = []
+        for k in range(5):
+            nv = int(rng.integers(20, 60))
+            eye = rng.random((nv, 4)).astype(np.float32)
+            front = np.sort(rng.random(int(rng.integers(5, 40))).astype(np.float32))
+            cells = rng.integers(0, nv, (len(front), 4)).astype(ids)
+            out.append(ooc.Run(eye=eye, cells=cells, front=front, k=k))
+        return out
+
+    state = rng.bit_generator.state
+    results = []
+    for per_cell in (0, 10 ** 6):  # 0: always run by run; huge: always through the concatenation
+        rng.bit_generator.state = state
+        monkeypatch.setattr(ooc, "EYES_PER_CELL", per_cell)
+        rs = runs()
+        packed, front = ooc.take(rs, 0.6)
+        results.append((packed.copy(), front.copy()))
+    assert len(results[0][1]) > 10
+    assert (np.diff(results[0][1]) >= 0).all()
+    np.testing.assert_array_equal(results[0][0], results[1][0])
+    np.testing.assert_array_equal(results[0][1], results[1][1])

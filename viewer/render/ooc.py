@@ -575,6 +575,9 @@ def rows16(eye: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(eye).view(np.complex128).reshape(len(eye))
 
 
+EYES_PER_CELL = 3  # take: a step's runs merged through their concatenated eyes up to this many vertices a cell
+
+
 def take(runs: list[Run], limit: float, most: int = TAKE, bound: float | None = None,
          alloc: Callable[[int], tuple[np.ndarray, np.ndarray] | None] | None = None
          ) -> tuple[np.ndarray, np.ndarray]:
@@ -606,10 +609,26 @@ def take(runs: list[Run], limit: float, most: int = TAKE, bound: float | None = 
         np.take(rows16(r.eye), r.cells[pos:end], out=packed.view(np.complex128))
         front[:] = r.front[pos:end]
         return packed, front
-    # several runs: merged by front. The order is taken on the cells' vertex indices (into the runs'
-    # eye arrays, concatenated), so the 64-byte cells are gathered once, already in order (gathering
-    # them run by run and then permuting them moved every cell twice: a fifth of the main thread's CPU
-    # on Blunt Fin x64 at 1024)
+    # several runs: merged by front. Where the runs' eye arrays are small beside the step (at most
+    # 3 vertices a cell: the concatenated eyes and the ordered indices, 16 (V + n) bytes, are then no
+    # more than the 64 n of cells gathered run by run), the order is taken on the cells' vertex
+    # indices into the concatenated eyes, so the 64-byte cells are gathered once, already in order
+    # (gathering them run by run and then permuting them moved every cell twice: a fifth of the main
+    # thread's CPU on Blunt Fin x64 at 1024). Otherwise (a few cells of many big metacells: the
+    # concatenation would be the step's largest temporary, +6 MB at the peak of Blunt Fin x512 at
+    # 1024 with --memory 256M) the cells are gathered run by run and permuted.
+    if sum(len(r.eye) for r, _, _ in spans) > EYES_PER_CELL * n:
+        parts = np.empty((n, 4), np.complex128)
+        fronts = np.empty(n, np.float32)
+        at = 0
+        for r, pos, end in spans:
+            np.take(rows16(r.eye), r.cells[pos:end], out=parts[at:at + end - pos])
+            fronts[at:at + end - pos] = r.front[pos:end]
+            at += end - pos
+        order = argsort_stable(fronts)
+        np.take(parts, order, axis=0, out=packed.view(np.complex128))
+        np.take(fronts, order, out=front)
+        return packed, front
     idx = np.empty((n, 4), np.int32)
     fronts = np.empty(n, np.float32)
     eyes, at, base = [], 0, 0
