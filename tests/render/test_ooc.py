@@ -237,12 +237,17 @@ def test_interleaved_strips_give_the_in_core_image(monkeypatch, ugc_dir, group):
     np.testing.assert_array_equal(got, ref)
 
 
-def test_empty_tiles_queue_no_launch(ugc_dir):
-    """A tile that no cell meets is transparent without a kernel launch; the image is in-core's."""
+def _small_in_the_middle(ugc_dir):
+    """A demo mesh's metacells and a camera that leaves most of the image's tiles empty."""
     mesh = generate.demo_mesh(3000)
     path = metacells_of(mesh, ugc_dir, "demo", per=60)
     cam = Camera.reset_to(mesh.bounds).azimuth(35).elevation(25).dolly(0.4)  # small in the middle
-    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    return mesh, path, cam, TransferFunction.default(mesh.scalar_range, mesh.bounds)
+
+
+def test_empty_tiles_queue_no_launch(ugc_dir):
+    """A tile that no cell meets is transparent without a kernel launch; the image is in-core's."""
+    mesh, path, cam, tf = _small_in_the_middle(ugc_dir)
     st: dict = {}
     got = render_ooc(path, cam, tf, 60, 60, tile=10, stats=st)
     ref = render_zsweep(mesh, cam, tf, 60, 60, tile=10)
@@ -268,10 +273,7 @@ def test_empty_tiles_do_not_pile_up_behind_a_launch(monkeypatch, ugc_dir):
         longest[0] = max(longest[0], len(self.queue))
 
     monkeypatch.setattr(sweep.TileSweeper, "finish", counting)
-    mesh = generate.demo_mesh(3000)
-    path = metacells_of(mesh, ugc_dir, "demo", per=60)
-    cam = Camera.reset_to(mesh.bounds).azimuth(35).elevation(25).dolly(0.4)  # small in the middle
-    tf = TransferFunction.default(mesh.scalar_range, mesh.bounds)
+    mesh, path, cam, tf = _small_in_the_middle(ugc_dir)
     st: dict = {}
     got = render_ooc(path, cam, tf, 160, 160, tile=8, stats=st)
     np.testing.assert_array_equal(got, render_zsweep(mesh, cam, tf, 160, 160, tile=8))
