@@ -506,8 +506,7 @@ class MirView:
         rgba = self._buffer("rgba", 16 * npix)
         k = self.rt.kernel("mir_composite", "mir_composite_piece", self._defines())
         cam = self._cam4.view(cl.cltypes.float4)[0]
-        base = int(self.entry._r.arrays["records"]["offset"])
-        fd = self.entry._r._f.fileno()
+        fd, base = self.entry.records_location()
         flags = cl.mem_flags.READ_ONLY | cl.mem_flags.USE_HOST_PTR
         held: list[Any] = []  # (map, buffer, event) of the pieces queued: two at most
         try:

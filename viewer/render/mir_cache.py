@@ -509,6 +509,12 @@ class MirEntry:
     def read(self, start: int, stop: int) -> np.ndarray:
         return self._r.read_rows("records", start, stop)
 
+    def records_location(self) -> tuple[int, int]:
+        """(file descriptor, byte offset of record 0) of the open entry: where a reader that maps
+        the file (:meth:`viewer.render.mir.MirView._band_file_mapped`) finds the records; as with
+        :meth:`read_into`, only for an entry verified whole in its present state."""
+        return self._r._f.fileno(), int(self._r.arrays["records"]["offset"])
+
     def read_into(self, start: int, stop: int, out: np.ndarray) -> None:
         """Records ``[start, stop)`` read straight into ``out`` (RECORD, at least that long), their
         CRCs **not** checked: only for an entry verified whole in its present state (the cache's

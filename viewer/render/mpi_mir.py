@@ -594,7 +594,11 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
         rounds.fail()
         raise
     xc.Free()
-    _trim()  # before the composite: what the sort's merge freed (the composite then peaked ~170 MB above it)
+    from viewer.render.ooc import trim_heap
+
+    # before the composite: what the sort's merge freed stays in the RSS until trimmed (the
+    # composite then peaked ~170 MB above it)
+    trim_heap()
     end = time.perf_counter()
     st.update(project=projected[0] - t0, sort=end - projected[0], cells=hi - lo, records_projected=proj.records,
               records=w.n, rounds=rounds.count, round_wait=rounds.waited, records_sent=rounds.sent,
@@ -602,18 +606,6 @@ def build_part(comm: Any, ugn: Path, base: dict[str, Any], paths: list[Path], cu
               prep_seconds=rounds.prep_seconds, receive_buffers=rounds.new_buffers, rounds_ahead=ahead,
               pool_peak_mb=rounds.pool_peak / 1e6,
               queue_wait=rounds.queue_wait, data_cpu=rounds.data_cpu)
-
-
-def _trim() -> None:
-    """Hand the free memory of the C heap back to the system (glibc's ``malloc_trim``; elsewhere
-    nothing): arrays below glibc's adaptive mmap threshold (up to 32 MB) come from the heap, and
-    what the threads of a phase freed there stays in the rank's RSS until trimmed."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
 
 
 # ------------------------------------------------------------------ the composite
